@@ -1,0 +1,203 @@
+"""Mesh checks and repairs: the input contract of the boundary map (DESIGN Stage 1, "Input").
+
+A closed, oriented, 2-manifold, connected triangle mesh with Euler characteristic 2 is accepted.
+Exactly coincident vertices are welded and inconsistent or inward winding is re-oriented (both
+reported); everything else raises `MeshError` naming the problem with counts.
+"""
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+
+class MeshError(ValueError):
+    """Bad input mesh. The message names the problem and gives counts."""
+
+
+def _sample(idx, k=5):
+    idx = np.asarray(idx).ravel()
+    s = ", ".join(str(int(i)) for i in idx[:k])
+    return s + (", ..." if idx.size > k else "")
+
+
+def validate_arrays(vertices, triangles):
+    """Return float64 (n,3) vertices and int64 (m,3) triangles, or raise MeshError."""
+    try:
+        V = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise MeshError(f"vertices are not numeric: {e}") from None
+    T = np.asarray(triangles)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise MeshError(f"vertices must be an (n, 3) array of 3-D points, got shape {V.shape}")
+    if V.shape[0] == 0:
+        raise MeshError("empty mesh: 0 vertices")
+    if T.ndim != 2 or T.shape[1] != 3:
+        raise MeshError(f"triangles must be an (m, 3) array, got shape {T.shape}")
+    if T.shape[0] == 0:
+        raise MeshError("empty mesh: 0 triangles")
+    if T.dtype.kind not in "iu":
+        if T.dtype.kind == "f" and np.all(np.isfinite(T)) and np.all(T == np.round(T)):
+            T = T.astype(np.int64)
+        else:
+            raise MeshError(f"triangles must hold integer vertex indices, got dtype {T.dtype}")
+    T = T.astype(np.int64)
+    bad = ~np.isfinite(V).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{int(bad.sum())} vertices have NaN or inf coordinates (e.g. {_sample(np.flatnonzero(bad))})")
+    out = (T < 0) | (T >= V.shape[0])
+    if out.any():
+        rows = np.flatnonzero(out.any(axis=1))
+        raise MeshError(f"{rows.size} triangles index vertices outside 0..{V.shape[0]-1} (e.g. triangles {_sample(rows)})")
+    rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
+    if rep.any():
+        rows = np.flatnonzero(rep)
+        raise MeshError(f"{rows.size} triangles repeat a vertex index (e.g. triangles {_sample(rows)})")
+    return V, T
+
+
+def weld_coincident(V, T):
+    """Merge exactly coincident vertices. Returns (V, T, n_welded)."""
+    uniq, inv = np.unique(V, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    n = V.shape[0] - uniq.shape[0]
+    if n == 0:
+        return V, T, 0
+    # keep the first occurrence order so indices stay stable where nothing merged
+    first = np.full(uniq.shape[0], V.shape[0], dtype=np.int64)
+    np.minimum.at(first, inv, np.arange(V.shape[0]))
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return V[first[order]], rank[inv][T], n
+
+
+def edge_table(T):
+    """Undirected edges of T: (edges (e,2) sorted, tri_edge (m,3) edge id of corner-opposite... of edge i->i+1)."""
+    he = np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2)  # half-edges v_i -> v_{i+1}
+    key = np.sort(he, axis=1)
+    edges, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return edges, inv.reshape(-1, 3), counts, he
+
+
+def components(n, T):
+    rows = np.repeat(np.arange(T.shape[0]), 3)
+    A = sp.coo_matrix((np.ones(rows.size), (rows, T.ravel())), shape=(T.shape[0], n)).tocsr()
+    A = (A.T @ A).tocsr()
+    return connected_components(A, directed=False)
+
+
+def _boundary_loops(edges, counts):
+    b = edges[counts == 1]
+    if b.size == 0:
+        return 0
+    nv = int(b.max()) + 1
+    A = sp.coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(nv, nv))
+    used = np.unique(b)
+    ncomp, lab = connected_components(A, directed=False)
+    return np.unique(lab[used]).size
+
+
+def orient_consistently(T, edges, tri_edge, he):
+    """Flip triangles so every interior edge is traversed once each way. Returns (T, n_flipped) or
+    raises MeshError if the surface is not orientable."""
+    m = T.shape[0]
+    e = tri_edge.ravel()
+    t = np.repeat(np.arange(m), 3)
+    fwd = (he[:, 0] < he[:, 1])  # direction of half-edge relative to sorted edge
+    order = np.argsort(e, kind="stable")
+    e_s, t_s, f_s = e[order], t[order], fwd[order]
+    # every edge has exactly 2 half-edges here (manifold checked before)
+    t1, t2 = t_s[0::2], t_s[1::2]
+    same = f_s[0::2] == f_s[1::2]  # same direction -> the two triangles disagree
+    # Orientation as a 2-colouring: triangle t in state s (0 kept, 1 flipped) is node 2t+s. A pair of
+    # triangles that disagree on a shared edge must take opposite states, otherwise equal ones.
+    s = same.astype(np.int64)
+    r = np.concatenate([2 * t1, 2 * t1 + 1])
+    c = np.concatenate([2 * t2 + s, 2 * t2 + 1 - s])
+    A = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(2 * m, 2 * m))
+    _, lab = connected_components(A, directed=False)
+    if (lab[0::2] == lab[1::2]).any():
+        bad = int((lab[0::2] == lab[1::2]).sum())
+        raise MeshError(f"surface is not orientable: {bad} triangles cannot be oriented consistently")
+    flip = lab[0::2] != lab[0]
+    T = T.copy()
+    T[flip] = T[flip][:, ::-1]
+    return T, int(flip.sum())
+
+
+def signed_volume(V, T):
+    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def check_closed_genus0(vertices, triangles):
+    """Validate and repair. Returns (V, T, info) where info lists the repairs made."""
+    V, T = validate_arrays(vertices, triangles)
+    info = {"welded_vertices": 0, "reoriented_triangles": 0, "degenerate_input_triangles": 0}
+    scale = float(np.ptp(V, axis=0).max())
+    if not scale > 0:
+        raise MeshError("all vertices coincide: the mesh has zero extent")
+    V, T, nw = weld_coincident(V, T)
+    info["welded_vertices"] = nw
+    rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
+    if rep.any():
+        raise MeshError(f"{int(rep.sum())} triangles collapse to an edge after welding coincident vertices")
+    n = V.shape[0]
+    used = np.zeros(n, dtype=bool); used[T.ravel()] = True
+    if not used.all():
+        loose = np.flatnonzero(~used)
+        raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
+    st = np.sort(T, axis=1)
+    _, cnt = np.unique(st, axis=0, return_counts=True)
+    if (cnt > 1).any():
+        raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
+    edges, tri_edge, counts, he = edge_table(T)
+    nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
+    ncomp, lab = components(n, T)
+    if nb:
+        loops = _boundary_loops(edges, counts)
+        raise MeshError(f"open surface: {loops} holes ({nb} boundary edges); the mesh must be closed")
+    if nn:
+        bad = edges[counts > 2]
+        raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")
+    if ncomp > 1:
+        sizes = np.bincount(lab)
+        raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part")
+    # non-manifold vertices: the triangle fan around a vertex must be one cycle
+    nv_fan = _vertex_fan_count(n, T, tri_edge, edges)
+    if (nv_fan > 1).any():
+        bad = np.flatnonzero(nv_fan > 1)
+        raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)})")
+    chi = n - edges.shape[0] + T.shape[0]
+    if chi != 2:
+        g = (2 - chi) / 2
+        gs = f"{int(g)}" if g == int(g) else f"{g}"
+        raise MeshError(f"genus {gs}, needs genus 0 (Euler characteristic {chi}: V={n}, E={edges.shape[0]}, F={T.shape[0]})")
+    T, nf = orient_consistently(T, edges, tri_edge, he)
+    if signed_volume(V, T) < 0:
+        T = T[:, ::-1].copy()
+        nf = T.shape[0] - nf
+    info["reoriented_triangles"] = int(nf)
+    a = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    info["degenerate_input_triangles"] = int((a <= 1e-14 * scale * scale).sum())
+    return V, T, info
+
+
+def _vertex_fan_count(n, T, tri_edge, edges):
+    """Number of edge-connected triangle fans around each vertex (1 for a manifold vertex)."""
+    m = T.shape[0]
+    # corner c of triangle t: vertex T[t,c]; its two incident edges are tri_edge[t,c] (c->c+1)
+    # and tri_edge[t,c-1]. Fans = components of graph on corners joined via shared (vertex, edge).
+    corner_v = T.ravel()
+    c_idx = np.arange(3 * m)
+    e_a = tri_edge.ravel()
+    e_b = np.roll(tri_edge, 1, axis=1).ravel()
+    keys = np.concatenate([corner_v * edges.shape[0] + e_a, corner_v * edges.shape[0] + e_b])
+    cid = np.concatenate([c_idx, c_idx])
+    o = np.argsort(keys, kind="stable")
+    ks, cs = keys[o], cid[o]
+    same = ks[1:] == ks[:-1]
+    A = sp.coo_matrix((np.ones(int(same.sum())), (cs[:-1][same], cs[1:][same])), shape=(3 * m, 3 * m))
+    _, lab = connected_components(A, directed=False)
+    # count distinct labels per vertex
+    pairs = np.unique(np.stack([corner_v, lab], axis=1), axis=0)
+    return np.bincount(pairs[:, 0], minlength=n)
