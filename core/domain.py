@@ -1,0 +1,280 @@
+"""Inside mapping: solid -> ball, and path planning through it (paper, Sec. 3 and its
+path-planning application, Fig. 4).
+
+Pipeline: surface map (Sec. 2) -> fTetWild tets -> transfer the surface map onto the tet
+boundary (nearest point on the input surface, barycentric sphere position, renormalized) with a
+flip check/repair on the sphere -> truss FE interior (the paper) -> if any tet inverted, the
+flip-free hyperelastic interior (core.volume) -> point queries and straight-line paths in the
+ball mapped back into the domain.
+"""
+import time
+from dataclasses import dataclass, field
+import numpy as np
+import scipy.sparse as sp
+
+from . import tetrahedra as tt
+from .queries import SurfaceLocator, TetLocator, winding_number
+from .truss import truss_map
+from .volume import hyperelastic_map
+
+INTERIOR_MODES = ("auto", "truss", "hyperelastic")
+
+
+@dataclass
+class Path:
+    points: np.ndarray        # (s,3) in the domain, points[0] == start, points[-1] == end
+    ball_points: np.ndarray   # (s,3) the straight (or inward-bent) segment in the ball
+    clearance: np.ndarray     # (s,) distance to the input surface
+    curvature: np.ndarray     # (s,) turning angle / mean adjacent segment length (0 at ends)
+    length: float
+    bend: float = 0.0         # inward bend applied in the ball (0 = straight segment)
+
+
+@dataclass
+class DomainMap:
+    surface: object
+    tet_vertices: np.ndarray
+    tets: np.ndarray
+    ball: np.ndarray
+    boundary: np.ndarray      # (k,) bool, tet vertices on the boundary (mapped onto the sphere)
+    boundary_faces: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._src = None; self._dst = None; self._surf = None
+
+    # locators are built lazily (and timed in map_domain) so constructing a DomainMap is cheap
+    def _locators(self):
+        if self._src is None:
+            self._src = TetLocator(self.tet_vertices, self.tets)
+            self._dst = TetLocator(self.ball, self.tets)
+        return self._src, self._dst
+
+    def _surface_locator(self):
+        if self._surf is None:
+            self._surf = SurfaceLocator(self.surface.vertices, self.surface.triangles)
+        return self._surf
+
+    def to_ball(self, points):
+        P = np.asarray(points, np.float64).reshape(-1, 3)
+        return self._locators()[0].barycentric_map(P, self.ball)[0]
+
+    def from_ball(self, points):
+        Q = np.asarray(points, np.float64).reshape(-1, 3)
+        return self._locators()[1].barycentric_map(Q, self.tet_vertices)[0]
+
+    def clearance(self, points):
+        return self._surface_locator().distance(np.asarray(points, np.float64).reshape(-1, 3))
+
+    def plan_path(self, start, end, samples=200):
+        start = np.asarray(start, np.float64).reshape(3)
+        end = np.asarray(end, np.float64).reshape(3)
+        samples = max(2, int(samples))
+        ends = self.to_ball(np.stack([start, end]))
+        for name, p, q in (("start", start, ends[0]), ("end", end, ends[1])):
+            if not np.all(np.isfinite(q)):
+                raise ValueError(f"path {name} point {p.tolist()} is outside the domain "
+                                 "(not inside any tetrahedron of the solid)")
+        a, b = ends
+        c = self.surface.center
+        t = np.linspace(0.0, 1.0, samples)
+        seg = a + t[:, None] * (b - a)
+        bump = np.sin(np.pi * t)[:, None]
+        V, T = self.surface.vertices, self.surface.triangles
+        # The ball image is a polyhedron inscribed in the sphere, star-shaped about the centre
+        # (no flipped boundary triangle), not convex: if the chord leaves it, bend the segment
+        # towards the centre with a smooth sin bump (end points fixed) until every sample maps
+        # back strictly inside the user's surface.
+        for delta in (0.0, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9):
+            Q = c + (1.0 - delta * bump) * (seg - c)
+            P = self.from_ball(Q)
+            if not np.all(np.isfinite(P[1:-1])):
+                continue
+            P[0], P[-1] = start, end
+            clr = self.clearance(P)
+            inner = slice(1, samples - 1)
+            if samples > 2 and not (np.all(clr[inner] > 0) and
+                                    np.all(winding_number(P[inner], V, T) > 0.5)):
+                continue
+            break
+        else:
+            raise RuntimeError("could not find a path inside the domain between these points")
+        Q[0], Q[-1] = a, b
+        d = np.diff(P, axis=0)
+        seglen = np.linalg.norm(d, axis=1)
+        curv = np.zeros(samples)
+        if samples > 2:
+            u = d / np.maximum(seglen, 1e-300)[:, None]
+            cosang = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
+            curv[1:-1] = np.arccos(cosang) / np.maximum(0.5 * (seglen[:-1] + seglen[1:]), 1e-300)
+        return Path(points=P, ball_points=Q, clearance=clr, curvature=curv,
+                    length=float(seglen.sum()), bend=float(delta))
+
+
+def count_inverted(Y, tets):
+    return int((tt.signed_volumes(Y, tets) <= 0).sum())
+
+
+def _sphere_flips(S, F, c):
+    a, b, d = S[F[:, 0]] - c, S[F[:, 1]] - c, S[F[:, 2]] - c
+    return np.einsum("ij,ij->i", a, np.cross(b, d)) <= 0
+
+
+def repair_sphere_flips(S, F, c, R, bverts, max_rounds=200):
+    """Untangle flipped boundary triangles on the sphere by tangential smoothing (move a vertex
+    to the renormalized mean of its neighbours) on a neighbourhood of the flips that grows while
+    flips remain. Only vertices near flips move. Returns S, number of moved vertices."""
+    n = S.shape[0]
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
+    A = ((A + A.T) > 0).astype(np.float64)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    moved = np.zeros(n, bool)
+    ring = 1
+    for r in range(max_rounds):
+        flip = _sphere_flips(S, F, c)
+        if not flip.any():
+            break
+        region = np.zeros(n, bool); region[F[flip].ravel()] = True
+        for _ in range(ring):
+            region |= (A @ region.astype(np.float64)) > 0
+        region &= bverts
+        for _ in range(5):
+            m = (A @ S) / np.maximum(deg, 1)[:, None]
+            u = m[region] - c
+            S[region] = c + R * u / np.linalg.norm(u, axis=1, keepdims=True)
+        moved |= region
+        if r % 10 == 9:
+            ring += 1
+    return S, int(moved.sum())
+
+
+def transfer_boundary(surface, X, bverts):
+    """Sphere position of each tet boundary vertex: nearest point on the user's surface, the
+    barycentric combination of that triangle's sphere positions, renormalized onto the sphere."""
+    loc = SurfaceLocator(surface.vertices, surface.triangles)
+    dist, tri, _, bary = loc.query(X[bverts])
+    S3 = surface.sphere[surface.triangles[tri]]                 # (b,3,3)
+    p = np.einsum("ij,ijk->ik", bary, S3) - surface.center
+    nrm = np.linalg.norm(p, axis=1, keepdims=True)
+    return surface.center + surface.radius * p / nrm, dist
+
+
+def volume_ratio_stats(X, Y, tets):
+    v0 = tt.signed_volumes(X, tets); v1 = tt.signed_volumes(Y, tets)
+    r = (v1 / v0) / (v1.sum() / v0.sum())   # normalized: 1 = uniform scaling everywhere
+    return float(r.min()), float(np.percentile(r, 5))
+
+
+def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, report=None,
+                 hyperelastic_options=None):
+    """Interior map of a tet mesh given boundary targets (positions of np.flatnonzero(boundary)).
+    Exposed for tests without fTetWild. Returns (Y, report)."""
+    if interior not in INTERIOR_MODES:
+        raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
+    rep = {} if report is None else report
+    sec = rep.setdefault("seconds", {})
+    targets = np.asarray(targets, np.float64)
+    t0 = time.perf_counter()
+    if progress: progress("truss", 0.0)
+    Y_truss = truss_map(X, tets, boundary, targets)
+    sec["truss"] = time.perf_counter() - t0
+    rep["inverted_truss"] = count_inverted(Y_truss, tets)
+    Y = Y_truss
+    sec["hyperelastic"] = 0.0
+    rep["hyperelastic_used"] = False
+    if interior == "hyperelastic" or (interior == "auto" and rep["inverted_truss"] > 0):
+        t0 = time.perf_counter()
+        if progress: progress("hyperelastic", 0.0)
+        opts = dict(hyperelastic_options or {})
+        pred = Y_truss if interior == "auto" else None
+        Yh, info = hyperelastic_map(X, tets, boundary, targets, predictor=pred, progress=progress, **opts)
+        rep["hyperelastic_used"] = True
+        rep["hyperelastic"] = info
+        inv_h = count_inverted(Yh, tets)
+        if info["boundary_reached"] and inv_h == 0:
+            Y = Yh
+        elif interior == "hyperelastic":
+            Y = Yh
+        # in 'auto', keep whichever is better; an unfinished hyperelastic run is reported
+        elif inv_h < rep["inverted_truss"] and info["boundary_reached"]:
+            Y = Yh
+        sec["hyperelastic"] = time.perf_counter() - t0
+    rep["inverted_final"] = count_inverted(Y, tets)
+    rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)
+    return Y, rep
+
+
+def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
+               stop_energy=10.0, num_threads=0, progress=None, **surface_options):
+    """Map the solid bounded by a closed genus-0 surface onto the ball.
+
+    tet_edge_length: fTetWild ideal edge length relative to the bbox diagonal (edge_length_fac).
+    0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~15k tets: a few seconds of
+    tetrahedralization, which dominates the run, so it is the interactive default; use 0.02-0.03
+    for finer interiors. stop_energy / num_threads are passed to fTetWild (num_threads=0: all
+    cores). Remaining keyword options go to map_surface.
+    """
+    if interior not in INTERIOR_MODES:
+        raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
+    if not tt.have_pytetwild():
+        raise tt.TetrahedralizationUnavailable(
+            "interior features (map_domain, plan_path) need pytetwild (fTetWild), which is not "
+            "installed on this platform; the surface map (map_surface) still works")
+    from .surface import map_surface
+    rep = {"interior": interior, "seconds": {}}
+    sec = rep["seconds"]
+
+    def prog(stage, f):
+        if progress is not None:
+            progress(stage, float(f))
+
+    t0 = time.perf_counter()
+    if surface is None:
+        prog("surface", 0.0)
+        surface = map_surface(vertices, triangles, progress=progress, **surface_options)
+    sec["surface"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    prog("tetrahedralize", 0.0)
+    X, tets = tt.tetrahedralize(surface.vertices, surface.triangles, edge_length=tet_edge_length,
+                                stop_energy=stop_energy, num_threads=num_threads)
+    sec["tetrahedralize"] = time.perf_counter() - t0
+    rep["tets_fTetWild"] = int(tets.shape[0])
+
+    t0 = time.perf_counter()
+    prog("boundary transfer", 0.0)
+    bF = tt.boundary_faces(tets)
+    boundary = np.zeros(X.shape[0], bool); boundary[bF.ravel()] = True
+    bidx = np.flatnonzero(boundary)
+    S_b, dist = transfer_boundary(surface, X, bidx)
+    S = np.zeros_like(X); S[bidx] = S_b
+    rep["boundary_projection_max_distance"] = float(dist.max())
+    c, R = surface.center, surface.radius
+    flips = _sphere_flips(S, bF, c)
+    rep["boundary_flipped_before_repair"] = int(flips.sum())
+    moved = 0
+    if flips.any():
+        S, moved = repair_sphere_flips(S, bF, c, R, boundary)
+    rep["boundary_repaired_vertices"] = moved
+    rep["boundary_flipped"] = int(_sphere_flips(S, bF, c).sum())
+    bedges = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1), axis=0)
+    X, tets, boundary, nsplit = tt.split_boundary_spanning_edges(X, tets, boundary, bedges)
+    rep["split_edges"] = int(nsplit)
+    bidx = np.flatnonzero(boundary)
+    targets = S[bidx] if nsplit == 0 else np.vstack([S, np.zeros((X.shape[0] - S.shape[0], 3))])[bidx]
+    sec["boundary_transfer"] = time.perf_counter() - t0
+
+    Y, rep = map_interior(X, tets, boundary, targets, interior=interior, progress=progress, report=rep)
+    rep["tets"] = int(tets.shape[0])
+    rep["tet_vertices"] = int(X.shape[0])
+    rep["boundary_vertices"] = int(boundary.sum())
+
+    dm = DomainMap(surface=surface, tet_vertices=X, tets=tets, ball=Y, boundary=boundary,
+                   boundary_faces=bF, report=rep)
+    t0 = time.perf_counter()
+    prog("queries", 0.0)
+    dm._locators(); dm._surface_locator()
+    sec["queries"] = time.perf_counter() - t0
+    prog("done", 1.0)
+    return dm

@@ -1,0 +1,156 @@
+"""Geometric queries for the inside mapping (paper, Sec. 3 and its path-planning application).
+
+- closest point on a triangle mesh (with barycentric coordinates), used to transfer the surface
+  map onto fTetWild's remeshed boundary and to measure path clearance;
+- generalized winding number, to tell inside from outside w.r.t. the user's surface;
+- point location in a tet mesh (KD-tree over centroids + barycentric test), used by
+  DomainMap.to_ball / from_ball.
+All vectorized over query points.
+"""
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def closest_point_triangles(P, A, B, C):
+    """Closest point on triangles (A[i],B[i],C[i]) to P[i] (Ericson, RTCD 5.1.5), vectorized.
+    Returns (Q, bary) with bary (p,3) weights of A, B, C."""
+    ab, ac, ap = B - A, C - A, P - A
+    d1 = np.einsum("ij,ij->i", ab, ap); d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = P - B
+    d3 = np.einsum("ij,ij->i", ab, bp); d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = P - C
+    d5 = np.einsum("ij,ij->i", ab, cp); d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    n = P.shape[0]
+    v = np.zeros(n); w = np.zeros(n)
+    done = np.zeros(n, bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = (d1 <= 0) & (d2 <= 0); done |= m                          # vertex A
+        m = ~done & (d3 >= 0) & (d4 <= d3); v[m] = 1; done |= m          # vertex B
+        m = ~done & (d6 >= 0) & (d5 <= d6); w[m] = 1; done |= m          # vertex C
+        m = ~done & (vc <= 0) & (d1 >= 0) & (d3 <= 0)                    # edge AB
+        v[m] = (d1 / (d1 - d3))[m]; done |= m
+        m = ~done & (vb <= 0) & (d2 >= 0) & (d6 <= 0)                    # edge AC
+        w[m] = (d2 / (d2 - d6))[m]; done |= m
+        m = ~done & (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)      # edge BC
+        w[m] = ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[m]; v[m] = 1 - w[m]; done |= m
+        m = ~done                                                        # face
+        den = va + vb + vc
+        v[m] = (vb / den)[m]; w[m] = (vc / den)[m]
+    bad = ~np.isfinite(v) | ~np.isfinite(w)   # degenerate triangle: fall back to vertex A
+    v[bad] = 0; w[bad] = 0
+    Q = A + v[:, None] * ab + w[:, None] * ac
+    return Q, np.stack([1 - v - w, v, w], axis=1)
+
+
+class SurfaceLocator:
+    """Nearest point on a triangle mesh. KD-tree over triangle centroids gives candidates; the
+    exact point-triangle distance picks the best. A candidate set is certified when the best
+    distance is below (distance to the k-th centroid - largest triangle circumradius); otherwise
+    k grows, so the answer is exact, not a heuristic."""
+
+    def __init__(self, V, T):
+        self.V = np.asarray(V, np.float64); self.T = np.asarray(T, np.int64)
+        A, B, C = self.V[self.T[:, 0]], self.V[self.T[:, 1]], self.V[self.T[:, 2]]
+        self.cent = (A + B + C) / 3.0
+        self.rad = float(np.max(np.linalg.norm(np.stack([A, B, C]) - self.cent, axis=2)))
+        self.tree = cKDTree(self.cent)
+
+    def query(self, P, k=8):
+        P = np.asarray(P, np.float64).reshape(-1, 3)
+        m = self.T.shape[0]
+        best_d = np.full(P.shape[0], np.inf); best_t = np.zeros(P.shape[0], np.int64)
+        best_q = np.zeros_like(P); best_b = np.zeros_like(P)
+        todo = np.arange(P.shape[0])
+        while todo.size:
+            kk = min(k, m)
+            dc, ic = self.tree.query(P[todo], k=kk)
+            dc = dc.reshape(todo.size, kk); ic = ic.reshape(todo.size, kk)
+            pp = np.repeat(P[todo], kk, axis=0)
+            tri = self.T[ic.ravel()]
+            Q, bary = closest_point_triangles(pp, self.V[tri[:, 0]], self.V[tri[:, 1]], self.V[tri[:, 2]])
+            d = np.linalg.norm(Q - pp, axis=1).reshape(todo.size, kk)
+            j = np.argmin(d, axis=1)
+            r = np.arange(todo.size)
+            sel = r * kk + j
+            best_d[todo] = d[r, j]; best_t[todo] = ic[r, j]
+            best_q[todo] = Q[sel]; best_b[todo] = bary[sel]
+            certified = (kk == m) | (d[r, j] <= dc[:, -1] - self.rad)
+            todo = todo[~certified]
+            k *= 4
+        return best_d, best_t, best_q, best_b
+
+    def distance(self, P):
+        return self.query(P)[0]
+
+
+def winding_number(P, V, T, chunk=2_000_000):
+    """Generalized winding number (Jacobson et al. 2013) of closed outward mesh (V,T) at P:
+    ~1 inside, ~0 outside. Van Oosterom-Strackee solid angles, chunked to bound memory."""
+    P = np.asarray(P, np.float64).reshape(-1, 3)
+    out = np.zeros(P.shape[0])
+    A, B, C = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    step = max(1, chunk // max(1, T.shape[0]))
+    for s in range(0, P.shape[0], step):  # loop over point chunks, not points
+        p = P[s:s + step, None, :]
+        a, b, c = A[None] - p, B[None] - p, C[None] - p
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        num = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc
+               + np.einsum("ijk,ijk->ij", b, c) * la + np.einsum("ijk,ijk->ij", c, a) * lb)
+        out[s:s + step] = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+    return out
+
+
+class TetLocator:
+    """Point location in a tet mesh: KD-tree over centroids -> k candidates -> barycentric
+    test; misses are retried with a wider k (a point can sit in a big tet whose centroid is not
+    among the nearest few), then reported as outside (-1)."""
+
+    def __init__(self, X, tets):
+        self.X = np.asarray(X, np.float64); self.tets = np.asarray(tets, np.int64)
+        x0 = self.X[self.tets[:, 0]]
+        D = np.stack([self.X[self.tets[:, i]] - x0 for i in (1, 2, 3)], axis=2)  # columns
+        self.x0 = x0
+        self.Dinv = np.linalg.inv(D)
+        cent = self.X[self.tets].mean(axis=1)
+        self.tree = cKDTree(cent)
+        self.rad = float(np.max(np.linalg.norm(self.X[self.tets] - cent[:, None], axis=2)))
+        self.scale = float(np.ptp(self.X, axis=0).max())
+
+    def locate(self, P, tol=1e-10, k=8, kmax=512):
+        P = np.asarray(P, np.float64).reshape(-1, 3)
+        n = P.shape[0]
+        t_out = np.full(n, -1, np.int64); b_out = np.full((n, 4), np.nan)
+        finite = np.all(np.isfinite(P), axis=1)
+        todo = np.flatnonzero(finite)
+        nt = self.tets.shape[0]
+        while todo.size:
+            kk = min(k, nt)
+            dc, ic = self.tree.query(P[todo], k=kk, distance_upper_bound=self.rad * 1.0001 + 1e-300)
+            dc = dc.reshape(todo.size, kk); ic = ic.reshape(todo.size, kk)
+            valid = ic < nt
+            icc = np.where(valid, ic, 0)
+            rel = P[todo][:, None, :] - self.x0[icc]
+            lam = np.einsum("ijab,ijb->ija", self.Dinv[icc], rel)
+            bary = np.concatenate([1 - lam.sum(axis=2, keepdims=True), lam], axis=2)
+            score = np.where(valid, bary.min(axis=2), -np.inf)
+            j = np.argmax(score, axis=1)
+            r = np.arange(todo.size)
+            hit = score[r, j] >= -tol
+            t_out[todo[hit]] = icc[r, j][hit]
+            b_out[todo[hit]] = bary[r, j][hit]
+            # no candidate within the circumradius bound -> certainly outside
+            exhausted = (~valid).any(axis=1) | (kk >= nt) | (kk >= kmax)
+            todo = todo[~hit & ~exhausted]
+            k *= 4
+        return t_out, b_out
+
+    def barycentric_map(self, P, values):
+        t, b = self.locate(P)
+        out = np.full((P.shape[0] if np.ndim(P) == 2 else 1, values.shape[1]), np.nan)
+        ok = t >= 0
+        out[ok] = np.einsum("ij,ijk->ik", b[ok], values[self.tets[t[ok]]])
+        return out, t

@@ -1,0 +1,245 @@
+"""Flip-free nonlinear interior map (goes past the paper's Sec. 3 truss FE).
+
+The linear truss embedding of the paper is not guaranteed bijective in 3-D (Tutte's theorem does
+not carry over; Alexa 2023), so when a tet inverts we compute the interior with a hyperelastic
+barrier energy instead:
+
+    psi(F) = |F|^2 J^(-2/3) + kappa (J + 1/J),      F = D_s D_m^-1,  J = det F,
+
+(the 3-D conformal AMIPS term plus a volume barrier; both are minimal at rotations and psi -> inf
+as J -> 0+, so a descent method that never crosses J = 0 can never invert a tet). The rest shape
+is the input tet mesh scaled to the ball's volume, so J ~ 1 is reachable.
+
+Minimization: projected Newton (per-tet Hessians, PSD-projected with batched 9x9 eigh on the F
+side, then pulled back to 12x12), sparse solve on the free DOFs, flip-free backtracking line
+search (halve until every det > 0) plus Armijo when the boundary is fixed. The boundary is loaded
+incrementally: each Newton step also moves the boundary towards its sphere position; the line
+search step is the increment, so an increment that would invert something is halved, and every
+accepted configuration has every tet positive. Starting point is the identity (valid), optionally
+stepping first along the truss solution as far as it stays valid ('auto').
+"""
+import time
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .tetrahedra import signed_volumes
+
+KAPPA = 1.0
+
+
+def _ds(Y, tets):
+    y0 = Y[tets[:, 0]]
+    return np.stack([Y[tets[:, i]] - y0 for i in (1, 2, 3)], axis=2)  # (t,3,3) columns
+
+
+def _cross_mat(v):
+    z = np.zeros(v.shape[0])
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
+                     np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+class BarrierEnergy:
+    def __init__(self, X_rest, tets, free, kappa=KAPPA):
+        self.tets = tets
+        Dm = _ds(X_rest, tets)
+        self.vol = np.linalg.det(Dm) / 6.0
+        Bm = np.linalg.inv(Dm)
+        # dF/dx: F[:, j] = sum_v x_v M[v, j]
+        self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
+        self.Bm = Bm
+        self.kappa = kappa
+        n = X_rest.shape[0]
+        self.n = n
+        dof = (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12)         # (t,12)
+        self.dof = dof
+        fmask = np.repeat(free, 3)
+        self.fmask = fmask
+        fidx = np.full(3 * n, -1, np.int64)
+        fidx[fmask] = np.arange(int(fmask.sum()))
+        self.fidx = fidx
+        self.nf = int(fmask.sum())
+        # fixed CSR pattern of the free-free block: assembling is one bincount per iteration
+        R = np.repeat(dof, 12, axis=1).ravel(); C = np.tile(dof, (1, 12)).ravel()
+        keep = fmask[R] & fmask[C]
+        self.keep = np.flatnonzero(keep)
+        r, c = fidx[R[keep]], fidx[C[keep]]
+        key = r * self.nf + c
+        ukey, self.inv = np.unique(key, return_inverse=True)
+        self.inv = self.inv.ravel()
+        self.pattern = (ukey // self.nf, ukey % self.nf)
+        self.nnz = ukey.size
+
+    def F(self, Y):
+        return np.einsum("tij,tjk->tik", _ds(Y, self.tets), self.Bm)
+
+    def energy(self, Y):
+        F = self.F(Y)
+        J = np.linalg.det(F)
+        if not np.all(J > 0):
+            return np.inf
+        I2 = np.einsum("tij,tij->t", F, F)
+        psi = I2 * J ** (-2.0 / 3.0) + self.kappa * (J + 1.0 / J)
+        return float(np.dot(self.vol, psi))
+
+    def grad_hess(self, Y, hessian=True, project=True):
+        F = self.F(Y)
+        J = np.linalg.det(F)
+        I2 = np.einsum("tij,tij->t", F, F)
+        k = self.kappa
+        fI = J ** (-2.0 / 3.0)
+        fJ = -2.0 / 3.0 * I2 * J ** (-5.0 / 3.0) + k * (1.0 - J ** -2.0)
+        fIJ = -2.0 / 3.0 * J ** (-5.0 / 3.0)
+        fJJ = 10.0 / 9.0 * I2 * J ** (-8.0 / 3.0) + 2.0 * k * J ** -3.0
+        f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
+        G = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # cof(F)
+        P = 2.0 * fI[:, None, None] * F + fJ[:, None, None] * G
+        g12 = self.vol[:, None, None] * np.einsum("tvj,taj->tva", self.M, P)      # (t,4,3)
+        g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
+        if not hessian:
+            return g, None
+        t = F.shape[0]
+        vf = F.transpose(0, 2, 1).reshape(t, 9)    # column-major vec: index 3*j + a
+        vg = G.transpose(0, 2, 1).reshape(t, 9)
+        H = (fJJ[:, None, None] * vg[:, :, None] * vg[:, None, :]
+             + (2.0 * fIJ)[:, None, None] * (vf[:, :, None] * vg[:, None, :] + vg[:, :, None] * vf[:, None, :]))
+        H[:, np.arange(9), np.arange(9)] += 2.0 * fI[:, None]
+        X0, X1, X2 = _cross_mat(f0), _cross_mat(f1), _cross_mat(f2)
+        HJ = np.zeros((t, 9, 9))
+        HJ[:, 0:3, 3:6] = -X2; HJ[:, 0:3, 6:9] = X1
+        HJ[:, 3:6, 0:3] = X2;  HJ[:, 3:6, 6:9] = -X0
+        HJ[:, 6:9, 0:3] = -X1; HJ[:, 6:9, 3:6] = X0
+        H += fJ[:, None, None] * HJ
+        w, Q = np.linalg.eigh(H)
+        w = np.maximum(w, 0.0) if project else w   # projected Newton: drop negative curvature per element
+        H = np.einsum("tij,tj,tkj->tik", Q, w, Q)
+        H5 = H.reshape(t, 3, 3, 3, 3)               # (j, a, l, c)
+        H12 = np.einsum("tvj,tjalc,twl->tvawc", self.M, H5, self.M).reshape(t, 12, 12)
+        H12 *= self.vol[:, None, None]
+        return g, H12
+
+    def assemble_free(self, H12):
+        data = np.bincount(self.inv, weights=H12.reshape(-1)[self.keep], minlength=self.nnz)
+        A = sp.csr_matrix((data, self.pattern), shape=(self.nf, self.nf))
+        return A
+
+    def hess_vec(self, H12, d):
+        dl = d[self.dof]                                             # (t,12)
+        y = np.einsum("tij,tj->ti", H12, dl)
+        return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
+
+
+def _solve(A, b, method="splu"):
+    # A is PSD-projected; a tiny diagonal shift makes it SPD where an element has zero modes.
+    d = A.diagonal()
+    A = A + sp.diags(1e-9 * (d.mean() if d.size else 1.0) + 0 * d)
+    if method == "cg":
+        M = sp.diags(1.0 / np.maximum(A.diagonal(), 1e-300))
+        x, info = spla.cg(A, b, rtol=1e-6, maxiter=2000, M=M)
+        return x
+    return spla.spsolve(A.tocsc(), b, permc_spec="MMD_AT_PLUS_A")
+
+
+def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
+    """Largest alpha = 2^-k <= 1 with every det(Y + alpha D) > margin*rest (vectorized check)."""
+    tets = E.tets
+    while alpha >= min_alpha:
+        J = np.linalg.det(E.F(Y + alpha * D))
+        if np.all(J > margin):
+            return alpha
+        alpha *= 0.5
+    return 0.0
+
+
+def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max_iter=200,
+                     relax_iter=30, tol=1e-6, solver="splu", progress=None, time_limit=None):
+    """Flip-free interior map. X rest positions, boundary bool mask, targets (n_b,3) positions of
+    np.flatnonzero(boundary). Y0 must be valid (all tets positive); defaults to X. `predictor`
+    (n,3) e.g. the truss result: the first step goes along (predictor - Y0) as far as valid.
+    Returns (Y, info)."""
+    t0 = time.perf_counter()
+    n = X.shape[0]
+    free = ~boundary
+    bidx = np.flatnonzero(boundary)
+    # rest shape scaled to the target volume so J ~ 1 is attainable
+    vol_rest = signed_volumes(X, tets).sum()
+    Yt = X.copy(); Yt[bidx] = targets
+    vol_target = signed_volumes(Yt, tets).sum()   # = volume enclosed by the boundary targets
+    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
+    E = BarrierEnergy(X * s, tets, free)
+    Y = (X if Y0 is None else Y0).astype(np.float64).copy()
+    if not np.all(signed_volumes(Y, tets) > 0):
+        raise ValueError("hyperelastic_map needs a valid (all positive) starting configuration")
+    info = {"iterations": 0, "predictor_step": None, "boundary_reached": False,
+            "halvings": 0, "final_energy": None}
+    if predictor is not None:
+        D = predictor - Y
+        a = _max_valid_step(E, Y, D)
+        # stay a bit inside the valid region so the barrier is not huge at the start
+        if a > 0:
+            a2 = a if a == 1.0 else 0.5 * a
+            Y = Y + a2 * D
+            if a2 == 1.0:
+                Y[bidx] = targets
+        info["predictor_step"] = float(a)
+    e_prev = E.energy(Y)
+    relax_count = 0
+    relax_next = False
+    for it in range(max_iter):
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            break
+        db = targets - Y[bidx]
+        moving = bool(np.any(db != 0.0)) and not relax_next
+        g, H12 = E.grad_hess(Y)
+        dfull = np.zeros(3 * n)
+        rhs = -g
+        if moving:
+            dfull[np.repeat(boundary, 3)] = db.ravel()
+            rhs = rhs - E.hess_vec(H12, dfull)
+        A = E.assemble_free(H12)
+        di = _solve(A, rhs[E.fmask], solver)
+        dfull[E.fmask] = di
+        D = dfull.reshape(n, 3)
+        a = _max_valid_step(E, Y, D)
+        if a == 0.0:
+            break
+        if moving:
+            # the increment: as much boundary motion as keeps every tet positive (halving)
+            if a < 1.0:
+                info["halvings"] += 1
+                a *= 0.5   # back off from the barrier wall, then relax before the next increment
+                relax_next = True
+            Ynew = Y + a * D
+            if a == 1.0:
+                Ynew[bidx] = targets
+                info["boundary_reached"] = True
+            Y = Ynew
+            e_prev = E.energy(Y)
+        else:
+            gd = float(np.dot(g[E.fmask], di))
+            while a > 1e-12:
+                Ynew = Y + a * D
+                en = E.energy(Ynew)
+                if en <= e_prev + 1e-4 * a * gd:
+                    break
+                a *= 0.5
+            else:
+                break
+            Y = Ynew
+            dec = (e_prev - en) / max(abs(e_prev), 1e-300)
+            e_prev = en
+            if relax_next:
+                relax_next = False
+                continue
+            relax_count += 1
+            if dec < tol or relax_count >= relax_iter:
+                info["iterations"] = it + 1
+                break
+        info["iterations"] = it + 1
+        if progress is not None:
+            progress("hyperelastic", min(0.99, (it + 1) / max_iter))
+    info["boundary_reached"] = bool(np.all(Y[bidx] == targets))
+    info["final_energy"] = float(e_prev)
+    info["seconds"] = time.perf_counter() - t0
+    return Y, info
