@@ -302,7 +302,9 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     bary = w / sw
     stats = {"rounds": rounds, "k_final": int(kk), "missed": int(missed),
              "min_coefficient": float(score.min()) if n else 0.0,
-             "degenerate_sphere_triangles": int((~good).sum())}
+             "degenerate_sphere_triangles": int((~good).sum()),
+             # Chord triangles facing inwards are folds of the map: rays there meet >1 triangle.
+             "flipped_sphere_triangles": int((good & (det < 0)).sum())}
     return tri, bary, stats
 
 
