@@ -60,14 +60,14 @@ def weld_coincident(V, T):
     inv = inv.ravel()
     n = V.shape[0] - uniq.shape[0]
     if n == 0:
-        return V, T, 0
+        return V, T, 0, np.arange(V.shape[0])
     # keep the first occurrence order so indices stay stable where nothing merged
     first = np.full(uniq.shape[0], V.shape[0], dtype=np.int64)
     np.minimum.at(first, inv, np.arange(V.shape[0]))
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
-    return V[first[order]], rank[inv][T], n
+    return V[first[order]], rank[inv][T], n, rank[inv]
 
 
 def edge_table(T):
@@ -136,26 +136,29 @@ def check_closed_genus0(vertices, triangles):
     scale = float(np.ptp(V, axis=0).max())
     if not scale > 0:
         raise MeshError("all vertices coincide: the mesh has zero extent")
-    V, T, nw = weld_coincident(V, T)
+    n_in = V.shape[0]
+    V, T, nw, vmap = weld_coincident(V, T)
     info["welded_vertices"] = nw
+    info["vertex_map"] = vmap
     rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
     if rep.any():
         raise MeshError(f"{int(rep.sum())} triangles collapse to an edge after welding coincident vertices")
     n = V.shape[0]
-    used = np.zeros(n, dtype=bool); used[T.ravel()] = True
-    if not used.all():
-        loose = np.flatnonzero(~used)
-        raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
     st = np.sort(T, axis=1)
     _, cnt = np.unique(st, axis=0, return_counts=True)
     if (cnt > 1).any():
         raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
     edges, tri_edge, counts, he = edge_table(T)
     nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
-    ncomp, lab = components(n, T)
     if nb:
         loops = _boundary_loops(edges, counts)
-        raise MeshError(f"open surface: {loops} holes ({nb} boundary edges); the mesh must be closed")
+        raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); the mesh must be closed")
+    n = V.shape[0]
+    used = np.zeros(n, dtype=bool); used[T.ravel()] = True
+    if not used.all():
+        loose = np.flatnonzero(~used)
+        raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
+    ncomp, lab = components(n, T)
     if nn:
         bad = edges[counts > 2]
         raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")

@@ -4,8 +4,14 @@
 and path -> Mooney-Rivlin membrane on the shell (plane of stretch) -> sphere (eq. 1) ->
 optional relaxation on the sphere -> checks and report.
 """
+import time
 from dataclasses import dataclass, field
 import numpy as np
+
+from .mesh import MeshError, check_closed_genus0
+from . import dissection as dis
+from .dissection import DissectionError
+from . import atlas, membrane, quality
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 PART_NAMES = ("south cap", "north cap", "path peel", "shell")
@@ -34,23 +40,281 @@ class SurfaceMap:
         return PART_NAMES
 
 
+
+def _surface_area(V, T):
+    return 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+
+
+def _frame(V, south, north, path):
+    z = V[north] - V[south]
+    z = z / np.linalg.norm(z)
+    mid = V[path[len(path) // 2]] - 0.5 * (V[south] + V[north])
+    x = mid - (mid @ z) * z
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.eye(3)[np.argmin(np.abs(z))])
+    x = x / np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def _chart(V, T, south, north, cap_layers, material, prog):
+    """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError."""
+    n = V.shape[0]
+    A_len, edges = dis.adjacency(n, T, V)
+    A_hop = A_len.copy(); A_hop.data[:] = 1
+    dS, dN = dis.bfs_distance(A_hop, south), dis.bfs_distance(A_hop, north)
+    K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
+    rings = {}
+    for side, d in (("S", dS), ("N", dN)):
+        while True:
+            if K[side] < 1:
+                raise DissectionError("poles are too close for caps")
+            try:
+                rings[side] = dis.cap_rings(T, d, K[side], edges)
+                break
+            except DissectionError:
+                K[side] -= 1
+    while ((dS <= K["S"]) & (dN <= K["N"])).any():
+        big = "S" if K["S"] >= K["N"] else "N"
+        if K[big] == 1:
+            raise DissectionError("the caps touch even with one layer each")
+        K[big] -= 1
+    for _ in range(2 * cap_layers + 2):
+        KS, KN = K["S"], K["N"]
+        path = dis.band_path(A_len, T, dS, dN, KS, KN, south, north)
+        phi_path, _ = atlas.path_phi(V, path)
+        frame = _frame(V, south, north, path)
+        phi = np.zeros(n); theta = np.zeros(n)
+        phi[path] = phi_path
+        # caps: ring k at the latitude of its path vertex, theta by arc length from it
+        for side, d, kk in (("S", dS, KS), ("N", dN, KN)):
+            for k in range(1, kk + 1):
+                start = path[k] if side == "S" else path[-1 - k]
+                loop, th = atlas.ring_theta(V, rings[side][k - 1], start, reverse=(side == "S"))
+                theta[loop] = th
+                phi[loop] = phi[start]
+        capS = (dS[T] <= KS).all(axis=1)
+        capN = (dN[T] <= KN).all(axis=1)
+        P = atlas.to_sphere(phi, theta, frame, np.zeros(3), 1.0)
+        badS = (quality.chord_orientation(P, T[capS]) <= 0).any()
+        badN = (quality.chord_orientation(P, T[capN]) <= 0).any()
+        if not (badS or badN):
+            break
+        if (badS and KS == 1) or (badN and KN == 1):
+            raise DissectionError("a one-layer cap folds on the sphere")
+        if badS:
+            K["S"] -= 1; rings["S"] = rings["S"][:-1]
+        if badN:
+            K["N"] -= 1; rings["N"] = rings["N"][:-1]
+    prog("dissection", 1.0)
+    side = dis.path_sides(T, path)
+    band = ~(capS | capN)
+    labels = np.where(capS, SOUTH_CAP, np.where(capN, NORTH_CAP, SHELL))
+    on_path = np.zeros(n, dtype=bool); on_path[path] = True
+    labels[band & on_path[T].any(axis=1)] = PEEL
+    labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
+
+    # ---- the band, cut open along the path, on the plane of stretch (the paper's rectangle)
+    pm = path[KS:len(path) - KN]
+    Tb = T[band].copy()
+    copy_of = np.full(n, -1); copy_of[pm] = n + np.arange(pm.size)
+    left = side[band] > 0
+    Tb[left] = copy_of[Tb[left]]
+    used, Tl = np.unique(Tb, return_inverse=True)
+    Tl = Tl.reshape(-1, 3)
+    orig = np.where(used >= n, pm[np.clip(used - n, 0, None) % max(pm.size, 1)], used)
+    orig = np.where(used < n, used, pm[np.clip(used - n, 0, pm.size - 1)])
+    th_b = np.where(used >= n, 2 * np.pi, theta[orig])
+    ph_b = phi[orig]
+    ringKS = dS[orig] == KS
+    ringKN = dN[orig] == KN
+    pathv = on_path[orig]
+    fixed = ringKS | ringKN | pathv
+    th_b[pathv & (used < n)] = 0.0
+    phS, phN = phi[pm[0]], phi[pm[-1]]
+    seg = np.linalg.norm(np.diff(V[pm], axis=0), axis=1)
+    H = float(seg.sum())
+    Ab = float(_surface_area(V, T[band]).sum())
+    W = Ab / H
+    Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
+    prog("shell: Tutte start", 0.0)
+    X = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig])
+    B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
+    J0 = membrane._plane_terms(X, Tl, B, Ar, *material, False)[0]
+    if not np.isfinite(J0):
+        raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
+    prog("shell: membrane", 0.0)
+    X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material,
+                                       progress=lambda f: prog("shell: membrane", f))
+    free = ~fixed
+    theta[orig[free]] = 2 * np.pi * X[free, 0] / W
+    phi[orig[free]] = phS + X[free, 1] / H * (phN - phS)
+    return dict(path=path, phi=phi, theta=theta, side=side, labels=labels, frame=frame,
+                layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg)
+
+
+def _subdivide(V, T):
+    """Midpoint 1-to-4 subdivision (geometry unchanged); original vertices keep their indices."""
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    n = V.shape[0]
+    mid = n + inv.reshape(3, -1).T  # midpoints of edges (0,1), (1,2), (2,0)
+    Vs = np.vstack([V, 0.5 * (V[uniq[:, 0]] + V[uniq[:, 1]])])
+    a, b, c = T[:, 0], T[:, 1], T[:, 2]
+    m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
+    Ts = np.concatenate([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1),
+                         np.stack([m20, m12, c], 1), np.stack([m01, m12, m20], 1)])
+    return Vs, Ts
+
+
+def _pole_pairs(V, T, axis, poles):
+    if poles is not None:
+        try:
+            s, nn = (int(p) for p in poles)
+        except (TypeError, ValueError):
+            raise MeshError(f"poles must be a pair of vertex indices, got {poles!r}") from None
+        if not (0 <= s < len(V) and 0 <= nn < len(V)) or s == nn:
+            raise MeshError(f"poles must be two different vertex indices in 0..{len(V) - 1}, got {poles!r}")
+        return [(s, nn)]
+    a = dis.pole_frame(V, axis)
+    h = V @ a
+    pairs = [(int(np.argmin(h)), int(np.argmax(h)))]
+    if axis is None:
+        # fall back to the ends of a graph diameter: the caps then have the most room
+        A, _ = dis.adjacency(len(V), T)
+        d = dis.bfs_distance(A, pairs[0][0])
+        far = int(np.argmax(d))
+        d2 = dis.bfs_distance(A, far)
+        pairs.append((int(np.argmax(d2)), far))
+    return pairs
+
+
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
                 material=(1.0, 0.1), relax=True, progress=None):
-    # PROVISIONAL (being replaced by the paper pipeline): radial projection, valid for star shapes.
-    from .mesh import check_closed_genus0
-    V, T, info = check_closed_genus0(vertices, triangles)
-    c = V.mean(axis=0)
-    A = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1).sum()
-    r = np.sqrt(area_ratio * A / (4 * np.pi))
-    d = V - c
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    S = c + r * d
-    z = np.array([0, 0, 1.0])
-    phi = np.arccos(np.clip(-d[:, 2], -1, 1))
-    theta = np.mod(np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi)
-    uv = np.stack([theta[T] / (2 * np.pi), phi[T] / np.pi], axis=2)
-    return SurfaceMap(vertices=V, triangles=T, sphere=S, center=c, radius=float(r), phi=phi,
-                      theta=theta, uv=uv, labels=np.full(len(T), SHELL), south=int(np.argmin(V[:, 2])),
-                      north=int(np.argmax(V[:, 2])), path=np.array([int(np.argmin(V[:, 2])), int(np.argmax(V[:, 2]))]),
-                      frame=np.eye(3), report=dict(info, flipped=0, degenerate=0, coverage=1.0),
-                      vertex_map=np.arange(len(V)))
+    """Map a closed genus-0 triangle mesh onto a sphere without folds.
+
+    material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
+    prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
+    keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
+    """
+    t_start = time.perf_counter()
+    secs = {}
+    prog = (lambda s, f: progress(s, float(f))) if progress else (lambda s, f: None)
+    tic = time.perf_counter()
+    prog("checking mesh", 0.0)
+    V_in, T, info = check_closed_genus0(vertices, triangles)
+    if not (np.isfinite(area_ratio) and area_ratio > 0):
+        raise MeshError(f"area_ratio must be a positive number, got {area_ratio!r}")
+    try:
+        C10, C01 = (float(x) for x in material)
+    except (TypeError, ValueError):
+        raise MeshError(f"material must be a pair (C10, C01), got {material!r}") from None
+    if not (C10 > 0 and C01 >= 0):
+        raise MeshError(f"material constants need C10 > 0 and C01 >= 0, got {material!r}")
+    material = (C10, C01)
+    cap_layers = int(cap_layers)
+    if cap_layers < 1:
+        raise MeshError(f"cap_layers must be at least 1, got {cap_layers}")
+    vertex_map = info.pop("vertex_map")
+    # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
+    c0 = V_in.mean(axis=0)
+    L = float(np.linalg.norm(np.ptp(V_in, axis=0)))
+    V = (V_in - c0) / L
+    n, m = V.shape[0], T.shape[0]
+    pairs = _pole_pairs(V, T, axis, poles)
+    secs["check"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    chart, coarse, why = None, 0, []
+    Vw, Tw = V, T
+    for level in range(4):
+        for s, nn in pairs:
+            try:
+                chart = _chart(Vw, Tw, s, nn, cap_layers, material, prog)
+                break
+            except DissectionError as e:
+                why.append(str(e))
+        if chart is not None:
+            break
+        # too coarse to dissect (e.g. a tetrahedron): lay out a subdivided copy, keep the originals
+        Vw, Tw = _subdivide(Vw, Tw)
+        coarse += 1
+    if chart is None:
+        raise RuntimeError("could not dissect the surface: " + "; ".join(why[-3:]))
+    secs["dissection+shell"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    phi, theta = chart["phi"][:n], chart["theta"][:n]
+    frame = chart["frame"]
+    south, north = pairs[0] if poles is not None else (int(chart["path"][0]), int(chart["path"][-1]))
+    P = atlas.to_sphere(phi, theta, frame, np.zeros(3), 1.0)
+    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
+    B, Ar, _ = membrane.rest_shapes(V, T, scale)
+    orient = quality.chord_orientation(P, T)
+    flips_chart = int((orient <= 0).sum())
+    untangled = 0
+    if flips_chart:
+        prog("untangling", 0.0)
+        P, left = membrane.untangle_sphere(P, T, B, Ar, material)
+        untangled = flips_chart
+        if left:
+            raise RuntimeError(f"{left} triangles stay flipped after untangling")
+    secs["sphere"] = time.perf_counter() - tic
+    paper_P = P
+    relax_iters = 0
+    if relax:
+        tic = time.perf_counter()
+        prog("relaxing on the sphere", 0.0)
+        P, relax_iters, _ = membrane.relax_sphere(P, T, B, Ar, material,
+                                                  progress=lambda f: prog("relaxing on the sphere", f))
+        secs["relax"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    area_world = _surface_area(V_in, T).sum()
+    radius = float(np.sqrt(area_ratio * area_world / (4 * np.pi)))
+    tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
+    aw = _surface_area(V_in, T)
+    center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
+    sphere = center + radius * P
+    if coarse:
+        labels = chart["labels"][3 * m:4 * m] if coarse == 1 else np.full(m, SHELL)
+        labels = np.asarray(labels)[:m] if len(labels) >= m else np.full(m, SHELL)
+        path = np.array([south, north])
+        side = np.zeros((m, 3), dtype=np.int8)
+        uv = _uv_from_sphere(P, T, frame)
+        phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
+        theta = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
+    else:
+        labels, path, side = chart["labels"], chart["path"], chart["side"]
+        uv = atlas.corner_uv(T, theta, phi, side, south, north)
+    rep = dict(info)
+    rep.update(quality.sphere_quality(V_in, T, sphere, center, radius))
+    rep["paper_map"] = quality.sphere_quality(V_in, T, center + radius * paper_P, center, radius)
+    rep["paper_map"]["flipped_before_untangle"] = flips_chart
+    rep["relaxed"] = bool(relax)
+    rep["layers"] = tuple(int(k) for k in chart["layers"])
+    rep["newton_iterations"] = int(chart["newton_iterations"])
+    rep["relax_iterations"] = int(relax_iters)
+    rep["untangled_triangles"] = untangled
+    rep["subdivided_for_layout"] = coarse
+    rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
+    secs["atlas+report"] = time.perf_counter() - tic
+    secs["total"] = time.perf_counter() - t_start
+    rep["seconds"] = secs
+    prog("done", 1.0)
+    return SurfaceMap(vertices=V_in, triangles=T, sphere=sphere, center=center, radius=radius,
+                      phi=phi, theta=theta, uv=uv, labels=np.asarray(labels, dtype=np.int64),
+                      south=int(south), north=int(north), path=np.asarray(path, dtype=np.int64),
+                      frame=frame, report=rep, vertex_map=vertex_map)
+
+
+def _uv_from_sphere(P, T, frame):
+    """Lat-long UVs read off sphere positions, for layouts made on a subdivided copy (very coarse
+    inputs) where no mesh edge lies on the seam: straddling triangles are unwrapped by +1 in u."""
+    phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
+    th = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
+    tc = th[T]
+    wrap = tc.max(axis=1) - tc.min(axis=1) > np.pi
+    tc[wrap] = np.where(tc[wrap] < np.pi, tc[wrap] + 2 * np.pi, tc[wrap])
+    return np.stack([tc / (2 * np.pi), phi[T] / np.pi], axis=2)

@@ -1,0 +1,293 @@
+"""Mooney-Rivlin membrane FE (paper Sec. 2.2; DESIGN Stage 1 step 8) and its use on the sphere.
+
+Each triangle is an incompressible hyperelastic membrane. With F the 2x2 deformation gradient from
+the rest triangle (in its own plane) to the plane of stretch, C = F^T F, and lambda_3 = 1/(l1 l2):
+    I1 = tr C + 1/det C,   I2 = det C + tr C / det C,
+    W  = C10 (I1 - 3) + C01 (I2 - 3),   E = sum_t area_t W_t.
+With s = |F|^2 = tr C and J = det F this is W = C10 (s + J^-2 - 3) + C01 (J^2 + s J^-2 - 3): J -> 0
+drives W -> inf, a barrier against collapse and folding.
+
+`solve_plane` minimises E from a Tutte (Floater) embedding, which is bijective for the convex
+rectangle boundary, by projected Newton (per-element Hessians projected to PSD, one sparse solve,
+a flip-free line search capped at the first det F = 0, then Armijo backtracking).
+
+`relax_sphere` minimises the same energy between every input triangle and its chord triangle on the
+unit sphere (DESIGN "relaxation on the sphere"); J is the signed chord area ratio (via det[p0,p1,p2],
+so J > 0 exactly when the chord triangle faces outward). Vertices stay on the sphere (tangent
+steps + normalisation). With `eps` it minimises the regularised (untangling) form of Garanzha et
+al. 2021, where J is replaced by chi(J) = (J + sqrt(J^2 + eps^2)) / 2, to repair flipped starts.
+"""
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+
+def rest_shapes(V, T, scale=1.0):
+    """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles get an
+    equilateral rest shape of the local mean edge length, so they are handled, not divided by 0."""
+    p0, p1, p2 = (V[T[:, i]] * scale for i in range(3))
+    e1, e2 = p1 - p0, p2 - p0
+    l1 = np.linalg.norm(e1, axis=1)
+    cr = np.linalg.norm(np.cross(e1, e2), axis=1)
+    mean_e = (l1 + np.linalg.norm(e2, axis=1) + np.linalg.norm(p2 - p1, axis=1)) / 3
+    h = np.median(mean_e) if mean_e.size else 1.0
+    bad = (cr <= 1e-10 * np.maximum(mean_e, 1e-300) ** 2) | (l1 <= 1e-12 * h)
+    safe = np.where(l1 > 0, l1, 1.0)
+    Dm = np.empty((len(T), 2, 2))
+    Dm[:, 0, 0] = l1
+    Dm[:, 1, 0] = 0.0
+    Dm[:, 0, 1] = np.einsum("ij,ij->i", e1, e2) / safe
+    Dm[:, 1, 1] = cr / safe
+    if bad.any():
+        L = np.where(mean_e[bad] > 0, mean_e[bad], h)
+        Dm[bad] = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]]) * L[:, None, None]
+    area = 0.5 * (Dm[:, 0, 0] * Dm[:, 1, 1])
+    return np.linalg.inv(Dm), area, int(bad.sum())
+
+
+def _dW(s, J, C10, C01):
+    Jm2 = J ** -2
+    Jm3 = Jm2 / J
+    W = C10 * (s + Jm2 - 3) + C01 * (J * J + s * Jm2 - 3)
+    Ws = C10 + C01 * Jm2
+    WJ = -2 * C10 * Jm3 + C01 * (2 * J - 2 * s * Jm3)
+    WsJ = -2 * C01 * Jm3
+    WJJ = 6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)
+    return W, Ws, WJ, WsJ, WJJ
+
+
+# -------------------------------------------------------------------- plane (projected Newton)
+
+def _grad_op(B):
+    """G (m,4,6): d vec(F) / d (x0,y0,x1,y1,x2,y2), for F = [x1-x0, x2-x0] B, vec row-major."""
+    m = B.shape[0]
+    G = np.zeros((m, 4, 6))
+    for i in range(2):          # row of F = coordinate
+        for j in range(2):      # column of F
+            r = 2 * i + j
+            G[:, r, 2 + i] = B[:, 0, j]
+            G[:, r, 4 + i] = B[:, 1, j]
+            G[:, r, i] = -(B[:, 0, j] + B[:, 1, j])
+    return G
+
+
+def _plane_terms(X, T, B, A, C10, C01, want_hess):
+    E = np.stack([X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]], axis=2)  # (m,2,2) columns = edges
+    F = E @ B
+    f = F.reshape(-1, 4)
+    J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+    if (J <= 0).any():
+        return np.inf, None, None
+    s = (f * f).sum(axis=1)
+    W, Ws, WJ, WsJ, WJJ = _dW(s, J, C10, C01)
+    g = np.stack([f[:, 3], -f[:, 2], -f[:, 1], f[:, 0]], axis=1)
+    gF = (2 * Ws)[:, None] * f + WJ[:, None] * g
+    energy = float((A * W).sum())
+    if not want_hess:
+        return energy, gF, None
+    HJ = np.zeros((4, 4)); HJ[0, 3] = HJ[3, 0] = 1; HJ[1, 2] = HJ[2, 1] = -1
+    H = (2 * Ws)[:, None, None] * np.eye(4) \
+        + (2 * WsJ)[:, None, None] * (f[:, :, None] * g[:, None, :] + g[:, :, None] * f[:, None, :]) \
+        + WJJ[:, None, None] * (g[:, :, None] * g[:, None, :]) + WJ[:, None, None] * HJ
+    w, U = np.linalg.eigh(H)
+    H = (U * np.maximum(w, 1e-8 * np.abs(w).max(axis=1, keepdims=True))[:, None, :]) @ U.transpose(0, 2, 1)
+    return energy, gF, H
+
+
+def _max_step_2d(X, D, T):
+    """Largest t in (0, inf) before any triangle's signed area reaches zero along X + t D."""
+    a0, a1, a2 = X[T[:, 0]], X[T[:, 1]], X[T[:, 2]]
+    d0, d1, d2 = D[T[:, 0]], D[T[:, 1]], D[T[:, 2]]
+    e1, e2, f1, f2 = a1 - a0, a2 - a0, d1 - d0, d2 - d0
+    cr = lambda u, v: u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    c0, c1, c2 = cr(e1, e2), cr(e1, f2) + cr(f1, e2), cr(f1, f2)
+    t = np.full(len(T), np.inf)
+    lin = np.abs(c2) < 1e-14 * (np.abs(c1) + np.abs(c0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tl = -c0 / c1
+        t[lin & (tl > 0)] = tl[lin & (tl > 0)]
+        disc = c1 * c1 - 4 * c2 * c0
+        q = ~lin & (disc >= 0)
+        sq = np.sqrt(np.where(q, disc, 0))
+        r1 = (-c1 - sq) / (2 * c2)
+        r2 = (-c1 + sq) / (2 * c2)
+    for r in (r1, r2):
+        ok = q & (r > 0)
+        t[ok] = np.minimum(t[ok], r[ok])
+    return float(t.min()) if t.size else np.inf
+
+
+def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=30, tol=1e-7, progress=None):
+    """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
+    e.g. a Tutte embedding; `free` marks unknown vertices. Returns (X, iterations, energies)."""
+    C10, C01 = material
+    k = X.shape[0]
+    fdof = np.flatnonzero(np.repeat(free, 2))
+    if fdof.size == 0:
+        return X, 0, []
+    G = _grad_op(B)
+    dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(-1, 6)   # (x0,y0,x1,y1,x2,y2)
+    rows = np.repeat(dof, 6, axis=1).ravel()
+    cols = np.tile(dof, (1, 6)).ravel()
+    pos = np.full(2 * k, -1); pos[fdof] = np.arange(fdof.size)
+    energies = []
+    e, gF, H = _plane_terms(X, T, B, A, C10, C01, True)
+    e0 = e
+    it = 0
+    for it in range(1, iters + 1):
+        gx = np.einsum("mij,mi->mj", G, gF) * A[:, None]
+        Hx = np.einsum("mki,mkl,mlj->mij", G, H, G) * A[:, None, None]
+        grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
+        r, c = pos[rows], pos[cols]
+        ok = (r >= 0) & (c >= 0)
+        K = sp.csc_matrix((Hx.ravel()[ok], (r[ok], c[ok])), shape=(fdof.size,) * 2)
+        step = spla.spsolve(K, -grad, permc_spec="MMD_AT_PLUS_A")
+        D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
+        dec = float(grad @ step)
+        if -dec < tol * max(abs(e0), 1e-30) * 1e-3:
+            break
+        t = min(1.0, 0.9 * _max_step_2d(X, D, T))
+        while True:
+            Xn = X + t * D
+            en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True)
+            if en <= e + 1e-4 * t * dec or t < 1e-12:
+                break
+            t *= 0.5
+        if not np.isfinite(en):
+            break
+        rel = (e - en) / max(abs(e), 1e-30)
+        X, e, gF, H = Xn, en, gFn, Hn
+        energies.append(e)
+        if progress:
+            progress(it / iters)
+        if rel < tol:
+            break
+    return X, it, energies
+
+
+def tutte(k, T, fixed, fixed_pos, X3=None):
+    """Floater/Tutte embedding: every free vertex is a positive combination of its neighbours
+    (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
+    (Floater 2003)."""
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    if X3 is not None:
+        w = 1.0 / np.maximum(np.linalg.norm(X3[e[:, 0]] - X3[e[:, 1]], axis=1), 1e-300)
+        w = w / w.mean()
+    else:
+        w = np.ones(len(e))
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
+    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
+    fr = np.flatnonzero(~isfix)
+    X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
+    if fr.size:
+        Lff = L[fr][:, fr].tocsc()
+        rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
+        X[fr] = spla.spsolve(Lff, rhs, permc_spec="MMD_AT_PLUS_A").reshape(fr.size, -1)
+    return X
+
+
+# -------------------------------------------------------------------- sphere (relaxation)
+
+def _sphere_terms(P, T, B, A, C10, C01, eps=None):
+    p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+    E = np.stack([p1 - p0, p2 - p0], axis=2)          # (m,3,2)
+    F = E @ B                                         # (m,3,2)
+    s = (F * F).sum(axis=(1, 2))
+    c12, c20, c01 = np.cross(p1, p2), np.cross(p2, p0), np.cross(p0, p1)
+    det = np.einsum("ij,ij->i", p0, c12)
+    J = det / (2 * A)
+    if eps is None:
+        if (J <= 0).any():
+            return np.inf, None, J
+        Je, dJe = J, 1.0
+    else:
+        r = np.sqrt(J * J + eps * eps)
+        Je, dJe = 0.5 * (J + r), 0.5 * (1 + J / r)
+    W, Ws, WJ, _, _ = _dW(s, Je, C10, C01)
+    energy = float((A * W).sum())
+    dsdE = 2 * F @ B.transpose(0, 2, 1)               # (m,3,2)
+    gs = (A * Ws)[:, None]
+    gj = (A * WJ * dJe / (2 * A))[:, None]
+    g1 = gs * dsdE[:, :, 0] + gj * c20
+    g2 = gs * dsdE[:, :, 1] + gj * c01
+    g0 = -gs * (dsdE[:, :, 0] + dsdE[:, :, 1]) + gj * c12
+    n = P.shape[0]
+    grad = np.zeros((n, 3))
+    for c, gc in ((0, g0), (1, g1), (2, g2)):
+        for d in range(3):
+            grad[:, d] += np.bincount(T[:, c], gc[:, d], minlength=n)
+    return energy, grad, J
+
+
+def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-7, progress=None,
+                 stop_when_valid=False):
+    """L-BFGS on the unit sphere (tangent projection, normalising retraction). Without eps every
+    accepted step keeps all chord triangles outward (backtracking rejects any step with J <= 0)."""
+    C10, C01 = material
+    P = P / np.linalg.norm(P, axis=1, keepdims=True)
+    e, g, J = _sphere_terms(P, T, B, A, C10, C01, eps)
+    if not np.isfinite(e):
+        return P, 0, J
+    tang = lambda X, v: v - X * np.einsum("ij,ij->i", X, v)[:, None]
+    g = tang(P, g)
+    S, Y = [], []
+    it = 0
+    h = np.sqrt(A.mean())  # typical rest edge, bounds the first step
+    for it in range(1, iters + 1):
+        q = g.ravel().copy()
+        al = []
+        for s_, y_ in reversed(list(zip(S, Y))):
+            a = (s_ @ q) / (y_ @ s_); al.append(a); q -= a * y_
+        if S:
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+        else:
+            q *= h / max(np.abs(q).max(), 1e-300)
+        for (s_, y_), a in zip(zip(S, Y), reversed(al)):
+            b = (y_ @ q) / (y_ @ s_); q += s_ * (a - b)
+        d = tang(P, -q.reshape(P.shape))
+        dec = float((g * d).sum())
+        if dec >= 0:
+            d, dec, S, Y = -g, -float((g * g).sum()), [], []
+        # no step moves a vertex by more than ~ a rest edge: keeps the retraction well-behaved
+        t = min(1.0, 0.5 * h / max(np.linalg.norm(d, axis=1).max(), 1e-300))
+        while True:
+            Pn = P + t * d
+            Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
+            en, gn, Jn = _sphere_terms(Pn, T, B, A, C10, C01, eps)
+            if np.isfinite(en) and en <= e + 1e-4 * t * dec:
+                break
+            t *= 0.5
+            if t < 1e-14:
+                return P, it, J
+        gn = tang(Pn, gn)
+        s_vec = (Pn - P).ravel(); y_vec = (gn - tang(Pn, g)).ravel()
+        if s_vec @ y_vec > 1e-16:
+            S.append(s_vec); Y.append(y_vec)
+            if len(S) > 8:
+                S.pop(0); Y.pop(0)
+        rel = (e - en) / max(abs(e), 1e-30)
+        P, e, g, J = Pn, en, gn, Jn
+        if progress:
+            progress(it / iters)
+        if stop_when_valid and (J > 0).all():
+            break
+        if rel < tol:
+            break
+    return P, it, J
+
+
+def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=60):
+    """Garanzha-style untangling: minimise the eps-regularised energy with eps shrinking each
+    round until every chord triangle faces outward. Returns (P, n_flipped_left)."""
+    P = P / np.linalg.norm(P, axis=1, keepdims=True)
+    _, _, J = _sphere_terms(P, T, B, A, material[0], material[1], 1.0)
+    for _ in range(rounds):
+        if (J > 0).all():
+            break
+        neg = J[J <= 0]
+        eps = float(np.sqrt(1e-8 + (neg.min() if neg.size else 0) ** 2)) if neg.size else 1e-3
+        eps = max(eps, 1e-4)
+        P, _, J = relax_sphere(P, T, B, A, material, iters=iters, eps=eps, stop_when_valid=True)
+    return P, int((J <= 0).sum())

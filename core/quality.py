@@ -1,0 +1,66 @@
+"""Quality of a sphere map (DESIGN "Quality and honesty").
+
+Flipped triangles (chord triangle against the outward normal), degenerate triangles, coverage
+(summed signed solid angle / 4 pi, i.e. the degree of the map: 1 means every point of the sphere is
+covered once), angle distortion (|delta angle| in degrees) and area distortion (|log area ratio|).
+"""
+import numpy as np
+
+
+def chord_orientation(P, T, center=None):
+    """det[p0-c, p1-c, p2-c] per triangle: > 0 when the chord triangle faces outward."""
+    c = np.zeros(3) if center is None else center
+    a, b, d = P[T[:, 0]] - c, P[T[:, 1]] - c, P[T[:, 2]] - c
+    return np.einsum("ij,ij->i", a, np.cross(b, d))
+
+
+def solid_angles(P, T, center=None):
+    """Signed solid angle of every triangle seen from the centre (Van Oosterom & Strackee 1983)."""
+    c = np.zeros(3) if center is None else center
+    a, b, d = (P[T[:, i]] - c for i in range(3))
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    num = np.einsum("ij,ij->i", a, np.cross(b, d))
+    den = 1 + np.einsum("ij,ij->i", a, b) + np.einsum("ij,ij->i", b, d) + np.einsum("ij,ij->i", d, a)
+    return 2 * np.arctan2(num, den)
+
+
+def _angles(P, T):
+    a, b, c = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+    out = []
+    for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
+        e1, e2 = v - u, w - u
+        cr = np.linalg.norm(np.cross(e1, e2), axis=1)
+        out.append(np.arctan2(cr, np.einsum("ij,ij->i", e1, e2)))
+    return np.stack(out, axis=1)
+
+
+def _areas(P, T):
+    return 0.5 * np.linalg.norm(np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]]), axis=1)
+
+
+def sphere_quality(V, T, P, center, radius):
+    """Report dict for the sphere image P of mesh (V, T)."""
+    o = chord_orientation(P, T, center)
+    area = _areas(P, T)
+    scale = radius * radius
+    degenerate = int((area <= 1e-12 * scale).sum())
+    flipped = int((o <= 0).sum()) - int(((o <= 0) & (area <= 1e-12 * scale)).sum())
+    cov = float(solid_angles(P, T, center).sum() / (4 * np.pi))
+    a0, a1 = _angles(V, T), _angles(P, T)
+    ok = _areas(V, T) > 0
+    dang = np.degrees(np.abs(a1 - a0))[ok]
+    A0 = _areas(V, T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lr = np.abs(np.log((area / area.sum()) / (A0 / A0.sum())))[ok]
+    lr = lr[np.isfinite(lr)]
+    return {
+        "flipped": flipped,
+        "degenerate": degenerate,
+        "coverage": cov,
+        "angle_distortion_mean_deg": float(dang.mean()) if dang.size else 0.0,
+        "angle_distortion_max_deg": float(dang.max()) if dang.size else 0.0,
+        "area_distortion_mean": float(lr.mean()) if lr.size else 0.0,
+        "area_distortion_p95": float(np.percentile(lr, 95)) if lr.size else 0.0,
+    }
