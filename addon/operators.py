@@ -1,0 +1,319 @@
+"""Operators: thin wrappers over api.py. execute() runs synchronously (headless scripts);
+invoke() of Map runs the core in a worker process with progress in the status bar, Esc cancels."""
+import json
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, StringProperty
+
+from .. import core
+from . import api, jobs, props
+
+RUNNING = {}   # object name -> {"stage", "fraction"} for the panel
+
+
+def _active_mesh(context):
+    obj = context.active_object
+    return obj if obj is not None and obj.type == 'MESH' else None
+
+
+def _poll_mesh(cls, context):
+    obj = _active_mesh(context)
+    if obj is None:
+        cls.poll_message_set("Select a mesh object")
+        return False
+    if len(obj.data.vertices) == 0:
+        cls.poll_message_set("The mesh is empty")
+        return False
+    return True
+
+
+def _carry_list(context, obj, mode, collection):
+    if mode == "CHILDREN":
+        return [o for o in obj.children_recursive if o.type == 'MESH']
+    if mode == "COLLECTION":
+        col = bpy.data.collections.get(collection) if isinstance(collection, str) else collection
+        if col is None:
+            raise api.MapError(f"collection {collection!r} not found")
+        return [o for o in col.all_objects if o.type == 'MESH' and o != obj]
+    return []
+
+
+class DMAP_OT_map_domain(bpy.types.Operator):
+    """Map the active closed genus-0 mesh onto the sphere (and its solid onto the ball): writes the 'DM Sphere' shape key, the 'DM Atlas' UV map and the 'dm_part' face attribute"""
+    bl_idname = "dmap.map_domain"
+    bl_label = "Map Domain"
+    bl_options = {'REGISTER', 'UNDO'}
+    __annotations__ = dict(props.map_option_props(), **{
+        "carry": EnumProperty(name="Carry", items=props.CARRY_ITEMS, default="NONE",
+                              description="Objects inside the domain that follow its volumetric map"),
+        "carry_collection": StringProperty(name="Carry Collection", default=""),
+    })
+
+    _job = None
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_mesh(cls, context):
+            return False
+        if context.active_object.name in RUNNING:
+            cls.poll_message_set("A map of this object is already running")
+            return False
+        return True
+
+    def _options(self):
+        return props.options_from(self)
+
+    def _finish(self, context, obj, arrays, result):
+        try:
+            rep = api.write_map(obj, arrays, result, self._options())
+            carried = []
+            if self.carry != "NONE":
+                carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        sr = (rep or {}).get("surface", {})
+        msg = (f"Mapped {obj.name!r}: {sr.get('flipped', '?')} flipped triangles, "
+               f"{(rep or {}).get('seconds', 0):.2f} s")
+        if carried:
+            msg += f"; carried {len(carried)} objects"
+        self.report({'INFO'}, msg)
+        return {'FINISHED'}
+
+    def execute(self, context):
+        obj = context.active_object
+        try:
+            arrays, res = api.compute_map(obj, self._options())
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        return self._finish(context, obj, arrays, res)
+
+    def invoke(self, context, event):
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        obj = context.active_object
+        try:
+            arrays, args = api.job_args(obj, self._options())
+        except (api.MapError, core.MeshError) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self._obj_name, self._arrays, self._digest = obj.name, arrays, arrays.digest()
+        self._job = jobs.start("map", args, core_module=core)
+        RUNNING[obj.name] = {"stage": "starting", "fraction": 0.0}
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        RUNNING.pop(getattr(self, "_obj_name", ""), None)
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._job.cancel()
+            self._cleanup(context)
+            self.report({'WARNING'}, "Domain mapping cancelled; the object is unchanged")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        stage, frac, done, payload = self._job.poll()
+        RUNNING[self._obj_name] = {"stage": stage, "fraction": frac}
+        context.window_manager.progress_update(int(100 * frac))
+        if context.workspace is not None:
+            context.workspace.status_text_set(
+                f"Domain Mapper: {stage} {100 * frac:.0f}%  (Esc to cancel)")
+        for area in context.screen.areas if context.screen else ():
+            if area.type == 'VIEW_3D':
+                area.tag_redraw()
+        if not done:
+            return {'RUNNING_MODAL'}
+        self._cleanup(context)
+        if isinstance(payload, jobs.JobError):
+            self.report({'ERROR'}, f"Domain mapping failed: {payload.message}")
+            return {'CANCELLED'}
+        obj = bpy.data.objects.get(self._obj_name)
+        if obj is None or obj.type != 'MESH' or api.MeshArrays(obj).digest() != self._digest:
+            self.report({'ERROR'}, "The mesh changed while mapping; nothing was written. Run Map again")
+            return {'CANCELLED'}
+        return self._finish(context, obj, self._arrays, payload)
+
+
+class DMAP_OT_plan_path(bpy.types.Operator):
+    """Plan a path inside the domain: a straight segment in the ball mapped back, as the curve object '<object> DM Path' (clearance per point in its 'dm_clearance' property)"""
+    bl_idname = "dmap.plan_path"
+    bl_label = "Plan Path"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    start: FloatVectorProperty(name="Start", size=3, subtype='XYZ', description="Start point")
+    end: FloatVectorProperty(name="End", size=3, subtype='XYZ', description="End point")
+    space: EnumProperty(name="Space", items=(("OBJECT", "Object", "Points in the domain's object space"),
+                                             ("WORLD", "World", "Points in world space")),
+                        default="OBJECT", description="Coordinate space of start and end")
+    use_scene: BoolProperty(name="From Panel Picks", default=False,
+                            description="Take start/end from the panel's Empties (or the 3D cursor)")
+    samples: IntProperty(name="Samples", default=200, min=2, max=10000)
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_mesh(cls, context):
+            return False
+        if not jobs.worker.has_pytetwild():
+            cls.poll_message_set("Path planning needs pytetwild, not available on this platform")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = context.active_object
+        if not jobs.worker.has_pytetwild():
+            self.report({'ERROR'}, "Path planning needs the interior map, which needs pytetwild; "
+                                   "it is not available on this platform")
+            return {'CANCELLED'}
+        start, end, space = tuple(self.start), tuple(self.end), self.space
+        if self.use_scene:
+            s = context.scene.dmap
+            cur = tuple(context.scene.cursor.location)
+            start = tuple(s.start_object.matrix_world.translation) if s.start_object else cur
+            end = tuple(s.end_object.matrix_world.translation) if s.end_object else cur
+            space = "WORLD"
+        if space == "WORLD":
+            start, end = api.world_to_object(obj, start), api.world_to_object(obj, end)
+        try:
+            cob = api.plan_path(obj, start, end, samples=self.samples)
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        r = json.loads(obj["dm_path_report"])
+        self.report({'INFO'}, f"Path {cob.name!r}: length {r['length']:.3g}, "
+                              f"min clearance {r['min_clearance']:.3g}")
+        return {'FINISHED'}
+
+
+class DMAP_OT_animate_morph(bpy.types.Operator):
+    """Keyframe the morph: 'DM Sphere' (or 'DM Morph:<target>') 0 -> 1 -> 0 over the frame range"""
+    bl_idname = "dmap.animate_morph"
+    bl_label = "Animate Morph"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=100)
+    target: StringProperty(name="Target", default="",
+                           description="Key 'DM Morph:<target>' instead of 'DM Sphere'")
+    two_step: BoolProperty(name="Two-step", default=False,
+                           description="A -> sphere -> B -> sphere -> A (needs a two-step Morph to Target)")
+    carried: BoolProperty(name="Carried Objects", default=True,
+                          description="Also key the 'DM Sphere' of objects carried by this domain")
+
+    @classmethod
+    def poll(cls, context):
+        obj = _active_mesh(context)
+        if obj is None:
+            cls.poll_message_set("Select a mesh object")
+            return False
+        sk = obj.data.shape_keys
+        if sk is None or not any(k.name == api.SPHERE_KEY or k.name.startswith(api.MORPH_PREFIX)
+                                 for k in sk.key_blocks):
+            cls.poll_message_set("Run Map (or Morph to Target) first")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            done = api.animate_morph(context.active_object, self.frame_start, self.frame_end,
+                                     target=self.target, two_step=self.two_step, carried=self.carried)
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Keyed the morph of {', '.join(done)} over frames "
+                              f"{self.frame_start}-{self.frame_end}")
+        return {'FINISHED'}
+
+
+class DMAP_OT_morph_to_target(bpy.types.Operator):
+    """Morph the active mesh onto another mesh of any topology through their common sphere: writes the shape key 'DM Morph:<target>'"""
+    bl_idname = "dmap.morph_to_target"
+    bl_label = "Morph to Target"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    target: StringProperty(name="Target", default="", description="Name of the target mesh object")
+    two_step: BoolProperty(name="Two-step", default=False,
+                           description="Also write 'DM Morph:<target> sphere' for A -> sphere -> B")
+    use_landmarks: BoolProperty(name="Landmarks", default=True,
+                                description="Align with the 'DM Landmark' vertex groups of both objects")
+    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target's shape in its own object space"),
+                                             ("WORLD", "In Place", "Land on the target where it stands")),
+                        default="OBJECT")
+    carry: EnumProperty(name="Carry", items=props.CARRY_ITEMS, default="NONE",
+                        description="Objects inside the domain that follow its volumetric map")
+    carry_collection: StringProperty(name="Carry Collection", default="")
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_mesh(cls, context)
+
+    def execute(self, context):
+        obj = context.active_object
+        tgt = bpy.data.objects.get(self.target)
+        if tgt is None:
+            self.report({'ERROR'}, f"target object {self.target!r} not found")
+            return {'CANCELLED'}
+        try:
+            kb = api.morph_to_target(obj, tgt, two_step=self.two_step, use_landmarks=self.use_landmarks,
+                                     space=self.space)
+            carried = []
+            if self.carry != "NONE":
+                carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Wrote shape key {kb.name!r}" + (f"; carried {len(carried)} objects" if carried else ""))
+        return {'FINISHED'}
+
+
+class DMAP_OT_export_atlas(bpy.types.Operator):
+    """Write the phi-theta atlas layout ('DM Atlas', edges colored by part) as an SVG or PNG file"""
+    bl_idname = "dmap.export_atlas"
+    bl_label = "Export Atlas"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    filepath: StringProperty(name="File", subtype='FILE_PATH', default="//atlas.svg")
+    size: IntProperty(name="Width", default=1024, min=64, max=16384)
+    filter_glob: StringProperty(default="*.svg;*.png", options={'HIDDEN'})
+
+    @classmethod
+    def poll(cls, context):
+        obj = _active_mesh(context)
+        if obj is None or obj.data.uv_layers.get(api.UV_NAME) is None:
+            cls.poll_message_set("Run Map first (no 'DM Atlas' UV map)")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            context.window_manager.fileselect_add(self)
+            return {'RUNNING_MODAL'}
+        return self.execute(context)
+
+    def execute(self, context):
+        try:
+            path = api.export_atlas(context.active_object, self.filepath, size=self.size)
+        except (api.MapError, OSError, RuntimeError) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Atlas written to {path}")
+        return {'FINISHED'}
+
+
+CLASSES = (DMAP_OT_map_domain, DMAP_OT_plan_path, DMAP_OT_animate_morph, DMAP_OT_morph_to_target,
+           DMAP_OT_export_atlas)

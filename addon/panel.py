@@ -1,0 +1,133 @@
+"""View3D > Sidebar > 'Domain Map' tab."""
+import bpy
+
+from . import api, operators, worker
+
+_HINTS = {
+    "flipped": "folds on the sphere: try Relax, other poles or more cap layers",
+    "degenerate": "degenerate sphere triangles: refine or clean the mesh",
+    "inverted_tets": "inverted tets: try a smaller Tet Size",
+    "inverted": "inverted tets: try a smaller Tet Size",
+}
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in list(v.items())[:4])
+    return str(v)
+
+
+def _report_rows(rep):
+    """(label, value, hint or None) rows of a stored report, for drawing and for tests."""
+    rows = []
+    if not rep:
+        return rows
+    sr = rep.get("surface") or {}
+    dr = rep.get("domain") or {}
+    for part, r in (("", sr), ("ball ", dr)):
+        for k, v in r.items():
+            if isinstance(v, (list, str)) and not isinstance(v, dict):
+                continue
+            hint = None
+            if k in _HINTS and isinstance(v, (int, float)) and v > 0:
+                hint = _HINTS[k]
+            if k == "coverage" and isinstance(v, (int, float)) and abs(v - 1.0) > 1e-3:
+                hint = "coverage is not 1: the sphere image overlaps or leaves holes"
+            rows.append((part + k.replace("_", " "), _fmt(v), hint))
+    rows.append(("total time", f"{rep.get('seconds', 0):.2f} s", None))
+    return rows
+
+
+class DMAP_PT_panel(bpy.types.Panel):
+    bl_label = "Domain Map"
+    bl_idname = "DMAP_PT_panel"
+    bl_space_type = 'VIEW_3D'
+    bl_region_type = 'UI'
+    bl_category = "Domain Map"
+
+    @classmethod
+    def poll(cls, context):
+        return hasattr(context.scene, "dmap")
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.dmap
+        obj = context.active_object
+        if obj is None or obj.type != 'MESH':
+            layout.label(text="Select a closed mesh", icon='INFO')
+        col = layout.column(align=True)
+        col.prop(s, "axis")
+        col.prop(s, "pole_source")
+        if s.pole_source == "GROUP" and obj is not None and obj.type == 'MESH':
+            col.prop_search(s, "pole_group", obj, "vertex_groups")
+        col.prop(s, "cap_layers")
+        col.prop(s, "area_ratio")
+        col.prop(s, "relax")
+        row = col.row(align=True)
+        row.enabled = worker.has_pytetwild()
+        row.prop(s, "interior")
+        if s.interior:
+            col.prop(s, "tet_edge_length")
+            col.prop(s, "carry")
+            if s.carry == "COLLECTION":
+                col.prop(s, "carry_collection")
+        if not worker.has_pytetwild():
+            col.label(text="Interior needs pytetwild (not on this platform)", icon='ERROR')
+        col.label(text="Uses the mesh data; modifiers are not applied", icon='MODIFIER')
+        run = operators.RUNNING.get(obj.name) if obj is not None else None
+        if run:
+            layout.label(text=f"{run['stage']}: {100 * run['fraction']:.0f}%  (Esc cancels)", icon='TIME')
+        else:
+            op = layout.operator("dmap.map_domain", text="Map", icon='SPHERE')
+            for k, v in (("axis", s.axis), ("pole_source", s.pole_source), ("pole_group", s.pole_group),
+                         ("cap_layers", s.cap_layers), ("area_ratio", s.area_ratio), ("relax", s.relax),
+                         ("interior", s.interior), ("tet_edge_length", s.tet_edge_length),
+                         ("carry", s.carry if s.interior else "NONE"),
+                         ("carry_collection", s.carry_collection.name if s.carry_collection else "")):
+                setattr(op, k, v)
+
+        box = layout.box()
+        box.label(text="Path (Empties; none = 3D cursor)")
+        box.prop(s, "start_object")
+        box.prop(s, "end_object")
+        box.prop(s, "samples")
+        op = box.operator("dmap.plan_path", text="Plan Path", icon='CURVE_PATH')
+        op.use_scene, op.samples = True, s.samples
+
+        box = layout.box()
+        box.label(text="Morph")
+        box.prop(s, "target")
+        box.prop(s, "two_step")
+        box.prop(s, "use_landmarks")
+        row = box.row()
+        row.enabled = s.target is not None
+        op = row.operator("dmap.morph_to_target", text="Morph to Target", icon='SHAPEKEY_DATA')
+        if s.target is not None:
+            op.target = s.target.name
+        op.two_step, op.use_landmarks = s.two_step, s.use_landmarks
+        row = box.row(align=True)
+        row.prop(s, "frame_start")
+        row.prop(s, "frame_end")
+        op = box.operator("dmap.animate_morph", text="Animate Morph", icon='ANIM')
+        op.frame_start, op.frame_end = s.frame_start, s.frame_end
+
+        box = layout.box()
+        box.prop(s, "atlas_path")
+        box.prop(s, "atlas_size")
+        op = box.operator("dmap.export_atlas", text="Export Atlas", icon='UV')
+        op.filepath, op.size = s.atlas_path, s.atlas_size
+
+        rep = api.report_of(obj) if obj is not None else None
+        if rep:
+            box = layout.box()
+            box.label(text="Last report")
+            for label, value, hint in _report_rows(rep):
+                row = box.row()
+                row.label(text=f"{label}: {value}", icon='ERROR' if hint else 'NONE')
+                if hint:
+                    box.label(text="   " + hint)
+
+
+CLASSES = (DMAP_PT_panel,)

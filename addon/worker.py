@@ -1,0 +1,162 @@
+"""The computations the add-on runs, as plain Python (never imports bpy).
+
+The same `compute()` runs synchronously in Blender (operator `execute()`, headless scripts) and in
+a worker process started by `jobs.py` (operator `invoke()`). In the worker the core package is
+loaded from its folder by file location (see `load_core`), so the child process never needs
+`bpy` nor Blender's runtime-only `bl_ext.*` package.
+
+Results cross the process boundary as plain state dicts (`pack` / `unpack`): numpy arrays,
+scalars and dicts, keyed by attribute name, rebuilt in the parent with the parent's own core
+classes.
+"""
+import importlib.util
+import os
+import sys
+import time
+
+WORKER_CORE_NAME = "_domain_mapper_worker_core"
+
+
+def load_core(core_dir):
+    """Import the core package found at `core_dir` under a private top-level name (worker only)."""
+    mod = sys.modules.get(WORKER_CORE_NAME)
+    if mod is not None:
+        return mod
+    spec = importlib.util.spec_from_file_location(
+        WORKER_CORE_NAME, os.path.join(core_dir, "__init__.py"), submodule_search_locations=[core_dir])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[WORKER_CORE_NAME] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def has_pytetwild():
+    return importlib.util.find_spec("pytetwild") is not None
+
+
+class Progress:
+    """Adapter for the core's `progress` callback; accepts (stage, fraction), (fraction,),
+    (fraction, stage) or keywords, and forwards (stage, fraction) to `sink`."""
+
+    def __init__(self, sink, prefix=""):
+        self.sink = sink
+        self.prefix = prefix
+
+    def __call__(self, *args, **kw):
+        stage, frac = kw.get("stage"), kw.get("fraction")
+        for a in args:
+            if isinstance(a, str):
+                stage = a
+            elif isinstance(a, (int, float)):
+                frac = float(a)
+        try:
+            self.sink(self.prefix + (stage or ""), frac)
+        except Exception:  # progress must never break the computation
+            pass
+
+
+# -- the jobs ---------------------------------------------------------------------------------
+
+def compute(core, fn_name, args, progress=None):
+    """Run job `fn_name` with keyword `args` using the `core` module. Returns core objects."""
+    progress = progress or (lambda *a, **k: None)
+    if fn_name == "map":
+        opts = dict(args.get("options") or {})
+        V, T = args["vertices"], args["triangles"]
+        interior = opts.pop("interior", False)
+        tet = opts.pop("tet_edge_length", 0.05)
+        t0 = time.perf_counter()
+        if interior:
+            if not has_pytetwild():
+                raise RuntimeError(
+                    "Interior mapping needs pytetwild, which is not available on this platform "
+                    "(pytetwild wheels exist for linux-x64, windows-x64 and macos-arm64). "
+                    "Turn 'Interior' off to map the surface only.")
+            if not hasattr(core, "map_domain"):
+                raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
+            dm = core.map_domain(V, T, surface=args.get("surface"), tet_edge_length=tet, interior=True,
+                                 progress=Progress(progress), **opts)
+            out = {"surface": dm.surface, "domain": dm}
+        else:
+            sm = args.get("surface")
+            if sm is None:
+                sm = core.map_surface(V, T, progress=Progress(progress), **opts)
+            out = {"surface": sm, "domain": None}
+        out["seconds"] = time.perf_counter() - t0
+        return out
+    if fn_name == "sleep":  # used by tests of the runner (cancel, progress)
+        n = int(args.get("steps", 100))
+        for i in range(n):
+            progress("sleeping", i / n)
+            time.sleep(float(args.get("dt", 0.05)))
+        return {"slept": n}
+    if fn_name == "fail":  # used by tests of the runner (error reporting)
+        raise core.MeshError(args.get("message", "test failure"))
+    raise ValueError(f"unknown job {fn_name!r}")
+
+
+# -- state transport --------------------------------------------------------------------------
+
+_MARK = "__dm_obj__"
+
+
+def pack(obj):
+    """Core object -> nested dict of picklable state (arrays, scalars, dicts, lists)."""
+    if obj is None or isinstance(obj, (int, float, str, bool, bytes)):
+        return obj
+    if isinstance(obj, dict):
+        return {k: pack(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(pack(v) for v in obj)
+    if type(obj).__module__ == "numpy" or hasattr(obj, "__array_interface__"):
+        return obj
+    state = getattr(obj, "__dict__", None)
+    if state is None:
+        return obj
+    return {_MARK: type(obj).__name__,
+            "state": {k: pack(v) for k, v in state.items() if not _is_function(v)}}
+
+
+def _is_function(v):
+    import types
+    return isinstance(v, (types.FunctionType, types.MethodType, types.LambdaType, types.BuiltinFunctionType))
+
+
+def unpack(data, core):
+    """Inverse of `pack`, rebuilding objects with the classes of the `core` module."""
+    if isinstance(data, dict):
+        if _MARK in data:
+            cls = getattr(core, data[_MARK], None)
+            state = {k: unpack(v, core) for k, v in data["state"].items()}
+            if cls is None:
+                return state
+            obj = cls.__new__(cls)
+            obj.__dict__.update(state)
+            return obj
+        return {k: unpack(v, core) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return type(data)(unpack(v, core) for v in data)
+    return data
+
+
+def child_main(fn_name, args, queue, core_dir):
+    """Entry point of the worker process (run via runpy, see jobs.py)."""
+    try:
+        core = load_core(core_dir)
+        last = [0.0]
+
+        def sink(stage, frac):
+            now = time.perf_counter()
+            if now - last[0] > 0.05 or frac in (0.0, 1.0):
+                last[0] = now
+                queue.put(("progress", stage, frac))
+
+        out = compute(core, fn_name, args, progress=sink)
+        queue.put(("done", pack(out)))
+    except BaseException as e:  # noqa: BLE001 - everything goes back to the user
+        import traceback
+        queue.put(("error", type(e).__name__, str(e) or type(e).__name__, traceback.format_exc()))
+
+
+if __name__ == "__dm_worker__":  # executed by runpy.run_path in the child process
+    child_main(**_DM_JOB)  # noqa: F821 - injected by jobs.start through init_globals
