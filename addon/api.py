@@ -150,7 +150,7 @@ def compute_map(obj, options, arrays=None, progress=None, surface=None):
     arrays, args = job_args(obj, options, arrays, surface)
     try:
         res = worker.compute(core, "map", args, progress=progress)
-    except (core.MeshError, ValueError, RuntimeError) as e:
+    except (core.MeshError, ValueError, RuntimeError, ImportError) as e:
         raise MapError(str(e)) from None
     return arrays, res
 
@@ -365,13 +365,11 @@ def _load_npz(path):
         out = {"surface": None, "domain": None}
         for part, cname in meta["classes"].items():
             cls = getattr(core, cname)
-            obj = cls.__new__(cls)
-            state = dict(meta.get(part, {}))
+            state = {k: v for k, v in meta.get(part, {}).items() if not k.startswith("_")}
             for k in z.files:
                 if k.startswith(part + "."):
                     state[k[len(part) + 1:]] = z[k]
-            obj.__dict__.update(state)
-            out[part] = obj
+            out[part] = worker.rebuild(cls, state)
     if out["domain"] is not None:
         out["domain"].__dict__["surface"] = out["surface"]
         out["domain"].to_ball(np.asarray(out["surface"].vertices[:1]))  # must be usable

@@ -74,7 +74,8 @@ def compute(core, fn_name, args, progress=None):
                     "Turn 'Interior' off to map the surface only.")
             if not hasattr(core, "map_domain"):
                 raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
-            dm = core.map_domain(V, T, surface=args.get("surface"), tet_edge_length=tet, interior=True,
+            mode = interior if isinstance(interior, str) else "auto"
+            dm = core.map_domain(V, T, surface=args.get("surface"), tet_edge_length=tet, interior=mode,
                                  progress=Progress(progress), **opts)
             out = {"surface": dm.surface, "domain": dm}
         else:
@@ -114,7 +115,13 @@ def pack(obj):
     if state is None:
         return obj
     return {_MARK: type(obj).__name__,
-            "state": {k: pack(v) for k, v in state.items() if not _is_function(v)}}
+            "state": {k: pack(v) for k, v in state.items() if not _is_function(v) and not _is_cache(k, v)}}
+
+
+def _is_cache(k, v):
+    """Private non-array attributes are lazily built caches (e.g. locators): rebuilt on demand."""
+    return k.startswith("_") and not (v is None or isinstance(v, (int, float, str, bool)) or
+                                      hasattr(v, "__array_interface__"))
 
 
 def _is_function(v):
@@ -130,13 +137,25 @@ def unpack(data, core):
             state = {k: unpack(v, core) for k, v in data["state"].items()}
             if cls is None:
                 return state
-            obj = cls.__new__(cls)
-            obj.__dict__.update(state)
-            return obj
+            return rebuild(cls, state)
         return {k: unpack(v, core) for k, v in data.items()}
     if isinstance(data, (list, tuple)):
         return type(data)(unpack(v, core) for v in data)
     return data
+
+
+def rebuild(cls, state):
+    """An instance of cls with the given attribute state (re-running __post_init__ for caches)."""
+    obj = cls.__new__(cls)
+    obj.__dict__.update(state)
+    post = getattr(cls, "__post_init__", None)
+    if post is not None:
+        try:
+            post(obj)
+        except Exception:
+            pass
+        obj.__dict__.update({k: v for k, v in state.items() if not k.startswith("_")})
+    return obj
 
 
 def child_main(fn_name, args, queue, core_dir):

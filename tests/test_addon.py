@@ -1,0 +1,359 @@
+"""The Blender add-on, headless (bpy module): operators on generated objects."""
+import json
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+import conftest_bpy as H  # noqa: E402
+
+DM = H.load_addon()
+api = DM.addon.api
+core = DM.core
+HAVE_TETS = DM.addon.worker.has_pytetwild()
+
+
+@pytest.fixture(autouse=True)
+def clean():
+    H.reset()
+    api._MEMORY.clear()
+    H.load_addon()
+    yield
+
+
+def ico(subdivisions=3, **kw):
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=subdivisions, **kw)
+    return bpy.context.active_object
+
+
+def activate(obj):
+    bpy.context.view_layer.objects.active = obj
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o == obj)
+
+
+def core_map(obj, **opts):
+    arrays = api.MeshArrays(obj)
+    o = api.normalize_options(opts)
+    sopts = api.core_surface_options(obj, o, arrays)
+    return arrays, core.map_surface(arrays.vertices, arrays.triangles, **sopts)
+
+
+def check_outputs(obj, sm, arrays, exact_uv):
+    me = obj.data
+    vm = sm.vertex_map
+    keys = me.shape_keys.key_blocks
+    assert keys[0].name == "Basis" and "DM Sphere" in keys
+    S = H.key_coords(obj, "DM Sphere")
+    np.testing.assert_allclose(S, sm.sphere[vm], atol=1e-5)
+    T, L = H.loop_tris(obj)
+    assert H.flipped_on_sphere(S, T, sm.center) == 0
+    # the sphere key sits on the sphere
+    np.testing.assert_allclose(np.linalg.norm(S - sm.center, axis=1), sm.radius, rtol=1e-5)
+    uvl = me.uv_layers["DM Atlas"]
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    uvl.data.foreach_get("uv", uv)
+    uv = uv.reshape(-1, 2)
+    assert np.isfinite(uv).all()
+    _, core_uv = api.corner_uvs(arrays, sm)
+    if exact_uv:  # every loop belongs to one triangle: the loops carry the core's uv exactly
+        assert uv[:, 0].min() >= -1e-6 and uv[:, 0].max() <= 1 + 1e-6
+        assert uv[:, 1].min() >= -1e-6 and uv[:, 1].max() <= 1 + 1e-6
+        np.testing.assert_allclose(uv[L], sm.uv[np.arange(len(T))[:, None],
+                                               np.argmax(vm[T][:, :, None] == sm.triangles[:, None, :], axis=2)],
+                                   atol=1e-6)
+    else:  # polygons stay in one piece: within a whole period shift and pole averaging of the core
+        assert uv[:, 1].min() >= -1e-6 and uv[:, 1].max() <= 1 + 1e-6
+        assert uv[:, 0].min() >= -0.5 and uv[:, 0].max() <= 1.5
+        d = uv[L] - core_uv
+        assert (np.abs(d) < 1e-5).all(axis=2).mean() > 0.75
+    # v follows phi
+    vph = uv[L][:, :, 1]
+    np.testing.assert_allclose(vph, sm.phi[vm[T]] / np.pi, atol=1e-5)
+    part = np.empty(len(me.polygons), dtype=np.int32)
+    me.attributes["dm_part"].data.foreach_get("value", part)
+    assert set(np.unique(part)) <= {0, 1, 2, 3} and {0, 1, 3} <= set(np.unique(part))
+    seams = np.zeros(len(me.edges), dtype=bool)
+    me.edges.foreach_get("use_seam", seams)
+    assert seams.sum() >= 1
+    E = np.empty(2 * len(me.edges), dtype=np.int32)
+    me.edges.foreach_get("vertices", E)
+    on_path = np.isin(vm[E.reshape(-1, 2)], sm.path).all(axis=1)
+    assert on_path[seams].all()
+    rep = api.report_of(obj)
+    assert rep["surface"]["flipped"] == sm.report["flipped"] == 0
+
+
+def test_map_icosphere_matches_core():
+    obj = ico()
+    arrays, sm = core_map(obj)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    check_outputs(obj, sm, arrays, exact_uv=True)
+    assert json.loads(obj["dm_options"])["cap_layers"] == 3
+
+
+def test_map_uv_sphere_and_cube_with_quads():
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12)
+    obj = bpy.context.active_object
+    arrays, sm = core_map(obj, axis="Z")
+    assert bpy.ops.dmap.map_domain(axis="Z") == {'FINISHED'}
+    check_outputs(obj, sm, arrays, exact_uv=False)
+    bpy.ops.mesh.primitive_cube_add()
+    cube = bpy.context.active_object
+    bpy.ops.object.modifier_add(type='SUBSURF')   # modifiers are not applied
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.subdivide(number_cuts=3)
+    bpy.ops.object.mode_set(mode='OBJECT')
+    arrays, sm = core_map(cube)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    check_outputs(cube, sm, arrays, exact_uv=False)
+    assert len(cube.data.vertices) == len(arrays.vertices)
+
+
+def test_rerun_replaces_only_own_outputs():
+    obj = ico(subdivisions=2)
+    me = obj.data
+    obj.shape_key_add(name="Basis")
+    mine = obj.shape_key_add(name="Mine")
+    co = H.key_coords(obj, "Mine") * 1.3
+    mine.data.foreach_set("co", co.astype(np.float32).ravel())
+    user_uv = me.uv_layers.new(name="UserUV")
+    uvd = np.random.default_rng(0).random(2 * len(me.loops)).astype(np.float32)
+    user_uv.data.foreach_set("uv", uvd)
+    att = me.attributes.new("user_attr", 'FLOAT', 'POINT')
+    att.data.foreach_set("value", np.arange(len(me.vertices), dtype=np.float32))
+    me.edges[0].use_seam = True
+    before = H.mesh_state(obj)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    assert bpy.ops.dmap.map_domain(axis="X", cap_layers=2, relax=False) == {'FINISHED'}
+    after = H.mesh_state(obj)
+    assert after["keys"]["Mine"] == before["keys"]["Mine"]
+    assert after["keys"]["Basis"] == before["keys"]["Basis"]
+    assert after["uvs"]["UserUV"] == before["uvs"]["UserUV"]
+    assert after["uvs"]["UVMap"] == before["uvs"]["UVMap"]
+    assert after["co"] == before["co"]
+    assert [k.name for k in me.shape_keys.key_blocks] == ["Basis", "Mine", "DM Sphere"]
+    assert [u.name for u in me.uv_layers] == ["UVMap", "UserUV", "DM Atlas"]
+    assert me.uv_layers.active.name == "UVMap"
+    a = np.empty(len(me.vertices), dtype=np.float32)
+    me.attributes["user_attr"].data.foreach_get("value", a)
+    assert (a == np.arange(len(me.vertices))).all()
+    assert me.edges[0].use_seam
+    # the second run's seams only: those of the first run were removed
+    arrays, sm = core_map(obj, axis="X", cap_layers=2, relax=False)
+    seams = np.zeros(len(me.edges), dtype=bool)
+    me.edges.foreach_get("use_seam", seams)
+    expect = api.path_edge_mask(arrays, sm)
+    expect[0] = True
+    assert (seams == expect).all()
+    assert sum(1 for a in me.attributes if a.name == "dm_part") == 1
+
+
+def _refused(**kw):
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.dmap.map_domain(**kw)
+    return str(e.value)
+
+
+def test_torus_refused_and_unchanged():
+    bpy.ops.mesh.primitive_torus_add()
+    obj = bpy.context.active_object
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Mine")
+    obj.data.uv_layers.new(name="Second")
+    n_obj = len(bpy.data.objects)
+    before = H.mesh_state(obj)
+    msg = _refused()
+    assert "genus 1" in msg
+    assert H.mesh_state(obj) == before
+    assert len(bpy.data.objects) == n_obj
+    assert "dm_report" not in obj
+    # open mesh
+    bpy.ops.mesh.primitive_grid_add()
+    grid = bpy.context.active_object
+    before = H.mesh_state(grid)
+    assert "open" in _refused()
+    assert H.mesh_state(grid) == before
+    # a non-mesh object: poll fails
+    bpy.ops.object.empty_add()
+    assert not bpy.ops.dmap.map_domain.poll()
+    # poles from a selection of the wrong size
+    obj = ico(subdivisions=1)
+    before = H.mesh_state(obj)
+    assert "exactly 2" in _refused(pole_source="SELECTED")
+    assert H.mesh_state(obj) == before
+
+
+def test_poles_from_edit_mode_selection_and_group():
+    obj = ico(subdivisions=2)
+    me = obj.data
+    sel = np.zeros(len(me.vertices), dtype=bool)
+    a, b = 5, 40
+    sel[[a, b]] = True
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.select_all(action='DESELECT')
+    bpy.ops.object.mode_set(mode='OBJECT')
+    me.vertices.foreach_set("select", sel)
+    bpy.ops.object.mode_set(mode='EDIT')
+    assert bpy.ops.dmap.map_domain(pole_source="SELECTED") == {'FINISHED'}
+    assert obj.mode == 'EDIT'
+    bpy.ops.object.mode_set(mode='OBJECT')
+    assert "DM Sphere" in me.shape_keys.key_blocks and "DM Atlas" in me.uv_layers
+    _, res = api.get_mapping(obj)
+    sm = res["surface"]
+    assert {sm.south, sm.north} == {a, b}
+    vg = obj.vertex_groups.new(name="Poles")
+    vg.add([7, 30], 1.0, 'REPLACE')
+    assert bpy.ops.dmap.map_domain(pole_source="GROUP", pole_group="Poles") == {'FINISHED'}
+    _, res = api.get_mapping(obj)
+    assert {res["surface"].south, res["surface"].north} == {7, 30}
+
+
+def test_animate_morph_keys_sphere():
+    obj = ico(subdivisions=2)
+    assert not bpy.ops.dmap.animate_morph.poll()
+    bpy.ops.dmap.map_domain()
+    assert bpy.ops.dmap.animate_morph(frame_start=1, frame_end=41) == {'FINISHED'}
+    assert bpy.ops.dmap.animate_morph(frame_start=1, frame_end=41) == {'FINISHED'}  # re-run replaces
+    kb = obj.data.shape_keys.key_blocks["DM Sphere"]
+    sc = bpy.context.scene
+    vals = []
+    for f in (1, 21, 41):
+        sc.frame_set(f)
+        vals.append(kb.value)
+    np.testing.assert_allclose(vals, [0, 1, 0], atol=1e-6)
+
+
+def test_morph_to_target_two_step_and_landmarks():
+    bpy.ops.mesh.primitive_cube_add(location=(3, 0, 0))
+    cube = bpy.context.active_object
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.subdivide(number_cuts=2)
+    bpy.ops.object.mode_set(mode='OBJECT')
+    src = ico(subdivisions=2)
+    assert bpy.ops.dmap.morph_to_target(target=cube.name, two_step=True) == {'FINISHED'}
+    names = [k.name for k in src.data.shape_keys.key_blocks]
+    assert f"DM Morph:{cube.name}" in names and f"DM Morph:{cube.name} sphere" in names
+    P = H.key_coords(src, f"DM Morph:{cube.name}")
+    assert P.shape == (len(src.data.vertices), 3)
+    _, ra = api.get_mapping(src)
+    _, rb = api.get_mapping(cube)
+    ref = core.morph_targets(ra["surface"], rb["surface"])
+    np.testing.assert_allclose(P, ref[ra["surface"].vertex_map], atol=1e-5)
+    # on the cube's surface (object space of the cube: |coordinate|max == 1)
+    np.testing.assert_allclose(np.abs(P).max(axis=1), 1.0, atol=1e-5)
+    assert bpy.ops.dmap.animate_morph(target=cube.name, two_step=True, frame_start=1, frame_end=81) == {'FINISHED'}
+    bpy.context.scene.frame_set(41)
+    assert src.data.shape_keys.key_blocks[f"DM Morph:{cube.name}"].value == pytest.approx(1.0)
+    # landmarks: pairs from 'DM Landmark' groups, paired by order
+    g1 = src.vertex_groups.new(name="DM Landmark"); g1.add([0, 3, 9], 1.0, 'REPLACE')
+    g2 = cube.vertex_groups.new(name="DM Landmark"); g2.add([1, 4, 6], 1.0, 'REPLACE')
+    assert api.landmark_pairs(src, cube) == [(0, 1), (3, 4), (9, 6)]
+    assert bpy.ops.dmap.morph_to_target(target=cube.name) == {'FINISHED'}
+    with pytest.raises(RuntimeError, match="not found"):
+        bpy.ops.dmap.morph_to_target(target="nope")
+
+
+def test_export_atlas_svg_png(tmp_path):
+    obj = ico(subdivisions=2)
+    assert not bpy.ops.dmap.export_atlas.poll()
+    bpy.ops.dmap.map_domain()
+    svg = tmp_path / "atlas.svg"
+    png = tmp_path / "atlas.png"
+    assert bpy.ops.dmap.export_atlas(filepath=str(svg)) == {'FINISHED'}
+    assert bpy.ops.dmap.export_atlas(filepath=str(png), size=256) == {'FINISHED'}
+    root = ET.parse(svg).getroot()
+    paths = [e for e in root.iter() if e.tag.endswith("path")]
+    parts = {p.get("data-part") for p in paths}
+    assert {"south cap", "north cap", "shell"} <= parts
+    n_seg = sum(p.get("d").count("M") for p in paths)
+    assert n_seg == 3 * len(obj.data.loop_triangles)
+    im = bpy.data.images.load(str(png))
+    assert tuple(im.size) == (256, 128)
+    px = np.empty(256 * 128 * 4, dtype=np.float32)
+    im.pixels.foreach_get(px)
+    assert (px.reshape(-1, 4)[:, :3].sum(axis=1) < 2.9).mean() > 0.01   # lines were drawn
+    with pytest.raises(RuntimeError):
+        bpy.ops.dmap.export_atlas(filepath=str(tmp_path / "atlas.jpg"))
+
+
+def test_panel_and_report_hints():
+    assert hasattr(bpy.types, "DMAP_PT_panel")
+    panel = DM.addon.panel
+    assert panel.DMAP_PT_panel.bl_category == "Domain Map"
+    assert panel.DMAP_PT_panel.poll(bpy.context)
+    rows = panel._report_rows({"surface": {"flipped": 2, "coverage": 1.0}, "seconds": 1.0})
+    assert any(h for lab, v, h in rows if lab == "flipped")
+    rows = panel._report_rows({"surface": {"flipped": 0, "coverage": 1.0}, "seconds": 1.0})
+    assert not any(h for _, _, h in rows)
+    s = bpy.context.scene.dmap
+    assert s.cap_layers == 3 and s.axis == "AUTO" and s.relax
+    for op in ("map_domain", "plan_path", "animate_morph", "morph_to_target", "export_atlas"):
+        cls = getattr(bpy.types, "DMAP_OT_" + op)
+        assert cls.bl_options == {'REGISTER', 'UNDO'} and cls.__doc__
+        assert not getattr(bpy.ops.dmap, op).poll()   # nothing selected in the empty scene
+
+
+def test_mapping_survives_save_and_reload(tmp_path):
+    obj = ico(subdivisions=2)
+    bpy.ops.dmap.map_domain(cap_layers=2)
+    key, name = obj["dm_cache_key"], obj.name
+    f = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(f))
+    api._MEMORY.clear()
+    bpy.ops.wm.open_mainfile(filepath=str(f))
+    obj = bpy.data.objects[name]
+    arrays, res = api.get_mapping(obj)
+    assert os.path.exists(os.path.join(api.cache_dir(), key + ".npz"))
+    assert res["surface"].report["layers"] is not None
+    # cache file missing: recomputed transparently with the stored options
+    api._MEMORY.clear()
+    os.remove(os.path.join(api.cache_dir(), key + ".npz"))
+    arrays, res2 = api.get_mapping(obj)
+    np.testing.assert_allclose(res2["surface"].sphere, res["surface"].sphere, atol=1e-9)
+    assert os.path.exists(os.path.join(api.cache_dir(), key + ".npz"))
+
+
+@pytest.mark.skipif(not HAVE_TETS, reason="pytetwild not installed")
+def test_plan_path_and_carry():
+    obj = ico(subdivisions=3)
+    bpy.ops.mesh.primitive_cube_add(size=0.3, location=(0.2, 0.0, 0.1))
+    child = bpy.context.active_object
+    child.parent = obj
+    activate(obj)
+    assert bpy.ops.dmap.map_domain(interior=True, carry="CHILDREN") == {'FINISHED'}
+    # carried object: its own sphere key, inside the sphere image
+    C = H.key_coords(child, "DM Sphere")
+    _, res = api.get_mapping(obj, need_domain=True)
+    sm = res["surface"]
+    assert (np.linalg.norm(C + np.array(child.matrix_world.translation) - sm.center, axis=1) < sm.radius).all()
+    start, end = (-0.6, 0.0, 0.0), (0.5, 0.3, 0.2)
+    assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50) == {'FINISHED'}
+    assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50) == {'FINISHED'}
+    paths = [o for o in bpy.data.objects if o.name.startswith(obj.name + " DM Path")]
+    assert len(paths) == 1
+    cob = paths[0]
+    assert cob.parent == obj and cob.type == 'CURVE'
+    pts = np.array([p.co[:3] for p in cob.data.splines[0].points])
+    ref = res["domain"].plan_path(np.array(start), np.array(end), samples=50)
+    np.testing.assert_allclose(pts, ref.points, atol=1e-5)
+    clr = np.array(cob.data["dm_clearance"])
+    assert clr.shape == (50,) and (clr[1:-1] > 0).all()
+    np.testing.assert_allclose(clr, ref.clearance, atol=1e-9)
+    assert cob.data["dm_length"] == pytest.approx(ref.length)
+    # from the panel picks (Empties, world space)
+    bpy.ops.object.empty_add(location=start)
+    e1 = bpy.context.active_object
+    bpy.ops.object.empty_add(location=end)
+    e2 = bpy.context.active_object
+    s = bpy.context.scene.dmap
+    s.start_object, s.end_object = e1, e2
+    activate(obj)
+    assert bpy.ops.dmap.plan_path(use_scene=True, samples=50) == {'FINISHED'}
+    pts2 = np.array([p.co[:3] for p in bpy.data.objects[obj.name + " DM Path"].data.splines[0].points])
+    np.testing.assert_allclose(pts2, pts, atol=1e-5)
+    # outside the domain: error, nothing created or changed
+    with pytest.raises(RuntimeError, match="outside"):
+        bpy.ops.dmap.plan_path(start=(5, 5, 5), end=end)
