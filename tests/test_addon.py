@@ -357,3 +357,28 @@ def test_plan_path_and_carry():
     # outside the domain: error, nothing created or changed
     with pytest.raises(RuntimeError, match="outside"):
         bpy.ops.dmap.plan_path(start=(5, 5, 5), end=end)
+
+
+@pytest.mark.skipif(not HAVE_TETS, reason="pytetwild not installed")
+def test_blend_demo_writes_scene(tmp_path):
+    from demo_scenes import blend_demo
+    obj = ico(subdivisions=3)
+    me = obj.data
+    V = np.empty(3 * len(me.vertices), dtype=np.float32)
+    me.vertices.foreach_get("co", V)
+    T, _ = H.loop_tris(obj)
+    info = blend_demo.write_blend("ball", V.reshape(-1, 3), T, str(tmp_path), frame_end=60)
+    assert os.path.exists(info["blend"]) and isinstance(info["path"], dict), info
+    bpy.ops.wm.open_mainfile(filepath=info["blend"])
+    dom = bpy.data.objects["ball"]
+    cob = bpy.data.objects["ball DM Path"]
+    fol = bpy.data.objects["ball DM Path Follower"]
+    assert cob.parent == dom and fol.constraints[0].type == 'FOLLOW_PATH'
+    sc = bpy.context.scene
+    pts = np.array([p.co[:3] for p in cob.data.splines[0].points])
+    for f, end in ((1, 0), (60, -1)):
+        sc.frame_set(f)
+        np.testing.assert_allclose(np.array(fol.matrix_world.translation), pts[end], atol=2e-2)
+    sc.frame_set(30)
+    assert dom.data.shape_keys.key_blocks["DM Sphere"].value == pytest.approx(1.0, abs=0.01)
+    assert all(os.path.getsize(f) > 0 for f in info["atlas"])
