@@ -624,8 +624,14 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
         raise MapError("the morph target must be a mesh object")
     if target == obj:
         raise MapError("the morph target must be another object")
-    sa, ra = get_mapping(obj, progress=progress)
-    sb, rb = get_mapping(target, progress=progress)
+    try:
+        sa, ra = get_mapping(obj, progress=progress)
+    except MapError as e:
+        raise MapError(f"{obj.name!r}: {e}") from None
+    try:
+        sb, rb = get_mapping(target, progress=progress)
+    except MapError as e:
+        raise MapError(f"target {target.name!r}: {e}") from None
     A, B = ra["surface"], rb["surface"]
     lm = landmark_pairs(obj, target) if use_landmarks else None
     if lm:

@@ -7,8 +7,12 @@ _HINTS = {
     "flipped": "folds on the sphere: try Relax, other poles or more cap layers",
     "degenerate": "degenerate sphere triangles: refine or clean the mesh",
     "inverted_tets": "inverted tets: try a smaller Tet Size",
-    "inverted": "inverted tets: try a smaller Tet Size",
+    "inverted_final": "inverted tets remain: try a smaller Tet Size",
+    "boundary_flipped": "flipped boundary faces on the sphere: try a smaller Tet Size",
+    "uv_flipped": "flipped atlas triangles: try more cap layers",
 }
+_LIMITS = {"area_distortion_p95": (1.0, "high area distortion: try Relax or other poles"),
+           "angle_distortion_max_deg": (80.0, "large angle distortion: try Relax or other poles")}
 
 
 def _fmt(v):
@@ -33,6 +37,8 @@ def _report_rows(rep):
             hint = None
             if k in _HINTS and isinstance(v, (int, float)) and v > 0:
                 hint = _HINTS[k]
+            if k in _LIMITS and isinstance(v, (int, float)) and v > _LIMITS[k][0]:
+                hint = _LIMITS[k][1]
             if k == "coverage" and isinstance(v, (int, float)) and abs(v - 1.0) > 1e-3:
                 hint = "coverage is not 1: the sphere image overlaps or leaves holes"
             rows.append((part + k.replace("_", " "), _fmt(v), hint))

@@ -382,3 +382,57 @@ def test_blend_demo_writes_scene(tmp_path):
     sc.frame_set(30)
     assert dom.data.shape_keys.key_blocks["DM Sphere"].value == pytest.approx(1.0, abs=0.01)
     assert all(os.path.getsize(f) > 0 for f in info["atlas"])
+
+
+class _Stub:
+    """Accepts every UILayout call (headless bpy cannot draw panels)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        def f(*a, **k):
+            self.calls.append((name, a, k))
+            return _Stub()
+        return f
+
+    def __setattr__(self, k, v):
+        object.__setattr__(self, k, v)
+
+
+def test_panel_draw_runs():
+    obj = ico(subdivisions=2)
+    bpy.ops.dmap.map_domain()
+    panel = DM.addon.panel.DMAP_PT_panel
+    s = bpy.context.scene.dmap
+    for interior in (False, True):
+        s.interior = interior
+        fake = _Stub()
+        object.__setattr__(fake, "layout", _Stub())
+        panel.draw(fake, bpy.context)
+        ops = [c[1][0] for c in fake.layout.calls if c[0] == "operator"]
+        assert "dmap.map_domain" in ops
+    rep = api.report_of(obj)
+    rows = DM.addon.panel._report_rows(rep)
+    assert any(lab == "flipped" for lab, _, _ in rows)
+
+
+def test_without_pytetwild_interior_is_refused_clearly(monkeypatch):
+    monkeypatch.setattr(DM.addon.worker, "has_pytetwild", lambda: False)
+    obj = ico(subdivisions=2)
+    before = H.mesh_state(obj)
+    msg = _refused(interior=True)
+    assert "pytetwild" in msg and "not available" in msg
+    assert H.mesh_state(obj) == before
+    assert not bpy.ops.dmap.plan_path.poll()
+    assert bpy.ops.dmap.map_domain(interior=False) == {'FINISHED'}   # the surface still maps
+
+
+def test_morph_to_bad_target_reports_and_changes_nothing():
+    bpy.ops.mesh.primitive_torus_add(location=(3, 0, 0))
+    tor = bpy.context.active_object
+    src = ico(subdivisions=2)
+    before = H.mesh_state(src)
+    with pytest.raises(RuntimeError, match="target 'Torus'.*genus 1"):
+        bpy.ops.dmap.morph_to_target(target=tor.name)
+    assert H.mesh_state(src) == before
