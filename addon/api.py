@@ -273,6 +273,8 @@ def write_map(obj, arrays, result, options):
         raise MapError("the mesh already has 8 UV maps (Blender's limit); remove one for 'DM Atlas'")
     if len(me.vertices) != len(arrays.vertices):
         raise MapError("the mesh changed while mapping; run Map again")
+    if me.shape_keys is not None and me.shape_keys.reference_key.name == SPHERE_KEY:
+        raise MapError(f"the reference (basis) shape key is named {SPHERE_KEY!r}; rename it first")
     # write
     with _ObjectMode(obj):
         write_shape_key(obj, SPHERE_KEY, sphere)
@@ -385,6 +387,7 @@ def store_mapping(obj, arrays, result, options):
     path = os.path.join(cache_dir(), key + ".npz")
     try:
         _save_npz(path, result)
+        _prune_cache(cache_dir())
     except Exception as e:  # the cache is an optimisation; report but continue
         print(f"Domain Mapper: could not write the cache {path}: {e}")
     sm, dm = result["surface"], result.get("domain")
@@ -396,6 +399,18 @@ def store_mapping(obj, arrays, result, options):
     obj["dm_cache_key"] = key
     obj["dm_report"] = json.dumps(rep)
     return key
+
+
+def _prune_cache(d, keep=64):
+    """Keep the newest `keep` mappings in the cache folder."""
+    files = [os.path.join(d, f) for f in os.listdir(d) if f.endswith(".npz")]
+    if len(files) > keep:
+        files.sort(key=os.path.getmtime)
+        for f in files[:-keep]:
+            try:
+                os.remove(f)
+            except OSError:
+                pass
 
 
 def stored_options(obj):

@@ -329,6 +329,11 @@ def test_plan_path_and_carry():
     _, res = api.get_mapping(obj, need_domain=True)
     sm = res["surface"]
     assert (np.linalg.norm(C + np.array(child.matrix_world.translation) - sm.center, axis=1) < sm.radius).all()
+    activate(obj)
+    assert bpy.ops.dmap.animate_morph(frame_start=1, frame_end=21) == {'FINISHED'}
+    bpy.context.scene.frame_set(11)
+    assert child.data.shape_keys.key_blocks["DM Sphere"].value == pytest.approx(1.0)
+    bpy.context.scene.frame_set(1)
     start, end = (-0.6, 0.0, 0.0), (0.5, 0.3, 0.2)
     assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50) == {'FINISHED'}
     assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50) == {'FINISHED'}
@@ -436,3 +441,28 @@ def test_morph_to_bad_target_reports_and_changes_nothing():
     with pytest.raises(RuntimeError, match="target 'Torus'.*genus 1"):
         bpy.ops.dmap.morph_to_target(target=tor.name)
     assert H.mesh_state(src) == before
+
+
+def test_split_vertices_transformed_object_and_invoke_headless():
+    obj = ico(subdivisions=2)
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.select_all(action='SELECT')
+    bpy.ops.mesh.edge_split(type='EDGE')     # every face separate: the core welds them back
+    bpy.ops.object.mode_set(mode='OBJECT')
+    obj.location, obj.rotation_euler, obj.scale = (1, 2, 3), (0.3, 0.2, 0.1), (2, 1, 1)
+    arrays, sm = core_map(obj)
+    assert len(sm.vertices) < len(obj.data.vertices) and sm.report["welded_vertices"] > 0
+    # INVOKE without a window falls back to the synchronous execute()
+    assert bpy.ops.dmap.map_domain('INVOKE_DEFAULT') == {'FINISHED'}
+    S = H.key_coords(obj, "DM Sphere")
+    np.testing.assert_allclose(S, sm.sphere[sm.vertex_map], atol=1e-5)   # object space
+    T, _ = H.loop_tris(obj)
+    assert H.flipped_on_sphere(S, T, sm.center) == 0
+
+
+def test_reference_key_named_like_ours_is_refused():
+    obj = ico(subdivisions=1)
+    obj.shape_key_add(name="DM Sphere")
+    before = H.mesh_state(obj)
+    assert "rename" in _refused()
+    assert H.mesh_state(obj) == before
