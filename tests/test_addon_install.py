@@ -46,6 +46,24 @@ def test_source_manifest_schema():
     assert set(m["platforms"]) == {"linux-x64", "windows-x64", "macos-arm64"}
 
 
+def _blender_ext_cli():
+    import bpy  # the bpy module ships Blender's own extension CLI
+    f = os.path.join(bpy.utils.system_resource('SCRIPTS'), "addons_core", "bl_pkg", "cli", "blender_ext.py")
+    return f if os.path.exists(f) else None
+
+
+def _validate(path):
+    cli = _blender_ext_cli()
+    assert cli, "Blender's blender_ext.py (extension validator) not found in the bpy module"
+    r = subprocess.run([sys.executable, cli, "validate", path], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "Success" in r.stdout, r.stdout + r.stderr
+
+
+def test_source_manifest_passes_blender_validator():
+    pytest.importorskip("bpy")
+    _validate(ROOT)
+
+
 def _build_linux(tmp_path):
     dist = os.path.join(ROOT, "dist")
     name = None
@@ -114,6 +132,7 @@ def test_install_built_zip_and_run(tmp_path):
         names = set(zf.namelist())
         m = tomllib.loads(zf.read("blender_manifest.toml").decode())
     check_manifest(m, names)
+    _validate(z)
     assert m["platforms"] == ["linux-x64"]
     assert {"__init__.py", "addon/__init__.py", "addon/jobs.py", "core/__init__.py"} <= names
     assert "addon/build_extension.py" not in names
