@@ -471,6 +471,43 @@ def map_object(obj, options=None, progress=None):
     return write_map(obj, arrays, res, o)
 
 
+class MapTask:
+    """The background Map, as used by the modal operator (and drivable without a window):
+
+        task = MapTask(obj, options)          # takes the mesh arrays now, starts the worker
+        stage, fraction, done = task.step()   # non-blocking, call from a timer
+        report = task.finish()                # writes the outputs (main thread) or raises MapError
+        task.cancel()                         # ends the worker; the object is untouched
+    """
+
+    def __init__(self, obj, options=None):
+        from . import jobs
+        self.obj_name = obj.name
+        self.options = normalize_options(options)
+        self.arrays, args = job_args(obj, self.options)
+        self.digest = self.arrays.digest()
+        self.job = jobs.start("map", args, core_module=core)
+        self.stage, self.fraction, self.done, self.payload = "starting", 0.0, False, None
+
+    def step(self):
+        self.stage, self.fraction, self.done, self.payload = self.job.poll()
+        return self.stage, self.fraction, self.done
+
+    def cancel(self):
+        self.job.cancel()
+
+    def finish(self):
+        from . import jobs
+        if not self.done:
+            raise MapError("the job is still running")
+        if isinstance(self.payload, jobs.JobError):
+            raise MapError(f"Domain mapping failed: {self.payload.message}")
+        obj = bpy.data.objects.get(self.obj_name)
+        if obj is None or obj.type != 'MESH' or MeshArrays(obj).digest() != self.digest:
+            raise MapError("the mesh changed while mapping; nothing was written. Run Map again")
+        return obj, write_map(obj, self.arrays, self.payload, self.options)
+
+
 # -- path planning ----------------------------------------------------------------------------
 
 def plan_path(obj, start, end, samples=200, progress=None):

@@ -49,7 +49,7 @@ class DMAP_OT_map_domain(bpy.types.Operator):
         "carry_collection": StringProperty(name="Carry Collection", default=""),
     })
 
-    _job = None
+    _task = None
     _timer = None
 
     @classmethod
@@ -64,15 +64,10 @@ class DMAP_OT_map_domain(bpy.types.Operator):
     def _options(self):
         return props.options_from(self)
 
-    def _finish(self, context, obj, arrays, result):
-        try:
-            rep = api.write_map(obj, arrays, result, self._options())
-            carried = []
-            if self.carry != "NONE":
-                carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
-        except api.MapError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+    def _after_write(self, context, obj, rep):
+        carried = []
+        if self.carry != "NONE":
+            carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
         sr = (rep or {}).get("surface", {})
         msg = (f"Mapped {obj.name!r}: {sr.get('flipped', '?')} flipped triangles, "
                f"{(rep or {}).get('seconds', 0):.2f} s")
@@ -85,23 +80,21 @@ class DMAP_OT_map_domain(bpy.types.Operator):
         obj = context.active_object
         try:
             arrays, res = api.compute_map(obj, self._options())
+            rep = api.write_map(obj, arrays, res, self._options())
+            return self._after_write(context, obj, rep)
         except api.MapError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
-        return self._finish(context, obj, arrays, res)
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
-        obj = context.active_object
         try:
-            arrays, args = api.job_args(obj, self._options())
+            self._task = api.MapTask(context.active_object, self._options())
         except (api.MapError, core.MeshError) as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
-        self._obj_name, self._arrays, self._digest = obj.name, arrays, arrays.digest()
-        self._job = jobs.start("map", args, core_module=core)
-        RUNNING[obj.name] = {"stage": "starting", "fraction": 0.0}
+        RUNNING[self._task.obj_name] = {"stage": "starting", "fraction": 0.0}
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0, 100)
@@ -116,20 +109,21 @@ class DMAP_OT_map_domain(bpy.types.Operator):
         wm.progress_end()
         if context.workspace is not None:
             context.workspace.status_text_set(None)
-        RUNNING.pop(getattr(self, "_obj_name", ""), None)
+        RUNNING.pop(self._task.obj_name, None)
         for area in context.screen.areas if context.screen else ():
             area.tag_redraw()
 
     def modal(self, context, event):
+        task = self._task
         if event.type == 'ESC':
-            self._job.cancel()
+            task.cancel()
             self._cleanup(context)
             self.report({'WARNING'}, "Domain mapping cancelled; the object is unchanged")
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
-        stage, frac, done, payload = self._job.poll()
-        RUNNING[self._obj_name] = {"stage": stage, "fraction": frac}
+        stage, frac, done = task.step()
+        RUNNING[task.obj_name] = {"stage": stage, "fraction": frac}
         context.window_manager.progress_update(int(100 * frac))
         if context.workspace is not None:
             context.workspace.status_text_set(
@@ -140,14 +134,12 @@ class DMAP_OT_map_domain(bpy.types.Operator):
         if not done:
             return {'RUNNING_MODAL'}
         self._cleanup(context)
-        if isinstance(payload, jobs.JobError):
-            self.report({'ERROR'}, f"Domain mapping failed: {payload.message}")
+        try:
+            obj, rep = task.finish()
+            return self._after_write(context, obj, rep)
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
-        obj = bpy.data.objects.get(self._obj_name)
-        if obj is None or obj.type != 'MESH' or api.MeshArrays(obj).digest() != self._digest:
-            self.report({'ERROR'}, "The mesh changed while mapping; nothing was written. Run Map again")
-            return {'CANCELLED'}
-        return self._finish(context, obj, self._arrays, payload)
 
 
 class DMAP_OT_plan_path(bpy.types.Operator):

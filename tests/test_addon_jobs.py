@@ -99,3 +99,115 @@ def test_worker_module_does_not_import_bpy():
             elif isinstance(node, ast.ImportFrom) and node.module:
                 mods.add(node.module.split(".")[0])
         assert "bpy" not in mods and "threading" not in mods
+
+
+def _fresh():
+    import bpy
+    H.reset()
+    DM.addon.api._MEMORY.clear()
+    H.load_addon()
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3)
+    return bpy.context.active_object
+
+
+def test_map_task_like_the_modal_operator():
+    api = DM.addon.api
+    obj = _fresh()
+    before = H.mesh_state(obj)
+    task = api.MapTask(obj, {"cap_layers": 2})
+    assert H.mesh_state(obj) == before            # nothing written while running
+    t0 = time.perf_counter()
+    while not task.step()[2]:
+        assert time.perf_counter() - t0 < 120
+        time.sleep(0.02)
+    obj2, rep = task.finish()
+    assert obj2 == obj and rep["surface"]["flipped"] == 0
+    S = H.key_coords(obj, "DM Sphere")
+    ref = core.map_surface(api.MeshArrays(obj).vertices, api.MeshArrays(obj).triangles, cap_layers=2)
+    np.testing.assert_allclose(S, ref.sphere[ref.vertex_map], atol=1e-5)
+
+
+def test_map_task_cancel_and_changed_mesh_leave_object_untouched():
+    import bpy
+    api = DM.addon.api
+    obj = _fresh()
+    before = H.mesh_state(obj)
+    task = api.MapTask(obj, {})
+    task.cancel()
+    assert task.step()[2] and not task.job.alive
+    with pytest.raises(api.MapError, match="cancelled"):
+        task.finish()
+    assert H.mesh_state(obj) == before
+    # the user edits the mesh while the worker runs: nothing is written
+    task = api.MapTask(obj, {})
+    obj.data.vertices[0].co.x += 0.01
+    before = H.mesh_state(obj)
+    task.job.wait(timeout=120)
+    task.step()
+    with pytest.raises(api.MapError, match="changed"):
+        task.finish()
+    assert H.mesh_state(obj) == before
+    # a worker error (genus 1) reaches the user
+    bpy.ops.mesh.primitive_torus_add()
+    tor = bpy.context.active_object
+    before = H.mesh_state(tor)
+    task = api.MapTask(tor, {})
+    task.job.wait(timeout=120)
+    task.step()
+    with pytest.raises(api.MapError, match="genus 1"):
+        task.finish()
+    assert H.mesh_state(tor) == before
+
+
+class _Rec:
+    """Records calls (a stand-in for the window manager / workspace a window would give)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        return lambda *a, **k: self.calls.append((name, a))
+
+
+def _modal_harness(task):
+    import types
+    import bpy
+    cls = bpy.types.DMAP_OT_map_domain
+    op = types.SimpleNamespace(_task=task, _timer=None, carry="NONE", carry_collection="", reports=[])
+    op.report = lambda kind, msg: op.reports.append((set(kind), msg))
+    op._after_write = types.MethodType(cls._after_write, op)
+    op._cleanup = types.MethodType(cls._cleanup, op)
+    ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
+    return cls, op, ctx
+
+
+def test_modal_operator_loop_without_window():
+    import types
+    ops_mod = DM.addon.operators
+    api = DM.addon.api
+    obj = _fresh()
+    cls, op, ctx = _modal_harness(api.MapTask(obj, {}))
+    timer = types.SimpleNamespace(type='TIMER')
+    t0 = time.perf_counter()
+    while True:
+        r = cls.modal(op, ctx, timer)
+        if r != {'RUNNING_MODAL'}:
+            break
+        assert obj.name in ops_mod.RUNNING
+        assert time.perf_counter() - t0 < 120
+        time.sleep(0.05)
+    assert r == {'FINISHED'}, op.reports
+    assert obj.name not in ops_mod.RUNNING
+    assert any(c[0] == "status_text_set" and c[1][0] and "Domain Mapper" in c[1][0] for c in ctx.workspace.calls)
+    assert ("status_text_set", (None,)) in ctx.workspace.calls
+    assert any(c[0] == "progress_update" for c in ctx.window_manager.calls)
+    assert "DM Sphere" in obj.data.shape_keys.key_blocks
+    # Esc cancels: worker ended, object untouched
+    obj2 = _fresh()
+    before = H.mesh_state(obj2)
+    cls, op, ctx = _modal_harness(api.MapTask(obj2, {}))
+    assert cls.modal(op, ctx, types.SimpleNamespace(type='MOUSEMOVE')) == {'PASS_THROUGH'}
+    assert cls.modal(op, ctx, types.SimpleNamespace(type='ESC')) == {'CANCELLED'}
+    assert not op._task.job.alive
+    assert H.mesh_state(obj2) == before
+    assert any("cancelled" in m for _, m in op.reports)
