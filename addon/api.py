@@ -185,15 +185,18 @@ def _mode_set(obj, mode):
 
 
 def corner_uvs(arrays, sm):
-    """Per-loop UVs (n_loops, 2) from the core's per-corner atlas.
+    """Per-loop UVs (n_loops, 2) in [0, 1] from the core's per-corner atlas, and the per-corner
+    values used (m, 3, 2).
 
     The core gives uv per triangle corner. Loops shared by the triangles of one polygon (quads,
     ngons) must get one value. Where the seam (the path) or a pole falls inside a polygon, its
     triangles disagree: each triangle is shifted by a whole period in u to agree with the
-    polygon's first triangle, and a loop shared by several triangles takes their mean (this is
-    where pole corners, which take the mean theta of their triangle, are reconciled). A polygon
-    crossed by the seam therefore stays in one piece and may reach slightly past u = 0 or 1
-    (textures repeat there); seams can only be marked on real mesh edges.
+    polygon's first triangle, the polygon as a whole takes the period shift that keeps it most
+    inside [0, 1], and a loop shared by several triangles takes their mean (this is where pole
+    corners, which take the mean theta of their triangle, are reconciled). Seams can only be
+    marked on real mesh edges, so a polygon crossed by the path (the path runs along a quad's
+    diagonal) cannot be split: what still sticks out of [0, 1] is clamped onto the seam line
+    (counted in the report as 'uv_clamped_loops'). Triangle meshes are written exactly.
     """
     T, L, P = arrays.triangles, arrays.loops, arrays.tri_polygon
     m = len(T)
@@ -211,12 +214,27 @@ def corner_uvs(arrays, sm):
     mu = uvc[:, :, 0].mean(axis=1)
     off = np.round(mu - mu[first[P]])
     uvc[:, :, 0] -= off[:, None]
+    lo = np.full(arrays.n_polygons, np.inf)
+    hi = np.full(arrays.n_polygons, -np.inf)
+    np.minimum.at(lo, P, uvc[:, :, 0].min(axis=1))
+    np.maximum.at(hi, P, uvc[:, :, 0].max(axis=1))
+    best, shift = None, np.zeros(arrays.n_polygons)
+    for sft in (0.0, -1.0, 1.0):
+        over = np.maximum(0.0, -(lo + sft)) + np.maximum(0.0, hi + sft - 1.0)
+        if best is None:
+            best = over
+        else:
+            better = over < best - 1e-12
+            shift[better], best = sft, np.where(better, over, best)
+    uvc[:, :, 0] += shift[P][:, None]
     acc = np.zeros((arrays.n_loops, 2))
     cnt = np.zeros(arrays.n_loops)
     np.add.at(acc, L.ravel(), uvc.reshape(-1, 2))
     np.add.at(cnt, L.ravel(), 1.0)
     acc[cnt > 0] /= cnt[cnt > 0, None]
-    return acc, uvc
+    out = np.clip(acc, 0.0, 1.0)
+    corner_uvs.clamped = int((np.abs(out - acc) > 1e-9).any(axis=1).sum())
+    return out, uvc
 
 
 def polygon_labels(arrays, sm):
@@ -265,6 +283,7 @@ def write_map(obj, arrays, result, options):
     if sphere.shape != arrays.vertices.shape or not np.isfinite(sphere).all():
         raise MapError("core returned an invalid sphere image")
     loop_uv, _ = corner_uvs(arrays, sm)
+    result["uv_clamped_loops"] = corner_uvs.clamped
     if not np.isfinite(loop_uv).all():
         raise MapError("core returned invalid atlas coordinates")
     labels = polygon_labels(arrays, sm)
@@ -394,6 +413,7 @@ def store_mapping(obj, arrays, result, options):
     rep = {"surface": _jsonable(getattr(sm, "report", {}) or {}),
            "domain": _jsonable(getattr(dm, "report", {}) or {}) if dm is not None else None,
            "seconds": float(result.get("seconds", 0.0)),
+           "uv_clamped_loops": int(result.get("uv_clamped_loops", 0)),
            "vertices": int(len(arrays.vertices)), "triangles": int(len(arrays.triangles))}
     obj["dm_options"] = json.dumps(o)
     obj["dm_cache_key"] = key

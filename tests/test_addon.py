@@ -65,10 +65,10 @@ def check_outputs(obj, sm, arrays, exact_uv):
                                                np.argmax(vm[T][:, :, None] == sm.triangles[:, None, :], axis=2)],
                                    atol=1e-6)
     else:  # polygons stay in one piece: within a whole period shift and pole averaging of the core
-        assert uv[:, 1].min() >= -1e-6 and uv[:, 1].max() <= 1 + 1e-6
-        assert uv[:, 0].min() >= -0.5 and uv[:, 0].max() <= 1.5
+        assert uv.min() >= 0.0 and uv.max() <= 1.0
         d = uv[L] - core_uv
         assert (np.abs(d) < 1e-5).all(axis=2).mean() > 0.75
+        assert api.report_of(obj)["uv_clamped_loops"] <= 0.05 * len(uv)
     # v follows phi
     vph = uv[L][:, :, 1]
     np.testing.assert_allclose(vph, sm.phi[vm[T]] / np.pi, atol=1e-5)
