@@ -34,6 +34,10 @@ def _report_rows(rep):
         for k, v in r.items():
             if isinstance(v, (list, str)) and not isinstance(v, dict):
                 continue
+            if k == "seconds" and isinstance(v, dict):   # time per stage
+                rows += [(f"{part}time {st}", f"{t:.2f} s", None) for st, t in v.items()
+                         if isinstance(t, (int, float))]
+                continue
             hint = None
             if k in _HINTS and isinstance(v, (int, float)) and v > 0:
                 hint = _HINTS[k]
