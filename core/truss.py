@@ -41,16 +41,17 @@ def truss_stiffness(X, edges, AE=1.0, eps=REGULARIZATION):
     return K
 
 
-def solve_interior(K, x_b_disp, boundary, n):
+def solve_interior(K, x_b_disp, boundary, n, method="cg"):
     """Solve K_ii u_i = -K_ib u_b. `boundary` is a bool mask over vertices. Returns u (n,3)."""
     bd = np.repeat(boundary, 3)
     fi = np.flatnonzero(~bd); fb = np.flatnonzero(bd)
     u = np.zeros(3 * n)
     u[fb] = x_b_disp.ravel()
     if fi.size:
-        Kii = K[fi][:, fi].tocsc()
+        Kii = K[fi][:, fi]
         rhs = -(K[fi][:, fb] @ u[fb])
-        u[fi] = spla.spsolve(Kii, rhs, permc_spec="MMD_AT_PLUS_A")
+        from .volume import solve_spd
+        u[fi] = solve_spd(Kii.tocsr(), rhs, method=method, rtol=1e-10)
     return u.reshape(n, 3)
 
 
