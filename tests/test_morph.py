@@ -46,14 +46,15 @@ def _map(name):
     return _CACHE[name]
 
 
-# (source, target, bound on coverage_gap_max); measured values with the provisional radial map:
-# star_fine->revolution 0.026, icosphere_fine->spot 0.036, revolution_fine->star 0.0036,
-# star_fine->maze 0.056.
+# (source, target, bound on coverage_gap_max). Measured with the paper pipeline (relax=True):
+# star_fine->revolution 0.0081, icosphere_fine->spot 0.0106, revolution_fine->star 0.0054,
+# star_fine->maze 0.0277 (2.5k-vertex source on the maze's sharp pocket rims; a 10k star source
+# gives 0.0145 but its map alone takes minutes).
 PAIRS = [
-    ("star_fine", "revolution", 0.04),
-    ("icosphere_fine", "spot", 0.055),
-    ("revolution_fine", "star", 0.01),
-    ("star_fine", "maze", 0.085),
+    ("star_fine", "revolution", 0.012),
+    ("icosphere_fine", "spot", 0.016),
+    ("revolution_fine", "star", 0.008),
+    ("star_fine", "maze", 0.042),
 ]
 
 
@@ -102,9 +103,9 @@ def test_deterministic():
     np.testing.assert_array_equal(morph_targets(s, t, landmarks=L), morph_targets(s, t, landmarks=L))
 
 
-@pytest.mark.parametrize("name", ["star", "star_fine", "icosphere_fine"])
+@pytest.mark.parametrize("name", ["star", "revolution", "maze", "spot"])
 def test_identity_morph(name):
-    # Needs a fold-free map (in a fold a vertex's ray also crosses other layers' triangles).
+    # The map is fold-free, so each vertex's ray meets only the triangles around that vertex.
     s = _map(name)
     r = morph(s, s)
     assert r.report["location"]["flipped_sphere_triangles"] == 0
@@ -192,6 +193,18 @@ def test_single_landmark_spins_about_the_poles():
     assert rep["before"]["deg"][0] > 10
     assert rep["after"]["deg"][0] < 1e-6
     np.testing.assert_allclose(morph(s, t2, landmarks=[(i, i)]).rotation, Q, atol=1e-6)
+
+
+def test_landmark_fit_is_a_proper_rotation():
+    # Mirrored pairs: the best orthogonal fit is a reflection, which the guard must refuse.
+    s = _map("star_fine")
+    M = np.diag([1.0, 1.0, -1.0])
+    t = dataclasses.replace(s, sphere=(s.sphere - s.center) @ M + s.center)
+    L = [(i, i) for i in range(0, len(s.vertices), 113)]
+    r = morph(s, t, landmarks=L)
+    assert np.isclose(np.linalg.det(r.rotation), 1.0)
+    np.testing.assert_allclose(r.rotation @ r.rotation.T, np.eye(3), atol=1e-12)
+    assert r.report["landmarks"]["after"]["deg_max"] > 1.0     # a mirror cannot be matched
 
 
 def test_landmark_index_checked():
