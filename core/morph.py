@@ -272,22 +272,27 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     todo = np.arange(n)
     kk = min(k, m)
     rounds = 0
+    k_used = kk
     while len(todo):
         rounds += 1
-        _, cand = tree.query(Q[todo], k=kk)
-        cand = cand.reshape(len(todo), kk)
-        C = _coefficients(Minv, cand, Q[todo])
-        s = C.min(axis=2)
-        s = np.where(good[cand], s, -np.inf)
-        best = np.argmax(s, axis=1)                   # first maximum: stable tie-breaking
-        sb = s[np.arange(len(todo)), best]
-        upd = sb > score[todo]
-        idx = todo[upd]
-        tri[idx] = cand[upd, best[upd]]
-        coef[idx] = C[upd, best[upd]]
-        score[idx] = sb[upd]
-        hit = score[todo] >= -_EPS_COEF
-        todo = todo[~hit]
+        k_used = kk
+        # Chunks bound the (rays x k x 3 x 3) gather to a few tens of MB on 100k-vertex meshes.
+        step = max(1, int(4e6 // (9 * kk)))
+        for c0 in range(0, len(todo), step):
+            rows = todo[c0:c0 + step]
+            _, cand = tree.query(Q[rows], k=kk)
+            cand = cand.reshape(len(rows), kk)
+            C = _coefficients(Minv, cand, Q[rows])
+            s = np.where(good[cand], C.min(axis=2), -np.inf)
+            best = np.argmax(s, axis=1)                   # first maximum: stable tie-breaking
+            ar = np.arange(len(rows))
+            sb = s[ar, best]
+            upd = sb > score[rows]
+            idx = rows[upd]
+            tri[idx] = cand[upd, best[upd]]
+            coef[idx] = C[upd, best[upd]]
+            score[idx] = sb[upd]
+        todo = todo[score[todo] < -_EPS_COEF]
         if kk >= m:
             break
         kk = min(kk * 4, m)
@@ -300,7 +305,7 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     w[bad] = 1.0 / 3.0
     sw[bad] = 1.0
     bary = w / sw
-    stats = {"rounds": rounds, "k_final": int(kk), "missed": int(missed),
+    stats = {"rounds": rounds, "k_final": int(k_used), "missed": int(missed),
              "min_coefficient": float(score.min()) if n else 0.0,
              "degenerate_sphere_triangles": int((~good).sum()),
              # Chord triangles facing inwards are folds of the map: rays there meet >1 triangle.
@@ -408,12 +413,13 @@ def coverage_gap(points, source_triangles, target_vertices):
 def morph(source, target, *, align="poles", landmarks=None, report=True):
     """Morph ``source`` (SurfaceMap) onto ``target`` (SurfaceMap) through the common sphere.
 
-    align: 'poles' (S->S, N->N, theta = 0 meridian onto theta = 0 meridian).  With ``landmarks`` (a
+    align: 'poles' (S->S, N->N, theta = 0 meridian onto theta = 0 meridian) or 'none' (sphere
+    images used as they are, only normalised).  With ``landmarks`` (a
     list of (source vertex, target vertex) index pairs) the rotation is fitted to the pairs instead:
     weighted Kabsch, then geodesic refinement; a single pair keeps the poles axis and spins about it.
 
     Report fields:
-      align                 'poles' or 'landmarks'
+      align                 'poles', 'none' or 'landmarks'
       landmarks             (only with landmarks) method, pairs, and residuals 'before' (poles
                             alignment), 'kabsch', 'after' (final): each with per-pair 'chord' (unit
                             sphere = units of radius) and 'deg', plus rms/max;
@@ -436,11 +442,17 @@ def morph(source, target, *, align="poles", landmarks=None, report=True):
         R, linfo = _landmark_rotation(source, target, Us, Ut, landmarks, R_poles)
         rep["align"] = "landmarks"
         rep["landmarks"] = linfo
-    elif align == "poles" or align is None:
+    elif align == "poles":
         R = R_poles
         rep["align"] = "poles"
+    elif align == "none":
+        # For maps already expressed in one common frame (e.g. both built with the same axis).
+        R = np.eye(3)
+        rep["align"] = "none"
+    elif align == "landmarks":
+        raise ValueError("align='landmarks' needs landmarks=[(source vertex, target vertex), ...]")
     else:
-        raise ValueError(f"unknown align {align!r}: use 'poles' or pass landmarks")
+        raise ValueError(f"unknown align {align!r}: use 'poles', 'none' or pass landmarks")
     rep["rotation_angle_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
     D = Us @ R.T
