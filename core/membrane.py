@@ -85,13 +85,41 @@ def _plane_terms(X, T, B, A, C10, C01, want_hess):
     energy = float((A * W).sum())
     if not want_hess:
         return energy, gF, None
-    HJ = np.zeros((4, 4)); HJ[0, 3] = HJ[3, 0] = 1; HJ[1, 2] = HJ[2, 1] = -1
-    H = (2 * Ws)[:, None, None] * np.eye(4) \
-        + (2 * WsJ)[:, None, None] * (f[:, :, None] * g[:, None, :] + g[:, :, None] * f[:, None, :]) \
-        + WJJ[:, None, None] * (g[:, :, None] * g[:, None, :]) + WJ[:, None, None] * HJ
-    w, U = np.linalg.eigh(H)
-    H = (U * np.maximum(w, 1e-8 * np.abs(w).max(axis=1, keepdims=True))[:, None, :]) @ U.transpose(0, 2, 1)
-    return energy, gF, H
+    return energy, gF, _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ)
+
+
+_S2 = 1 / np.sqrt(2)
+_EP = np.array([[1, 0, 0, 1], [0, 1, -1, 0]]) * _S2   # conformal directions: H_J = +1 there
+_EM = np.array([[1, 0, 0, -1], [0, 1, 1, 0]]) * _S2   # anti-conformal: H_J = -1
+
+
+def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ):
+    """Eigen-vectors and PSD-clamped eigen-values of d2W/dF2, in closed form (cf. Smith et al.
+    2019): H = 2 Ws I + 2 WsJ (f g' + g f') + WJJ g g' + WJ H_J with g = cof F = f+ - f-, so it acts
+    on span{f+, f-} as a 2x2 block and as a scalar on the rest. Returns (vecs (m,4,4), vals (m,4))."""
+    cp, cm = f @ _EP.T, f @ _EM.T                      # coordinates of f in E+ and E-
+    a = np.linalg.norm(cp, axis=1)
+    b = np.linalg.norm(cm, axis=1)
+    up = (cp / a[:, None]) @ _EP
+    small = b < 1e-12 * np.maximum(a, 1e-300)
+    cm_n = np.where(small[:, None], np.array([1.0, 0.0]), cm / np.where(small, 1, b)[:, None])
+    um = cm_n @ _EM
+    cpn = cp / a[:, None]
+    vp = np.stack([-cpn[:, 1], cpn[:, 0]], axis=1) @ _EP   # E+ direction orthogonal to f+
+    vm = np.stack([-cm_n[:, 1], cm_n[:, 0]], axis=1) @ _EM
+    h11 = 2 * Ws + WJ + (4 * WsJ + WJJ) * a * a
+    h22 = 2 * Ws - WJ + (WJJ - 4 * WsJ) * b * b
+    h12 = -WJJ * a * b
+    tr, dif = 0.5 * (h11 + h22), 0.5 * (h11 - h22)
+    rad = np.sqrt(dif * dif + h12 * h12)
+    l1, l2 = tr + rad, tr - rad
+    ang = 0.5 * np.arctan2(2 * h12, h11 - h22)
+    c, sn = np.cos(ang), np.sin(ang)
+    w1 = c[:, None] * up + sn[:, None] * um
+    w2 = -sn[:, None] * up + c[:, None] * um
+    vals = np.stack([l1, l2, 2 * Ws + WJ, 2 * Ws - WJ], axis=1)
+    vecs = np.stack([w1, w2, vp, vm], axis=1)          # (m, 4 modes, 4)
+    return vecs, np.maximum(vals, 1e-8 * np.abs(vals).max(axis=1, keepdims=True))
 
 
 def _max_step_2d(X, D, T):
@@ -117,9 +145,13 @@ def _max_step_2d(X, D, T):
     return float(t.min()) if t.size else np.inf
 
 
-def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=30, tol=1e-7, progress=None):
+def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, precond=None,
+                progress=None):
     """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
-    e.g. a Tutte embedding; `free` marks unknown vertices. Returns (X, iterations, energies)."""
+    e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
+    preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
+    x and y alike), which is far cheaper than a direct solve of the 2k x 2k Hessian.
+    Returns (X, iterations, energies)."""
     C10, C01 = material
     k = X.shape[0]
     fdof = np.flatnonzero(np.repeat(free, 2))
@@ -130,22 +162,30 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=30, tol=1e-7, progr
     rows = np.repeat(dof, 6, axis=1).ravel()
     cols = np.tile(dof, (1, 6)).ravel()
     pos = np.full(2 * k, -1); pos[fdof] = np.arange(fdof.size)
+    r, c = pos[rows], pos[cols]
+    ok = (r >= 0) & (c >= 0)
+    r, c = r[ok], c[ok]
+    M = None
+    if precond is not None:
+        M = spla.LinearOperator((fdof.size,) * 2, dtype=float,
+                                matvec=lambda v: precond(v.reshape(-1, 2)).ravel())
     energies = []
     e, gF, H = _plane_terms(X, T, B, A, C10, C01, True)
-    e0 = e
     it = 0
     for it in range(1, iters + 1):
         gx = np.einsum("mij,mi->mj", G, gF) * A[:, None]
-        Hx = np.einsum("mki,mkl,mlj->mij", G, H, G) * A[:, None, None]
+        vecs, vals = H
+        q = np.einsum("mki,mjk->mji", G, vecs)          # (m, modes, 6): G^T w per mode
+        Hx = np.einsum("mj,mji,mjk->mik", vals * A[:, None], q, q)
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
-        r, c = pos[rows], pos[cols]
-        ok = (r >= 0) & (c >= 0)
-        K = sp.csc_matrix((Hx.ravel()[ok], (r[ok], c[ok])), shape=(fdof.size,) * 2)
-        step = spla.spsolve(K, -grad, permc_spec="MMD_AT_PLUS_A")
+        K = sp.csr_matrix((Hx.ravel()[ok], (r, c)), shape=(fdof.size,) * 2)
+        step, _ = spla.cg(K, -grad, M=M, rtol=5e-2, maxiter=60)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = float(grad @ step)
-        if -dec < tol * max(abs(e0), 1e-30) * 1e-3:
-            break
+        if dec >= 0:  # CG stopped early on a poor direction: fall back to preconditioned gradient
+            step = -(M.matvec(grad) if M is not None else grad)
+            D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
+            dec = float(grad @ step)
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
         while True:
             Xn = X + t * D
@@ -153,7 +193,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=30, tol=1e-7, progr
             if en <= e + 1e-4 * t * dec or t < 1e-12:
                 break
             t *= 0.5
-        if not np.isfinite(en):
+        if not np.isfinite(en) or en > e:
             break
         rel = (e - en) / max(abs(e), 1e-30)
         X, e, gF, H = Xn, en, gFn, Hn
@@ -168,7 +208,8 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=30, tol=1e-7, progr
 def tutte(k, T, fixed, fixed_pos, X3=None):
     """Floater/Tutte embedding: every free vertex is a positive combination of its neighbours
     (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
-    (Floater 2003)."""
+    (Floater 2003). Returns (X, solve) where solve applies the factorised free-vertex Laplacian
+    inverse (reused as the Newton preconditioner)."""
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
     if X3 is not None:
@@ -181,16 +222,18 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
     isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
     fr = np.flatnonzero(~isfix)
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
+    solve = None
     if fr.size:
-        Lff = L[fr][:, fr].tocsc()
+        # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
+        solve = spla.splu(L[fr][:, fr].tocsc(), permc_spec="COLAMD").solve
         rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
-        X[fr] = spla.spsolve(Lff, rhs, permc_spec="MMD_AT_PLUS_A").reshape(fr.size, -1)
-    return X
+        X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
+    return X, solve
 
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
-def _sphere_terms(P, T, B, A, C10, C01, eps=None):
+def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None):
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
     E = np.stack([p1 - p0, p2 - p0], axis=2)          # (m,3,2)
     F = E @ B                                         # (m,3,2)
@@ -214,48 +257,73 @@ def _sphere_terms(P, T, B, A, C10, C01, eps=None):
     g2 = gs * dsdE[:, :, 1] + gj * c01
     g0 = -gs * (dsdE[:, :, 0] + dsdE[:, :, 1]) + gj * c12
     n = P.shape[0]
-    grad = np.zeros((n, 3))
-    for c, gc in ((0, g0), (1, g1), (2, g2)):
-        for d in range(3):
-            grad[:, d] += np.bincount(T[:, c], gc[:, d], minlength=n)
-    return energy, grad, J
+    if scatter is None:
+        scatter = _scatter(n, T)
+    return energy, scatter @ np.concatenate([g0, g1, g2]), J
 
 
-def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-7, progress=None,
-                 stop_when_valid=False):
-    """L-BFGS on the unit sphere (tangent projection, normalising retraction). Without eps every
-    accepted step keeps all chord triangles outward (backtracking rejects any step with J <= 0)."""
+def _scatter(n, T):
+    """Sparse (n, 3m) sum of per-corner vectors onto vertices."""
+    m = T.shape[0]
+    return sp.csr_matrix((np.ones(3 * m), (T.T.ravel(), np.arange(3 * m))), shape=(n, 3 * m))
+
+
+def sphere_preconditioner(n, T, P):
+    """Factorised graph Laplacian (1/edge-length weights, small shift) used as the L-BFGS initial
+    inverse Hessian: the membrane's stiffness is Laplacian-like, so this removes most of the
+    mesh-size dependence of the iteration count."""
+    e = np.unique(np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1), axis=0)
+    w = 1.0 / np.maximum(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1), 1e-12)
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsc()
+    d = np.asarray(W.sum(axis=1)).ravel()
+    L = sp.diags(d * (1 + 1e-3)) - W
+    return spla.splu(L.tocsc(), permc_spec="COLAMD").solve
+
+
+def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6, progress=None,
+                 stop_when_valid=False, precond=None):
+    """L-BFGS on the unit sphere (tangent projection, normalising retraction), with a Laplacian
+    initial inverse Hessian. Without eps every accepted step keeps all chord triangles outward
+    (backtracking rejects any step with some J <= 0)."""
     C10, C01 = material
+    n = P.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
-    e, g, J = _sphere_terms(P, T, B, A, C10, C01, eps)
+    S_ = _scatter(n, T)
+    terms = lambda X: _sphere_terms(X, T, B, A, C10, C01, eps, S_)
+    e, g, J = terms(P)
     if not np.isfinite(e):
         return P, 0, J
+    if precond is None:
+        precond = sphere_preconditioner(n, T, P)
+    elif precond is False:  # plain gradient scaling (the untangling phase prefers it)
+        precond = lambda v: v
     tang = lambda X, v: v - X * np.einsum("ij,ij->i", X, v)[:, None]
     g = tang(P, g)
     S, Y = [], []
     it = 0
-    h = np.sqrt(A.mean())  # typical rest edge, bounds the first step
+    h = np.sqrt(A.mean())
     for it in range(1, iters + 1):
         q = g.ravel().copy()
         al = []
         for s_, y_ in reversed(list(zip(S, Y))):
             a = (s_ @ q) / (y_ @ s_); al.append(a); q -= a * y_
+        q = precond(q.reshape(n, 3)).ravel()
         if S:
-            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
-        else:
-            q *= h / max(np.abs(q).max(), 1e-300)
+            My = precond(Y[-1].reshape(n, 3)).ravel()
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ My)
         for (s_, y_), a in zip(zip(S, Y), reversed(al)):
             b = (y_ @ q) / (y_ @ s_); q += s_ * (a - b)
-        d = tang(P, -q.reshape(P.shape))
+        d = tang(P, -q.reshape(n, 3))
         dec = float((g * d).sum())
         if dec >= 0:
-            d, dec, S, Y = -g, -float((g * g).sum()), [], []
-        # no step moves a vertex by more than ~ a rest edge: keeps the retraction well-behaved
+            d, S, Y = tang(P, -precond(g)), [], []
+            dec = float((g * d).sum())
+        # no vertex moves more than ~ a rest edge per step: keeps the retraction well-behaved
         t = min(1.0, 0.5 * h / max(np.linalg.norm(d, axis=1).max(), 1e-300))
         while True:
             Pn = P + t * d
             Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-            en, gn, Jn = _sphere_terms(Pn, T, B, A, C10, C01, eps)
+            en, gn, Jn = terms(Pn)
             if np.isfinite(en) and en <= e + 1e-4 * t * dec:
                 break
             t *= 0.5
@@ -283,11 +351,13 @@ def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=60):
     round until every chord triangle faces outward. Returns (P, n_flipped_left)."""
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     _, _, J = _sphere_terms(P, T, B, A, material[0], material[1], 1.0)
+    precond = False
     for _ in range(rounds):
         if (J > 0).all():
             break
         neg = J[J <= 0]
         eps = float(np.sqrt(1e-8 + (neg.min() if neg.size else 0) ** 2)) if neg.size else 1e-3
         eps = max(eps, 1e-4)
-        P, _, J = relax_sphere(P, T, B, A, material, iters=iters, eps=eps, stop_when_valid=True)
+        P, _, J = relax_sphere(P, T, B, A, material, iters=iters, eps=eps, stop_when_valid=True,
+                               precond=precond)
     return P, int((J <= 0).sum())

@@ -137,13 +137,13 @@ def _chart(V, T, south, north, cap_layers, material, prog):
     W = Ab / H
     Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
     prog("shell: Tutte start", 0.0)
-    X = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig])
+    X, lap_solve = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig])
     B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
     J0 = membrane._plane_terms(X, Tl, B, Ar, *material, False)[0]
     if not np.isfinite(J0):
         raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
     prog("shell: membrane", 0.0)
-    X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material,
+    X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f))
     free = ~fixed
     theta[orig[free]] = 2 * np.pi * X[free, 0] / W
