@@ -297,6 +297,8 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
             break
         kk = min(kk * 4, m)
     missed = len(todo)
+    if (tri < 0).any():
+        raise ValueError("target sphere triangulation has no usable (non-degenerate) triangle")
     # Anything still outside every triangle is a numerical sliver between chord triangles (or a
     # map that is not a bijection); clamp onto the best triangle so the point stays on the surface.
     w = np.clip(coef, 0.0, None)
