@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra, breadth_first_order, connected_components
 
-from .mesh import MeshError
+from .mesh import MeshError, unique_rows, unique_edges
 
 
 class DissectionError(RuntimeError):
@@ -20,8 +20,7 @@ class DissectionError(RuntimeError):
 
 
 def adjacency(n, T, V=None):
-    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = unique_edges(T)
     w = np.ones(len(e)) if V is None else np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
     A = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     return A.tocsr(), e
@@ -58,7 +57,7 @@ def boundary_loop(T_sub):
     not exactly one simple loop. Half-edges keep the triangles' winding."""
     he = np.concatenate([T_sub[:, [0, 1]], T_sub[:, [1, 2]], T_sub[:, [2, 0]]])
     key = np.sort(he, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inv, cnt = unique_rows(key, return_inverse=True, return_counts=True)
     b = he[cnt[inv.ravel()] == 1]
     if len(b) < 3 or np.unique(b[:, 0]).size != len(b):
         return None
@@ -76,7 +75,7 @@ def _is_disc(T_sub):
     if len(T_sub) == 0:
         return False
     vs = np.unique(T_sub)
-    e = np.unique(np.sort(np.concatenate([T_sub[:, [0, 1]], T_sub[:, [1, 2]], T_sub[:, [2, 0]]]), axis=1), axis=0)
+    e = unique_edges(T_sub)
     return vs.size - len(e) + len(T_sub) == 1 and boundary_loop(T_sub) is not None
 
 

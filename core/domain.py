@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from . import tetrahedra as tt
 from .queries import SurfaceLocator, TetLocator, winding_number
 from .truss import truss_map
-from .volume import hyperelastic_map
+from .volume import hyperelastic_map, untangle_map
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 
@@ -187,18 +187,30 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
         t0 = time.perf_counter()
         if progress: progress("hyperelastic", 0.0)
         opts = dict(hyperelastic_options or {})
-        pred = Y_truss if interior == "auto" else None
-        Yh, info = hyperelastic_map(X, tets, boundary, targets, predictor=pred, progress=progress, **opts)
+        pred = opts.pop("predictor", None)
         rep["hyperelastic_used"] = True
+        if interior == "auto":
+            # untangle the truss result (boundary already exact), then polish flip-free
+            Yh, info = untangle_map(X, tets, boundary, targets, Y_truss, progress=progress)
+            info["method"] = "untangle truss (Garanzha et al. 2021) + barrier Newton"
+        else:
+            info = {"boundary_reached": False}
+        if count_inverted(Yh if interior == "auto" else Y_truss, tets) > 0 or not info["boundary_reached"]:
+            # incremental loading from the identity (always valid), barrier Newton
+            Yi, info2 = hyperelastic_map(X, tets, boundary, targets, predictor=pred,
+                                         progress=progress, **opts)
+            info2["method"] = "incremental loading from identity, barrier Newton"
+            if not info2["boundary_reached"]:
+                # finish: snap the boundary and untangle whatever is left
+                Yu, info3 = untangle_map(X, tets, boundary, targets, Yi, progress=progress)
+                info2["untangle_after"] = info3
+                Yi = Yu
+                info2["boundary_reached"] = info3["boundary_reached"]
+            if interior == "auto":
+                info2["first_attempt"] = info
+            Yh, info = Yi, info2
         rep["hyperelastic"] = info
-        inv_h = count_inverted(Yh, tets)
-        if info["boundary_reached"] and inv_h == 0:
-            Y = Yh
-        elif interior == "hyperelastic":
-            Y = Yh
-        # in 'auto', keep whichever is better; an unfinished hyperelastic run is reported
-        elif inv_h < rep["inverted_truss"] and info["boundary_reached"]:
-            Y = Yh
+        Y = Yh
         sec["hyperelastic"] = time.perf_counter() - t0
     rep["inverted_final"] = count_inverted(Y, tets)
     rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)

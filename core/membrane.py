@@ -21,6 +21,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .mesh import unique_edges
+
 
 def rest_shapes(V, T, scale=1.0):
     """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles get an
@@ -210,8 +212,7 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
     (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
     (Floater 2003). Returns (X, solve) where solve applies the factorised free-vertex Laplacian
     inverse (reused as the Newton preconditioner)."""
-    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = unique_edges(T)
     if X3 is not None:
         w = 1.0 / np.maximum(np.linalg.norm(X3[e[:, 0]] - X3[e[:, 1]], axis=1), 1e-300)
         w = w / w.mean()
@@ -272,7 +273,7 @@ def sphere_preconditioner(n, T, P):
     """Factorised graph Laplacian (1/edge-length weights, small shift) used as the L-BFGS initial
     inverse Hessian: the membrane's stiffness is Laplacian-like, so this removes most of the
     mesh-size dependence of the iteration count."""
-    e = np.unique(np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1), axis=0)
+    e = unique_edges(T)
     w = 1.0 / np.maximum(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1), 1e-12)
     W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsc()
     d = np.asarray(W.sum(axis=1)).ravel()
@@ -309,8 +310,7 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
             a = (s_ @ q) / (y_ @ s_); al.append(a); q -= a * y_
         q = precond(q.reshape(n, 3)).ravel()
         if S:
-            My = precond(Y[-1].reshape(n, 3)).ravel()
-            q *= (S[-1] @ Y[-1]) / (Y[-1] @ My)
+            q *= gamma
         for (s_, y_), a in zip(zip(S, Y), reversed(al)):
             b = (y_ @ q) / (y_ @ s_); q += s_ * (a - b)
         d = tang(P, -q.reshape(n, 3))
@@ -333,6 +333,7 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
         s_vec = (Pn - P).ravel(); y_vec = (gn - tang(Pn, g)).ravel()
         if s_vec @ y_vec > 1e-16:
             S.append(s_vec); Y.append(y_vec)
+            gamma = (s_vec @ y_vec) / (y_vec @ precond(y_vec.reshape(n, 3)).ravel())
             if len(S) > 8:
                 S.pop(0); Y.pop(0)
         rel = (e - en) / max(abs(e), 1e-30)

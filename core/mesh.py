@@ -70,11 +70,29 @@ def weld_coincident(V, T):
     return V[first[order]], rank[inv][T], n, rank[inv]
 
 
+def unique_rows(a, **kw):
+    """np.unique(a, axis=0) for small non-negative int rows, via one int64 key (much faster)."""
+    a = np.asarray(a, dtype=np.int64)
+    base = int(a.max()) + 1 if a.size else 1
+    key = np.zeros(len(a), dtype=np.int64)
+    for j in range(a.shape[1]):
+        key = key * base + a[:, j]
+    out = np.unique(key, return_index=True, **kw)
+    rows = a[out[1]]
+    return (rows,) + tuple(out[2:]) if len(out) > 2 else rows
+
+
+def unique_edges(T):
+    """Sorted undirected edges (e, 2) of a triangle array."""
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    return unique_rows(np.sort(e, axis=1))
+
+
 def edge_table(T):
     """Undirected edges of T: (edges (e,2) sorted, tri_edge (m,3) edge id of corner-opposite... of edge i->i+1)."""
     he = np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2)  # half-edges v_i -> v_{i+1}
     key = np.sort(he, axis=1)
-    edges, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    edges, inv, counts = unique_rows(key, return_inverse=True, return_counts=True)
     return edges, inv.reshape(-1, 3), counts, he
 
 
@@ -145,7 +163,7 @@ def check_closed_genus0(vertices, triangles):
         raise MeshError(f"{int(rep.sum())} triangles collapse to an edge after welding coincident vertices")
     n = V.shape[0]
     st = np.sort(T, axis=1)
-    _, cnt = np.unique(st, axis=0, return_counts=True)
+    _, cnt = unique_rows(st, return_counts=True)
     if (cnt > 1).any():
         raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
     edges, tri_edge, counts, he = edge_table(T)
@@ -202,5 +220,5 @@ def _vertex_fan_count(n, T, tri_edge, edges):
     A = sp.coo_matrix((np.ones(int(same.sum())), (cs[:-1][same], cs[1:][same])), shape=(3 * m, 3 * m))
     _, lab = connected_components(A, directed=False)
     # count distinct labels per vertex
-    pairs = np.unique(np.stack([corner_v, lab], axis=1), axis=0)
+    pairs = unique_rows(np.stack([corner_v, lab], axis=1))
     return np.bincount(pairs[:, 0], minlength=n)

@@ -156,7 +156,8 @@ def _subdivide(V, T):
     """Midpoint 1-to-4 subdivision (geometry unchanged); original vertices keep their indices."""
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     key = np.sort(e, axis=1)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    from .mesh import unique_rows
+    uniq, inv = unique_rows(key, return_inverse=True)
     inv = inv.ravel()
     n = V.shape[0]
     mid = n + inv.reshape(3, -1).T  # midpoints of edges (0,1), (1,2), (2,0)

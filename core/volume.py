@@ -42,6 +42,7 @@ def _cross_mat(v):
 
 class BarrierEnergy:
     def __init__(self, X_rest, tets, free, kappa=KAPPA):
+        self.eps = None   # None: pure barrier; > 0: Garanzha et al. regularized J (untangling)
         self.tets = tets
         Dm = _ds(X_rest, tets)
         self.vol = np.linalg.det(Dm) / 6.0
@@ -77,6 +78,8 @@ class BarrierEnergy:
     def energy(self, Y):
         F = self.F(Y)
         J = np.linalg.det(F)
+        if self.eps is not None:
+            J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
         if not np.all(J > 0):
             return np.inf
         I2 = np.einsum("tij,tij->t", F, F)
@@ -85,13 +88,23 @@ class BarrierEnergy:
 
     def grad_hess(self, Y, hessian=True, project=True):
         F = self.F(Y)
-        J = np.linalg.det(F)
+        J = Jraw = np.linalg.det(F)
+        if self.eps is not None:
+            J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
         I2 = np.einsum("tij,tij->t", F, F)
         k = self.kappa
         fI = J ** (-2.0 / 3.0)
         fJ = -2.0 / 3.0 * I2 * J ** (-5.0 / 3.0) + k * (1.0 - J ** -2.0)
         fIJ = -2.0 / 3.0 * J ** (-5.0 / 3.0)
         fJJ = 10.0 / 9.0 * I2 * J ** (-8.0 / 3.0) + 2.0 * k * J ** -3.0
+        if self.eps is not None:
+            # f(I2, chi(J)), chi = (J + sqrt(eps^2 + J^2)) / 2 > 0 even for inverted tets
+            J0 = Jraw
+            sq = np.sqrt(self.eps ** 2 + J0 ** 2)
+            c1 = 0.5 * (1.0 + J0 / sq); c2 = 0.5 * self.eps ** 2 / sq ** 3
+            fJJ = fJJ * c1 * c1 + fJ * c2
+            fJ = fJ * c1
+            fIJ = fIJ * c1
         f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
         G = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # cof(F)
         P = 2.0 * fI[:, None, None] * F + fJ[:, None, None] * G
@@ -143,7 +156,6 @@ def block_jacobi(A):
         j = i + k
         same = (i // 3) == (j // 3)
         B[i[same] // 3, i[same] % 3, j[same] % 3] = d[same]
-    B += 1e-300 * np.eye(3)
     Binv = np.linalg.inv(B)
     r = (3 * np.arange(nb)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
     c = (3 * np.arange(nb)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1)
@@ -177,6 +189,50 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
             return alpha
         alpha *= 0.5
     return 0.0
+
+
+def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
+    """Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov, "Foldover-free maps in 50 lines
+    of code" (2021): minimize the energy with J replaced by chi(J, eps) (finite for inverted
+    tets), boundary fixed, shrinking eps by their rule until every tet is positive.
+    Returns (Y, outer iterations, success)."""
+    n = Y.shape[0]
+    J = np.linalg.det(E.F(Y))
+    E.eps = float(np.sqrt(1e-12 + 0.04 * min(J.min(), 0.0) ** 2)) or 1e-10
+    e_prev = E.energy(Y)
+    ok = False
+    outer = 0
+    for outer in range(max_outer):
+        for _ in range(inner):
+            g, H12 = E.grad_hess(Y)
+            A = E.assemble_free(H12)
+            di = _solve(A, -g[E.fmask])
+            d = np.zeros(3 * n); d[E.fmask] = di
+            D = d.reshape(n, 3)
+            gd = float(np.dot(g[E.fmask], di))
+            a, e0 = 1.0, E.energy(Y)
+            while a > 1e-10:
+                en = E.energy(Y + a * D)
+                if en <= e0 + 1e-4 * a * gd:
+                    break
+                a *= 0.5
+            else:
+                break
+            Y = Y + a * D
+        J = np.linalg.det(E.F(Y))
+        if J.min() > 0:
+            ok = True
+            break
+        en = E.energy(Y)
+        sigma = max(1.0 - en / e_prev, 0.1)
+        jmin = J.min()
+        mu = (1.0 - sigma) * 0.5 * (jmin + np.sqrt(E.eps ** 2 + jmin ** 2))
+        E.eps = float(2.0 * np.sqrt(mu * (mu - jmin))) if jmin < mu else 1e-10
+        e_prev = E.energy(Y)
+        if progress is not None:
+            progress("hyperelastic", min(0.99, (outer + 1) / max_outer))
+    E.eps = None
+    return Y, outer + 1, ok
 
 
 def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max_iter=200,
@@ -268,5 +324,25 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
             progress("hyperelastic", min(0.99, (it + 1) / max_iter))
     info["boundary_reached"] = bool(np.all(Y[bidx] == targets))
     info["final_energy"] = float(e_prev)
+    info["seconds"] = time.perf_counter() - t0
+    return Y, info
+
+
+def untangle_map(X, tets, boundary, targets, Y_start, *, progress=None, polish_iter=10):
+    """Boundary at its targets from the start; untangle Y_start (e.g. the truss result), then
+    polish with the flip-free barrier Newton. Returns (Y, info)."""
+    t0 = time.perf_counter()
+    bidx = np.flatnonzero(boundary)
+    vol_rest = signed_volumes(X, tets).sum()
+    Y = Y_start.astype(np.float64).copy(); Y[bidx] = targets
+    vol_target = signed_volumes(Y, tets).sum()
+    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
+    E = BarrierEnergy(X * s, tets, ~boundary)
+    Y, outer, ok = untangle(E, Y, boundary, progress=progress)
+    info = {"untangle_outer_iterations": outer, "untangled": bool(ok)}
+    if ok:
+        Y, pinfo = hyperelastic_map(X, tets, boundary, targets, Y0=Y, relax_iter=polish_iter)
+        info["polish_iterations"] = pinfo["iterations"]
+    info["boundary_reached"] = bool(np.all(Y[bidx] == targets))
     info["seconds"] = time.perf_counter() - t0
     return Y, info
