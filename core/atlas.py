@@ -49,7 +49,8 @@ def corner_theta(T, theta, side, south, north):
 
 def corner_uv(T, theta, phi, side, south, north):
     th = corner_theta(T, theta, side, south, north)
-    return np.stack([th / TWO_PI, phi[T] / np.pi], axis=2)
+    # clip only float round-off (phi/pi = 1 + 2e-16); the layout itself is inside the rectangle
+    return np.clip(np.stack([th / TWO_PI, phi[T] / np.pi], axis=2), 0.0, 1.0)
 
 
 def chart_areas(uv):

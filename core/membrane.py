@@ -282,7 +282,7 @@ def sphere_preconditioner(n, T, P):
 
 
 def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6, progress=None,
-                 stop_when_valid=False, precond=None):
+                 stop_when_valid=False, precond=None, min_det=0.0):
     """L-BFGS on the unit sphere (tangent projection, normalising retraction), with a Laplacian
     initial inverse Hessian. Without eps every accepted step keeps all chord triangles outward
     (backtracking rejects any step with some J <= 0)."""
@@ -340,25 +340,25 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
         P, e, g, J = Pn, en, gn, Jn
         if progress:
             progress(it / iters)
-        if stop_when_valid and (J > 0).all():
+        if stop_when_valid and (J * 2 * A > min_det).all():
             break
         if rel < tol:
             break
     return P, it, J
 
 
-def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=60):
+def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=60, min_det=1e-11):
     """Garanzha-style untangling: minimise the eps-regularised energy with eps shrinking each
     round until every chord triangle faces outward. Returns (P, n_flipped_left)."""
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     _, _, J = _sphere_terms(P, T, B, A, material[0], material[1], 1.0)
     precond = False
     for _ in range(rounds):
-        if (J > 0).all():
+        if (J * 2 * A > min_det).all():
             break
         neg = J[J <= 0]
         eps = float(np.sqrt(1e-8 + (neg.min() if neg.size else 0) ** 2)) if neg.size else 1e-3
         eps = max(eps, 1e-4)
         P, _, J = relax_sphere(P, T, B, A, material, iters=iters, eps=eps, stop_when_valid=True,
-                               precond=precond)
-    return P, int((J <= 0).sum())
+                               precond=precond, min_det=min_det)
+    return P, int((J * 2 * A <= min_det).sum())

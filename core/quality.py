@@ -42,11 +42,13 @@ def _areas(P, T):
 
 def sphere_quality(V, T, P, center, radius):
     """Report dict for the sphere image P of mesh (V, T)."""
-    o = chord_orientation(P, T, center)
+    # a chord plane through the centre (det ~ 0) is as bad as a flip: its solid angle is undefined
+    o = chord_orientation(P, T, center) / radius ** 3
     area = _areas(P, T)
     scale = radius * radius
-    degenerate = int((area <= 1e-12 * scale).sum())
-    flipped = int((o <= 0).sum()) - int(((o <= 0) & (area <= 1e-12 * scale)).sum())
+    deg = area <= 1e-12 * scale
+    degenerate = int(deg.sum())
+    flipped = int(((o <= 1e-12) & ~deg).sum())
     cov = float(solid_angles(P, T, center).sum() / (4 * np.pi))
     a0, a1 = _angles(V, T), _angles(P, T)
     ok = _areas(V, T) > 0

@@ -14,6 +14,7 @@ from .dissection import DissectionError
 from . import atlas, membrane, quality
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
+VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
 PART_NAMES = ("south cap", "north cap", "path peel", "shell")
 
 
@@ -180,7 +181,11 @@ def _pole_pairs(V, T, axis, poles):
         return [(s, nn)]
     a = dis.pole_frame(V, axis)
     h = V @ a
-    pairs = [(int(np.argmin(h)), int(np.argmax(h)))]
+    # the extremes first; the next-most-extreme vertices are fallbacks when a pole's first ring
+    # is not a simple chordless cycle (e.g. next to a flat triangle)
+    o = np.argsort(h, kind="stable")
+    k = min(3, len(V) // 2)
+    pairs = [(int(o[i]), int(o[-1 - j])) for i in range(k) for j in range(k)]
     if axis is None:
         # fall back to the ends of a graph diameter: the caps then have the most room
         A, _ = dis.adjacency(len(V), T)
@@ -243,6 +248,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         coarse += 1
     if chart is None:
         raise RuntimeError("could not dissect the surface: " + "; ".join(why[-3:]))
+    rep_why = why
     secs["dissection+shell"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
@@ -253,11 +259,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
     B, Ar, _ = membrane.rest_shapes(V, T, scale)
     orient = quality.chord_orientation(P, T)
-    flips_chart = int((orient <= 0).sum())
+    flips_chart = int((orient <= VALID_DET).sum())
     untangled = 0
     if flips_chart:
         prog("untangling", 0.0)
-        P, left = membrane.untangle_sphere(P, T, B, Ar, material)
+        P, left = membrane.untangle_sphere(P, T, B, Ar, material, min_det=VALID_DET)
         untangled = flips_chart
         if left:
             raise RuntimeError(f"{left} triangles stay flipped after untangling")
@@ -279,8 +285,16 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
     sphere = center + radius * P
     if coarse:
-        labels = chart["labels"][3 * m:4 * m] if coarse == 1 else np.full(m, SHELL)
-        labels = np.asarray(labels)[:m] if len(labels) >= m else np.full(m, SHELL)
+        # each input triangle takes the part of its centre child; then the shell is made a disc
+        idx = np.arange(m)
+        for lev in range(coarse):
+            idx = 3 * m * 4 ** lev + idx
+        labels = chart["labels"][idx].copy()
+        try:
+            labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
+        except DissectionError:  # a handful of triangles: keep one shell triangle, a disc
+            sh = np.flatnonzero(labels == SHELL)
+            labels[sh[1:]] = PEEL
         path = np.array([south, north])
         side = np.zeros((m, 3), dtype=np.int8)
         uv = _uv_from_sphere(P, T, frame)
