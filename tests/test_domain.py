@@ -1,0 +1,227 @@
+"""Inside mapping (solid -> ball) and path planning: properties checked with independent code
+(signed volumes, sphere radii, winding numbers, brute-force distances)."""
+import sys
+
+import numpy as np
+import pytest
+
+import core
+from core.domain import map_interior, count_inverted
+from core.io import read_mesh
+from core.mesh import MeshError
+from core.queries import closest_point_triangles, SurfaceLocator, TetLocator, winding_number
+from core.tetrahedra import grid_tets, boundary_faces, signed_volumes
+from demo_scenes import domains as D
+
+MESHES = "tests/data/meshes/good/"
+SHAPES = ["revolution", "maze", "star", "hand.off", "oblong.off", "dumbbell"]
+EDGE = 0.12  # coarse tets keep fTetWild at a few seconds per shape
+
+
+def _load(name):
+    if name.endswith((".off", ".ply")):
+        return read_mesh(MESHES + name)
+    return D.domain(name)
+
+
+_CACHE = {}
+
+
+def _dm(name):
+    if name not in _CACHE:
+        V, T = _load(name)
+        _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE)
+    return _CACHE[name]
+
+
+def _vol(X, tets):
+    a, b, c, d = (X[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+
+
+def _interior_points(dm, k=300, seed=0):
+    rng = np.random.default_rng(seed)
+    t = rng.integers(0, dm.tets.shape[0], k)
+    w = rng.dirichlet(np.ones(4), k)
+    return np.einsum("ij,ijk->ik", w, dm.tet_vertices[dm.tets[t]])
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_ball_boundary_and_no_inverted_tets(name):
+    dm = _dm(name)
+    s = dm.surface
+    rep = dm.report
+    # every tet vertex on a boundary face of the tet mesh lies on the sphere
+    bF = boundary_faces(dm.tets)
+    bv = np.unique(bF)
+    r = np.linalg.norm(dm.ball[bv] - s.center, axis=1)
+    assert np.all(np.abs(r - s.radius) < 1e-9 * s.radius)
+    # boundary triangles keep their outward orientation on the sphere
+    a, b, c = (dm.ball[bF[:, i]] - s.center for i in range(3))
+    assert np.all(np.einsum("ij,ij->i", a, np.cross(b, c)) > 0)
+    # tets are positive in the input and in the ball
+    assert np.all(_vol(dm.tet_vertices, dm.tets) > 0)
+    assert np.all(_vol(dm.ball, dm.tets) > 0)
+    assert rep["inverted_final"] == 0
+    assert isinstance(rep["inverted_truss"], int) and rep["inverted_truss"] >= 0
+    assert rep["tets"] == dm.tets.shape[0] > 100
+    assert rep["min_volume_ratio"] > 0 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
+    for k in ("tetrahedralize", "boundary_transfer", "truss", "hyperelastic", "queries"):
+        assert rep["seconds"][k] >= 0
+    # interior vertices are strictly inside the ball
+    iv = np.setdiff1d(np.arange(dm.ball.shape[0]), bv)
+    assert np.all(np.linalg.norm(dm.ball[iv] - s.center, axis=1) < s.radius)
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_round_trip_and_outside(name):
+    dm = _dm(name)
+    P = _interior_points(dm)
+    Q = dm.to_ball(P)
+    assert np.all(np.isfinite(Q))
+    assert np.all(np.linalg.norm(Q - dm.surface.center, axis=1) <= dm.surface.radius * (1 + 1e-12))
+    P2 = dm.from_ball(Q)
+    scale = np.ptp(dm.tet_vertices, axis=0).max()
+    assert np.abs(P2 - P).max() <= 1e-9 * scale
+    # tet vertices go to their ball images
+    idx = np.arange(0, dm.ball.shape[0], 7)
+    assert np.abs(dm.to_ball(dm.tet_vertices[idx]) - dm.ball[idx]).max() <= 1e-9 * dm.surface.radius
+    far = dm.tet_vertices.max(axis=0) + scale
+    assert np.all(np.isnan(dm.to_ball(far[None])))
+    assert np.all(np.isnan(dm.from_ball((dm.surface.center + 1.5 * dm.surface.radius)[None])))
+
+
+def _deep_pair(dm):
+    """Two interior points far apart, each well inside (largest clearance among tet centroids
+    in the two extreme halves along the main axis)."""
+    C = dm.tet_vertices[dm.tets].mean(axis=1)
+    clr = dm.clearance(C)
+    axis = np.argmax(np.ptp(C, axis=0))
+    lo, hi = np.percentile(C[:, axis], [25, 75])
+    a = np.flatnonzero(C[:, axis] <= lo); b = np.flatnonzero(C[:, axis] >= hi)
+    return C[a[np.argmax(clr[a])]], C[b[np.argmax(clr[b])]]
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_path_stays_inside(name):
+    dm = _dm(name)
+    start, end = _deep_pair(dm)
+    path = dm.plan_path(start, end, samples=120)
+    assert path.points.shape == (120, 3) and path.ball_points.shape == (120, 3)
+    assert np.array_equal(path.points[0], start) and np.array_equal(path.points[-1], end)
+    assert np.all(path.clearance > 0)
+    s = dm.surface
+    assert np.all(winding_number(path.points, s.vertices, s.triangles) > 0.5)
+    # clearance agrees with an independent brute-force distance on a few samples
+    i = np.array([0, 30, 60, 119])
+    P = np.repeat(path.points[i], len(s.triangles), axis=0)
+    Tr = np.tile(s.triangles, (len(i), 1))
+    Qp, _ = closest_point_triangles(P, s.vertices[Tr[:, 0]], s.vertices[Tr[:, 1]], s.vertices[Tr[:, 2]])
+    brute = np.linalg.norm(Qp - P, axis=1).reshape(len(i), -1).min(axis=1)
+    assert np.allclose(path.clearance[i], brute, rtol=1e-9, atol=1e-12)
+    seg = np.linalg.norm(np.diff(path.points, axis=0), axis=1).sum()
+    assert path.length == pytest.approx(seg) and path.length >= np.linalg.norm(end - start) * (1 - 1e-12)
+    assert np.all(np.isfinite(path.curvature)) and path.curvature[0] == 0 and path.curvature[-1] == 0
+
+
+def test_path_outside_point_raises():
+    dm = _dm("star")
+    inside = _interior_points(dm, 1)[0]
+    outside = dm.tet_vertices.max(axis=0) * 3 + 1
+    with pytest.raises(ValueError, match="start"):
+        dm.plan_path(outside, inside)
+    with pytest.raises(ValueError, match="end"):
+        dm.plan_path(inside, outside)
+
+
+def _twisted_box(n=6, degrees=150.0):
+    X, tets = grid_tets(n, n, n, lo=(-0.5, -0.5, 0.0), hi=(0.5, 0.5, 1.0))
+    bF = boundary_faces(tets)
+    b = np.zeros(len(X), bool); b[bF.ravel()] = True
+    th = np.radians(degrees) * X[:, 2]
+    Xt = np.stack([np.cos(th) * X[:, 0] - np.sin(th) * X[:, 1],
+                   np.sin(th) * X[:, 0] + np.cos(th) * X[:, 1], X[:, 2]], axis=1)
+    return X, tets, b, Xt
+
+
+def test_truss_inverts_twist_and_auto_repairs():
+    # A box whose boundary is twisted by 150 degrees about its axis. A valid interior exists
+    # (the twist itself), but the linear truss interpolates positions, not rotations, and
+    # collapses the core: it inverts tets. 'auto' must end with none.
+    X, tets, b, Xt = _twisted_box()
+    assert count_inverted(Xt, tets) == 0            # a valid map with this boundary exists
+    Yt, rep_t = map_interior(X, tets, b, Xt[b], interior="truss")
+    assert rep_t["inverted_truss"] > 0 and rep_t["inverted_final"] == rep_t["inverted_truss"]
+    assert (signed_volumes(Yt, tets) <= 0).sum() == rep_t["inverted_truss"]
+    Y, rep = map_interior(X, tets, b, Xt[b], interior="auto")
+    assert rep["inverted_truss"] == rep_t["inverted_truss"]
+    assert rep["hyperelastic_used"] and rep["inverted_final"] == 0
+    assert np.all(signed_volumes(Y, tets) > 0)
+    assert np.array_equal(Y[b], Xt[b])                 # boundary condition met exactly
+
+
+def test_hyperelastic_from_identity():
+    X, tets, b, Xt = _twisted_box(n=5, degrees=120.0)
+    Y, rep = map_interior(X, tets, b, Xt[b], interior="hyperelastic")
+    assert rep["hyperelastic_used"] and rep["hyperelastic"]["boundary_reached"]
+    assert np.all(signed_volumes(Y, tets) > 0) and np.array_equal(Y[b], Xt[b])
+
+
+def test_truss_exact_for_affine_boundary():
+    # an affine boundary map is reproduced exactly by the truss (and is a valid map)
+    X, tets = grid_tets(4, 4, 4)
+    b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
+    A = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
+    Y, rep = map_interior(X, tets, b, X[b] @ A.T + 0.3, interior="auto")
+    assert np.abs(Y - (X @ A.T + 0.3)).max() < 1e-6
+    assert rep["inverted_truss"] == 0 and not rep["hyperelastic_used"]
+
+
+def test_closest_point_matches_sampling():
+    rng = np.random.default_rng(3)
+    A, B, C = rng.normal(size=(3, 200, 3))
+    P = rng.normal(size=(200, 3)) * 2
+    Q, bary = closest_point_triangles(P, A, B, C)
+    assert np.allclose(bary.sum(axis=1), 1) and np.all(bary >= -1e-12)
+    assert np.allclose(Q, bary[:, :1] * A + bary[:, 1:2] * B + bary[:, 2:] * C)
+    w = rng.dirichlet(np.ones(3), 4000)
+    S = w[None, :, :1] * A[:, None] + w[None, :, 1:2] * B[:, None] + w[None, :, 2:] * C[:, None]
+    dmin = np.linalg.norm(S - P[:, None], axis=2).min(axis=1)
+    assert np.all(np.linalg.norm(Q - P, axis=1) <= dmin + 1e-12)
+
+
+def test_locators_on_grid():
+    X, tets = grid_tets(3, 3, 3)
+    loc = TetLocator(X, tets)
+    rng = np.random.default_rng(0)
+    P = rng.random((500, 3))
+    t, bary = loc.locate(P)
+    assert np.all(t >= 0)
+    assert np.allclose(np.einsum("ij,ijk->ik", bary, X[tets[t]]), P)
+    t2, _ = loc.locate(np.array([[1.5, 0.5, 0.5], [-0.01, 0.5, 0.5]]))
+    assert np.all(t2 == -1)
+    V, T = D.icosphere(2)
+    sl = SurfaceLocator(V, T)
+    d = sl.distance(np.array([[0, 0, 0], [0, 0, 3.0]]))
+    assert d[1] == pytest.approx(2.0, abs=1e-9) and 0.9 < d[0] <= 1.0
+    assert winding_number(np.array([[0, 0, 0.0], [0, 0, 3.0]]), V, T) == pytest.approx([1, 0], abs=1e-9)
+
+
+def test_modes_progress_and_errors(monkeypatch):
+    V, T = D.icosphere(2)
+    calls = []
+    dm = core.map_domain(V, T, tet_edge_length=0.2, interior="truss",
+                         progress=lambda s, f: calls.append((s, f)))
+    stages = {s for s, _ in calls}
+    assert {"tetrahedralize", "truss", "queries"} <= stages
+    assert all(0.0 <= f <= 1.0 for _, f in calls)
+    assert dm.report["interior"] == "truss" and not dm.report["hyperelastic_used"]
+    dm2 = core.map_domain(V, T, surface=dm.surface, tet_edge_length=0.2, interior="hyperelastic")
+    assert dm2.surface is dm.surface and dm2.report["inverted_final"] == 0
+    with pytest.raises(ValueError):
+        core.map_domain(V, T, interior="spring")
+    with pytest.raises(MeshError):
+        core.map_domain(V, T[:-1], tet_edge_length=0.2)          # open surface
+    monkeypatch.setitem(sys.modules, "pytetwild", None)          # import now fails
+    with pytest.raises(ImportError, match="pytetwild"):
+        core.map_domain(V, T, tet_edge_length=0.2)
