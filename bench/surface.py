@@ -243,7 +243,7 @@ def table(results):
             cells += [_f(o["seconds"][s], 2) for s in STAGES]
             cells += _metrics(o["paper"]) + _metrics(o["relaxed"])
         if "error" in fl:
-            cells += [fl["error"]] + _metrics(fl)
+            cells += [fl["error"], "-", "-", "-", "-"]
             notes.append(f"{label}: FLASH raised {fl['error'][7:]}: {fl['message']}")
         else:
             cells += [_f(fl["seconds"], 2)] + _metrics(fl, "†" if fl["mirrored"] else "")
