@@ -91,13 +91,13 @@ def setup_render(scene, width=400, height=400, samples=12):
         bg.inputs[1].default_value = 0.6
 
 
-def bounds(objs, depsgraph_eval=True):
-    """World-space bounding box (lo, hi) of the evaluated objects' vertices / points."""
+def world_points(objs):
+    """World-space vertices (meshes, evaluated: modifiers and shape keys) or bound-box corners."""
     import bpy
     dg = bpy.context.evaluated_depsgraph_get()
     pts = []
     for o in objs:
-        ev = o.evaluated_get(dg) if depsgraph_eval else o
+        ev = o.evaluated_get(dg)
         M = np.array(ev.matrix_world)
         if o.type == 'MESH':
             me = ev.to_mesh()
@@ -108,27 +108,37 @@ def bounds(objs, depsgraph_eval=True):
         else:
             co = np.array([list(b) for b in ev.bound_box])
         pts.append(co @ M[:3, :3].T + M[:3, 3])
-    P = np.vstack(pts)
+    return np.vstack(pts)
+
+
+def bounds(objs):
+    P = world_points(objs)
     return P.min(0), P.max(0)
 
 
-def add_camera(scene, lo, hi, direction=(1.0, -1.4, 0.9), lens=50.0, margin=1.12):
-    """A perspective camera looking at the box centre from `direction`, framing the box."""
+def add_camera(scene, points, direction=(1.0, -1.4, 0.9), lens=50.0, margin=1.08):
+    """A perspective camera looking at the centre of `points` from `direction`, at the distance
+    where every point is inside the view (times `margin`)."""
     import bpy
     from mathutils import Vector
-    c = 0.5 * (np.asarray(lo) + np.asarray(hi))
-    r = 0.5 * np.linalg.norm(np.asarray(hi) - np.asarray(lo))
+    P = np.asarray(points, float).reshape(-1, 3)
+    c = 0.5 * (P.min(0) + P.max(0))
     d = np.asarray(direction, float)
     d /= np.linalg.norm(d)
+    right = np.cross(d, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, d)
     cam_data = bpy.data.cameras.new("DM Camera")
     cam_data.lens = lens
     cam_data.sensor_fit = 'AUTO'
     cam_data.sensor_width = 36.0
     aspect = scene.render.resolution_x / scene.render.resolution_y
-    half = np.arctan(18.0 / lens)                # half fov of the larger image side
-    if aspect >= 1.0:
-        half = np.arctan(np.tan(half) / aspect)  # the smaller side limits the framing
-    dist = margin * r / np.sin(half)
+    t = 18.0 / lens                               # tan(half fov) of the larger image side
+    tx, ty = (t, t / aspect) if aspect >= 1.0 else (t * aspect, t)
+    Q = P - c
+    along = Q @ d                                 # towards the camera
+    need = np.maximum(np.abs(Q @ right) / tx, np.abs(Q @ up) / ty)
+    dist = margin * float(np.max(along + need))
     cam = bpy.data.objects.new("DM Camera", cam_data)
     scene.collection.objects.link(cam)
     cam.location = Vector(c + dist * d)
@@ -139,10 +149,9 @@ def add_camera(scene, lo, hi, direction=(1.0, -1.4, 0.9), lens=50.0, margin=1.12
     return cam
 
 
-def add_lights(scene, lo, hi):
+def add_lights(scene):
     import bpy
     from mathutils import Vector
-    c = 0.5 * (np.asarray(lo) + np.asarray(hi))
     sun = bpy.data.lights.new("DM Sun", 'SUN')
     sun.energy = 3.0
     sun.angle = 0.2

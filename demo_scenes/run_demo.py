@@ -123,10 +123,10 @@ def render_domain(name, info, log):
     R.freeze_shape(obj)
     R.smooth(obj, False)
     scene.frame_set(FRAMES[0])
-    lo, hi = R.bounds([obj])
-    diag = float(np.linalg.norm(hi - lo))
-    R.add_camera(scene, lo, hi)
-    R.add_lights(scene, lo, hi)
+    pts = R.world_points([obj])
+    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    R.add_camera(scene, pts)
+    R.add_lights(scene)
     files = []
     t0 = time.perf_counter()
     # (a) the dissection by part (Fig. 1)
@@ -152,7 +152,7 @@ def render_domain(name, info, log):
         cob.hide_render = False
         R.smooth(obj, False)
         R.assign(obj, R.flat_material("DM Glass", (0.55, 0.65, 0.8), alpha=0.22))
-        cob.data.bevel_depth = 0.006 * diag
+        cob.data.bevel_depth = 0.008 * diag
         cob.data.bevel_resolution = 3
         cob.data.materials.clear()
         cob.data.materials.append(R.flat_material("DM Path", (0.9, 0.15, 0.1), emission=0.5))
@@ -195,14 +195,12 @@ def morph_strip(star, maze, log):
     s, e = FRAMES
     mid = (s + e) // 2                     # A at s, sphere at q1, B at mid
     frames = [int(round(s + (mid - s) * k / 4)) for k in range(5)]
-    lo, hi = None, None
+    pts = []
     for f in frames:
         scene.frame_set(f)
-        l, h = R.bounds([a])
-        lo = l if lo is None else np.minimum(lo, l)
-        hi = h if hi is None else np.maximum(hi, h)
-    R.add_camera(scene, lo, hi)
-    R.add_lights(scene, lo, hi)
+        pts.append(R.world_points([a]))
+    R.add_camera(scene, np.vstack(pts))
+    R.add_lights(scene)
     t0 = time.perf_counter()
     paths = []
     for f in frames:
