@@ -227,7 +227,8 @@ def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
         sigma = max(1.0 - en / e_prev, 0.1)
         jmin = J.min()
         mu = (1.0 - sigma) * 0.5 * (jmin + np.sqrt(E.eps ** 2 + jmin ** 2))
-        E.eps = float(2.0 * np.sqrt(mu * (mu - jmin))) if jmin < mu else 1e-10
+        # floor: eps = 0 would make chi = 0 (infinite energy) for a still-inverted tet
+        E.eps = max(float(2.0 * np.sqrt(mu * (mu - jmin))), 1e-10) if jmin < mu else 1e-10
         e_prev = E.energy(Y)
         if progress is not None:
             progress("hyperelastic", min(0.99, (outer + 1) / max_outer))

@@ -15,7 +15,9 @@ from demo_scenes import domains as D
 
 MESHES = "tests/data/meshes/good/"
 SHAPES = ["revolution", "maze", "star", "hand.off", "oblong.off", "dumbbell"]
-EDGE = 0.12  # coarse tets keep fTetWild at a few seconds per shape
+# coarse tets keep fTetWild at a few seconds per shape (oblong is long: relative to its bbox
+# diagonal the same factor gives ~3x the tets)
+EDGE = {"maze": 0.12, "oblong.off": 0.2}
 
 
 def _load(name):
@@ -30,7 +32,7 @@ _CACHE = {}
 def _dm(name):
     if name not in _CACHE:
         V, T = _load(name)
-        _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE)
+        _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE.get(name, 0.15))
     return _CACHE[name]
 
 
