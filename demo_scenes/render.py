@@ -116,7 +116,7 @@ def bounds(objs):
     return P.min(0), P.max(0)
 
 
-def add_camera(scene, points, direction=(1.0, -1.4, 0.9), lens=50.0, margin=1.08):
+def add_camera(scene, points, direction=(1.0, -1.4, 0.9), lens=50.0, margin=1.12):
     """A perspective camera looking at the centre of `points` from `direction`, at the distance
     where every point is inside the view (times `margin`)."""
     import bpy

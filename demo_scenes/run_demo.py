@@ -26,6 +26,8 @@ DOCS = os.path.join(ROOT, "docs")
 DOMAINS = ("revolution", "maze", "star")
 # fTetWild edge length (relative to the bbox diagonal): coarse interiors keep the demo short
 TET_EDGE = {"revolution": 0.08, "maze": 0.12, "star": 0.08}
+# render-only object rotation: the surface of revolution is about Y; stand it up in Blender's Z-up
+RENDER_ROTATION = {"revolution": (np.pi / 2, 0.0, 0.0)}
 FRAMES = (1, 120)
 SIZE = (400, 400)
 SAMPLES = 12
@@ -122,6 +124,7 @@ def render_domain(name, info, log):
     R.setup_render(scene, *SIZE, samples=SAMPLES)
     R.freeze_shape(obj)
     R.smooth(obj, False)
+    obj.rotation_euler = RENDER_ROTATION.get(name, (0.0, 0.0, 0.0))
     scene.frame_set(FRAMES[0])
     pts = R.world_points([obj])
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
