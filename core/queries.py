@@ -114,7 +114,8 @@ class TetLocator:
         x0 = self.X[self.tets[:, 0]]
         D = np.stack([self.X[self.tets[:, i]] - x0 for i in (1, 2, 3)], axis=2)  # columns
         self.x0 = x0
-        self.Dinv = np.linalg.inv(D)
+        from .volume import inv3
+        self.Dinv = inv3(D)
         cent = self.X[self.tets].mean(axis=1)
         self.tree = cKDTree(cent)
         self.rad = float(np.max(np.linalg.norm(self.X[self.tets] - cent[:, None], axis=2)))

@@ -45,8 +45,8 @@ class BarrierEnergy:
         self.eps = None   # None: pure barrier; > 0: Garanzha et al. regularized J (untangling)
         self.tets = tets
         Dm = _ds(X_rest, tets)
-        self.vol = np.linalg.det(Dm) / 6.0
-        Bm = np.linalg.inv(Dm)
+        self.vol = det3(Dm) / 6.0
+        Bm = inv3(Dm)
         # dF/dx: F[:, j] = sum_v x_v M[v, j]
         self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
         self.Bm = Bm
@@ -77,7 +77,7 @@ class BarrierEnergy:
 
     def energy(self, Y):
         F = self.F(Y)
-        J = np.linalg.det(F)
+        J = det3(F)
         if self.eps is not None:
             J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
         if not np.all(J > 0):
@@ -88,7 +88,7 @@ class BarrierEnergy:
 
     def grad_hess(self, Y, hessian=True, project=True):
         F = self.F(Y)
-        J = Jraw = np.linalg.det(F)
+        J = Jraw = det3(F)
         if self.eps is not None:
             J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
         I2 = np.einsum("tij,tij->t", F, F)
@@ -145,6 +145,19 @@ class BarrierEnergy:
         return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
 
 
+def inv3(M):
+    """Batched 3x3 inverse in closed form: rows of M^-1 are (c1 x c2, c2 x c0, c0 x c1) / det.
+    Measured much faster than LAPACK's batched inv for many tiny matrices."""
+    c0, c1, c2 = M[:, :, 0], M[:, :, 1], M[:, :, 2]
+    r = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)
+    det = np.einsum("ij,ij->i", c0, r[:, 0])
+    return r / det[:, None, None]
+
+
+def det3(M):
+    return np.einsum("ij,ij->i", M[:, :, 0], np.cross(M[:, :, 1], M[:, :, 2]))
+
+
 def block_jacobi(A):
     """Inverse of the 3x3 diagonal blocks (one per free vertex) as a sparse preconditioner."""
     n = A.shape[0]
@@ -156,7 +169,7 @@ def block_jacobi(A):
         j = i + k
         same = (i // 3) == (j // 3)
         B[i[same] // 3, i[same] % 3, j[same] % 3] = d[same]
-    Binv = np.linalg.inv(B)
+    Binv = inv3(B)
     r = (3 * np.arange(nb)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
     c = (3 * np.arange(nb)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1)
     return sp.csr_matrix((Binv.ravel(), (r.ravel(), c.ravel())), shape=(n, n))
@@ -184,7 +197,7 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
     """Largest alpha = 2^-k <= 1 with every det(Y + alpha D) > margin*rest (vectorized check)."""
     tets = E.tets
     while alpha >= min_alpha:
-        J = np.linalg.det(E.F(Y + alpha * D))
+        J = det3(E.F(Y + alpha * D))
         if np.all(J > margin):
             return alpha
         alpha *= 0.5
@@ -197,7 +210,7 @@ def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
     tets), boundary fixed, shrinking eps by their rule until every tet is positive.
     Returns (Y, outer iterations, success)."""
     n = Y.shape[0]
-    J = np.linalg.det(E.F(Y))
+    J = det3(E.F(Y))
     E.eps = float(np.sqrt(1e-12 + 0.04 * min(J.min(), 0.0) ** 2)) or 1e-10
     e_prev = E.energy(Y)
     ok = False
@@ -219,7 +232,10 @@ def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
             else:
                 break
             Y = Y + a * D
-        J = np.linalg.det(E.F(Y))
+            # leave as soon as nothing is inverted; stop inner work that no longer pays
+            if det3(E.F(Y)).min() > 0 or e0 - en < 1e-4 * abs(e0):
+                break
+        J = det3(E.F(Y))
         if J.min() > 0:
             ok = True
             break
