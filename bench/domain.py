@@ -88,7 +88,7 @@ def case_path():
     from demo_scenes import domains as D
     V, T = D.domain("maze")
     dm = core.map_domain(V, T, tet_edge_length=0.08)
-    C = dm.tet_vertices[dm.tets].mean(axis=1)
+    C = dm.tet_vertices[dm.tets[::5]].mean(axis=1)
     clr = dm.clearance(C)
     lo, hi = np.percentile(C[:, 0], [15, 85])
     a = np.flatnonzero(C[:, 0] <= lo); b = np.flatnonzero(C[:, 0] >= hi)

@@ -53,11 +53,12 @@ class BarrierEnergy:
         self.kappa = kappa
         n = X_rest.shape[0]
         self.n = n
-        dof = (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12)         # (t,12)
+        # int32 index arrays: the 144-per-tet pattern arrays dominate memory at 1M tets
+        dof = (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12).astype(np.int32)  # (t,12)
         self.dof = dof
         fmask = np.repeat(free, 3)
         self.fmask = fmask
-        fidx = np.full(3 * n, -1, np.int64)
+        fidx = np.full(3 * n, -1, np.int32)
         fidx[fmask] = np.arange(int(fmask.sum()))
         self.fidx = fidx
         self.nf = int(fmask.sum())
@@ -66,9 +67,12 @@ class BarrierEnergy:
         keep = fmask[R] & fmask[C]
         self.keep = np.flatnonzero(keep)
         r, c = fidx[R[keep]], fidx[C[keep]]
-        key = r * self.nf + c
+        del R, C, keep
+        key = r.astype(np.int64) * self.nf + c
+        del r, c
         ukey, self.inv = np.unique(key, return_inverse=True)
-        self.inv = self.inv.ravel()
+        self.inv = self.inv.ravel().astype(np.int32)
+        del key
         self.pattern = (ukey // self.nf, ukey % self.nf)
         self.nnz = ukey.size
 

@@ -96,7 +96,7 @@ def test_round_trip_and_outside(name):
 def _deep_pair(dm):
     """Two interior points far apart, each well inside (largest clearance among tet centroids
     in the two extreme halves along the main axis)."""
-    C = dm.tet_vertices[dm.tets].mean(axis=1)
+    C = dm.tet_vertices[dm.tets[::7]].mean(axis=1)   # a subsample keeps the distance query cheap
     clr = dm.clearance(C)
     axis = np.argmax(np.ptp(C, axis=0))
     lo, hi = np.percentile(C[:, axis], [25, 75])
