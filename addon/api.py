@@ -688,14 +688,30 @@ def landmark_pairs(src, tgt):
 
 def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJECT', progress=None):
     """Shape key 'DM Morph:<target>' on obj: each vertex moves onto the target surface through
-    the common sphere (core.morph_targets). space='OBJECT' uses the target's object-space shape;
-    'WORLD' lands on the target where it stands in the scene."""
+    the common sphere (core.morph). With two_step also 'DM Morph:<target> sphere' for
+    A -> sphere -> B.
+
+    Where the keys land (all in obj's object space):
+      - 'DM Morph:<target> sphere' is always obj's own sphere image, identical to its 'DM Sphere'
+        key: A -> sphere is a pure radial puff-up of A, with no rotation.
+      - space='OBJECT' ('Shape', default): the target's object-space shape brought rigidly into A's
+        sphere frame, p -> c_A + R^T (p - c_B) (core.morph.to_source_frame; R the alignment
+        rotation, c_A, c_B the sphere centres). B appears at its own size, where A is, centred
+        like A's sphere, with its poles / theta = 0 meridian on A's; sphere -> B then moves each
+        vertex nearly radially (no rotation swing).
+      - space='WORLD' ('In Place'): the target surface where the target stands in the scene. The
+        intermediate sphere stays A's own sphere, so the travel and turn to the target's place
+        happen in the sphere -> B half.
+    Either way the key is the target surface up to a rigid motion: in 'OBJECT' space,
+    c_B + R (key - c_A) lies exactly on the target's object-space surface."""
     if not hasattr(core, "morph_targets"):
         raise MapError("this build of the core has no morph_targets")
     if target is None or target.type != 'MESH':
         raise MapError("the morph target must be a mesh object")
     if target == obj:
         raise MapError("the morph target must be another object")
+    if space not in ('OBJECT', 'WORLD'):
+        raise MapError(f"unknown space {space!r}: use 'OBJECT' or 'WORLD'")
     try:
         sa, ra = get_mapping(obj, progress=progress)
     except MapError as e:
@@ -711,27 +727,21 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
         vmb = np.asarray(B.vertex_map if B.vertex_map is not None else np.arange(len(sb.vertices)))
         lm = [(int(vma[i]), int(vmb[j])) for i, j in lm]
     try:
-        mm = getattr(core, "morph", None)
-        full = getattr(mm, "morph", None) if not callable(mm) else mm
-        if full is not None and two_step:
-            mr = full(A, B, align="poles", landmarks=lm or None)
-            pts, mid = mr.points, np.asarray(mr.sphere_points, dtype=np.float64)
-        else:
-            pts, mid = core.morph_targets(A, B, align="poles", landmarks=lm or None), None
+        from ..core import morph as core_morph
+        mr = core_morph.morph(A, B, align="poles", landmarks=lm or None, report=False)
     except (core.MeshError, ValueError, RuntimeError) as e:
         raise MapError(f"morph failed: {e}") from None
-    pts = np.asarray(pts, dtype=np.float64)
-    vm = np.asarray(A.vertex_map if A.vertex_map is not None else np.arange(len(sa.vertices)))
-    co = pts[vm]
     if space == 'WORLD':
         M = np.array(obj.matrix_world.inverted() @ target.matrix_world)
-        co = co @ M[:3, :3].T + M[:3, 3]
-    if two_step and mid is None:
-        mid = np.asarray(A.sphere, dtype=np.float64)
-    if mid is not None:
-        mid = mid[vm]
-        if space == 'WORLD':
-            mid = mid @ M[:3, :3].T + M[:3, 3]
+        pts = np.asarray(mr.points, dtype=np.float64) @ M[:3, :3].T + M[:3, 3]
+    else:
+        pts = core_morph.to_source_frame(mr.points, mr.rotation, A, B)
+    vm = np.asarray(A.vertex_map if A.vertex_map is not None else np.arange(len(sa.vertices)))
+    co = np.asarray(pts, dtype=np.float64)[vm]
+    mid = np.asarray(A.sphere, dtype=np.float64)[vm] if two_step else None
+    for arr in (co, mid):
+        if arr is not None and (arr.shape != sa.vertices.shape or not np.isfinite(arr).all()):
+            raise MapError("core returned invalid morph targets")
     with _ObjectMode(obj):
         kb = write_shape_key(obj, MORPH_PREFIX + target.name, co)
         if mid is not None:

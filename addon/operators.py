@@ -240,12 +240,14 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
 
     target: StringProperty(name="Target", default="", description="Name of the target mesh object")
     two_step: BoolProperty(name="Two-step", default=False,
-                           description="Also write 'DM Morph:<target> sphere' for A -> sphere -> B")
+                           description="Also write 'DM Morph:<target> sphere' (this object's own sphere) for A -> sphere -> B")
     use_landmarks: BoolProperty(name="Landmarks", default=True,
                                 description="Align with the 'DM Landmark' vertex groups of both objects")
-    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target's shape in its own object space"),
-                                             ("WORLD", "In Place", "Land on the target where it stands")),
-                        default="OBJECT")
+    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target's shape at its own size, where this object is: "
+                                                                 "centred on this object's sphere, poles aligned with it"),
+                                             ("WORLD", "In Place", "Land on the target where it stands in the scene")),
+                        default="OBJECT",
+                        description="Where the morph lands; the two-step sphere key is always this object's own sphere")
     carry: EnumProperty(name="Carry", items=props.CARRY_ITEMS, default="NONE",
                         description="Objects inside the domain that follow its volumetric map")
     carry_collection: StringProperty(name="Carry Collection", default="")

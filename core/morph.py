@@ -16,8 +16,23 @@ recipe this module implements:
    a point on the target's surface.
 
 The result is one point on the target surface per source vertex: a shape key on A that sits on B,
-even when A and B have different vertex counts and connectivity.  A -> sphere -> B is the two-key
-morph (``MorphResult.sphere_points`` is the intermediate key).
+even when A and B have different vertex counts and connectivity.
+
+Frames.  ``points`` (and ``morph_targets``) are in the *target's* coordinates: they lie exactly on
+the target surface as given.  A shape key on A wants them in *A's* coordinates instead, where A's
+own sphere image ``source.sphere`` lives.  ``to_source_frame`` (and ``MorphResult.source_points``)
+applies the rigid map  x -> c_A + R^T (x - c_B):  the alignment rotation is undone about the target
+sphere's centre c_B, and c_B lands on the source sphere's centre c_A.  It is rigid (no scaling), so
+B keeps its own size and shape; it arrives centred like A's sphere with its poles and theta = 0
+meridian on A's.  The two-step morph A -> sphere -> B is then
+
+    A  ->  source.sphere (A's own sphere, same as its 'DM Sphere' key)  ->  source_points
+
+and no vertex swings: on the first half each vertex moves radially from its own position to its own
+sphere direction u, on the second half from c_A + r_A u to c_A + R^T (p - c_B), whose direction
+R^T (p - c_B)/|p - c_B| differs from u only by the target map's own angular distortion.
+(``sphere_points`` -> ``points`` is the same pair expressed in the target's frame; pairing A's
+basis with ``sphere_points`` mixes frames and makes the first half rotate by R.)
 
 ``morph_targets`` returns the points only (the API external checks call); ``morph`` returns a
 ``MorphResult`` with the rotation and a report (landmark residuals, coverage gap, ray-location
@@ -28,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["morph_targets", "morph", "MorphResult", "pole_frame", "locate_on_sphere",
+__all__ = ["morph_targets", "morph", "MorphResult", "pole_frame", "locate_on_sphere", "to_source_frame",
            "closest_point_on_triangles", "point_mesh_distance", "coverage_gap"]
 
 _EPS_COEF = 1e-12     # ray/triangle inclusion slack on the vertex-basis coefficients
@@ -41,8 +56,11 @@ class MorphResult:
     rotation: np.ndarray        # (3,3) maps source unit directions onto target unit directions
     triangle: np.ndarray        # (n_source,) target triangle hit by each ray
     barycentric: np.ndarray     # (n_source,3) weights on the corners of that triangle
-    sphere_points: np.ndarray   # (n_source,3) intermediate key: rotated source image on target's sphere
+    sphere_points: np.ndarray   # (n_source,3) rotated source image on target's sphere (TARGET frame)
     report: dict = field(default_factory=dict)
+    # points in the SOURCE's frame (c_A + R^T (points - c_B)): the final key of a shape-key morph
+    # on A whose intermediate key is A's own sphere ``source.sphere`` (see module docstring).
+    source_points: np.ndarray = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -412,6 +430,17 @@ def coverage_gap(points, source_triangles, target_vertices):
 # ----------------------------------------------------------------------------------------------
 # public API
 
+def to_source_frame(X, rotation, source, target):
+    """Target-frame positions X (n,3) in the source's sphere frame: c_A + R^T (X - c_B).
+
+    R = ``MorphResult.rotation`` (source directions -> target directions), c_A, c_B the sphere
+    centres.  Rigid, so the target keeps its size; its sphere centre lands on the source's and its
+    alignment frame (poles, theta = 0 meridian) on the source's.
+    """
+    X = np.asarray(X, float)
+    R = np.asarray(rotation, float)
+    return np.asarray(source.center, float) + (X - np.asarray(target.center, float)) @ R
+
 def morph(source, target, *, align="poles", landmarks=None, report=True):
     """Morph ``source`` (SurfaceMap) onto ``target`` (SurfaceMap) through the common sphere.
 
@@ -477,7 +506,8 @@ def morph(source, target, *, align="poles", landmarks=None, report=True):
         L = rep["landmarks"]["pairs"]
         rep["landmarks"]["surface_distance"] = np.linalg.norm(points[L[:, 0]] - Vt[L[:, 1]], axis=1) / diag
     return MorphResult(points=points, rotation=R, triangle=tri, barycentric=bary,
-                       sphere_points=sphere_points, report=rep)
+                       sphere_points=sphere_points, report=rep,
+                       source_points=to_source_frame(points, R, source, target))
 
 
 def morph_targets(source, target, *, align="poles", landmarks=None):

@@ -240,10 +240,17 @@ def test_morph_to_target_two_step_and_landmarks():
     assert P.shape == (len(src.data.vertices), 3)
     _, ra = api.get_mapping(src)
     _, rb = api.get_mapping(cube)
-    ref = core.morph_targets(ra["surface"], rb["surface"])
-    np.testing.assert_allclose(P, ref[ra["surface"].vertex_map], atol=1e-5)
-    # on the cube's surface (object space of the cube: |coordinate|max == 1)
-    np.testing.assert_allclose(np.abs(P).max(axis=1), 1.0, atol=1e-5)
+    A, B = ra["surface"], rb["surface"]
+    mr = core.morph.morph(A, B, report=False)
+    np.testing.assert_array_equal(mr.points, core.morph_targets(A, B))
+    # the key is the target surface brought rigidly into A's sphere frame: c_A + R^T (p - c_B)
+    np.testing.assert_allclose(P, mr.source_points[A.vertex_map], atol=1e-5)
+    back = B.center + (P - A.center) @ mr.rotation.T
+    # back on the cube's surface (object space of the cube: |coordinate|max == 1)
+    np.testing.assert_allclose(np.abs(back).max(axis=1), 1.0, atol=1e-5)
+    # the intermediate key is A's own sphere (its 'DM Sphere' key)
+    np.testing.assert_allclose(H.key_coords(src, f"DM Morph:{cube.name} sphere"),
+                               A.sphere[A.vertex_map], atol=1e-6)
     assert bpy.ops.dmap.animate_morph(target=cube.name, two_step=True, frame_start=1, frame_end=81) == {'FINISHED'}
     bpy.context.scene.frame_set(41)
     assert src.data.shape_keys.key_blocks[f"DM Morph:{cube.name}"].value == pytest.approx(1.0)
@@ -254,6 +261,60 @@ def test_morph_to_target_two_step_and_landmarks():
     assert bpy.ops.dmap.morph_to_target(target=cube.name) == {'FINISHED'}
     with pytest.raises(RuntimeError, match="not found"):
         bpy.ops.dmap.morph_to_target(target="nope")
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(a), _unit(b)), -1, 1)))
+
+
+def test_two_step_morph_star_to_maze_has_no_swing():
+    """Regression (demo star -> maze): the 'sphere' key was the rotated source image on the
+    TARGET's sphere (radius 1.6, directions at mean cosine -0.27 from the star's own), so the
+    star -> sphere half swung through itself. Now it is the star's own sphere and the final key
+    sits in the star's sphere frame."""
+    from demo_scenes import blend_demo, domains
+    a = blend_demo.object_from_arrays("star", *domains.star(3))
+    b = blend_demo.object_from_arrays("maze", *domains.maze(), location=(3.0, 0.0, 0.0))
+    b.rotation_euler = (0.3, 0.0, 0.7)
+    activate(a)
+    assert bpy.ops.dmap.morph_to_target(target=b.name, two_step=True) == {'FINISHED'}
+    _, ra = api.get_mapping(a)
+    sb, rb = api.get_mapping(b)
+    A, B = ra["surface"], rb["surface"]
+    cA = np.asarray(A.center)
+    own = np.asarray(A.sphere)[A.vertex_map]        # what Map writes as 'DM Sphere'
+    mid = H.key_coords(a, f"DM Morph:{b.name} sphere")
+    fin = H.key_coords(a, f"DM Morph:{b.name}")
+    assert mid.shape == fin.shape == (len(a.data.vertices), 3)
+    # intermediate = the star's own sphere: same centre, radius and directions
+    cos = np.einsum("ij,ij->i", _unit(mid - cA), _unit(own - cA))
+    assert cos.mean() > 0.99, cos.mean()
+    np.testing.assert_allclose(np.linalg.norm(mid - cA, axis=1), A.radius, rtol=1e-4)
+    # no swing on sphere -> maze: each vertex keeps (nearly) its direction from the centre
+    swing = _deg(mid - cA, fin - cA)
+    assert swing.mean() < 30.0, swing.mean()
+    # and A -> sphere is a puff-up, not a turn through the object
+    assert _deg(H.key_coords(a, "Basis") - cA, mid - cA).mean() < 30.0
+    # the single-step key is the maze's object-space surface after c_B + R (key - c_A)
+    mr = core.morph.morph(A, B, report=False)
+    back = B.center + (fin - cA) @ mr.rotation.T
+    diag = float(np.linalg.norm(sb.vertices.max(0) - sb.vertices.min(0)))
+    d = core.morph.point_mesh_distance(back, sb.vertices, sb.triangles)
+    assert d.max() < 1e-5 * diag, d.max() / diag
+    # 'In Place': the key lands on the maze where it stands; the sphere key stays the star's own
+    assert bpy.ops.dmap.morph_to_target(target=b.name, two_step=True, space='WORLD') == {'FINISHED'}
+    fin_w = H.key_coords(a, f"DM Morph:{b.name}")
+    np.testing.assert_allclose(H.key_coords(a, f"DM Morph:{b.name} sphere"), own, atol=1e-6)
+    Mw = np.array(a.matrix_world)
+    Mb = np.array(b.matrix_world)
+    W = fin_w @ Mw[:3, :3].T + Mw[:3, 3]
+    Vbw = sb.vertices @ Mb[:3, :3].T + Mb[:3, 3]
+    d = core.morph.point_mesh_distance(W, Vbw, sb.triangles)
+    assert d.max() < 1e-5 * diag, d.max() / diag
 
 
 def test_export_atlas_svg_png(tmp_path):

@@ -263,3 +263,26 @@ def test_closest_point_on_triangle_cases():
     u[u.sum(1) > 1] = 1 - u[u.sum(1) > 1]
     S = A[:, None] + u[None, :, :1] * (B - A)[:, None] + u[None, :, 1:] * (C - A)[:, None]
     assert (np.linalg.norm(cp - P, axis=1) <= np.linalg.norm(S - P[:, None], axis=2).min(1) + 1e-12).all()
+
+
+def test_two_step_frames_star_to_maze():
+    """A -> sphere -> B in A's frame: A's own sphere, then the target rigidly moved onto A's sphere
+    frame (to_source_frame). The intermediate must not be the rotated image on B's sphere."""
+    from core.morph import to_source_frame
+    s, t = _map("star"), _map("maze")
+    r = morph(s, t, report=False)
+    cA, cB = np.asarray(s.center), np.asarray(t.center)
+    u = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)          # noqa: E731
+    own = u(np.asarray(s.sphere) - cA)
+    np.testing.assert_allclose(r.source_points, to_source_frame(r.points, r.rotation, s, t))
+    # second half: small per-vertex turn about A's sphere centre
+    swing = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", own, u(r.source_points - cA)), -1, 1)))
+    assert swing.mean() < 30.0, swing.mean()
+    # rigid: undoing it puts every point back on the target surface, pairwise distances kept
+    back = cB + (r.source_points - cA) @ r.rotation.T
+    np.testing.assert_allclose(back, r.points, atol=1e-12 * _diag(t.vertices))
+    d = point_mesh_distance(back, t.vertices, t.triangles)
+    assert d.max() <= 1e-9 * _diag(t.vertices)
+    i = np.arange(0, len(back), 7)
+    np.testing.assert_allclose(np.linalg.norm(r.source_points[i, None] - r.source_points[None, i], axis=2),
+                               np.linalg.norm(r.points[i, None] - r.points[None, i], axis=2), atol=1e-12)
