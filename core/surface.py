@@ -273,8 +273,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     if relax:
         tic = time.perf_counter()
         prog("relaxing on the sphere", 0.0)
-        P, relax_iters, _ = membrane.relax_sphere(P, T, B, Ar, material,
-                                                  progress=lambda f: prog("relaxing on the sphere", f))
+        P, relax_iters, _ = membrane.newton_sphere(P, T, B, Ar, material,
+                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
