@@ -20,7 +20,7 @@ test: venv
 	$(VPY) -m pytest -q tests
 
 demo: venv
-	$(VPY) demo_scenes/run_demo.py
+	$(VPY) -m demo_scenes.run_demo
 
 bench: venv
 	$(VPY) -m pip install -q -r bench/requirements.txt
