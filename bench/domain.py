@@ -21,7 +21,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if __name__ == "__main__":
     sys.path.insert(0, ROOT)  # bench script, not part of the add-on
 
-EDGE_FOR = {"10k": 0.095, "50k": 0.055, "200k": 0.035}
+# fTetWild's count is dominated by the surface envelope, not the edge length (measured on the
+# fine revolution: 0.095 -> 9.9k, 0.055 -> 12.4k, 0.035 -> 26.7k tets); the finer two factors
+# below are extrapolations aimed at ~50k / ~200k and were not run in the last measurement.
+EDGE_FOR = {"10k": 0.095, "50k": 0.018, "200k": 0.008}
 
 
 def _rss_mb():
@@ -48,7 +51,7 @@ def case_ftetwild(label):
     total = time.perf_counter() - t0
     peaks[cur["stage"]] = tracemalloc.get_traced_memory()[1]
     r = dm.report
-    return {"case": f"revolution {label}", "tets": r["tets"], "seconds": r["seconds"], "total": total,
+    return {"case": f"revolution l={EDGE_FOR[label]} (~{label})", "tets": r["tets"], "seconds": r["seconds"], "total": total,
             "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
             "min_vr": r["min_volume_ratio"], "peak_mb": {k: v / 2 ** 20 for k, v in peaks.items()},
             "rss_mb": _rss_mb(), "method": r.get("hyperelastic", {}).get("method", "-")}
@@ -139,8 +142,8 @@ def main():
               + f" {r['total']:8.1f} {r['inverted_truss']:9d} {r['inverted_final']:9d} {r['min_vr']:8.3f}"
               + f" {pk:8.0f} {r['rss_mb']:8.0f}")
     print("targets: truss+transfer for 100k tets <= 5 s; hyperelastic repair of 100k <= 60 s; "
-          "peak memory for 1M tets <= 8 GB (1M row: rss after truss + 2 Newton iterations, "
-          "which allocate the same per-iteration buffers as a full run)")
+          "peak memory for 1M tets <= 8 GB (1M row: synthetic grid, no fTetWild; rss after truss + 2 "
+          "Newton iterations, which allocate the same per-iteration buffers as a full run)")
     p = _run({"kind": "path"})
     if "error" in p:
         print("path: ERROR", p["error"]); return

@@ -121,10 +121,14 @@ class TetLocator:
         self.rad = float(np.max(np.linalg.norm(self.X[self.tets] - cent[:, None], axis=2)))
         self.scale = float(np.ptp(self.X, axis=0).max())
 
-    def locate(self, P, tol=1e-10, k=8, kmax=512):
+    def locate(self, P, tol=1e-10, loose_tol=1e-7, k=8, kmax=512):
+        """(tet index or -1, barycentrics). A point on a face shared by very skinny tets can
+        miss every tet by rounding at `tol`; such points take their best candidate if it is
+        within `loose_tol` (true outside points miss by far more)."""
         P = np.asarray(P, np.float64).reshape(-1, 3)
         n = P.shape[0]
         t_out = np.full(n, -1, np.int64); b_out = np.full((n, 4), np.nan)
+        best_s = np.full(n, -np.inf); best_t = np.full(n, -1, np.int64); best_b = np.full((n, 4), np.nan)
         finite = np.all(np.isfinite(P), axis=1)
         todo = np.flatnonzero(finite)
         nt = self.tets.shape[0]
@@ -140,13 +144,17 @@ class TetLocator:
             score = np.where(valid, bary.min(axis=2), -np.inf)
             j = np.argmax(score, axis=1)
             r = np.arange(todo.size)
-            hit = score[r, j] >= -tol
-            t_out[todo[hit]] = icc[r, j][hit]
-            b_out[todo[hit]] = bary[r, j][hit]
+            sc = score[r, j]
+            better = sc > best_s[todo]
+            bt = todo[better]
+            best_s[bt] = sc[better]; best_t[bt] = icc[r, j][better]; best_b[bt] = bary[r, j][better]
+            hit = sc >= -tol
             # no candidate within the circumradius bound -> certainly outside
             exhausted = (~valid).any(axis=1) | (kk >= nt) | (kk >= kmax)
             todo = todo[~hit & ~exhausted]
             k *= 4
+        ok = best_s >= -loose_tol
+        t_out[ok] = best_t[ok]; b_out[ok] = best_b[ok]
         return t_out, b_out
 
     def barycentric_map(self, P, values):

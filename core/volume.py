@@ -65,7 +65,7 @@ class BarrierEnergy:
         # fixed CSR pattern of the free-free block: assembling is one bincount per iteration
         R = np.repeat(dof, 12, axis=1).ravel(); C = np.tile(dof, (1, 12)).ravel()
         keep = fmask[R] & fmask[C]
-        self.keep = np.flatnonzero(keep)
+        self.keep = np.flatnonzero(keep).astype(np.int32 if keep.size < 2 ** 31 else np.int64)
         r, c = fidx[R[keep]], fidx[C[keep]]
         del R, C, keep
         key = r.astype(np.int64) * self.nf + c
@@ -113,6 +113,7 @@ class BarrierEnergy:
         G = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # cof(F)
         P = 2.0 * fI[:, None, None] * F + fJ[:, None, None] * G
         g12 = self.vol[:, None, None] * np.einsum("tvj,taj->tva", self.M, P)      # (t,4,3)
+        g12[~np.isfinite(g12)] = 0.0
         g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
@@ -128,13 +129,20 @@ class BarrierEnergy:
         HJ[:, 3:6, 0:3] = X2;  HJ[:, 3:6, 6:9] = -X0
         HJ[:, 6:9, 0:3] = -X1; HJ[:, 6:9, 3:6] = X0
         H += fJ[:, None, None] * HJ
+        # an element at the edge of floating range (untangling with tiny eps) must not poison
+        # the whole system: drop its Hessian, the line search still sees its energy
+        bad = ~np.isfinite(H).all(axis=(1, 2))
+        if bad.any():
+            H[bad] = 0.0
         w, Q = np.linalg.eigh(H)
         w = np.maximum(w, 0.0) if project else w   # projected Newton: drop negative curvature per element
         H = (Q * w[:, None, :]) @ Q.transpose(0, 2, 1)
         # H12[(v,a),(w,c)] = sum_jl M[v,j] H9[(j,a),(l,c)] M[w,l]: two small batched matmuls
         T1 = (self.M @ H.reshape(t, 3, 27)).reshape(t, 12, 3, 3)          # (v,a), l, c
         T2 = T1.transpose(0, 1, 3, 2) @ self.M.transpose(0, 2, 1)[:, None]  # (v,a), c, w
+        del T1, Q, w
         H12 = T2.transpose(0, 1, 3, 2).reshape(t, 12, 12)
+        del T2, H, HJ
         H12 *= self.vol[:, None, None]
         return g, H12
 

@@ -14,10 +14,10 @@ from core.tetrahedra import grid_tets, boundary_faces, signed_volumes
 from demo_scenes import domains as D
 
 MESHES = "tests/data/meshes/good/"
-SHAPES = ["revolution", "maze", "star", "hand.off", "oblong.off", "dumbbell"]
-# coarse tets keep fTetWild at a few seconds per shape (oblong is long: relative to its bbox
-# diagonal the same factor gives ~3x the tets)
-EDGE = {"maze": 0.12, "oblong.off": 0.2}
+SHAPES = ["revolution", "maze", "star", "hand.off", "blobby_shuffled_orientation.off", "dumbbell",
+          "c_tube", "helix"]
+# coarse tets keep fTetWild at a few seconds per shape
+EDGE = {"maze": 0.12}
 
 
 def _load(name):
