@@ -270,6 +270,21 @@ def _scatter(n, T):
     return sp.csr_matrix((np.ones(3 * m), (T.T.ravel(), np.arange(3 * m))), shape=(n, 3 * m))
 
 
+def _sphere_line_search(P, D, max_move, e, dec, terms):
+    """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
+    trial moves no vertex more than max_move; any trial with a folded triangle has infinite
+    energy, so accepted points are fold-free. Returns (P, energy, grad, J) or None."""
+    t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
+    while t >= 1e-14:
+        Pn = P + t * D
+        Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
+        en, gn, Jn = terms(Pn)
+        if np.isfinite(en) and en <= e + 1e-4 * t * dec:
+            return Pn, en, gn, Jn
+        t *= 0.5
+    return None
+
+
 def sphere_preconditioner(n, T, P):
     """Factorised graph Laplacian (1/edge-length weights, small shift) used as the L-BFGS initial
     inverse Hessian: the membrane's stiffness is Laplacian-like, so this removes most of the
@@ -322,16 +337,10 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
             d, S, Y = tang(P, -precond(g)), [], []
             dec = float((g * d).sum())
         # no vertex moves more than ~ a rest edge per step: keeps the retraction well-behaved
-        t = min(1.0, 0.5 * h / max(np.linalg.norm(d, axis=1).max(), 1e-300))
-        while True:
-            Pn = P + t * d
-            Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-            en, gn, Jn = terms(Pn)
-            if np.isfinite(en) and en <= e + 1e-4 * t * dec:
-                break
-            t *= 0.5
-            if t < 1e-14:
-                return P, it, J
+        found = _sphere_line_search(P, d, 0.5 * h, e, dec, terms)
+        if found is None:
+            return P, it, J
+        Pn, en, gn, Jn = found
         gn = tang(Pn, gn)
         s_vec = (Pn - P).ravel(); y_vec = (gn - tang(Pn, g)).ravel()
         if s_vec @ y_vec > 1e-16:
@@ -422,16 +431,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), iters=30, tol=1e-5, precond=N
         if dec >= 0:
             d = -M.matvec(gt); dec = float(gt @ d)
         D = np.einsum("nki,ni->nk", Q, d.reshape(n, 2))
-        t = min(1.0, 2.0 * h / max(np.linalg.norm(D, axis=1).max(), 1e-300))
-        while True:
-            Pn = P + t * D
-            Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-            en, gn, Jn = terms(Pn)
-            if np.isfinite(en) and en <= e + 1e-4 * t * dec:
-                break
-            t *= 0.5
-            if t < 1e-12:
-                return P, it, J
+        found = _sphere_line_search(P, D, 2.0 * h, e, dec, terms)
+        if found is None:
+            return P, it, J
+        Pn, en, gn, Jn = found
         rel = (e - en) / max(abs(e), 1e-30)
         P, e, g, J = Pn, en, gn, Jn
         if progress:
