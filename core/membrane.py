@@ -426,7 +426,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), iters=30, tol=1e-5, precond=N
         H = H.transpose(0, 1, 3, 2, 4).reshape(m, 6, 6)
         Kmat = sp.csr_matrix((H.ravel(), (rows, cols)), shape=(2 * n, 2 * n))
         gt = np.einsum("nki,nk->ni", Q, g).ravel()
-        d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=60)
+        # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
+        d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=30)
         dec = float(gt @ d)
         if dec >= 0:
             d = -M.matvec(gt); dec = float(gt @ d)
