@@ -182,7 +182,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
         Hx = np.einsum("mj,mji,mjk->mik", vals * A[:, None], q, q)
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
         K = sp.csr_matrix((Hx.ravel()[ok], (r, c)), shape=(fdof.size,) * 2)
-        step, _ = spla.cg(K, -grad, M=M, rtol=5e-2, maxiter=60)
+        step, _ = spla.cg(K, -grad, M=M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = float(grad @ step)
         if dec >= 0:  # CG stopped early on a poor direction: fall back to preconditioned gradient
