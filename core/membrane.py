@@ -45,7 +45,13 @@ def rest_shapes(V, T, scale=1.0):
         L = np.where(mean_e[bad] > 0, mean_e[bad], h)
         Dm[bad] = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]]) * L[:, None, None]
     area = 0.5 * (Dm[:, 0, 0] * Dm[:, 1, 1])
-    return np.linalg.inv(Dm), area, int(bad.sum())
+    # Dm is upper triangular: invert in closed form (batched LAPACK inv of 16k 2x2 matrices took
+    # 1.9 s here)
+    Bm = np.zeros_like(Dm)
+    Bm[:, 0, 0] = 1 / Dm[:, 0, 0]
+    Bm[:, 1, 1] = 1 / Dm[:, 1, 1]
+    Bm[:, 0, 1] = -Dm[:, 0, 1] / (Dm[:, 0, 0] * Dm[:, 1, 1])
+    return Bm, area, int(bad.sum())
 
 
 def _dW(s, J, C10, C01):

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
+from .volume import inv3, det3
 
 __all__ = ["morph_targets", "morph", "MorphResult", "pole_frame", "locate_on_sphere", "to_source_frame",
            "closest_point_on_triangles", "point_mesh_distance", "coverage_gap"]
@@ -274,11 +275,11 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     T = np.asarray(triangles, int)
     m = len(T)
     M = np.stack([P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]], axis=2)     # columns = corner directions
-    det = np.linalg.det(M)
+    det = det3(M)
     scale = np.linalg.norm(M, axis=(1, 2)) ** 3 + 1e-300
     good = np.abs(det) > 1e-14 * scale
     Minv = np.zeros_like(M)
-    Minv[good] = np.linalg.inv(M[good])
+    Minv[good] = inv3(M[good])   # closed form: batched LAPACK inv was erratic (1 s for 16k) here
     cen = P[T].sum(axis=1)
     cen = _unit(cen)
     tree = cKDTree(cen)
