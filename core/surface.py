@@ -231,43 +231,48 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     pairs = _pole_pairs(V, T, axis, poles)
     secs["check"] = time.perf_counter() - tic
 
-    tic = time.perf_counter()
-    chart, coarse, why = None, 0, []
+    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
+    B, Ar, _ = membrane.rest_shapes(V, T, scale)
+    chart, coarse, why, untangled, flips_chart = None, 0, [], 0, 0
+    secs["dissection+shell"] = secs["sphere"] = 0.0
     Vw, Tw = V, T
+    # Candidates in order: each pole pair on the input, then on midpoint-subdivided copies (too
+    # coarse to dissect, e.g. a tetrahedron; the input vertices keep their indices). A candidate
+    # is accepted once its sphere image is fold-free, untangled if need be.
     for level in range(4):
         for s, nn in pairs:
+            tic = time.perf_counter()
             try:
                 chart = _chart(Vw, Tw, s, nn, cap_layers, material, prog)
-                break
             except DissectionError as e:
                 why.append(str(e))
+                chart = None
+                continue
+            finally:
+                secs["dissection+shell"] += time.perf_counter() - tic
+            tic = time.perf_counter()
+            P = atlas.to_sphere(chart["phi"][:n], chart["theta"][:n], chart["frame"], np.zeros(3), 1.0)
+            flips_chart = int((quality.chord_orientation(P, T) <= VALID_DET).sum())
+            left = 0
+            if flips_chart:
+                prog("untangling", 0.0)
+                P, left = membrane.untangle_sphere(P, T, B, Ar, material, min_det=VALID_DET)
+            secs["sphere"] += time.perf_counter() - tic
+            if left:
+                why.append(f"{left} of {flips_chart} folded triangles stayed folded after untangling")
+                chart = None
+                continue
+            untangled = flips_chart
+            break
         if chart is not None:
             break
-        # too coarse to dissect (e.g. a tetrahedron): lay out a subdivided copy, keep the originals
         Vw, Tw = _subdivide(Vw, Tw)
         coarse += 1
     if chart is None:
-        raise RuntimeError("could not dissect the surface: " + "; ".join(why[-3:]))
-    rep_why = why
-    secs["dissection+shell"] = time.perf_counter() - tic
-
-    tic = time.perf_counter()
+        raise RuntimeError("could not map the surface without folds: " + "; ".join(why[-3:]))
     phi, theta = chart["phi"][:n], chart["theta"][:n]
     frame = chart["frame"]
     south, north = pairs[0] if poles is not None else (int(chart["path"][0]), int(chart["path"][-1]))
-    P = atlas.to_sphere(phi, theta, frame, np.zeros(3), 1.0)
-    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
-    B, Ar, _ = membrane.rest_shapes(V, T, scale)
-    orient = quality.chord_orientation(P, T)
-    flips_chart = int((orient <= VALID_DET).sum())
-    untangled = 0
-    if flips_chart:
-        prog("untangling", 0.0)
-        P, left = membrane.untangle_sphere(P, T, B, Ar, material, min_det=VALID_DET)
-        untangled = flips_chart
-        if left:
-            raise RuntimeError(f"{left} triangles stay flipped after untangling")
-    secs["sphere"] = time.perf_counter() - tic
     paper_P = P
     relax_iters = 0
     if relax:
