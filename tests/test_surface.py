@@ -245,3 +245,20 @@ def test_non_manifold_edge_refused():
 
 def test_mesh_error_is_value_error():
     assert issubclass(core.MeshError, ValueError)
+
+
+def _cone_with_ngon_base(k=32):
+    """Blender's cone primitive after loop triangulation: apex, a ring, and the base n-gon split
+    into a fan of thin triangles from one ring vertex (no centre vertex)."""
+    a = 2 * np.pi * np.arange(k) / k
+    V = np.vstack([np.c_[np.cos(a), np.sin(a), -np.ones(k)], [[0, 0, 1.0]]])
+    side = np.c_[np.arange(k), (np.arange(k) + 1) % k, np.full(k, k)]
+    base = np.c_[np.zeros(k - 2, int), np.arange(2, k), np.arange(1, k - 1)]
+    return V, np.vstack([side, base])
+
+
+@pytest.mark.parametrize("axis", [None, "z", "x"])
+def test_cone_with_fan_base(axis):
+    V, T = _cone_with_ngon_base()
+    m = core.map_surface(V, T, axis=axis)
+    assert_valid_map(m, V, check_uv=m.report["subdivided_for_layout"] == 0)
