@@ -8,6 +8,7 @@ flip-free hyperelastic interior (core.volume) -> point queries and straight-line
 ball mapped back into the domain.
 """
 import time
+import warnings
 from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
@@ -149,6 +150,63 @@ def repair_sphere_flips(S, F, c, R, bverts, max_rounds=200):
     return S, int(moved.sum())
 
 
+def _tri_quality(S, F):
+    """4 sqrt(3) area / sum of squared edge lengths: 1 for equilateral, 0 for degenerate."""
+    a, b, d = S[F[:, 0]], S[F[:, 1]], S[F[:, 2]]
+    A = 0.5 * np.linalg.norm(np.cross(b - a, d - a), axis=1)
+    L2 = ((b - a) ** 2).sum(1) + ((d - b) ** 2).sum(1) + ((a - d) ** 2).sum(1)
+    return 4.0 * np.sqrt(3.0) * A / np.maximum(L2, 1e-300)
+
+
+def improve_sphere_slivers(S, F, c, R, bverts, q_min=0.15, rounds=30):
+    """Tangential smoothing of the boundary triangulation on the sphere where the transferred
+    triangles are slivers (quality < q_min). Why: a tet on a sliver boundary triangle must keep
+    its free vertex on the inner side of that triangle's plane, and the plane of three almost
+    collinear points on the sphere cuts deep into the ball at an arbitrary tilt; together with
+    the neighbouring constraints there may be no valid position at all (oblong.off: one tet
+    left inverted, its boundary face had aspect ~370 on the sphere). A vertex of a sliver moves
+    to the renormalized mean of its neighbours only if that raises the minimum quality of its
+    triangles and flips none (vertices that break this are reverted). Returns S, moved count,
+    max displacement / R."""
+    n = S.shape[0]
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
+    A = ((A + A.T) > 0).astype(np.float64)
+    deg = np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1)
+    vt = np.repeat(np.arange(len(F)), 3); vv = F.ravel()
+    S0 = S.copy()
+    moved = np.zeros(n, bool)
+    for _ in range(rounds):
+        q = _tri_quality(S, F)
+        bad = q < q_min
+        if not bad.any():
+            break
+        cand = np.zeros(n, bool); cand[F[bad].ravel()] = True; cand &= bverts
+        before = np.full(n, np.inf); np.minimum.at(before, vv, q[vt])
+        m = (A @ S) / deg[:, None] - c
+        Snew = S.copy()
+        Snew[cand] = c + R * m[cand] / np.linalg.norm(m[cand], axis=1, keepdims=True)
+        for _ in range(20):
+            q2 = _tri_quality(Snew, F)
+            fl = _sphere_flips(Snew, F, c)
+            q2 = np.where(fl, -1.0, q2)
+            after = np.full(n, np.inf); np.minimum.at(after, vv, q2[vt])
+            # a vertex is rejected when a triangle around it got worse below q_min or flipped
+            worse = np.zeros(n, bool)
+            tri_bad = (q2 < np.minimum(q, q_min)) | fl
+            worse[F[tri_bad].ravel()] = True
+            rej = cand & worse
+            if not rej.any():
+                break
+            Snew[rej] = S[rej]; cand &= ~rej
+        if not cand.any():
+            break
+        moved |= cand
+        S = Snew
+    disp = float(np.linalg.norm(S - S0, axis=1).max() / R) if moved.any() else 0.0
+    return S, int(moved.sum()), disp
+
+
 def transfer_boundary(surface, X, bverts):
     """Sphere position of each tet boundary vertex: nearest point on the user's surface, the
     barycentric combination of that triangle's sphere positions, renormalized onto the sphere."""
@@ -217,6 +275,47 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     return Y, rep
 
 
+def refine_and_repair(X, tets, boundary, Y, rep, rounds=2, progress=None):
+    """Last line of defence when the interior solve leaves inverted tets (their free vertices
+    are over-constrained: too few free vertices around them to satisfy every adjacent tet
+    against the fixed boundary). Split every interior edge (an edge with a free end) of the
+    tets around the inverted ones at its midpoint, in the rest mesh and in the current ball
+    configuration alike (the halves add up to the whole, so nothing new inverts), which gives
+    the neighbourhood new free vertices; then untangle again with the boundary fixed. The ring
+    grows each round. Updates rep; returns X, tets, boundary, Y."""
+    info = {"rounds": 0, "new_vertices": 0, "inverted_before": int(rep["inverted_final"])}
+    t0 = time.perf_counter()
+    ring = 1
+    for r in range(rounds):
+        bad = tt.signed_volumes(Y, tets) <= 0
+        if not bad.any():
+            break
+        n = X.shape[0]
+        region = np.zeros(n, bool); region[tets[bad].ravel()] = True
+        for _ in range(ring):
+            near = region[tets].any(axis=1)
+            region[tets[near].ravel()] = True
+        E = tt.edges_of(tets[region[tets].any(axis=1)])
+        E = E[region[E[:, 0]] & region[E[:, 1]] & ~(boundary[E[:, 0]] & boundary[E[:, 1]])]
+        tets, ends = tt.split_edges(tets, n, E)
+        X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
+        Y = np.vstack([Y, 0.5 * (Y[ends[:, 0]] + Y[ends[:, 1]])])
+        boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
+        bidx = np.flatnonzero(boundary)
+        Y, uinfo = untangle_map(X, tets, boundary, Y[bidx], Y, progress=progress)
+        info["rounds"] = r + 1
+        info["new_vertices"] += int(len(ends))
+        info["untangled"] = uinfo["untangled"]
+        ring += 1
+    rep["inverted_final"] = count_inverted(Y, tets)
+    rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)
+    info["inverted_after"] = rep["inverted_final"]
+    info["seconds"] = time.perf_counter() - t0
+    rep["refinement"] = info
+    rep["seconds"]["hyperelastic"] = rep["seconds"].get("hyperelastic", 0.0) + info["seconds"]
+    return X, tets, boundary, Y
+
+
 def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
                stop_energy=10.0, num_threads=0, progress=None, **surface_options):
     """Map the solid bounded by a closed genus-0 surface onto the ball.
@@ -269,6 +368,11 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     if flips.any():
         S, moved = repair_sphere_flips(S, bF, c, R, boundary)
     rep["boundary_repaired_vertices"] = moved
+    rep["boundary_min_quality_before_smoothing"] = float(_tri_quality(S, bF).min())
+    S, nsm, dsm = improve_sphere_slivers(S, bF, c, R, boundary)
+    rep["boundary_smoothed_vertices"] = nsm
+    rep["boundary_smoothing_max_displacement"] = dsm        # relative to the sphere radius
+    rep["boundary_min_quality"] = float(_tri_quality(S, bF).min())
     rep["boundary_flipped"] = int(_sphere_flips(S, bF, c).sum())
     bedges = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1), axis=0)
     X, tets, boundary, nsplit = tt.split_boundary_spanning_edges(X, tets, boundary, bedges)
@@ -277,7 +381,18 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     targets = S[bidx] if nsplit == 0 else np.vstack([S, np.zeros((X.shape[0] - S.shape[0], 3))])[bidx]
     sec["boundary_transfer"] = time.perf_counter() - t0
 
+    rep["tets_without_free_vertex"] = int(boundary[tets].all(axis=1).sum())
+
     Y, rep = map_interior(X, tets, boundary, targets, interior=interior, progress=progress, report=rep)
+    if interior != "truss" and rep["inverted_final"] > 0:
+        X, tets, boundary, Y = refine_and_repair(X, tets, boundary, Y, rep, progress=progress)
+        if rep["inverted_final"] > 0:
+            msg = (f"map_domain: {rep['inverted_final']} of {tets.shape[0]} tets are still "
+                   "inverted in the ball after local refinement; the map is NOT bijective there "
+                   "(report['valid'] is False). Try another tet_edge_length.")
+            rep.setdefault("warnings", []).append(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    rep["valid"] = bool(rep["inverted_final"] == 0 and rep["boundary_flipped"] == 0)
     rep["tets"] = int(tets.shape[0])
     rep["tet_vertices"] = int(X.shape[0])
     rep["boundary_vertices"] = int(boundary.sum())

@@ -110,57 +110,150 @@ def edges_of(tets):
     return np.unique(E, axis=0)
 
 
-def split_boundary_spanning_edges(X, tets, is_boundary_vertex, boundary_edges, max_rounds=12):
-    """Split interior edges whose two ends are boundary vertices at their midpoints.
+_PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
-    Why: such an edge's length on the ball is fixed by the boundary condition; a tet whose
-    corners are all boundary vertices cannot be repaired by any interior solve. After the split
-    every tet (except isolated boundary-only tets) has a free vertex. Rounds split an
-    independent set (at most one split edge per tet), so each round is a vectorized 1->2 split.
-    Returns X, tets, is_boundary_vertex (new vertices are interior), number of splits.
-    """
-    rng = np.random.default_rng(0)
-    nsplit = 0
-    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+def split_edges(tets, n, edges, max_rounds=64, seed=0):
+    """Split the given edges (k,2) of a tet mesh with n vertices at new vertices n, n+1, ...
+
+    Rounds split an independent set (at most one split edge per tet), so each round is a
+    vectorized 1->2 split of every tet around the edge; replacing one corner by the new vertex
+    keeps the orientation. Returns tets, ends (m,2): the original edge of each new vertex, in
+    new-vertex order (a new vertex's position is the mean of its two ends, in any
+    configuration, so every tet's signed volume is split exactly: sum of halves = whole)."""
+    edges = np.unique(np.sort(np.asarray(edges, np.int64).reshape(-1, 2), axis=1), axis=0)
+    if edges.size == 0:
+        return tets, np.zeros((0, 2), np.int64)
+    rng = np.random.default_rng(seed)
+    B = n + edges.shape[0] + 1                      # key base, fixed over the rounds
+    todo = edges[:, 0] * B + edges[:, 1]            # sorted (unique rows are lexicographic)
+    ends = []
+    m_next = n
     for _ in range(max_rounds):
-        n = X.shape[0]
-        a = tets[:, pairs[:, 0]]
-        b = tets[:, pairs[:, 1]]
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
-        key = lo * n + hi                                  # (t, 6)
-        bnd_key = boundary_edges[:, 0] * n + boundary_edges[:, 1]
-        marked = is_boundary_vertex[lo] & is_boundary_vertex[hi] & ~np.isin(key, bnd_key)
+        if todo.size == 0:
+            break
+        a = tets[:, _PAIRS[:, 0]]; b = tets[:, _PAIRS[:, 1]]
+        key = np.minimum(a, b) * B + np.maximum(a, b)                    # (t,6)
+        marked = np.isin(key, todo)
         if not marked.any():
             break
         ukeys = np.unique(key[marked])
         prio = rng.permutation(ukeys.size).astype(np.float64)
         kp = np.where(marked, prio[np.searchsorted(ukeys, np.where(marked, key, ukeys[0]))], -1.0)
-        choice = np.argmax(kp, axis=1)                      # each tet's top-priority marked edge
+        choice = np.argmax(kp, axis=1)                  # each tet's top-priority marked edge
         has = marked.any(axis=1)
         chosen_key = key[np.arange(len(tets)), choice]
-        # an edge is split only if every tet around it chose it (independent set)
-        tk = key[marked]
-        ok_edge = np.ones(ukeys.size, bool)
+        ok_edge = np.ones(ukeys.size, bool)             # split only if every tet around chose it
         rows, cols = np.nonzero(marked)
-        chose_it = choice[rows] == cols
-        np.logical_and.at(ok_edge, np.searchsorted(ukeys, tk), chose_it)
+        np.logical_and.at(ok_edge, np.searchsorted(ukeys, key[rows, cols]), choice[rows] == cols)
         split_keys = ukeys[ok_edge]
         if split_keys.size == 0:
             break
-        new_index = n + np.arange(split_keys.size)
-        e_lo, e_hi = split_keys // n, split_keys % n
-        X = np.vstack([X, 0.5 * (X[e_lo] + X[e_hi])])
-        is_boundary_vertex = np.concatenate([is_boundary_vertex, np.zeros(split_keys.size, bool)])
+        new_index = m_next + np.arange(split_keys.size)
+        m_next += split_keys.size
+        ends.append(np.stack([split_keys // B, split_keys % B], axis=1))
         sel = has & np.isin(chosen_key, split_keys)
         tsel = tets[sel]
         c = choice[sel]
         m = new_index[np.searchsorted(split_keys, chosen_key[sel])]
-        i0, i1 = pairs[c, 0], pairs[c, 1]
         r = np.arange(tsel.shape[0])
-        t1 = tsel.copy(); t1[r, i1] = m    # replacing one corner by the midpoint keeps orientation
-        t2 = tsel.copy(); t2[r, i0] = m
+        t1 = tsel.copy(); t1[r, _PAIRS[c, 1]] = m
+        t2 = tsel.copy(); t2[r, _PAIRS[c, 0]] = m
         tets = np.vstack([tets[~sel], t1, t2])
-        nsplit += split_keys.size
+        todo = np.setdiff1d(todo, split_keys)
+    ends = np.concatenate(ends) if ends else np.zeros((0, 2), np.int64)
+    return tets, ends
+
+
+def split_faces(tets, n, faces):
+    """Insert a vertex at each given face (k,3) (1->3 split of every tet on it: 2->6 for an
+    interior face). At most one listed face per tet is split (the others are skipped and
+    returned in `skipped`). Returns tets, corners (m,3) of each new vertex's face, skipped."""
+    faces = np.unique(np.sort(np.asarray(faces, np.int64).reshape(-1, 3), axis=1), axis=0)
+    if faces.size == 0:
+        return tets, np.zeros((0, 3), np.int64), faces
+    F = tets[:, _FACES]                                   # (t,4,3) outward corner order
+    key = np.sort(F, axis=2)
+    fk = (key[..., 0] * n + key[..., 1]) * n + key[..., 2]
+    want = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
+    hit = np.isin(fk, want)
+    # one face per tet: keep faces none of whose tets has an earlier listed face
+    first = np.where(hit.any(1), np.argmax(hit, axis=1), -1)
+    tk = fk[np.arange(len(tets)), np.maximum(first, 0)]
+    rows, cols = np.nonzero(hit)
+    ok = np.ones(want.size, bool)
+    np.logical_and.at(ok, np.searchsorted(want, fk[rows, cols]), first[rows] == cols)
+    done = want[ok]
+    sel = (first >= 0) & np.isin(tk, done)
+    idx = np.flatnonzero(sel)
+    m = n + np.searchsorted(done, tk[idx])
+    out = [tets[~sel]]
+    for j in range(3):
+        # the tet is the cone from its opposite corner over the face; replace one face corner
+        # by the new face vertex: positive orientation is kept, volumes add up to the whole
+        t = tets[idx].copy()
+        corner = F[idx, first[idx], j]
+        pos = np.argmax(t == corner[:, None], axis=1)
+        t[np.arange(len(idx)), pos] = m
+        out.append(t)
+    corners = np.stack([done // (n * n), (done // n) % n, done % n], axis=1)
+    return np.vstack(out), corners, faces[~ok]
+
+
+def split_boundary_spanning_edges(X, tets, is_boundary_vertex, boundary_edges, max_rounds=12):
+    """Give every tet a free (interior) vertex.
+
+    1. Split interior edges whose two ends are boundary vertices at their midpoints: such an
+       edge's length on the ball is fixed by the boundary condition.
+    2. A tet whose four corners are still all boundary vertices (all six edges on the boundary:
+       e.g. a corner tet with three boundary faces, frequent on thin/sharp parts) is fixed by the
+       boundary condition: if the sphere positions make it negative, no interior solve, and no
+       refinement inside it (its sub-tet volumes add up to its own), can repair it. Split one of
+       its interior faces (preferably towards a tet with a free vertex) with a new free vertex:
+       the tet becomes three cones from that vertex, which can sit on the inner side of the
+       fixed boundary faces.
+    Returns X, tets, is_boundary_vertex (new vertices are interior), number of splits."""
+    n0 = X.shape[0]
+    bkey = np.sort(boundary_edges, axis=1)
+    a = tets[:, _PAIRS[:, 0]].ravel(); b = tets[:, _PAIRS[:, 1]].ravel()
+    E = np.unique(np.sort(np.stack([a, b], 1), axis=1), axis=0)
+    both = is_boundary_vertex[E[:, 0]] & is_boundary_vertex[E[:, 1]]
+    E = E[both]
+    Bk = n0 + 1
+    E = E[~np.isin(E[:, 0] * Bk + E[:, 1], bkey[:, 0] * Bk + bkey[:, 1])]
+    tets, ends = split_edges(tets, n0, E, max_rounds=max_rounds)
+    X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
+    is_boundary_vertex = np.concatenate([is_boundary_vertex, np.zeros(len(ends), bool)])
+    nsplit = len(ends)
+    for _ in range(max_rounds):
+        stuck = np.flatnonzero(is_boundary_vertex[tets].all(axis=1))
+        if stuck.size == 0:
+            break
+        n = X.shape[0]
+        Ft, fid, cnt = face_table(tets)
+        interior = (cnt[fid] == 2).reshape(-1, 4)
+        # the neighbour across each face: the other tet with the same face id
+        owner = np.repeat(np.arange(len(tets)), 4)
+        o = np.argsort(fid, kind="stable")
+        fs = fid[o]
+        partner = np.full(4 * len(tets), -1)
+        same = fs[1:] == fs[:-1]
+        partner[o[:-1][same]] = owner[o[1:][same]]
+        partner[o[1:][same]] = owner[o[:-1][same]]
+        partner = partner.reshape(-1, 4)
+        nb_free = np.where(partner >= 0, ~is_boundary_vertex[tets[np.maximum(partner, 0)]].all(1), False)
+        score = interior[stuck].astype(int) + nb_free[stuck]
+        if not interior[stuck].any(1).any():
+            break                                          # isolated tets: nothing to split
+        pick = np.argmax(score, axis=1)
+        keep = interior[stuck, pick]
+        faces = Ft.reshape(-1, 4, 3)[stuck[keep], pick[keep]]
+        tets, corners, _ = split_faces(tets, n, faces)
+        if len(corners) == 0:
+            break
+        X = np.vstack([X, X[corners].mean(axis=1)])
+        is_boundary_vertex = np.concatenate([is_boundary_vertex, np.zeros(len(corners), bool)])
+        nsplit += len(corners)
     return X, tets, is_boundary_vertex, nsplit
 
 
