@@ -15,7 +15,7 @@ from demo_scenes import domains as D
 
 MESHES = "tests/data/meshes/good/"
 SHAPES = ["revolution", "maze", "star", "hand.off", "blobby_shuffled_orientation.off", "dumbbell",
-          "c_tube", "helix"]
+          "c_tube", "helix", "oblong.off"]
 # coarse tets keep fTetWild at a few seconds per shape
 EDGE = {"maze": 0.12}
 
@@ -227,3 +227,40 @@ def test_modes_progress_and_errors(monkeypatch):
     monkeypatch.setitem(sys.modules, "pytetwild", None)          # import now fails
     with pytest.raises(ImportError, match="pytetwild"):
         core.map_domain(V, T, tet_edge_length=0.2)
+
+
+def test_tet_without_free_vertex_is_split():
+    # a corner tet (three boundary faces, all six edges on the boundary) glued to a tet with a
+    # free apex: the corner tet has no free vertex, so the boundary condition alone fixes it.
+    # The clean-up must give it one (face split of its interior face) and keep volume/boundary.
+    from core.tetrahedra import split_boundary_spanning_edges
+    X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.6, 0.6, 0.6]], float)
+    tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
+    tets = np.array([t if signed_volumes(X, t[None])[0] > 0 else t[[0, 1, 3, 2]] for t in tets])
+    b = np.array([True, True, True, True, False])
+    bF = boundary_faces(tets)
+    be = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1), axis=0)
+    assert b[tets].all(axis=1).sum() == 1
+    X2, t2, b2, ns = split_boundary_spanning_edges(X, tets, b, be)
+    assert ns >= 1 and not b2[t2].all(axis=1).any()          # every tet has a free vertex
+    v = signed_volumes(X2, t2)
+    assert np.all(v > 0) and v.sum() == pytest.approx(signed_volumes(X, tets).sum())
+    key = lambda F: {tuple(f) for f in np.sort(F, axis=1)}
+    assert key(boundary_faces(t2)) == key(bF)                  # the boundary is untouched
+
+
+def test_refinement_repairs_overconstrained_vertex():
+    # one free vertex (the centre of a 2x2x2 box) whose boundary is moved so that no position
+    # of it is valid: the centre is pushed next to a face and the opposite half collapses
+    # onto it. Local refinement adds free vertices; the untangler then finds a valid map.
+    from core.domain import refine_and_repair
+    X, tets = grid_tets(2, 2, 2, lo=(-1, -1, -1), hi=(1, 1, 1))
+    b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
+    Yt = X.copy()
+    Yt[:, 2] = np.where(X[:, 2] > 0, 0.2 * X[:, 2], X[:, 2])   # a valid boundary (squashed box)
+    Y = X.copy(); Y[b] = Yt[b]; Y[~b] = [0.0, 0.0, 0.6]         # centre outside: inverted
+    rep = {"inverted_final": count_inverted(Y, tets), "seconds": {}}
+    assert rep["inverted_final"] > 0
+    X2, t2, b2, Y2 = refine_and_repair(X, tets, b, Y, rep)
+    assert rep["inverted_final"] == 0 == count_inverted(Y2, t2)
+    assert np.array_equal(Y2[b2], Yt[b])
