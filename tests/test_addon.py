@@ -6,13 +6,12 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # noqa: E402  (a requirement: a missing bpy must fail, not skip)
 import conftest_bpy as H  # noqa: E402
 
 DM = H.load_addon()
 api = DM.addon.api
 core = DM.core
-HAVE_TETS = DM.addon.worker.has_pytetwild()
 
 
 @pytest.fixture(autouse=True)
@@ -377,7 +376,6 @@ def test_mapping_survives_save_and_reload(tmp_path):
     assert os.path.exists(os.path.join(api.cache_dir(), key + ".npz"))
 
 
-@pytest.mark.skipif(not HAVE_TETS, reason="pytetwild not installed")
 def test_plan_path_and_carry():
     obj = ico(subdivisions=3)
     bpy.ops.mesh.primitive_cube_add(size=0.3, location=(0.2, 0.0, 0.1))
@@ -425,7 +423,6 @@ def test_plan_path_and_carry():
         bpy.ops.dmap.plan_path(start=(5, 5, 5), end=end)
 
 
-@pytest.mark.skipif(not HAVE_TETS, reason="pytetwild not installed")
 def test_blend_demo_writes_scene(tmp_path):
     from demo_scenes import blend_demo
     obj = ico(subdivisions=3)

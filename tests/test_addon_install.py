@@ -60,7 +60,6 @@ def _validate(path):
 
 
 def test_source_manifest_passes_blender_validator():
-    pytest.importorskip("bpy")
     _validate(ROOT)
 
 

@@ -4,7 +4,7 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("bpy")
+import bpy  # noqa: F401,E402  (a requirement: fail, not skip, without it)
 import conftest_bpy as H  # noqa: E402
 
 DM = H.load_addon()
