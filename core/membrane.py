@@ -365,7 +365,7 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
     return P, it, J
 
 
-def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=60, min_det=1e-11):
+def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=150, min_det=1e-11):
     """Garanzha-style untangling: minimise the eps-regularised energy with eps shrinking each
     round until every chord triangle faces outward. Returns (P, n_flipped_left)."""
     P = P / np.linalg.norm(P, axis=1, keepdims=True)

@@ -153,6 +153,23 @@ class TetLocator:
             exhausted = (~valid).any(axis=1) | (kk >= nt) | (kk >= kmax)
             todo = todo[~hit & ~exhausted]
             k *= 4
+        # rare stragglers (a point in a long skinny tet whose centroid is beyond the kmax nearest,
+        # as in strongly distorted ball meshes): exact search among tets whose box holds them
+        miss = np.flatnonzero(finite & (best_s < -tol))
+        if miss.size:
+            if not hasattr(self, "_bb"):
+                xt = self.X[self.tets]
+                self._bb = (xt.min(axis=1), xt.max(axis=1))
+            lo, hi = self._bb
+            for i in miss:
+                cand = np.flatnonzero(np.all((lo <= P[i] + tol * self.scale) & (P[i] - tol * self.scale <= hi), axis=1))
+                if cand.size == 0:
+                    continue
+                lam = np.einsum("jab,jb->ja", self.Dinv[cand], P[i] - self.x0[cand])
+                bary = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+                j = int(np.argmax(bary.min(axis=1)))
+                if bary[j].min() > best_s[i]:
+                    best_s[i], best_t[i], best_b[i] = bary[j].min(), cand[j], bary[j]
         ok = best_s >= -loose_tol
         t_out[ok] = best_t[ok]; b_out[ok] = best_b[ok]
         return t_out, b_out

@@ -278,7 +278,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     if relax:
         tic = time.perf_counter()
         prog("relaxing on the sphere", 0.0)
-        P, relax_iters, _ = membrane.newton_sphere(P, T, B, Ar, material,
+        # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
+        # made its interior map solvable); large meshes get fewer steps to bound the time.
+        budget = int(np.clip(2e6 / m, 30, 150))
+        P, relax_iters, _ = membrane.newton_sphere(P, T, B, Ar, material, iters=budget, tol=1e-7,
                                                    progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
