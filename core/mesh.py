@@ -89,7 +89,8 @@ def unique_edges(T):
 
 
 def edge_table(T):
-    """Undirected edges of T: (edges (e,2) sorted, tri_edge (m,3) edge id of corner-opposite... of edge i->i+1)."""
+    """Undirected edges of T: (edges (e,2) sorted, tri_edge (m,3) the id of edge T[:,i] -> T[:,i+1],
+    counts (e,) triangles per edge, half-edges (3m,2))."""
     he = np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2)  # half-edges v_i -> v_{i+1}
     key = np.sort(he, axis=1)
     edges, inv, counts = unique_rows(key, return_inverse=True, return_counts=True)
@@ -154,7 +155,6 @@ def check_closed_genus0(vertices, triangles):
     scale = float(np.ptp(V, axis=0).max())
     if not scale > 0:
         raise MeshError("all vertices coincide: the mesh has zero extent")
-    n_in = V.shape[0]
     V, T, nw, vmap = weld_coincident(V, T)
     info["welded_vertices"] = nw
     info["vertex_map"] = vmap

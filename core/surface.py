@@ -122,7 +122,6 @@ def _chart(V, T, south, north, cap_layers, material, prog):
     Tb[left] = copy_of[Tb[left]]
     used, Tl = np.unique(Tb, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
-    orig = np.where(used >= n, pm[np.clip(used - n, 0, None) % max(pm.size, 1)], used)
     orig = np.where(used < n, used, pm[np.clip(used - n, 0, pm.size - 1)])
     th_b = np.where(used >= n, 2 * np.pi, theta[orig])
     ph_b = phi[orig]
