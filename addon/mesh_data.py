@@ -1,0 +1,387 @@
+"""Mesh <-> arrays for the add-on: the object's own mesh data in (object space, modifiers not
+applied) and the writers out (shape keys, UV maps, face attributes, seams, the path curve, shape-key
+keyframes). Every writer is handed outputs computed and checked first, so a failure leaves the object
+exactly as it was."""
+import hashlib
+import json
+
+import bpy
+import numpy as np
+
+SPHERE_KEY = "DM Sphere"
+MORPH_PREFIX = "DM Morph:"
+SPHERE_SUFFIX = " sphere"   # second key of the two-step morph A -> sphere -> B
+UV_NAME = "DM Atlas"
+PART_ATTR = "dm_part"
+PATH_SUFFIX = " DM Path"
+LANDMARK_GROUP = "DM Landmark"
+
+
+class MapError(Exception):
+    """Bad input or a failed step; the message is shown to the user."""
+
+
+# -- mesh -> arrays ---------------------------------------------------------------------------
+
+class MeshArrays:
+    """Vertices (n,3) in object space, loop triangles (m,3) with their loops (m,3) and
+    polygons (m,), and the edges (e,2) of `obj`'s own mesh data."""
+
+    def __init__(self, obj):
+        if obj is None or obj.type != 'MESH':
+            raise MapError(f"{getattr(obj, 'name', 'nothing')!r} is not a mesh object")
+        if obj.mode == 'EDIT':
+            obj.update_from_editmode()
+        me = obj.data
+        n = len(me.vertices)
+        if n == 0 or len(me.polygons) == 0:
+            raise MapError(f"mesh {me.name!r} is empty ({n} vertices, {len(me.polygons)} faces)")
+        V = np.empty(3 * n, dtype=np.float32)
+        me.vertices.foreach_get("co", V)
+        me.calc_loop_triangles()
+        m = len(me.loop_triangles)
+        T = np.empty(3 * m, dtype=np.int32)
+        L = np.empty(3 * m, dtype=np.int32)
+        P = np.empty(m, dtype=np.int32)
+        me.loop_triangles.foreach_get("vertices", T)
+        me.loop_triangles.foreach_get("loops", L)
+        me.loop_triangles.foreach_get("polygon_index", P)
+        E = np.empty(2 * len(me.edges), dtype=np.int32)
+        me.edges.foreach_get("vertices", E)
+        LV = np.empty(len(me.loops), dtype=np.int32)
+        me.loops.foreach_get("vertex_index", LV)
+        self.vertices = V.reshape(-1, 3).astype(np.float64)
+        self.triangles = T.reshape(-1, 3).astype(np.int64)
+        self.loops = L.reshape(-1, 3).astype(np.int64)
+        self.tri_polygon = P.astype(np.int64)
+        self.edges = E.reshape(-1, 2).astype(np.int64)
+        self.loop_vertices = LV
+        self.n_polygons = len(me.polygons)
+        self.n_loops = len(me.loops)
+
+    def digest(self):
+        h = hashlib.sha1()
+        for a in (self.vertices.astype(np.float32), self.loop_vertices, self.tri_polygon):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+
+def pole_vertices(obj, options, arrays):
+    """(south, north) input vertex indices, or None for automatic poles."""
+    src = options.get("pole_source", "AUTO")
+    if src == "AUTO":
+        return None
+    me = obj.data
+    if src == "SELECTED":
+        sel = np.zeros(len(me.vertices), dtype=bool)
+        me.vertices.foreach_get("select", sel)
+        idx = np.flatnonzero(sel)
+        what = "selected vertices"
+    elif src == "GROUP":
+        vg = obj.vertex_groups.get(options.get("pole_group", ""))
+        if vg is None:
+            raise MapError(f"vertex group {options.get('pole_group')!r} not found for the poles")
+        idx = np.array(sorted(v.index for v in me.vertices
+                              if any(g.group == vg.index and g.weight > 0 for g in v.groups)), dtype=np.int64)
+        what = f"vertices in group {vg.name!r}"
+    else:
+        raise MapError(f"unknown pole source {src!r}")
+    if idx.size != 2:
+        raise MapError(f"poles: need exactly 2 {what}, found {idx.size}")
+    ax = {"X": 0, "Y": 1, "Z": 2}.get(options.get("axis", "AUTO"), 2)
+    a, b = (int(i) for i in idx)
+    if arrays.vertices[a, ax] > arrays.vertices[b, ax]:
+        a, b = b, a
+    return (a, b)
+
+
+def landmark_pairs(src, tgt):
+    """Pairs (source vertex, target vertex) from the 'DM Landmark' vertex groups, by order of
+    vertex index (or, when every weight in both groups is distinct, by weight)."""
+    def members(o):
+        vg = o.vertex_groups.get(LANDMARK_GROUP)
+        if vg is None:
+            return None
+        out = []
+        for v in o.data.vertices:
+            for g in v.groups:
+                if g.group == vg.index:
+                    out.append((v.index, g.weight))
+        return out
+    a, b = members(src), members(tgt)
+    if not a or not b:
+        return None
+    if len(a) != len(b):
+        raise MapError(f"'{LANDMARK_GROUP}' groups differ in size: {len(a)} on {src.name!r}, "
+                       f"{len(b)} on {tgt.name!r}")
+    wa, wb = [w for _, w in a], [w for _, w in b]
+    if len(set(wa)) == len(a) and len(set(wb)) == len(b) and sorted(wa) == sorted(wb) and len(a) > 1:
+        a, b = sorted(a, key=lambda t: t[1]), sorted(b, key=lambda t: t[1])
+    return [(int(i), int(j)) for (i, _), (j, _) in zip(a, b)]
+
+
+def world_to_object(obj, p):
+    from mathutils import Vector
+    return tuple(obj.matrix_world.inverted() @ Vector(p))
+
+
+# -- writers ----------------------------------------------------------------------------------
+
+class _ObjectMode:
+    """Leave Edit Mode while writing mesh data (edit-mesh data would overwrite it)."""
+
+    def __init__(self, obj):
+        self.obj, self.was_edit = obj, obj.mode == 'EDIT'
+
+    def __enter__(self):
+        if self.was_edit:
+            self.obj.update_from_editmode()
+            _mode_set(self.obj, 'OBJECT')
+
+    def __exit__(self, *exc):
+        if self.was_edit:
+            _mode_set(self.obj, 'EDIT')
+
+
+def _mode_set(obj, mode):
+    vl = bpy.context.view_layer
+    prev = vl.objects.active
+    vl.objects.active = obj
+    try:
+        with bpy.context.temp_override(active_object=obj, object=obj):
+            bpy.ops.object.mode_set(mode=mode)
+    finally:
+        vl.objects.active = prev
+
+
+def corner_uvs(arrays, sm):
+    """Per-loop UVs (n_loops, 2) in [0, 1] from the core's per-corner atlas, and the per-corner
+    values used (m, 3, 2).
+
+    The core gives uv per triangle corner. Loops shared by the triangles of one polygon (quads,
+    ngons) must get one value. Where the seam (the path) or a pole falls inside a polygon, its
+    triangles disagree: each triangle is shifted by a whole period in u to agree with the
+    polygon's first triangle, the polygon as a whole takes the period shift that keeps it most
+    inside [0, 1], and a loop shared by several triangles takes their mean (this is where pole
+    corners, which take the mean theta of their triangle, are reconciled). Seams can only be
+    marked on real mesh edges, so a polygon crossed by the path (the path runs along a quad's
+    diagonal) cannot be split: what still sticks out of [0, 1] is clamped onto the seam line
+    (counted in the report as 'uv_clamped_loops'). Triangle meshes are written exactly.
+    """
+    T, L, P = arrays.triangles, arrays.loops, arrays.tri_polygon
+    m = len(T)
+    if sm.triangles.shape != (m, 3) or sm.uv.shape != (m, 3, 2):
+        raise MapError(f"core returned {len(sm.triangles)} triangles for {m} input triangles")
+    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    Tw = vm[T]
+    match = Tw[:, :, None] == np.asarray(sm.triangles)[:, None, :]
+    if not match.any(axis=2).all():
+        raise MapError("core triangles do not correspond to the input triangles")
+    j = match.argmax(axis=2)
+    uvc = np.asarray(sm.uv, dtype=np.float64)[np.arange(m)[:, None], j].copy()   # (m,3,2)
+    first = np.full(arrays.n_polygons, m, dtype=np.int64)
+    np.minimum.at(first, P, np.arange(m))
+    mu = uvc[:, :, 0].mean(axis=1)
+    off = np.round(mu - mu[first[P]])
+    uvc[:, :, 0] -= off[:, None]
+    lo = np.full(arrays.n_polygons, np.inf)
+    hi = np.full(arrays.n_polygons, -np.inf)
+    np.minimum.at(lo, P, uvc[:, :, 0].min(axis=1))
+    np.maximum.at(hi, P, uvc[:, :, 0].max(axis=1))
+    best, shift = None, np.zeros(arrays.n_polygons)
+    for sft in (0.0, -1.0, 1.0):
+        over = np.maximum(0.0, -(lo + sft)) + np.maximum(0.0, hi + sft - 1.0)
+        if best is None:
+            best = over
+        else:
+            better = over < best - 1e-12
+            shift[better], best = sft, np.where(better, over, best)
+    uvc[:, :, 0] += shift[P][:, None]
+    acc = np.zeros((arrays.n_loops, 2))
+    cnt = np.zeros(arrays.n_loops)
+    np.add.at(acc, L.ravel(), uvc.reshape(-1, 2))
+    np.add.at(cnt, L.ravel(), 1.0)
+    acc[cnt > 0] /= cnt[cnt > 0, None]
+    out = np.clip(acc, 0.0, 1.0)
+    corner_uvs.clamped = int((np.abs(out - acc) > 1e-9).any(axis=1).sum())
+    return out, uvc
+
+
+def polygon_labels(arrays, sm):
+    first = np.full(arrays.n_polygons, len(arrays.triangles), dtype=np.int64)
+    np.minimum.at(first, arrays.tri_polygon, np.arange(len(arrays.triangles)))
+    return np.asarray(sm.labels, dtype=np.int32)[first]
+
+
+def path_edge_mask(arrays, sm):
+    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    path = np.asarray(sm.path, dtype=np.int64)
+    n = int(max(vm.max(), path.max())) + 1
+    pe = np.sort(np.stack([path[:-1], path[1:]], axis=1), axis=1)
+    ew = np.sort(vm[arrays.edges], axis=1)
+    return np.isin(ew[:, 0] * n + ew[:, 1], pe[:, 0] * n + pe[:, 1])
+
+
+def ensure_basis(obj):
+    if obj.data.shape_keys is None:
+        obj.shape_key_add(name="Basis", from_mix=False)
+    return obj.data.shape_keys.reference_key
+
+
+def write_shape_key(obj, name, co):
+    """Create or replace shape key `name` with coordinates co (n,3), relative to the basis."""
+    co = np.asarray(co, dtype=np.float32)
+    if co.shape != (len(obj.data.vertices), 3) or not np.isfinite(co).all():
+        raise MapError(f"shape key {name!r}: bad coordinates {co.shape}")
+    basis = ensure_basis(obj)
+    kb = obj.data.shape_keys.key_blocks.get(name)
+    if kb is None:
+        kb = obj.shape_key_add(name=name, from_mix=False)
+    kb.relative_key = basis
+    kb.data.foreach_set("co", co.ravel())
+    obj.data.update()
+    return kb
+
+
+def write_map_outputs(obj, arrays, result):
+    """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the path seams (all checked first)."""
+    sm = result["surface"]
+    me = obj.data
+    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    # compute and check everything first
+    sphere = np.asarray(sm.sphere, dtype=np.float64)[vm]
+    if sphere.shape != arrays.vertices.shape or not np.isfinite(sphere).all():
+        raise MapError("core returned an invalid sphere image")
+    loop_uv, _ = corner_uvs(arrays, sm)
+    result["uv_clamped_loops"] = corner_uvs.clamped
+    if not np.isfinite(loop_uv).all():
+        raise MapError("core returned invalid atlas coordinates")
+    labels = polygon_labels(arrays, sm)
+    seams = path_edge_mask(arrays, sm)
+    if me.uv_layers.get(UV_NAME) is None and len(me.uv_layers) >= 8:
+        raise MapError("the mesh already has 8 UV maps (Blender's limit); remove one for 'DM Atlas'")
+    if len(me.vertices) != len(arrays.vertices):
+        raise MapError("the mesh changed while mapping; run Map again")
+    if me.shape_keys is not None and me.shape_keys.reference_key.name == SPHERE_KEY:
+        raise MapError(f"the reference (basis) shape key is named {SPHERE_KEY!r}; rename it first")
+    # write
+    with _ObjectMode(obj):
+        write_shape_key(obj, SPHERE_KEY, sphere)
+        active = me.uv_layers.active_index if len(me.uv_layers) else -1
+        uvl = me.uv_layers.get(UV_NAME) or me.uv_layers.new(name=UV_NAME, do_init=False)
+        uvl.data.foreach_set("uv", loop_uv.astype(np.float32).ravel())
+        if active >= 0:
+            me.uv_layers.active_index = active
+        att = me.attributes.get(PART_ATTR)
+        if att is not None and (att.domain != 'FACE' or att.data_type != 'INT'):
+            me.attributes.remove(att)
+            att = None
+        if att is None:
+            att = me.attributes.new(PART_ATTR, 'INT', 'FACE')
+        att.data.foreach_set("value", labels)
+        cur = np.zeros(len(me.edges), dtype=bool)
+        me.edges.foreach_get("use_seam", cur)
+        mine = np.asarray(me.get("dm_seams", []), dtype=np.int64)
+        mine = mine[mine < len(cur)]
+        cur[mine] = False                      # undo the seams we set last time
+        new = seams & ~cur
+        cur |= seams
+        me.edges.foreach_set("use_seam", cur)
+        me["dm_seams"] = [int(i) for i in np.flatnonzero(new)]
+        me.update()
+
+
+def write_path_curve(obj, pts, clearance, curvature, length, start, end):
+    """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space)."""
+    name = obj.name + PATH_SUFFIX
+    cob = bpy.data.objects.get(name)
+    if cob is not None and cob.get("dm_path_of") is None:
+        raise MapError(f"an object named {name!r} exists and is not a Domain Mapper path")
+    cu = bpy.data.curves.new(name, 'CURVE')
+    cu.dimensions = '3D'
+    sp = cu.splines.new('POLY')
+    sp.points.add(len(pts) - 1)
+    co4 = np.concatenate([pts, np.ones((len(pts), 1))], axis=1).astype(np.float32)
+    sp.points.foreach_set("co", co4.ravel())
+    cu.use_path = True
+    cu.path_duration = max(1, len(pts))
+    cu["dm_clearance"] = clearance.tolist()
+    cu["dm_curvature"] = curvature.tolist()
+    cu["dm_length"] = length
+    cu["dm_start"] = [float(x) for x in start]
+    cu["dm_end"] = [float(x) for x in end]
+    if cob is None:
+        cob = bpy.data.objects.new(name, cu)
+        cols = obj.users_collection or (bpy.context.scene.collection,)
+        cols[0].objects.link(cob)
+    else:
+        old = cob.data
+        cob.data = cu
+        if old.users == 0:
+            bpy.data.curves.remove(old)
+    cob["dm_path_of"] = obj.name
+    cob.parent = obj
+    cob.matrix_parent_inverse.identity()
+    cob.matrix_basis.identity()
+    obj["dm_path_report"] = json.dumps({"length": length, "samples": int(len(pts)),
+                                        "min_clearance": float(clearance.min()) if clearance.size else 0.0,
+                                        "max_curvature": float(curvature.max()) if curvature.size else 0.0})
+    return cob
+
+
+# -- shape-key animation ----------------------------------------------------------------------
+
+def _remove_fcurves(id_data, data_path):
+    ad = id_data.animation_data
+    if ad is None or ad.action is None:
+        return
+    bags = []
+    try:
+        from bpy_extras import anim_utils
+        slot = getattr(ad, "action_slot", None)
+        if hasattr(anim_utils, "action_get_channelbag_for_slot") and slot is not None:
+            cb = anim_utils.action_get_channelbag_for_slot(ad.action, slot)
+            if cb is not None:
+                bags.append(cb.fcurves)
+    except ImportError:
+        pass
+    if not bags and hasattr(ad.action, "fcurves"):
+        bags.append(ad.action.fcurves)
+    for fcs in bags:
+        for fc in [f for f in fcs if f.data_path == data_path]:
+            fcs.remove(fc)
+
+
+def _key_value(key, kb, frames_values):
+    dp = f'key_blocks["{kb.name}"].value'
+    _remove_fcurves(key, dp)
+    for f, v in frames_values:
+        kb.value = v
+        kb.keyframe_insert("value", frame=f)
+
+
+# -- atlas layout -----------------------------------------------------------------------------
+
+def atlas_segments(obj):
+    """Triangle edges of the 'DM Atlas' layout as (k,2,2) uv segments and their part (k,)."""
+    me = obj.data
+    uvl = me.uv_layers.get(UV_NAME)
+    if uvl is None:
+        raise MapError(f"{obj.name!r} has no '{UV_NAME}' UV map; run Map first")
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    uvl.data.foreach_get("uv", uv)
+    uv = uv.reshape(-1, 2).astype(np.float64)
+    me.calc_loop_triangles()
+    m = len(me.loop_triangles)
+    L = np.empty(3 * m, dtype=np.int32)
+    P = np.empty(m, dtype=np.int32)
+    me.loop_triangles.foreach_get("loops", L)
+    me.loop_triangles.foreach_get("polygon_index", P)
+    L = L.reshape(-1, 3)
+    att = me.attributes.get(PART_ATTR)
+    plab = np.full(len(me.polygons), 3, dtype=np.int32)
+    if att is not None and att.domain == 'FACE':
+        att.data.foreach_get("value", plab)
+    lab = plab[P]
+    seg = np.stack([uv[L], uv[np.roll(L, -1, axis=1)]], axis=2).reshape(-1, 2, 2)
+    return seg, np.repeat(lab, 3), uv[L], lab
