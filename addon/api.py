@@ -23,7 +23,7 @@ from .mesh_data import (LANDMARK_GROUP, MORPH_PREFIX, PART_ATTR, PATH_SUFFIX, SP
                         SPHERE_SUFFIX, UV_NAME, MapError, MeshArrays, _key_value, _ObjectMode,
                         atlas_segments, corner_uvs, ensure_basis, landmark_pairs, path_edge_mask,
                         pole_vertices, polygon_labels, world_to_object, write_map_outputs,
-                        write_path_curve, write_shape_key)
+                        write_overlay_object, write_path_curve, write_shape_key)
 
 
 def write_map(obj, arrays, result, options):
@@ -148,21 +148,41 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
     the common sphere (core.morph). With two_step also 'DM Morph:<target> sphere' for
     A -> sphere -> B.
 
-    Where the keys land (all in obj's object space):
-      - 'DM Morph:<target> sphere' is always obj's own sphere image, identical to its 'DM Sphere'
-        key: A -> sphere is a pure radial puff-up of A, with no rotation.
-      - space='OBJECT' ('Shape', default): the target's object-space shape brought rigidly into A's
-        sphere frame, p -> c_A + R^T (p - c_B) (core.morph.to_source_frame; R the alignment
-        rotation, c_A, c_B the sphere centres). B appears at its own size, where A is, centred
-        like A's sphere, with its poles / theta = 0 meridian on A's; sphere -> B then moves each
-        vertex nearly radially (no rotation swing).
-      - space='WORLD' ('In Place'): the target surface where the target stands in the scene. The
-        intermediate sphere stays A's own sphere, so the travel and turn to the target's place
-        happen in the sphere -> B half.
-    Either way the key is the target surface up to a rigid motion: in 'OBJECT' space,
-    c_B + R (key - c_A) lies exactly on the target's object-space surface."""
-    if not hasattr(core, "morph_targets"):
-        raise MapError("this build of the core has no morph_targets")
+    The last key is B as B is modelled (all keys in obj's object space):
+      - space='OBJECT' ('Shape', default): the target's object-space coordinates, unrotated: the
+        key lies exactly on the target's own surface, as if the target's mesh data were obj's.
+      - space='WORLD' ('In Place'): the target surface where the target stands in the scene.
+      - 'DM Morph:<target> sphere' is obj's own sphere image, identical to its 'DM Sphere' key
+        (A -> sphere is a pure radial puff-up of A).
+    The alignment rotation between the spheres only decides which point of B each vertex goes
+    to, and shows in the in-between frames of sphere -> B; it never turns the end shape."""
+    sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
+    try:
+        from ..core import morph as core_morph
+        mr = core_morph.morph(A, B, align="poles", landmarks=lm, report=False)
+    except (core.MeshError, ValueError, RuntimeError) as e:
+        raise MapError(f"morph failed: {e}") from None
+    pts = _target_space(obj, target, mr.points, space)
+    vm = _vertex_map(A, sa)
+    co = np.asarray(pts, dtype=np.float64)[vm]
+    mid = np.asarray(A.sphere, dtype=np.float64)[vm] if two_step else None
+    for arr in (co, mid):
+        if arr is not None and (arr.shape != sa.vertices.shape or not np.isfinite(arr).all()):
+            raise MapError("core returned invalid morph targets")
+    with _ObjectMode(obj):
+        kb = write_shape_key(obj, MORPH_PREFIX + target.name, co)
+        if mid is not None:
+            write_shape_key(obj, MORPH_PREFIX + target.name + SPHERE_SUFFIX, mid)
+    return kb
+
+
+def _vertex_map(sm, arrays):
+    return np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+
+
+def _two_maps(obj, target, use_landmarks, space, progress):
+    """Checked arguments and both mappings: (arrays A, map A, arrays B, map B, landmark pairs of
+    welded vertices or None)."""
     if target is None or target.type != 'MESH':
         raise MapError("the morph target must be a mesh object")
     if target == obj:
@@ -180,30 +200,41 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
     A, B = ra["surface"], rb["surface"]
     lm = landmark_pairs(obj, target) if use_landmarks else None
     if lm:
-        vma = np.asarray(A.vertex_map if A.vertex_map is not None else np.arange(len(sa.vertices)))
-        vmb = np.asarray(B.vertex_map if B.vertex_map is not None else np.arange(len(sb.vertices)))
+        vma, vmb = _vertex_map(A, sa), _vertex_map(B, sb)
         lm = [(int(vma[i]), int(vmb[j])) for i, j in lm]
-    try:
-        from ..core import morph as core_morph
-        mr = core_morph.morph(A, B, align="poles", landmarks=lm or None, report=False)
-    except (core.MeshError, ValueError, RuntimeError) as e:
-        raise MapError(f"morph failed: {e}") from None
+    return sa, A, sb, B, lm or None
+
+
+def _target_space(obj, target, P, space):
+    """Points P in the target's object space, as obj-space key coordinates: unchanged ('OBJECT',
+    B as modelled) or where the target stands ('WORLD')."""
+    P = np.asarray(P, dtype=np.float64)
     if space == 'WORLD':
         M = np.array(obj.matrix_world.inverted() @ target.matrix_world)
-        pts = np.asarray(mr.points, dtype=np.float64) @ M[:3, :3].T + M[:3, 3]
-    else:
-        pts = core_morph.to_source_frame(mr.points, mr.rotation, A, B)
-    vm = np.asarray(A.vertex_map if A.vertex_map is not None else np.arange(len(sa.vertices)))
-    co = np.asarray(pts, dtype=np.float64)[vm]
-    mid = np.asarray(A.sphere, dtype=np.float64)[vm] if two_step else None
-    for arr in (co, mid):
-        if arr is not None and (arr.shape != sa.vertices.shape or not np.isfinite(arr).all()):
-            raise MapError("core returned invalid morph targets")
-    with _ObjectMode(obj):
-        kb = write_shape_key(obj, MORPH_PREFIX + target.name, co)
-        if mid is not None:
-            write_shape_key(obj, MORPH_PREFIX + target.name + SPHERE_SUFFIX, mid)
-    return kb
+        P = P @ M[:3, :3].T + M[:3, 3]
+    return P
+
+
+def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT', progress=None):
+    """New object '<obj> to <target>' from the common refinement of both sphere maps
+    (core.overlay): its Basis is obj exactly, its key 'DM Morph:<target>' is the target exactly
+    (B as modelled: object space, or with space='WORLD' where it stands), with two_step also
+    'DM Morph:<target> sphere' (obj's sphere). obj's UV maps, materials, seams, sharp edges and
+    flat faces are carried; the target's UV maps come prefixed with its name and its material
+    index as the face attribute 'dm_material_b'. obj and target are not changed. Returns
+    (the new object, the overlay report)."""
+    sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
+    try:
+        from ..core.overlay import overlay
+        ov = overlay(A, B, align="poles", landmarks=lm, progress=progress)
+    except (core.MeshError, ValueError, RuntimeError, MemoryError) as e:
+        raise MapError(f"exact morph failed: {e}") from None
+    keys = [(MORPH_PREFIX + target.name, _target_space(obj, target, ov.vertices_b, space))]
+    if two_step:
+        sphere = np.asarray(A.center, float) + float(A.radius) * np.asarray(ov.directions)
+        keys.insert(0, (MORPH_PREFIX + target.name + SPHERE_SUFFIX, sphere))
+    cob = write_overlay_object(obj, target, sa, A, sb, B, ov, keys)
+    return cob, ov.report
 
 
 def carry_objects(domain_obj, objects):

@@ -385,3 +385,161 @@ def atlas_segments(obj):
     lab = plab[P]
     seg = np.stack([uv[L], uv[np.roll(L, -1, axis=1)]], axis=2).reshape(-1, 2, 2)
     return seg, np.repeat(lab, 3), uv[L], lab
+
+
+# -- the exact-morph object -------------------------------------------------------------------
+
+EXACT_TAG = "dm_exact_of"
+MATERIAL_B_ATTR = "dm_material_b"
+UV_LIMIT = 8          # Blender's limit of UV maps per mesh
+
+
+def _core_corner_loops(arrays, sm, who):
+    """(m,3) loop of each corner of the core's triangles sm.triangles[f, c] (the core keeps the
+    loop triangles in order but may start each at another corner and welds split vertices)."""
+    T, L = arrays.triangles, arrays.loops
+    St = np.asarray(sm.triangles)
+    if St.shape != T.shape:
+        raise MapError(f"{who}: the core returned {len(St)} triangles for {len(T)} loop triangles")
+    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    match = vm[T][:, :, None] == St[:, None, :]            # (m, loop corner j, core corner c)
+    if not match.any(axis=1).all():
+        raise MapError(f"{who}: core triangles do not correspond to the mesh's triangles")
+    return L[np.arange(len(T))[:, None], match.argmax(axis=1)], vm
+
+
+def _loop_layers(me, cl):
+    """{uv map name: (m,3,2) uv per core triangle corner}."""
+    out = {}
+    for uvl in me.uv_layers:
+        uv = np.empty(2 * len(me.loops), dtype=np.float32)
+        uvl.data.foreach_get("uv", uv)
+        out[uvl.name] = uv.reshape(-1, 2).astype(np.float64)[cl]
+    return out
+
+
+def _bool_attr(me, name, domain, n):
+    att = me.attributes.get(name)
+    v = np.zeros(n, dtype=bool)
+    if att is not None and att.domain == domain and att.data_type == 'BOOLEAN':
+        att.data.foreach_get("value", v)
+    return v
+
+
+def _polygon_ints(me, prop):
+    v = np.zeros(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get(prop, v)
+    return v
+
+
+def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
+    """Create (or replace our own) object '<obj> to <target>' from the overlay `ov` of the maps
+    A (of obj, arrays sa) and B (of target, arrays sb): Basis = ov.vertices_a, then the shape
+    keys `keys` [(name, (k,3) coordinates)], obj's UV maps / materials / seams / sharp edges /
+    flat faces, the target's UV maps (prefixed '<target> ') and material index ('dm_material_b').
+    Everything is computed and checked before anything is created."""
+    from ..core.overlay import carried_edges
+    name = f"{obj.name} to {target.name}"
+    old = bpy.data.objects.get(name)
+    if old is not None and old.get(EXACT_TAG) is None:
+        raise MapError(f"an object named {name!r} exists and is not a Domain Mapper exact morph")
+    V = np.asarray(ov.vertices_a, dtype=np.float64)
+    T = np.asarray(ov.triangles, dtype=np.int64)
+    fa, fb = np.asarray(ov.face_a), np.asarray(ov.face_b)
+    for kname, co in keys:
+        if np.shape(co) != V.shape or not np.isfinite(co).all():
+            raise MapError(f"shape key {kname!r}: bad coordinates {np.shape(co)}")
+    if not np.isfinite(V).all():
+        raise MapError("the overlay has invalid vertices")
+    mea, meb = obj.data, target.data
+    cla, vma = _core_corner_loops(sa, A, repr(obj.name))
+    clb, vmb = _core_corner_loops(sb, B, repr(target.name))
+    uvs = []
+    for nm, uvc in _loop_layers(mea, cla).items():
+        uvs.append((nm, np.einsum("tkc,tcd->tkd", ov.corner_bary_a, uvc[fa])))
+    skipped = []
+    for nm, uvc in _loop_layers(meb, clb).items():
+        full = f"{target.name} {nm}"
+        if len(uvs) >= UV_LIMIT:
+            skipped.append(full)
+            continue
+        uvs.append((full, np.einsum("tkc,tcd->tkd", ov.corner_bary_b, uvc[fb])))
+    poly_a, poly_b = sa.tri_polygon[fa], sb.tri_polygon[fb]
+    mat_a = _polygon_ints(mea, "material_index")[poly_a]
+    mat_b = _polygon_ints(meb, "material_index")[poly_b]
+    smooth = np.zeros(len(mea.polygons), dtype=bool)
+    mea.polygons.foreach_get("use_smooth", smooth)
+    smooth = smooth[poly_a]
+    marks = {}
+    seam = np.zeros(len(mea.edges), dtype=bool)
+    mea.edges.foreach_get("use_seam", seam)
+    for attr, mask in (("seam", seam), ("sharp_edge", _bool_attr(mea, "sharp_edge", 'EDGE', len(mea.edges)))):
+        if mask.any():
+            marks[attr] = carried_edges(ov, vma[sa.edges[mask]], side="a")
+    # create
+    me = bpy.data.meshes.new(name)
+    try:
+        k, t = len(V), len(T)
+        me.vertices.add(k)
+        me.vertices.foreach_set("co", V.astype(np.float32).ravel())
+        me.loops.add(3 * t)
+        me.loops.foreach_set("vertex_index", T.astype(np.int32).ravel())
+        me.polygons.add(t)
+        me.polygons.foreach_set("loop_start", np.arange(0, 3 * t, 3, dtype=np.int32))
+        me.update(calc_edges=True)
+        for mat in mea.materials:
+            me.materials.append(mat)
+        me.polygons.foreach_set("material_index", mat_a.astype(np.int32))
+        me.polygons.foreach_set("use_smooth", smooth)
+        att = me.attributes.new(MATERIAL_B_ATTR, 'INT', 'FACE')
+        att.data.foreach_set("value", mat_b.astype(np.int32))
+        for nm, uv in uvs:
+            uvl = me.uv_layers.new(name=nm, do_init=False)
+            uvl.data.foreach_set("uv", uv.reshape(-1, 2).astype(np.float32).ravel())
+        if uvs:
+            me.uv_layers.active_index = 0
+        if marks:
+            E = np.empty(2 * len(me.edges), dtype=np.int32)
+            me.edges.foreach_get("vertices", E)
+            E = np.sort(E.reshape(-1, 2).astype(np.int64), axis=1)
+            ek = E[:, 0] * k + E[:, 1]
+            order = np.argsort(ek)
+            for attr, oe in marks.items():
+                q = oe[:, 0] * k + oe[:, 1]
+                pos = order[np.searchsorted(ek, q, sorter=order)]
+                mask = np.zeros(len(E), dtype=bool)
+                mask[pos[ek[pos] == q]] = True
+                if attr == "seam":
+                    me.edges.foreach_set("use_seam", mask)
+                else:
+                    a = me.attributes.new("sharp_edge", 'BOOLEAN', 'EDGE')
+                    a.data.foreach_set("value", mask)
+        me.update()
+        if old is None:
+            cob = bpy.data.objects.new(name, me)
+            cols = obj.users_collection or (bpy.context.scene.collection,)
+            cols[0].objects.link(cob)
+        else:
+            cob, prev = old, old.data
+            if prev.shape_keys is not None:
+                cob.shape_key_clear()
+            cob.data = me
+            if prev.users == 0:
+                bpy.data.meshes.remove(prev)
+        cob.matrix_world = obj.matrix_world.copy()
+        cob.shape_key_add(name="Basis", from_mix=False)
+        for kname, co in keys:
+            write_shape_key(cob, kname, co)
+    except Exception:
+        if me.users == 0:
+            bpy.data.meshes.remove(me)
+        raise
+    cob[EXACT_TAG] = obj.name
+    cob["dm_exact_target"] = target.name
+    rep = ov.report
+    cob["dm_overlay_report"] = json.dumps({
+        "vertices": int(rep["vertices"]), "triangles": int(rep["triangles"]),
+        "crossings": int(rep["crossings"]), "seconds": float(rep["seconds"]["total"]),
+        "perturbation_deg": float(np.degrees(rep["perturbation"][-1]["angle"])),
+        "skipped_uv_maps": skipped})
+    return cob

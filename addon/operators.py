@@ -243,8 +243,8 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
                            description="Also write 'DM Morph:<target> sphere' (this object's own sphere) for A -> sphere -> B")
     use_landmarks: BoolProperty(name="Landmarks", default=True,
                                 description="Align with the 'DM Landmark' vertex groups of both objects")
-    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target's shape at its own size, where this object is: "
-                                                                 "centred on this object's sphere, poles aligned with it"),
+    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target as modelled: its object-space coordinates, "
+                                                                 "at this object's place, not turned by the alignment"),
                                              ("WORLD", "In Place", "Land on the target where it stands in the scene")),
                         default="OBJECT",
                         description="Where the morph lands; the two-step sphere key is always this object's own sphere")
@@ -272,6 +272,47 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         self.report({'INFO'}, f"Wrote shape key {kb.name!r}" + (f"; carried {len(carried)} objects" if carried else ""))
+        return {'FINISHED'}
+
+
+class DMAP_OT_morph_exact(bpy.types.Operator):
+    """Exact morph into another mesh of any topology: a NEW object '<active> to <target>' built from the overlay of both sphere maps, whose Basis is the active mesh exactly and whose key 'DM Morph:<target>' is the target exactly. Both objects stay unchanged"""
+    bl_idname = "dmap.morph_exact"
+    bl_label = "Exact Morph (New Object)"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    target: StringProperty(name="Target", default="", description="Name of the target mesh object")
+    two_step: BoolProperty(name="Two-step", default=False,
+                           description="Also write 'DM Morph:<target> sphere' (the active object's sphere) for A -> sphere -> B")
+    use_landmarks: BoolProperty(name="Landmarks", default=True,
+                                description="Align with the 'DM Landmark' vertex groups of both objects")
+    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target as modelled (its object-space coordinates)"),
+                                             ("WORLD", "In Place", "The target where it stands in the scene")),
+                        default="OBJECT", description="Where the last key lands")
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_mesh(cls, context):
+            return False
+        if context.active_object.mode != 'OBJECT':
+            cls.poll_message_set("Switch to Object Mode")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = context.active_object
+        tgt = bpy.data.objects.get(self.target)
+        if tgt is None:
+            self.report({'ERROR'}, f"target object {self.target!r} not found")
+            return {'CANCELLED'}
+        try:
+            cob, rep = api.morph_exact(obj, tgt, two_step=self.two_step, use_landmarks=self.use_landmarks,
+                                       space=self.space)
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Created {cob.name!r}: {rep['triangles']} triangles "
+                              f"({rep['crossings']} edge crossings) in {rep['seconds']['total']:.1f} s")
         return {'FINISHED'}
 
 
@@ -310,4 +351,4 @@ class DMAP_OT_export_atlas(bpy.types.Operator):
 
 
 CLASSES = (DMAP_OT_map_domain, DMAP_OT_plan_path, DMAP_OT_animate_morph, DMAP_OT_morph_to_target,
-           DMAP_OT_export_atlas)
+           DMAP_OT_morph_exact, DMAP_OT_export_atlas)

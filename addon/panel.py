@@ -111,12 +111,15 @@ class DMAP_PT_panel(bpy.types.Panel):
         box.prop(s, "target")
         box.prop(s, "two_step")
         box.prop(s, "use_landmarks")
-        row = box.row()
+        row = box.row(align=True)
         row.enabled = s.target is not None
-        op = row.operator("dmap.morph_to_target", text="Morph to Target", icon='SHAPEKEY_DATA')
-        if s.target is not None:
-            op.target = s.target.name
-        op.two_step, op.use_landmarks = s.two_step, s.use_landmarks
+        # in place keeps this object's own mesh; exact builds a new object from both meshes
+        for idname, text, icon in (("dmap.morph_to_target", "Morph to Target", 'SHAPEKEY_DATA'),
+                                   ("dmap.morph_exact", "Exact Morph", 'MOD_DATA_TRANSFER')):
+            op = row.operator(idname, text=text, icon=icon)
+            if s.target is not None:
+                op.target = s.target.name
+            op.two_step, op.use_landmarks = s.two_step, s.use_landmarks
         row = box.row(align=True)
         row.prop(s, "frame_start")
         row.prop(s, "frame_end")

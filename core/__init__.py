@@ -8,6 +8,7 @@ from .surface import SurfaceMap, map_surface, SOUTH_CAP, NORTH_CAP, PEEL, SHELL,
 
 from .domain import DomainMap, Path, map_domain
 from .morph import morph_targets
+from .overlay import Overlay, overlay
 
 __all__ = ["MeshError", "SurfaceMap", "map_surface", "SOUTH_CAP", "NORTH_CAP", "PEEL", "SHELL",
-           "PART_NAMES", "DomainMap", "Path", "map_domain", "morph_targets"]
+           "PART_NAMES", "DomainMap", "Path", "map_domain", "morph_targets", "overlay", "Overlay"]

@@ -19,20 +19,11 @@ The result is one point on the target surface per source vertex: a shape key on 
 even when A and B have different vertex counts and connectivity.
 
 Frames.  ``points`` (and ``morph_targets``) are in the *target's* coordinates: they lie exactly on
-the target surface as given.  A shape key on A wants them in *A's* coordinates instead, where A's
-own sphere image ``source.sphere`` lives.  ``to_source_frame`` (and ``MorphResult.source_points``)
-applies the rigid map  x -> c_A + R^T (x - c_B):  the alignment rotation is undone about the target
-sphere's centre c_B, and c_B lands on the source sphere's centre c_A.  It is rigid (no scaling), so
-B keeps its own size and shape; it arrives centred like A's sphere with its poles and theta = 0
-meridian on A's.  The two-step morph A -> sphere -> B is then
-
-    A  ->  source.sphere (A's own sphere, same as its 'DM Sphere' key)  ->  source_points
-
-and no vertex swings: on the first half each vertex moves radially from its own position to its own
-sphere direction u, on the second half from c_A + r_A u to c_A + R^T (p - c_B), whose direction
-R^T (p - c_B)/|p - c_B| differs from u only by the target map's own angular distortion.
-(``sphere_points`` -> ``points`` is the same pair expressed in the target's frame; pairing A's
-basis with ``sphere_points`` mixes frames and makes the first half rotate by R.)
+the target surface as given, i.e. B as B is modelled, and that is what the add-on's last shape key
+uses (issue 9: the alignment rotation decides the correspondence and shows in the in-between
+frames, never in the end shape).  ``to_source_frame`` (and ``MorphResult.source_points``) is the
+rigid map  x -> c_A + R^T (x - c_B)  into A's sphere frame (the alignment undone about c_B, c_B
+moved onto c_A), for callers that want B posed like A's sphere; it is not the end shape.
 
 ``morph_targets`` returns the points only (the API external checks call); ``morph`` returns a
 ``MorphResult`` with the rotation and a report (landmark residuals, coverage gap, ray-location
@@ -44,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from .volume import inv3, det3
 
-__all__ = ["morph_targets", "morph", "MorphResult", "pole_frame", "locate_on_sphere", "to_source_frame",
+__all__ = ["morph_targets", "morph", "MorphResult", "alignment", "pole_frame", "locate_on_sphere", "to_source_frame",
            "closest_point_on_triangles", "point_mesh_distance", "coverage_gap"]
 
 _EPS_COEF = 1e-12     # ray/triangle inclusion slack on the vertex-basis coefficients
@@ -431,6 +422,31 @@ def coverage_gap(points, source_triangles, target_vertices):
 # ----------------------------------------------------------------------------------------------
 # public API
 
+def alignment(source, target, *, align="poles", landmarks=None):
+    """The rotation R (source unit directions -> target unit directions) of ``morph``, and its
+    report entries (align, landmarks, rotation_angle_deg). Shared with ``core.overlay``."""
+    Us, Ut = _directions(source), _directions(target)
+    rep = {}
+    R_poles = _poles_rotation(source, target)
+    if landmarks is not None and len(landmarks):
+        R, linfo = _landmark_rotation(source, target, Us, Ut, landmarks, R_poles)
+        rep["align"] = "landmarks"
+        rep["landmarks"] = linfo
+    elif align == "poles":
+        R = R_poles
+        rep["align"] = "poles"
+    elif align == "none":
+        # For maps already expressed in one common frame (e.g. both built with the same axis).
+        R = np.eye(3)
+        rep["align"] = "none"
+    elif align == "landmarks":
+        raise ValueError("align='landmarks' needs landmarks=[(source vertex, target vertex), ...]")
+    else:
+        raise ValueError(f"unknown align {align!r}: use 'poles', 'none' or pass landmarks")
+    rep["rotation_angle_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return R, rep
+
+
 def to_source_frame(X, rotation, source, target):
     """Target-frame positions X (n,3) in the source's sphere frame: c_A + R^T (X - c_B).
 
@@ -469,23 +485,8 @@ def morph(source, target, *, align="poles", landmarks=None, report=True):
     Vt = np.asarray(target.vertices, float)
     Tt = np.asarray(target.triangles, int)
     rep = {"n_source": len(Us), "n_target": len(Ut)}
-    R_poles = _poles_rotation(source, target)
-    if landmarks is not None and len(landmarks):
-        R, linfo = _landmark_rotation(source, target, Us, Ut, landmarks, R_poles)
-        rep["align"] = "landmarks"
-        rep["landmarks"] = linfo
-    elif align == "poles":
-        R = R_poles
-        rep["align"] = "poles"
-    elif align == "none":
-        # For maps already expressed in one common frame (e.g. both built with the same axis).
-        R = np.eye(3)
-        rep["align"] = "none"
-    elif align == "landmarks":
-        raise ValueError("align='landmarks' needs landmarks=[(source vertex, target vertex), ...]")
-    else:
-        raise ValueError(f"unknown align {align!r}: use 'poles', 'none' or pass landmarks")
-    rep["rotation_angle_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    R, arep = alignment(source, target, align=align, landmarks=landmarks)
+    rep.update(arep)
 
     D = Us @ R.T
     tri, bary, stats = locate_on_sphere(D, Ut, Tt)

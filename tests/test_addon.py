@@ -242,11 +242,9 @@ def test_morph_to_target_two_step_and_landmarks():
     A, B = ra["surface"], rb["surface"]
     mr = core.morph.morph(A, B, report=False)
     np.testing.assert_array_equal(mr.points, core.morph_targets(A, B))
-    # the key is the target surface brought rigidly into A's sphere frame: c_A + R^T (p - c_B)
-    np.testing.assert_allclose(P, mr.source_points[A.vertex_map], atol=1e-5)
-    back = B.center + (P - A.center) @ mr.rotation.T
-    # back on the cube's surface (object space of the cube: |coordinate|max == 1)
-    np.testing.assert_allclose(np.abs(back).max(axis=1), 1.0, atol=1e-5)
+    # the key is B as B is modelled: the cube's object-space points, not turned by the alignment
+    np.testing.assert_allclose(P, mr.points[A.vertex_map], atol=1e-5)
+    np.testing.assert_allclose(np.abs(P).max(axis=1), 1.0, atol=1e-5)   # on the cube |x|max == 1
     # the intermediate key is A's own sphere (its 'DM Sphere' key)
     np.testing.assert_allclose(H.key_coords(src, f"DM Morph:{cube.name} sphere"),
                                A.sphere[A.vertex_map], atol=1e-6)
@@ -270,11 +268,12 @@ def _deg(a, b):
     return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(a), _unit(b)), -1, 1)))
 
 
-def test_two_step_morph_star_to_maze_has_no_swing():
-    """Regression (demo star -> maze): the 'sphere' key was the rotated source image on the
-    TARGET's sphere (radius 1.6, directions at mean cosine -0.27 from the star's own), so the
-    star -> sphere half swung through itself. Now it is the star's own sphere and the final key
-    sits in the star's sphere frame."""
+def test_two_step_morph_star_to_maze_ends_on_the_maze_as_modelled():
+    """Regressions (demo star -> maze): the 'sphere' key was the rotated source image on the
+    TARGET's sphere, so the star -> sphere half swung through itself; now it is the star's own
+    sphere. And (issue 9, horseshoe -> cactus) the last key was the target turned by the
+    pole-alignment rotation, 0.34 of the diagonal off the target's own surface; now it is the
+    target as modelled (object space), or where it stands ('In Place')."""
     from demo_scenes import blend_demo, domains
     a = blend_demo.object_from_arrays("star", *domains.star(3))
     b = blend_demo.object_from_arrays("maze", *domains.maze(), location=(3.0, 0.0, 0.0))
@@ -293,17 +292,16 @@ def test_two_step_morph_star_to_maze_has_no_swing():
     cos = np.einsum("ij,ij->i", _unit(mid - cA), _unit(own - cA))
     assert cos.mean() > 0.99, cos.mean()
     np.testing.assert_allclose(np.linalg.norm(mid - cA, axis=1), A.radius, rtol=1e-4)
-    # no swing on sphere -> maze: each vertex keeps (nearly) its direction from the centre
-    swing = _deg(mid - cA, fin - cA)
-    assert swing.mean() < 30.0, swing.mean()
-    # and A -> sphere is a puff-up, not a turn through the object
+    # A -> sphere is a puff-up, not a turn through the object
     assert _deg(H.key_coords(a, "Basis") - cA, mid - cA).mean() < 30.0
-    # the single-step key is the maze's object-space surface after c_B + R (key - c_A)
-    mr = core.morph.morph(A, B, report=False)
-    back = B.center + (fin - cA) @ mr.rotation.T
+    # the last key lies on the maze's own object-space surface, unrotated
     diag = float(np.linalg.norm(sb.vertices.max(0) - sb.vertices.min(0)))
-    d = core.morph.point_mesh_distance(back, sb.vertices, sb.triangles)
+    d = core.morph.point_mesh_distance(fin, sb.vertices, sb.triangles)
     assert d.max() < 1e-5 * diag, d.max() / diag
+    # (the old key, turned by the alignment, is far off it: the test can tell them apart)
+    mr = core.morph.morph(A, B, report=False)
+    old = core.morph.to_source_frame(mr.points, mr.rotation, A, B)
+    assert core.morph.point_mesh_distance(old, sb.vertices, sb.triangles).max() > 0.05 * diag
     # 'In Place': the key lands on the maze where it stands; the sphere key stays the star's own
     assert bpy.ops.dmap.morph_to_target(target=b.name, two_step=True, space='WORLD') == {'FINISHED'}
     fin_w = H.key_coords(a, f"DM Morph:{b.name}")

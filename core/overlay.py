@@ -1,0 +1,429 @@
+"""Exact morph between two meshes of any topology: the common refinement of their sphere maps.
+
+The paper (Patro, Voruganti, Dasgupta, Basu, "Domain Mapping using Nonlinear Finite Element
+Formulation", Sec. 1 and its morphing example) morphs through the common sphere; ``core.morph``
+samples B at A's vertices only, so B's own features between them are lost.  Here, as in Kent,
+Carlson & Parent (1992) and Alexa (1999), the two spherical triangulations are overlaid: every
+overlay face lies inside one face of A and one face of B, so placing its corners by barycentric
+coordinates in A's face reproduces A exactly, and in B's face reproduces B exactly.
+
+Construction (all vectorized over candidate face pairs, no loop per face):
+1. A's unit sphere image is turned onto B's by the same alignment as ``core.morph``
+   (``morph.alignment``: poles, or landmarks), then by a tiny deterministic rotation, so that no
+   vertex of one mesh lies on an edge or a vertex of the other (symbolic degeneracies of the
+   alignment: coincident poles, identical meshes).
+2. Candidate pairs (face of A, face of B) come from KD-trees over face centroids, by bounding caps.
+3. One orientation predicate per (edge, point) pair: det(lo, hi, x) = (lo x hi) . x with the edge's
+   endpoints in index order, so every face pair that looks at the same edge and point sees the
+   same number.  A point is inside a face when it is left of its three edges; an A edge crosses a
+   B edge when each separates the other's endpoints.  If any predicate is within ``_TOL`` of zero
+   the tiny rotation is changed (a few fixed axes) and the predicates recomputed.
+4. Each face pair's intersection is a convex spherical polygon whose corners are: A corners inside
+   the B face, B corners inside the A face, and edge crossings (at most 6).  The corners are sorted
+   by angle and the polygon fanned into triangles.  Corners are identified globally by their
+   combinatorial key (A vertex, B vertex, or (A edge, B edge)), so the result is one closed mesh.
+5. Barycentrics come from the same predicates (a crossing of arc p-q by the plane of r-s is
+   |d_q| p + |d_p| q), so vertices on a shared edge get identical positions in both faces.
+
+The result is checked before it is returned: closed and manifold, Euler characteristic 2, no flipped
+or degenerate triangle on the sphere, total solid angle 4 pi, every vertex of A and of B present.
+"""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .mesh import MeshError, edge_table
+from .morph import _axis_angle, _bbox_diag, _directions, alignment
+
+__all__ = ["overlay", "Overlay", "carried_edges"]
+
+_TOL = 1e-13          # |predicate| below this (unit vectors) counts as degenerate
+_PERTURB = 1e-5       # radians of the deterministic tiny rotation of A's sphere image
+# generic axes (no symmetry axis of a cube, an icosahedron or a body of revolution)
+_AXES = np.array([[0.3128, 0.7431, 0.5915], [-0.6843, 0.2254, 0.6935],
+                  [0.1852, -0.8869, 0.4232], [0.8314, 0.1277, -0.5408]])
+_CHUNK = 200_000      # face pairs per vectorized batch (bounds memory at ~0.5 GB)
+
+KIND_A, KIND_B, KIND_CROSS = 0, 1, 2
+
+
+@dataclass
+class Overlay:
+    vertices_a: np.ndarray      # (k,3) positions on A (A's coordinates)
+    vertices_b: np.ndarray      # (k,3) positions on B (B's coordinates)
+    triangles: np.ndarray       # (t,3) outward
+    face_a: np.ndarray          # (t,) A face containing each triangle
+    face_b: np.ndarray          # (t,) B face containing each triangle
+    bary_a: np.ndarray          # (k,3) barycentrics of each vertex in A face vface_a
+    bary_b: np.ndarray          # (k,3) barycentrics of each vertex in B face vface_b
+    vface_a: np.ndarray         # (k,)
+    vface_b: np.ndarray         # (k,)
+    corner_bary_a: np.ndarray   # (t,3,3) barycentrics of each triangle corner in face_a
+    corner_bary_b: np.ndarray   # (t,3,3) the same in face_b
+    directions: np.ndarray      # (k,3) unit directions on A's sphere (A's frame)
+    kind: np.ndarray            # (k,) KIND_A, KIND_B or KIND_CROSS
+    source: np.ndarray          # (k,2) (A vertex, -1), (-1, B vertex) or (A edge, B edge)
+    edges_a: np.ndarray         # (ea,2) A's edges (the ids in `source`)
+    edges_b: np.ndarray         # (eb,2) B's edges
+    rotation: np.ndarray        # (3,3) A directions -> B directions (alignment and perturbation)
+    report: dict = field(default_factory=dict)
+
+
+def _cross(a, b):
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _dot(a, b):
+    # fixed summation order: the same (edge, point) gives bit-identical predicates everywhere
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+class _Side:
+    """One mesh on the unit sphere: directions, faces, edge table, per-face edge ids and signs."""
+
+    def __init__(self, U, T):
+        self.U, self.T = U, T
+        self.edges, self.tri_edge, counts, _ = edge_table(T)
+        if (counts != 2).any():
+            raise MeshError(f"the map's mesh is not closed: {int((counts != 2).sum())} edges "
+                            f"without exactly two faces")
+        self.tri_sign = np.where(T < np.roll(T, -1, axis=1), 1.0, -1.0)   # edge i runs lo -> hi?
+        self.normal = _cross(U[self.edges[:, 0]], U[self.edges[:, 1]])  # plane of edge lo -> hi
+        c = U[T].sum(axis=1)
+        self.centroid = _unit(c)
+        self.radius = np.linalg.norm(U[T] - self.centroid[:, None], axis=2).max(axis=1)
+        self.det = _dot(U[T[:, 0]], _cross(U[T[:, 1]], U[T[:, 2]]))
+
+
+def _candidates(A, B):
+    """Face pairs whose bounding caps meet (chord distance of centroids <= sum of radii). Faces are
+    bucketed by radius (powers of two) so a few large faces do not widen every query."""
+    la = np.floor(np.log2(np.maximum(A.radius, 1e-12))).astype(int)
+    lb = np.floor(np.log2(np.maximum(B.radius, 1e-12))).astype(int)
+    out_a, out_b = [], []
+    treesB = {}
+    for ka in np.unique(la):
+        ia = np.flatnonzero(la == ka)
+        ta = cKDTree(A.centroid[ia])
+        for kb in np.unique(lb):
+            if kb not in treesB:
+                ib = np.flatnonzero(lb == kb)
+                treesB[kb] = (ib, cKDTree(B.centroid[ib]))
+            ib, tb = treesB[kb]
+            r = float(A.radius[ia].max() + B.radius[ib].max()) * (1 + 1e-9) + 4 * _PERTURB
+            m = ta.sparse_distance_matrix(tb, r, output_type="ndarray")
+            i, j = ia[m["i"]], ib[m["j"]]
+            keep = m["v"] <= (A.radius[i] + B.radius[j]) * (1 + 1e-9) + 4 * _PERTURB
+            out_a.append(i[keep])
+            out_b.append(j[keep])
+    return np.concatenate(out_a), np.concatenate(out_b)
+
+
+def _predicates(A, B, fa, fb):
+    """DB[c, j, i] = det(B edge j of fb, A corner i of fa) oriented along the face, and
+    DA[c, i, j] = det(A edge i of fa, B corner j of fb)."""
+    pa = A.U[A.T[fa]]                     # (c,3,3) corner i
+    pb = B.U[B.T[fb]]
+    NB = B.normal[B.tri_edge[fb]] * B.tri_sign[fb][..., None]      # (c,3 edges,3)
+    NA = A.normal[A.tri_edge[fa]] * A.tri_sign[fa][..., None]
+    DB = _dot(NB[:, :, None, :], pa[:, None, :, :])                # (c, j, i)
+    DA = _dot(NA[:, :, None, :], pb[:, None, :, :])                # (c, i, j)
+    return pa, pb, DA, DB
+
+
+def _pair_polygons(A, B, fa, fb, nA, nB, nEB):
+    """Triangles of the intersection polygons of the face pairs (fa, fb)."""
+    c = len(fa)
+    pa, pb, DA, DB = _predicates(A, B, fa, fb)
+    nxt = np.array([1, 2, 0])
+    inA = (DB > 0).all(axis=1)            # (c, i) A corner i inside B face
+    inB = (DA > 0).all(axis=1)            # (c, j) B corner j inside A face
+    sB = DB > 0                           # side of A corner i w.r.t. B edge j: (c, j, i)
+    sA = DA > 0                           # side of B corner j w.r.t. A edge i: (c, i, j)
+    # A edge i = (a_i, a_i+1), B edge j = (b_j, b_j+1)
+    dp = DB.transpose(0, 2, 1)                            # (c, i, j): B edge j vs a_i
+    dq = DB[:, :, nxt].transpose(0, 2, 1)                 # B edge j vs a_i+1
+    er = DA                                               # A edge i vs b_j
+    es = DA[:, :, nxt]                                    # A edge i vs b_j+1
+    crosses = ((sB.transpose(0, 2, 1) != sB[:, :, nxt].transpose(0, 2, 1))
+               & (sA != sA[:, :, nxt]))
+    wq, wp = np.abs(dq), np.abs(dp)                       # weights of a_i, a_i+1
+    xA = wq[..., None] * pa[:, :, None, :] + wp[..., None] * pa[:, nxt][:, :, None, :]
+    ws, wr = np.abs(es), np.abs(er)                       # weights of b_j, b_j+1
+    xB = ws[..., None] * pb[:, None, :, :] + wr[..., None] * pb[:, nxt][:, None, :, :]
+    crosses &= _dot(xA, xB) > 0           # the arcs meet here, not at the antipode
+    # 15 slots per pair: 3 A corners, 3 B corners, 9 crossings (i, j)
+    valid = np.concatenate([inA, inB, crosses.reshape(c, 9)], axis=1)
+    k = valid.sum(axis=1)
+    bad = (k > 0) & ((k < 3) | (k > 6))
+    if bad.any():
+        raise MeshError(f"overlay: {int(bad.sum())} face pairs meet in a polygon with "
+                        f"{sorted(set(k[bad].tolist()))} corners (not a convex polygon); the maps "
+                        f"are not bijective there")
+    keep = k >= 3
+    if not keep.any():
+        return None
+    idx = np.flatnonzero(keep)
+    c2 = len(idx)
+    fa, fb, valid, k = fa[idx], fb[idx], valid[idx], k[idx]
+    pa, pb, DA, DB = pa[idx], pb[idx], DA[idx], DB[idx]
+    wq, wp, ws, wr = wq[idx], wp[idx], ws[idx], wr[idx]
+    X = np.concatenate([pa, pb, _unit(xA[idx]).reshape(c2, 9, 3)], axis=1)       # (c,15,3)
+    eye = np.eye(3)
+    # barycentrics in the A face: coefficient of a_0 is det(a_1, a_2, x) = DA edge 1, and so on
+    ba = np.zeros((c2, 15, 3))
+    ba[:, :3] = eye
+    ba[:, 3:6] = DA[:, [1, 2, 0], :].transpose(0, 2, 1)
+    bb = np.zeros((c2, 15, 3))
+    bb[:, 3:6] = eye
+    bb[:, :3] = DB[:, [1, 2, 0], :].transpose(0, 2, 1)
+    ii, jj = np.divmod(np.arange(9), 3)
+    cr_a = np.zeros((c2, 3, 3, 3))
+    cr_a[:, ii, jj, ii] = wq.reshape(c2, 9)
+    cr_a[:, ii, jj, nxt[ii]] = wp.reshape(c2, 9)
+    cr_b = np.zeros((c2, 3, 3, 3))
+    cr_b[:, ii, jj, jj] = ws.reshape(c2, 9)
+    cr_b[:, ii, jj, nxt[jj]] = wr.reshape(c2, 9)
+    ba[:, 6:] = cr_a.reshape(c2, 9, 3)
+    bb[:, 6:] = cr_b.reshape(c2, 9, 3)
+    ba /= np.where(valid, ba.sum(axis=2), 1.0)[..., None]
+    bb /= np.where(valid, bb.sum(axis=2), 1.0)[..., None]
+    ea = A.tri_edge[fa]                                    # (c,3)
+    eb = B.tri_edge[fb]
+    key = np.concatenate([A.T[fa], nA + B.T[fb],
+                          nA + nB + (ea[:, ii] * nEB + eb[:, jj])], axis=1).astype(np.int64)
+    kind = np.concatenate([np.zeros(3, int), np.ones(3, int), np.full(9, 2)])
+    src0 = np.concatenate([A.T[fa], np.full((c2, 3), -1), ea[:, ii]], axis=1)
+    src1 = np.concatenate([np.full((c2, 3), -1), B.T[fb], eb[:, jj]], axis=1)
+    # order the corners of each convex polygon by angle about their mean
+    m = _unit((X * valid[..., None]).sum(axis=1))
+    first = np.argmax(valid, axis=1)
+    e1 = X[np.arange(c2), first]
+    e1 = _unit(e1 - _dot(e1, m)[:, None] * m)
+    e2 = _cross(m, e1)
+    ang = np.arctan2(_dot(X, e2[:, None]), _dot(X, e1[:, None]))
+    ang = np.where(valid, ang, np.inf)
+    order = np.argsort(ang, axis=1, kind="stable")[:, :6]
+    tris, tfa, tfb, cba, cbb = [], [], [], [], []
+    r = np.arange(c2)
+    for j in range(1, 5):                 # fan (o_0, o_j, o_j+1) of a polygon with k corners
+        s = np.flatnonzero(j + 1 < k)
+        if not len(s):
+            break
+        slots = order[s][:, [0, j, j + 1]]                 # (s,3)
+        rs = r[s][:, None]
+        tris.append(key[rs, slots])
+        tfa.append(fa[s])
+        tfb.append(fb[s])
+        cba.append(ba[rs, slots])
+        cbb.append(bb[rs, slots])
+    flat = np.flatnonzero(valid.ravel())
+    vert = {"key": key.ravel()[flat], "kind": np.tile(kind, c2)[flat],
+            "src0": src0.ravel()[flat], "src1": src1.ravel()[flat],
+            "fa": np.repeat(fa, 15)[flat], "fb": np.repeat(fb, 15)[flat],
+            "ba": ba.reshape(-1, 3)[flat], "bb": bb.reshape(-1, 3)[flat]}
+    return (np.concatenate(tris), np.concatenate(tfa), np.concatenate(tfb),
+            np.concatenate(cba), np.concatenate(cbb), vert)
+
+
+def _near_degenerate(A, B, fa, fb):
+    n = 0
+    lo = np.inf
+    for s in range(0, len(fa), _CHUNK):
+        _, _, DA, DB = _predicates(A, B, fa[s:s + _CHUNK], fb[s:s + _CHUNK])
+        m = min(float(np.abs(DA).min()), float(np.abs(DB).min()))
+        lo = min(lo, m)
+        n += int((np.abs(DA) < _TOL).sum() + (np.abs(DB) < _TOL).sum())
+    return n, lo
+
+
+def _solid_angles(a, b, c):
+    # Van Oosterom & Strackee: tan(omega/2) = det / (1 + a.b + b.c + c.a) for unit vectors
+    num = _dot(a, _cross(b, c))
+    den = 1.0 + _dot(a, b) + _dot(b, c) + _dot(c, a)
+    return 2.0 * np.arctan2(num, den)
+
+
+def _check(tris, nverts, X):
+    """Closed, manifold, Euler 2, orientation and total solid angle; returns a report dict."""
+    t = len(tris)
+    he = np.stack([tris, np.roll(tris, -1, axis=1)], axis=2).reshape(-1, 2)
+    k = np.int64(nverts)
+    fwd = he[:, 0] * k + he[:, 1]
+    rev = he[:, 1] * k + he[:, 0]
+    fs = np.sort(fwd)
+    dup = int((fs[1:] == fs[:-1]).sum())
+    unmatched = int((~np.isin(rev, fwd)).sum())
+    used = np.zeros(nverts, bool)
+    used[tris.ravel()] = True
+    E = len(fwd) // 2
+    euler = int(used.sum()) - E + t
+    a, b, c = X[tris[:, 0]], X[tris[:, 1]], X[tris[:, 2]]
+    # orientation from edge vectors: accurate for tiny slivers where det(a, b, c) is all rounding
+    det = _dot(a, _cross(b - a, c - a))
+    om = _solid_angles(a, b, c)
+    rep = {"duplicate_half_edges": dup, "unmatched_half_edges": unmatched,
+           "unused_vertices": int((~used).sum()), "euler": euler,
+           "flipped": int((det < 0).sum()), "degenerate": int((det == 0).sum()),
+           "min_det": float(det.min()) if t else 0.0,
+           "solid_angle_error": float(abs(om.sum() - 4 * np.pi))}
+    rep["ok"] = (dup == 0 and unmatched == 0 and rep["unused_vertices"] == 0 and euler == 2
+                 and rep["flipped"] == 0 and rep["degenerate"] == 0 and rep["solid_angle_error"] < 1e-8)
+    return rep
+
+
+def _assemble(A, B, fa, fb, VA, VB, prog):
+    """Polygons of all candidate pairs -> one indexed mesh with its per-vertex data."""
+    nA, nB, nEB = len(A.U), len(B.U), len(B.edges)
+    parts = []
+    for s in range(0, len(fa), _CHUNK):
+        out = _pair_polygons(A, B, fa[s:s + _CHUNK], fb[s:s + _CHUNK], nA, nB, nEB)
+        if out is not None:
+            parts.append(out)
+        prog("overlay: polygons", 0.2 + 0.6 * min(1.0, (s + _CHUNK) / max(len(fa), 1)))
+    if not parts:
+        raise MeshError("overlay: no face of A meets a face of B (empty maps?)")
+    tkey = np.concatenate([p[0] for p in parts])
+    out = {"face_a": np.concatenate([p[1] for p in parts]), "face_b": np.concatenate([p[2] for p in parts]),
+           "corner_bary_a": np.concatenate([p[3] for p in parts]),
+           "corner_bary_b": np.concatenate([p[4] for p in parts])}
+    vk = {f: np.concatenate([p[5][f] for p in parts]) for f in parts[0][5]}
+    del parts
+    ukeys, first = np.unique(vk["key"], return_index=True)
+    out["triangles"] = np.searchsorted(ukeys, tkey)
+    kind = vk["kind"][first]
+    source = np.stack([vk["src0"][first], vk["src1"][first]], axis=1)
+    vface_a, vface_b = vk["fa"][first], vk["fb"][first]
+    bary_a, bary_b = vk["ba"][first], vk["bb"][first]
+    del vk
+    na_found, nb_found = int((kind == KIND_A).sum()), int((kind == KIND_B).sum())
+    if na_found != nA or nb_found != nB:
+        raise MeshError(f"overlay: found {na_found} of A's {nA} and {nb_found} of B's {nB} vertices "
+                        f"inside the other map (the maps do not cover the sphere once)")
+    TA, TB = A.T, B.T
+    vertices_a = np.einsum("ki,kij->kj", bary_a, VA[TA[vface_a]])
+    vertices_b = np.einsum("ki,kij->kj", bary_b, VB[TB[vface_b]])
+    ia, ib = kind == KIND_A, kind == KIND_B
+    vertices_a[ia] = VA[source[ia, 0]]     # exact, not 1*x + 0*y + 0*z
+    vertices_b[ib] = VB[source[ib, 1]]
+    X = _unit(np.einsum("ki,kij->kj", bary_a, A.U[TA[vface_a]]))    # B's frame
+    X[ib] = B.U[source[ib, 1]]
+    X[ia] = A.U[source[ia, 0]]
+    out.update(vertices_a=vertices_a, vertices_b=vertices_b, bary_a=bary_a, bary_b=bary_b,
+               vface_a=vface_a, vface_b=vface_b, kind=kind, source=source, X=X)
+    return out
+
+
+def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
+    """The common refinement of two SurfaceMaps on the sphere (see the module docstring).
+
+    align / landmarks: as ``core.morph.morph`` (landmarks are (A vertex, B vertex) pairs of the
+    maps' welded vertices).  progress(stage, fraction) is called between stages.
+    Raises MeshError when a map folds on the sphere or the overlay fails its checks.
+
+    Report: sizes (n_a, n_b, vertices, triangles, crossings, candidate_pairs), seconds per
+    stage, perturbation (one entry per tiny rotation tried: axis, angle, near-degenerate
+    predicates, the smallest |predicate|, why it was rejected), check (the final checks).
+    """
+    prog = progress or (lambda s, f: None)
+    t0 = time.perf_counter()
+    times = {}
+    R0, arep = alignment(map_a, map_b, align=align, landmarks=landmarks)
+    UA0 = _directions(map_a)
+    TA = np.asarray(map_a.triangles, np.int64)
+    TB = np.asarray(map_b.triangles, np.int64)
+    VA = np.asarray(map_a.vertices, float)
+    VB = np.asarray(map_b.vertices, float)
+    B = _Side(_directions(map_b), TB)
+    for name, S in (("B", B), ("A", _Side(UA0, TA))):
+        if (S.det <= _TOL).any():
+            raise MeshError(f"the sphere map of {name} has {int((S.det <= _TOL).sum())} flipped or "
+                            f"degenerate triangles; the overlay needs a fold-free map")
+    prog("overlay: candidates", 0.0)
+    attempts = []
+    for attempt, axis in enumerate(_AXES):
+        angle = _PERTURB * (1 + attempt)
+        R = _axis_angle(axis, angle) @ R0
+        A = _Side(UA0 @ R.T, TA)
+        ts = time.perf_counter()
+        fa, fb = _candidates(A, B)
+        times["candidates"] = time.perf_counter() - ts
+        ts = time.perf_counter()
+        n_deg, lo = _near_degenerate(A, B, fa, fb)
+        times["predicates"] = time.perf_counter() - ts
+        info = {"axis": axis.tolist(), "angle": angle, "near_degenerate_predicates": n_deg,
+                "min_abs_predicate": lo}
+        attempts.append(info)
+        if n_deg:
+            info["rejected"] = "degenerate predicates"
+            continue
+        prog("overlay: polygons", 0.2)
+        ts = time.perf_counter()
+        out = _assemble(A, B, fa, fb, VA, VB, prog)
+        times["polygons"] = time.perf_counter() - ts
+        ts = time.perf_counter()
+        check = _check(out["triangles"], len(out["kind"]), out["X"])
+        times["check"] = time.perf_counter() - ts
+        if check["ok"]:
+            break
+        # slivers whose float orientation is lost (crossings of nearly parallel arcs)
+        info["rejected"] = f"checks failed: {check}"
+    else:
+        raise MeshError(f"overlay: no tiny rotation of {len(attempts)} tried gives a valid overlay: "
+                        f"{attempts[-1].get('rejected')}")
+    times["total"] = time.perf_counter() - t0
+    prog("overlay: checked", 1.0)
+    kind = out["kind"]
+    rep = dict(arep)
+    rep.update({"n_a": {"vertices": len(UA0), "triangles": len(TA)},
+                "n_b": {"vertices": len(B.U), "triangles": len(TB)},
+                "vertices": len(kind), "triangles": len(out["triangles"]),
+                "crossings": int((kind == KIND_CROSS).sum()), "candidate_pairs": int(len(fa)),
+                "perturbation": attempts, "check": check, "seconds": times})
+    X = out.pop("X")
+    return Overlay(directions=X @ R, edges_a=A.edges, edges_b=B.edges, rotation=R, report=rep, **out)
+
+
+def carried_edges(ov, marked, side="a"):
+    """Overlay edges (e,2) that lie on marked edges of A (side='a') or B: `marked` is an (m,2)
+    array of vertex pairs of that mesh's map.  An overlay edge lies on mesh edge e when both its
+    ends do: an end vertex of e, or a crossing on e."""
+    col = 0 if side == "a" else 1
+    kv = KIND_A if side == "a" else KIND_B
+    E = ov.edges_a if side == "a" else ov.edges_b
+    n = int(max(E.max(), np.max(marked, initial=0))) + 1
+    ekey = E[:, 0] * n + E[:, 1]
+    mk = np.sort(np.asarray(marked, np.int64).reshape(-1, 2), axis=1)
+    is_marked = np.isin(ekey, mk[:, 0] * n + mk[:, 1])
+    T = ov.triangles
+    oe = np.unique(np.sort(np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2), axis=1), axis=0)
+    k0, k1 = ov.kind[oe[:, 0]], ov.kind[oe[:, 1]]
+    s0, s1 = ov.source[oe[:, 0], col], ov.source[oe[:, 1], col]
+    edge = np.full(len(oe), -1, np.int64)
+    # both ends vertices of the mesh: the edge between them, if it is one
+    both = (k0 == kv) & (k1 == kv)
+    pk = np.sort(np.stack([s0[both], s1[both]], axis=1), axis=1)
+    pos = np.searchsorted(ekey, pk[:, 0] * n + pk[:, 1])
+    pos = np.minimum(pos, len(ekey) - 1)
+    hit = ekey[pos] == pk[:, 0] * n + pk[:, 1]
+    edge[np.flatnonzero(both)[hit]] = pos[hit]
+    # two crossings on the same edge
+    cc = (k0 == KIND_CROSS) & (k1 == KIND_CROSS) & (s0 == s1)
+    edge[cc] = s0[cc]
+    # a crossing and an end vertex of its edge
+    for kc, kvv, sc, sv in ((k0, k1, s0, s1), (k1, k0, s1, s0)):
+        m = (kc == KIND_CROSS) & (kvv == kv)
+        ends = E[np.maximum(sc, 0)]
+        m &= (ends[:, 0] == sv) | (ends[:, 1] == sv)
+        edge[m] = sc[m]
+    on = edge >= 0
+    on[on] = is_marked[edge[on]]
+    return oe[on]
