@@ -26,6 +26,7 @@ bench: venv
 	$(VPY) -m pip install -q -r bench/requirements.txt
 	$(VPY) bench/surface.py
 	$(VPY) bench/domain.py
+	$(VPY) bench/overlay.py
 
 extension: venv
 	$(VPY) addon/build_extension.py
