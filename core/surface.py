@@ -1,8 +1,9 @@
 """The boundary map (paper, Sec. 2): closed genus-0 surface -> sphere, fold-free.
 
-`map_surface` runs: mesh checks -> dissection (caps, path, peel, shell) -> atlas values for caps
-and path -> Mooney-Rivlin membrane on the shell (plane of stretch) -> sphere (eq. 1) ->
-optional relaxation on the sphere -> checks and report.
+`map_surface` runs: mesh checks -> paper chart (dissection into caps, path, peel, shell; atlas
+values for caps and path; Mooney-Rivlin membrane on the shell in the plane of stretch) -> sphere
+(eq. 1) with a fold check -> if the chart folds or is crushed, a start that is fold-free by
+construction (core.embedding) -> optional flip-free relaxation on the sphere -> checks and report.
 """
 import time
 from dataclasses import dataclass, field
@@ -11,11 +12,16 @@ import numpy as np
 from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
-from . import atlas, membrane, quality
+from . import atlas, embedding, membrane, quality
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
 PART_NAMES = ("south cap", "north cap", "path peel", "shell")
+
+
+class ChartCrushed(DissectionError):
+    """The chart itself is degenerate (the Tutte start crushes a protrusion to zero area): another
+    pole pair would crush it as well, so this goes straight to the fold-free start."""
 
 
 @dataclass
@@ -141,7 +147,11 @@ def _chart(V, T, south, north, cap_layers, material, prog):
     B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
     J0 = membrane._plane_terms(X, Tl, B, Ar, *material, False)[0]
     if not np.isfinite(J0):
-        raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
+        e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
+        flat = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0
+        if fixed[Tl[flat]].all(axis=1).any():   # a chord on the rectangle's side: other poles may do
+            raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
+        raise ChartCrushed(f"the Tutte start crushes {int(flat.sum())} triangles to zero area")
     prog("shell: membrane", 0.0)
     X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f))
@@ -150,23 +160,6 @@ def _chart(V, T, south, north, cap_layers, material, prog):
     phi[orig[free]] = phS + X[free, 1] / H * (phN - phS)
     return dict(path=path, phi=phi, theta=theta, side=side, labels=labels, frame=frame,
                 layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg)
-
-
-def _subdivide(V, T):
-    """Midpoint 1-to-4 subdivision (geometry unchanged); original vertices keep their indices."""
-    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    from .mesh import unique_rows
-    uniq, inv = unique_rows(key, return_inverse=True)
-    inv = inv.ravel()
-    n = V.shape[0]
-    mid = n + inv.reshape(3, -1).T  # midpoints of edges (0,1), (1,2), (2,0)
-    Vs = np.vstack([V, 0.5 * (V[uniq[:, 0]] + V[uniq[:, 1]])])
-    a, b, c = T[:, 0], T[:, 1], T[:, 2]
-    m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
-    Ts = np.concatenate([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1),
-                         np.stack([m20, m12, c], 1), np.stack([m01, m12, m20], 1)])
-    return Vs, Ts
 
 
 def _pole_pairs(V, T, axis, poles):
@@ -193,6 +186,67 @@ def _pole_pairs(V, T, axis, poles):
         d2 = dis.bfs_distance(A, far)
         pairs.append((int(np.argmax(d2)), far))
     return pairs
+
+
+def _paper_chart(V, T, pairs, cap_layers, material, prog, secs):
+    """The paper's chart for the first pole pair that dissects. A failed dissection costs
+    milliseconds and moves on to the next pair; a crushed chart stops (another pair crushes the
+    same protrusions). Returns (chart or None, reasons)."""
+    why = []
+    tic = time.perf_counter()
+    chart = None
+    for s, nn in pairs:
+        try:
+            chart = _chart(V, T, s, nn, cap_layers, material, prog)
+            break
+        except ChartCrushed as e:
+            why.append(str(e))
+            break
+        except DissectionError as e:
+            why.append(str(e))
+    secs["dissection+shell"] = time.perf_counter() - tic
+    return chart, why
+
+
+def _face_like_object(P, V):
+    """Rotate a sphere image so it faces like the object (least-squares rotation of the image onto
+    the directions from the centroid, Kabsch): the shape key then does not swing."""
+    D = V - V.mean(axis=0)
+    D /= np.maximum(np.linalg.norm(D, axis=1, keepdims=True), 1e-300)
+    U, _, Wt = np.linalg.svd(P.T @ D)
+    R = Wt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Wt.T @ U.T))]) @ U.T
+    return P @ R.T
+
+
+def _south_down(P, south, frame):
+    """Rotate the sphere image (the smallest rotation) so the south pole vertex sits exactly at
+    latitude 0 of `frame`; the north pole becomes the vertex nearest the opposite point."""
+    a, b = P[south], -frame[2]
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-12:     # opposite: half a turn about any axis orthogonal to a
+        w = np.cross(a, np.eye(3)[np.argmin(np.abs(a))]); w /= np.linalg.norm(w)
+        R = 2 * np.outer(w, w) - np.eye(3)
+    else:
+        K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        R = np.eye(3) + K + K @ K / (1 + c)
+    P = P @ R.T
+    P /= np.linalg.norm(P, axis=1, keepdims=True)
+    return P, int(np.argmax(P @ frame[2]))
+
+
+def _pole_labels(T, south, north):
+    """Parts when no dissection exists (a tetrahedron, an octahedron): the poles' stars are the
+    caps, the rest the shell, made a disc."""
+    labels = np.full(len(T), SHELL)
+    labels[(T == north).any(axis=1)] = NORTH_CAP
+    labels[(T == south).any(axis=1)] = SOUTH_CAP
+    if (labels == SHELL).any():
+        try:
+            labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
+        except DissectionError:  # keep one shell triangle, a disc
+            sh = np.flatnonzero(labels == SHELL)
+            labels[sh[1:]] = PEEL
+    return labels
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -232,47 +286,31 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
 
     scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
     B, Ar, _ = membrane.rest_shapes(V, T, scale)
-    chart, coarse, why, untangled, flips_chart = None, 0, [], 0, 0
-    secs["dissection+shell"] = secs["sphere"] = 0.0
-    Vw, Tw = V, T
-    # Candidates in order: each pole pair on the input, then on midpoint-subdivided copies (too
-    # coarse to dissect, e.g. a tetrahedron; the input vertices keep their indices). A candidate
-    # is accepted once its sphere image is fold-free, untangled if need be.
-    for level in range(4):
-        for s, nn in pairs:
-            tic = time.perf_counter()
-            try:
-                chart = _chart(Vw, Tw, s, nn, cap_layers, material, prog)
-            except DissectionError as e:
-                why.append(str(e))
-                chart = None
-                continue
-            finally:
-                secs["dissection+shell"] += time.perf_counter() - tic
-            tic = time.perf_counter()
-            P = atlas.to_sphere(chart["phi"][:n], chart["theta"][:n], chart["frame"], np.zeros(3), 1.0)
-            flips_chart = int((quality.chord_orientation(P, T) <= VALID_DET).sum())
-            left = 0
-            if flips_chart:
-                prog("untangling", 0.0)
-                P, left = membrane.untangle_sphere(P, T, B, Ar, material, min_det=VALID_DET)
-            secs["sphere"] += time.perf_counter() - tic
-            if left:
-                why.append(f"{left} of {flips_chart} folded triangles stayed folded after untangling")
-                chart = None
-                continue
-            untangled = flips_chart
-            break
-        if chart is not None:
-            break
-        Vw, Tw = _subdivide(Vw, Tw)
-        coarse += 1
-    if chart is None:
-        raise RuntimeError("could not map the surface without folds: " + "; ".join(why[-3:]))
-    phi, theta = chart["phi"][:n], chart["theta"][:n]
-    frame = chart["frame"]
-    south, north = pairs[0] if poles is not None else (int(chart["path"][0]), int(chart["path"][-1]))
-    paper_P = P
+    chart, why = _paper_chart(V, T, pairs, cap_layers, material, prog, secs)
+    tic = time.perf_counter()
+    P = paper_P = None
+    folded_chart = negative_chart = 0
+    if chart is not None:
+        paper_P = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
+        det = quality.chord_orientation(paper_P, T)
+        folded_chart, negative_chart = int((det <= VALID_DET).sum()), int((det <= 0).sum())
+        if folded_chart == 0:
+            P = paper_P
+    route, emb = "paper", {}
+    if P is None:
+        # the chart folds or is crushed: a start that is fold-free by construction, once (no
+        # untangling per pole pair, no subdivided retries)
+        route = "hierarchical"
+        prog("fold-free start", 0.0)
+        P, emb = embedding.embed(T, n, V, material, progress=lambda f: prog("fold-free start", f))
+        P = _face_like_object(P, V)
+    secs["sphere"] = time.perf_counter() - tic
+    if chart is not None:
+        south, north = int(chart["path"][0]), int(chart["path"][-1])
+        frame = chart["frame"]
+    else:
+        south, north = pairs[0]
+        frame = _frame(V, south, north, np.array([south, north]))
     relax_iters = 0
     if relax:
         tic = time.perf_counter()
@@ -290,36 +328,43 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
     aw = _surface_area(V_in, T)
     center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
+    if route != "paper":
+        P, nearest = _south_down(P, south, frame)
+        north = north if poles is not None else nearest
     sphere = center + radius * P
-    if coarse:
-        # each input triangle takes the part of its centre child; then the shell is made a disc
-        idx = np.arange(m)
-        for lev in range(coarse):
-            idx = 3 * m * 4 ** lev + idx
-        labels = chart["labels"][idx].copy()
-        try:
-            labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
-        except DissectionError:  # a handful of triangles: keep one shell triangle, a disc
-            sh = np.flatnonzero(labels == SHELL)
-            labels[sh[1:]] = PEEL
+    if route == "paper":
+        labels, path, side = chart["labels"], chart["path"], chart["side"]
+        phi, theta = chart["phi"], chart["theta"]
+        uv = atlas.corner_uv(T, theta, phi, side, south, north)
+    else:
+        # no mesh edge lies on a meridian of this sphere: the atlas is read off the sphere itself
+        labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
         path = np.array([south, north])
-        side = np.zeros((m, 3), dtype=np.int8)
-        uv = _uv_from_sphere(P, T, frame)
+        uv = _uv_from_sphere(P, T, frame, (south, north))
         phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
         theta = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
-    else:
-        labels, path, side = chart["labels"], chart["path"], chart["side"]
-        uv = atlas.corner_uv(T, theta, phi, side, south, north)
     rep = dict(info)
-    rep.update(quality.sphere_quality(V_in, T, sphere, center, radius))
-    rep["paper_map"] = quality.sphere_quality(V_in, T, center + radius * paper_P, center, radius)
-    rep["paper_map"]["flipped_before_untangle"] = flips_chart
+    q = quality.sphere_quality(V_in, T, sphere, center, radius)
+    rep.update(q)
+    rep["path"] = route     # 'paper' (the paper's chart) or 'hierarchical' (core.embedding)
+    if paper_P is not None:
+        rep["paper_map"] = quality.sphere_quality(V_in, T, center + radius * paper_P, center, radius)
+    else:                   # no chart: nothing to measure
+        rep["paper_map"] = dict.fromkeys(q)
+    rep["paper_map"].update({
+        "dissected": chart is not None,
+        "failure": None if route == "paper" else (
+            f"{folded_chart} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
+            f"{negative_chart} of them inverted)" if chart is not None else "; ".join(why[-2:])),
+        "folded_or_crushed": folded_chart,
+        "flipped_before_untangle": folded_chart})
     rep["relaxed"] = bool(relax)
-    rep["layers"] = tuple(int(k) for k in chart["layers"])
-    rep["newton_iterations"] = int(chart["newton_iterations"])
+    rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
+    rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
     rep["relax_iterations"] = int(relax_iters)
-    rep["untangled_triangles"] = untangled
-    rep["subdivided_for_layout"] = coarse
+    rep["embedding_levels"] = int(emb.get("levels", 0))
+    rep["untangled_triangles"] = 0
+    rep["subdivided_for_layout"] = 0
     rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
     secs["atlas+report"] = time.perf_counter() - tic
     secs["total"] = time.perf_counter() - t_start
@@ -331,12 +376,18 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       frame=frame, report=rep, vertex_map=vertex_map)
 
 
-def _uv_from_sphere(P, T, frame):
-    """Lat-long UVs read off sphere positions, for layouts made on a subdivided copy (very coarse
-    inputs) where no mesh edge lies on the seam: straddling triangles are unwrapped by +1 in u."""
+def _uv_from_sphere(P, T, frame, poles=()):
+    """Lat-long UVs read off sphere positions, for maps whose sphere is not the paper's chart (no
+    mesh edge lies on the seam): straddling triangles are unwrapped by +1 in u, and a corner at a
+    pole vertex takes the mean longitude of the triangle's other two corners."""
     phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
     th = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
     tc = th[T]
     wrap = tc.max(axis=1) - tc.min(axis=1) > np.pi
     tc[wrap] = np.where(tc[wrap] < np.pi, tc[wrap] + 2 * np.pi, tc[wrap])
+    for p in poles:
+        rows, cols = np.nonzero(T == p)
+        o1, o2 = tc[rows, (cols + 1) % 3], tc[rows, (cols + 2) % 3]
+        o2 = np.where(np.abs(o2 - o1) > np.pi, o2 + np.where(o2 < o1, 2 * np.pi, -2 * np.pi), o2)
+        tc[rows, cols] = 0.5 * (o1 + o2)
     return np.stack([tc / (2 * np.pi), phi[T] / np.pi], axis=2)

@@ -49,7 +49,7 @@ def assert_valid_map(m, V_input, area_ratio=1.0, check_uv=True):
         assert np.unique(shell).size - len(ue) + len(shell) == 1, "shell Euler characteristic != 1"
         bnd = ue[cnt == 1]
         assert np.all(np.bincount(bnd.ravel())[np.unique(bnd)] == 2), "shell boundary is not a simple loop"
-    if check_uv:  # very coarse inputs are laid out on a subdivided copy: no edge lies on the seam
+    if check_uv:  # only the paper's chart has the seam on mesh edges (the path)
         uv = m.uv
         assert uv.shape == (len(T), 3, 2)
         assert uv.min() >= 0 and uv.max() <= 1
@@ -88,15 +88,15 @@ def test_paper_domains(name):
 @pytest.mark.parametrize("name", ["c_tube", "dumbbell", "helix"])
 def test_far_from_star_shaped(name):
     V, T = domains.domain(name)
-    assert_valid_map(core.map_surface(V, T), V)
+    m = core.map_surface(V, T)
+    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
 
 
 @pytest.mark.parametrize("path", GOOD, ids=lambda p: p.name)
 def test_shared_good_meshes(path):
     V, T = read_mesh(path)
     m = core.map_surface(V, T)
-    coarse = m.report["subdivided_for_layout"] > 0
-    assert_valid_map(m, V, check_uv=not coarse)
+    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
     if "shuffled" in path.name:
         assert m.report["reoriented_triangles"] > 0
 
@@ -149,7 +149,9 @@ def test_very_coarse_meshes_map(mesh):
     V, T = mesh()
     m = core.map_surface(V, T)
     assert_valid_map(m, V, check_uv=False)
-    assert m.report["subdivided_for_layout"] >= 1
+    # too coarse to dissect: the fold-free start maps them directly (no subdivided copies)
+    assert m.report["path"] == "hierarchical" and m.report["paper_map"]["dissected"] is False
+    assert m.report["subdivided_for_layout"] == 0
 
 
 @pytest.mark.parametrize("s", [1e-6, 1e6])
@@ -261,4 +263,4 @@ def _cone_with_ngon_base(k=32):
 def test_cone_with_fan_base(axis):
     V, T = _cone_with_ngon_base()
     m = core.map_surface(V, T, axis=axis)
-    assert_valid_map(m, V, check_uv=m.report["subdivided_for_layout"] == 0)
+    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")

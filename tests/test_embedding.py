@@ -1,0 +1,92 @@
+"""The fold-free sphere start (issue 8): core.embedding alone, and map_surface on creatures whose
+paper chart is crushed. Orientation and coverage are recomputed here, not read from reports."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import core
+from core import embedding
+from core.io import read_mesh
+from core.mesh import check_closed_genus0
+from demo_scenes import domains
+
+from test_surface import assert_valid_map, _tet, _octa, _cone_with_ngon_base
+
+DATA = Path(__file__).parent / "data"
+
+
+def _creature(name):
+    with np.load(DATA / "creatures" / f"{name}.npz") as z:
+        return z["vertices"].astype(np.float64), z["triangles"].astype(np.int64)
+
+
+def _cube():
+    V, T = read_mesh(DATA / "meshes" / "good" / "cube_quad.off")
+    return V, T
+
+
+def _assert_embedding(P, T):
+    det = np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
+    assert np.allclose(np.linalg.norm(P, axis=1), 1, atol=1e-12)
+    assert (det > 0).all(), f"{int((det <= 0).sum())} of {len(T)} triangles folded"
+    a, b, c = (P[T[:, i]] for i in range(3))
+    num = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = 1 + (a * b).sum(1) + (b * c).sum(1) + (c * a).sum(1)
+    assert abs(2 * np.arctan2(num, den).sum() / (4 * np.pi) - 1) < 1e-9
+
+
+@pytest.mark.parametrize("mesh", ["hand.off", "spot.ply", "blobby_shuffled_orientation.off"])
+def test_embedding_of_shared_meshes(mesh):
+    V, T, _ = check_closed_genus0(*read_mesh(DATA / "meshes" / "good" / mesh))
+    P, info = embedding.embed(T, len(V), V)
+    _assert_embedding(P, T)
+    assert info["folded"] == 0 and info["levels"] > 5
+
+
+@pytest.mark.parametrize("mesh", [_tet, _octa, _cube, _cone_with_ngon_base,
+                                  lambda: domains.icosphere(1)],
+                         ids=["tetrahedron", "octahedron", "cube", "cone", "icosphere"])
+def test_embedding_of_coarse_meshes(mesh):
+    V, T, _ = check_closed_genus0(*mesh())
+    for Vg in (None, V):        # topology alone, and with the coarse-level membrane steps
+        P, _ = embedding.embed(T, len(V), Vg)
+        _assert_embedding(P, T)
+
+
+def test_simplify_reaches_a_tetrahedron_through_valid_meshes():
+    V, T = _creature("quadruped_small")
+    V, T, _ = check_closed_genus0(V, T)
+    levels, T4 = embedding.simplify(T, len(V))
+    assert len(T4) == 4 and np.unique(T4).size == 4
+    removed = np.concatenate([v for v, _, _ in levels])
+    assert removed.size == np.unique(removed).size == len(V) - 4
+    for v, u, Tk in levels[::3]:
+        # every level is a closed manifold triangulation of the sphere (Euler characteristic 2)
+        e = np.sort(np.concatenate([Tk[:, [0, 1]], Tk[:, [1, 2]], Tk[:, [2, 0]]]), axis=1)
+        ue, cnt = np.unique(e, axis=0, return_counts=True)
+        assert (cnt == 2).all()
+        assert np.unique(Tk).size - len(ue) + len(Tk) == 2
+
+
+@pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
+def test_creature_with_crushed_chart_maps_fold_free(name):
+    V, T = _creature(name)
+    m = core.map_surface(V, T)
+    rep = m.report
+    # the paper's chart is crushed on these limbs (measured: hundreds of triangles), and says so
+    assert rep["path"] == "hierarchical"
+    pm = rep["paper_map"]
+    assert (pm["dissected"] and pm["folded_or_crushed"] > 0) or not pm["dissected"]
+    assert pm["failure"]
+    assert_valid_map(m, V, check_uv=False)
+    assert rep["untangled_triangles"] == 0 and rep["subdivided_for_layout"] == 0
+    # the atlas is read off the sphere: finite, and its v is the latitude
+    assert np.isfinite(m.uv).all() and m.uv[:, :, 1].min() >= 0 and m.uv[:, :, 1].max() <= 1
+
+
+def test_paper_path_is_kept_when_the_chart_is_fold_free():
+    V, T = domains.domain("star")
+    m = core.map_surface(V, T)
+    assert m.report["path"] == "paper" and m.report["paper_map"]["folded_or_crushed"] == 0
+    assert m.report["paper_map"]["failure"] is None
