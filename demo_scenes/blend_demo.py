@@ -142,9 +142,10 @@ def write_blend(name, V, T, out_dir, *, interior=None, frame_start=1, frame_end=
 
 
 def write_morph_blend(name, source, target, out_dir, *, frame_start=1, frame_end=120,
-                      two_step=True, offset=3.0):
+                      two_step=True, offset=3.0, exact=False):
     """out_dir/<name>.blend: source (V, T) morphs into target (V, T) through the common sphere
-    ('DM Morph:<target>' keyed; with two_step A -> sphere -> B -> sphere -> A)."""
+    ('DM Morph:<target>' keyed; with two_step A -> sphere -> B -> sphere -> A). With exact, also
+    the exact morph: the new object '<A> to <B>' (dmap.morph_exact), keyed the same way."""
     import bpy
     new_scene()
     os.makedirs(out_dir, exist_ok=True)
@@ -156,11 +157,24 @@ def write_morph_blend(name, source, target, out_dir, *, frame_start=1, frame_end
         raise RuntimeError(f"morph_to_target failed: {r}")
     bpy.ops.dmap.animate_morph(target=b.name, two_step=two_step, frame_start=frame_start,
                                frame_end=frame_end)
+    out = {"source": a.name, "target": b.name}
+    if exact:
+        _activate(a)
+        r = bpy.ops.dmap.morph_exact(target=b.name, two_step=two_step)
+        if r != {'FINISHED'}:
+            raise RuntimeError(f"morph_exact failed: {r}")
+        e = bpy.data.objects[f"{a.name} to {b.name}"]
+        _activate(e)
+        bpy.ops.dmap.animate_morph(target=b.name, two_step=two_step, frame_start=frame_start,
+                                   frame_end=frame_end)
+        out["exact"] = e.name
+        out["exact_report"] = e.get("dm_overlay_report")
     sc = bpy.context.scene
     sc.frame_start, sc.frame_end = frame_start, frame_end
     path = os.path.abspath(os.path.join(out_dir, name + ".blend"))
     bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
-    return {"blend": path, "source": a.name, "target": b.name}
+    out["blend"] = path
+    return out
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ underneath), print the quality table, write demo_scenes/out/<domain>.blend ('Bas
 'DM Atlas', 'dm_part', the path curve with a Follow Path follower, the sphere morph keyed, the
 atlas SVG/PNG), and render the dissection by part, the checker through 'DM Atlas', and the path
 with its follower plus the clearance/curvature plot (Fig. 4(d)). Then the star -> maze morph
-scene (out/star_to_maze.blend) and a strip of its frames. A selection of pictures goes to docs/.
+scene (out/star_to_maze.blend: the in-place morph on the star and the exact morph object), a strip
+of the exact morph's frames and, side by side, the maze frame of the in-place and of the exact
+morph. A selection of pictures goes to docs/.
 
 Run from the repository root:  .venv/bin/python -m demo_scenes.run_demo
 Exit status 1 if any map has flipped/degenerate triangles or inverted tetrahedra.
@@ -45,6 +47,7 @@ DOC_PICTURES = {   # out/<file> -> docs/<file>
     "star_path.png": "star_path.png",
     "revolution_clearance.png": "revolution_clearance.png",
     "morph_strip.png": "morph_strip.png",
+    "morph_compare.png": "morph_compare.png",
 }
 
 
@@ -183,25 +186,30 @@ def render_domain(name, info, log):
 
 
 def morph_strip(star, maze, log):
+    """The exact star -> maze morph (the maze exact at the last frame) as a strip, and one frame
+    side by side: the in-place morph (the star's own vertices on the maze) and the exact one."""
     import bpy
     from demo_scenes import render as R
     from demo_scenes.blend_demo import write_morph_blend
     t0 = time.perf_counter()
     info = write_morph_blend("star_to_maze", star, maze, OUT, frame_start=FRAMES[0],
-                             frame_end=FRAMES[1], two_step=True)
-    log.append(f"star_to_maze: {info['blend']} ({time.perf_counter() - t0:.1f} s)")
+                             frame_end=FRAMES[1], two_step=True, exact=True)
+    log.append(f"star_to_maze: {info['blend']} ({time.perf_counter() - t0:.1f} s); exact morph "
+               f"object {info['exact']!r}: {info['exact_report']}")
     scene = bpy.context.scene
-    a, b = bpy.data.objects[info["source"]], bpy.data.objects[info["target"]]
+    a, b, ex = (bpy.data.objects[info[k]] for k in ("source", "target", "exact"))
     b.hide_render = True
+    a.hide_render = True
     R.setup_render(scene, 240, 240, samples=SAMPLES)
     R.assign(a, R.flat_material("DM Morph", (0.3, 0.55, 0.85)))
+    R.assign(ex, R.flat_material("DM Exact Morph", (0.3, 0.55, 0.85)))
     s, e = FRAMES
     mid = (s + e) // 2                     # A at s, sphere at q1, B at mid
     frames = [int(round(s + (mid - s) * k / 4)) for k in range(5)]
     pts = []
     for f in frames:
         scene.frame_set(f)
-        pts.append(R.world_points([a]))
+        pts.append(R.world_points([ex]))
     R.add_camera(scene, np.vstack(pts))
     R.add_lights(scene)
     t0 = time.perf_counter()
@@ -210,8 +218,16 @@ def morph_strip(star, maze, log):
         scene.frame_set(f)
         paths.append(R.render_to(scene, os.path.join(OUT, f"morph_{f:03d}.png")))
     strip = R.hstack_pngs(paths, os.path.join(OUT, "morph_strip.png"))
-    log.append(f"morph strip: frames {frames} in {time.perf_counter() - t0:.1f} s")
-    return [strip] + paths
+    log.append(f"exact morph strip: frames {frames} in {time.perf_counter() - t0:.1f} s")
+    # the same frame (the maze) of both morphs, same camera: A's vertices on B vs the overlay
+    scene.frame_set(mid)
+    pair = []
+    for obj, tag in ((a, "inplace"), (ex, "exact")):
+        a.hide_render, ex.hide_render = obj is not a, obj is not ex
+        pair.append(R.render_to(scene, os.path.join(OUT, f"morph_{tag}_{mid:03d}.png")))
+    cmp_ = R.hstack_pngs(pair, os.path.join(OUT, "morph_compare.png"))
+    log.append(f"in-place vs exact at frame {mid}: {cmp_}")
+    return [strip, cmp_] + paths
 
 
 def main(argv=None):
