@@ -17,7 +17,8 @@ Construction (all vectorized over candidate face pairs, no loop per face):
    endpoints in index order, so every face pair that looks at the same edge and point sees the
    same number.  A point is inside a face when it is left of its three edges; an A edge crosses a
    B edge when each separates the other's endpoints.  If any predicate is within ``_TOL`` of zero
-   the tiny rotation is changed (a few fixed axes) and the predicates recomputed.
+   the tiny rotation is changed (a few fixed axes) and the overlay restarted (this is found in
+   the batch where it happens, so a restart costs at most the work done so far).
 4. Each face pair's intersection is a convex spherical polygon whose corners are: A corners inside
    the B face, B corners inside the A face, and edge crossings (at most 6).  The corners are sorted
    by angle and the polygon fanned into triangles.  Corners are identified globally by their
@@ -139,22 +140,35 @@ def _predicates(A, B, fa, fb):
     return pa, pb, DA, DB
 
 
-def _pair_polygons(A, B, fa, fb, nA, nB, nEB):
+class _Degenerate(Exception):
+    """Some predicate is too close to zero for its sign to be sure: try another tiny rotation."""
+
+
+def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
     """Triangles of the intersection polygons of the face pairs (fa, fb)."""
-    c = len(fa)
     pa, pb, DA, DB = _predicates(A, B, fa, fb)
+    lo = min(float(np.abs(DA).min()), float(np.abs(DB).min()))
+    stats["min_abs_predicate"] = min(stats.get("min_abs_predicate", np.inf), lo)
+    if lo < _TOL:
+        stats["near_degenerate_predicates"] = int((np.abs(DA) < _TOL).sum() + (np.abs(DB) < _TOL).sum())
+        raise _Degenerate()
     nxt = np.array([1, 2, 0])
     inA = (DB > 0).all(axis=1)            # (c, i) A corner i inside B face
     inB = (DA > 0).all(axis=1)            # (c, j) B corner j inside A face
     sB = DB > 0                           # side of A corner i w.r.t. B edge j: (c, j, i)
     sA = DA > 0                           # side of B corner j w.r.t. A edge i: (c, i, j)
     # A edge i = (a_i, a_i+1), B edge j = (b_j, b_j+1)
+    crosses = ((sB.transpose(0, 2, 1) != sB[:, :, nxt].transpose(0, 2, 1))
+               & (sA != sA[:, :, nxt]))
+    # most candidate pairs (overlapping bounding caps) do not meet: drop them before the geometry
+    idx = np.flatnonzero(inA.any(axis=1) | inB.any(axis=1) | crosses.any(axis=(1, 2)))
+    fa, fb, pa, pb, DA, DB = fa[idx], fb[idx], pa[idx], pb[idx], DA[idx], DB[idx]
+    inA, inB, crosses = inA[idx], inB[idx], crosses[idx]
+    c = len(idx)
     dp = DB.transpose(0, 2, 1)                            # (c, i, j): B edge j vs a_i
     dq = DB[:, :, nxt].transpose(0, 2, 1)                 # B edge j vs a_i+1
     er = DA                                               # A edge i vs b_j
     es = DA[:, :, nxt]                                    # A edge i vs b_j+1
-    crosses = ((sB.transpose(0, 2, 1) != sB[:, :, nxt].transpose(0, 2, 1))
-               & (sA != sA[:, :, nxt]))
     wq, wp = np.abs(dq), np.abs(dp)                       # weights of a_i, a_i+1
     xA = wq[..., None] * pa[:, :, None, :] + wp[..., None] * pa[:, nxt][:, :, None, :]
     ws, wr = np.abs(es), np.abs(er)                       # weights of b_j, b_j+1
@@ -234,17 +248,6 @@ def _pair_polygons(A, B, fa, fb, nA, nB, nEB):
             np.concatenate(cba), np.concatenate(cbb), vert)
 
 
-def _near_degenerate(A, B, fa, fb):
-    n = 0
-    lo = np.inf
-    for s in range(0, len(fa), _CHUNK):
-        _, _, DA, DB = _predicates(A, B, fa[s:s + _CHUNK], fb[s:s + _CHUNK])
-        m = min(float(np.abs(DA).min()), float(np.abs(DB).min()))
-        lo = min(lo, m)
-        n += int((np.abs(DA) < _TOL).sum() + (np.abs(DB) < _TOL).sum())
-    return n, lo
-
-
 def _solid_angles(a, b, c):
     # Van Oosterom & Strackee: tan(omega/2) = det / (1 + a.b + b.c + c.a) for unit vectors
     num = _dot(a, _cross(b, c))
@@ -280,15 +283,17 @@ def _check(tris, nverts, X):
     return rep
 
 
-def _assemble(A, B, fa, fb, VA, VB, prog):
+def _assemble(A, B, fa, fb, VA, VB, prog, budget, stats):
     """Polygons of all candidate pairs -> one indexed mesh with its per-vertex data."""
     nA, nB, nEB = len(A.U), len(B.U), len(B.edges)
     parts = []
     for s in range(0, len(fa), _CHUNK):
-        out = _pair_polygons(A, B, fa[s:s + _CHUNK], fb[s:s + _CHUNK], nA, nB, nEB)
+        out = _pair_polygons(A, B, fa[s:s + _CHUNK], fb[s:s + _CHUNK], nA, nB, nEB, stats)
         if out is not None:
             parts.append(out)
-        prog("overlay: polygons", 0.2 + 0.6 * min(1.0, (s + _CHUNK) / max(len(fa), 1)))
+        frac = min(1.0, (s + _CHUNK) / max(len(fa), 1))
+        prog("overlay: polygons", 0.2 + 0.6 * frac)
+        budget("polygons", frac)
     if not parts:
         raise MeshError("overlay: no face of A meets a face of B (empty maps?)")
     tkey = np.concatenate([p[0] for p in parts])
@@ -322,11 +327,12 @@ def _assemble(A, B, fa, fb, VA, VB, prog):
     return out
 
 
-def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
+def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None, time_budget=None):
     """The common refinement of two SurfaceMaps on the sphere (see the module docstring).
 
     align / landmarks: as ``core.morph.morph`` (landmarks are (A vertex, B vertex) pairs of the
-    maps' welded vertices).  progress(stage, fraction) is called between stages.
+    maps' welded vertices).  progress(stage, fraction) is called between stages and batches;
+    time_budget (seconds, None = no limit) is checked there too.
     Raises MeshError when a map folds on the sphere or the overlay fails its checks.
 
     Report: sizes (n_a, n_b, vertices, triangles, crossings, candidate_pairs), seconds per
@@ -336,6 +342,12 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
     prog = progress or (lambda s, f: None)
     t0 = time.perf_counter()
     times = {}
+
+    def budget(stage, frac):
+        el = time.perf_counter() - t0
+        if time_budget is not None and el > time_budget:
+            raise MeshError(f"overlay: time budget of {time_budget:g} s used up after {el:.1f} s, "
+                            f"in {stage} at {100 * frac:.0f}%")
     R0, arep = alignment(map_a, map_b, align=align, landmarks=landmarks)
     UA0 = _directions(map_a)
     TA = np.asarray(map_a.triangles, np.int64)
@@ -343,10 +355,12 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
     VA = np.asarray(map_a.vertices, float)
     VB = np.asarray(map_b.vertices, float)
     B = _Side(_directions(map_b), TB)
+    tiny = {}
     for name, S in (("B", B), ("A", _Side(UA0, TA))):
-        if (S.det <= _TOL).any():
-            raise MeshError(f"the sphere map of {name} has {int((S.det <= _TOL).sum())} flipped or "
+        if (S.det <= 0).any():
+            raise MeshError(f"the sphere map of {name} has {int((S.det <= 0).sum())} flipped or "
                             f"degenerate triangles; the overlay needs a fold-free map")
+        tiny[name] = int((S.det < _TOL).sum())    # legal, but predicates near them may be unsure
     prog("overlay: candidates", 0.0)
     attempts = []
     for attempt, axis in enumerate(_AXES):
@@ -356,19 +370,18 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
         ts = time.perf_counter()
         fa, fb = _candidates(A, B)
         times["candidates"] = time.perf_counter() - ts
-        ts = time.perf_counter()
-        n_deg, lo = _near_degenerate(A, B, fa, fb)
-        times["predicates"] = time.perf_counter() - ts
-        info = {"axis": axis.tolist(), "angle": angle, "near_degenerate_predicates": n_deg,
-                "min_abs_predicate": lo}
+        info = {"axis": axis.tolist(), "angle": angle, "near_degenerate_predicates": 0}
         attempts.append(info)
-        if n_deg:
-            info["rejected"] = "degenerate predicates"
-            continue
+        budget("candidates", 1.0)
         prog("overlay: polygons", 0.2)
         ts = time.perf_counter()
-        out = _assemble(A, B, fa, fb, VA, VB, prog)
-        times["polygons"] = time.perf_counter() - ts
+        try:
+            out = _assemble(A, B, fa, fb, VA, VB, prog, budget, info)
+        except _Degenerate:
+            info["rejected"] = "degenerate predicates"
+            continue
+        finally:
+            times["polygons"] = time.perf_counter() - ts
         ts = time.perf_counter()
         check = _check(out["triangles"], len(out["kind"]), out["X"])
         times["check"] = time.perf_counter() - ts
@@ -387,7 +400,8 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None):
                 "n_b": {"vertices": len(B.U), "triangles": len(TB)},
                 "vertices": len(kind), "triangles": len(out["triangles"]),
                 "crossings": int((kind == KIND_CROSS).sum()), "candidate_pairs": int(len(fa)),
-                "perturbation": attempts, "check": check, "seconds": times})
+                "perturbation": attempts, "check": check, "seconds": times,
+                "tiny_sphere_triangles": tiny})
     X = out.pop("X")
     return Overlay(directions=X @ R, edges_a=A.edges, edges_b=B.edges, rotation=R, report=rep, **out)
 

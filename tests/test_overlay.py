@@ -152,6 +152,17 @@ def test_identical_maps_need_the_tiny_rotation():
     np.testing.assert_array_equal(ov.triangles, ov2.triangles)
 
 
+def test_unresolved_degeneracy_is_detected(monkeypatch):
+    """Without the tiny rotation, a map overlaid on itself has every vertex on the other's
+    vertices: the predicates are exactly zero, which must be caught, not turned into a mesh."""
+    import importlib
+    O = importlib.import_module("core.overlay")    # (core.overlay is the function)
+    monkeypatch.setattr(O, "_PERTURB", 0.0)
+    A = _map("star")
+    with pytest.raises(MeshError, match="no tiny rotation of 4 tried.*degenerate predicates"):
+        overlay(A, A, align="none")
+
+
 def test_landmarks_and_progress():
     A, B = _map("star"), _map("maze")
     seen = []
@@ -160,6 +171,8 @@ def test_landmarks_and_progress():
     assert ov.report["align"] == "landmarks"
     assert seen[0][1] == 0.0 and seen[-1][1] == 1.0
     _check_sphere_mesh(ov)
+    with pytest.raises(MeshError, match="time budget of 0 s used up .* in candidates"):
+        overlay(A, B, time_budget=0.0)
 
 
 def test_carried_edges_lie_on_the_marked_edges():
