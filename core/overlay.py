@@ -119,10 +119,10 @@ def _candidates(A, B):
                 ib = np.flatnonzero(lb == kb)
                 treesB[kb] = (ib, cKDTree(B.centroid[ib]))
             ib, tb = treesB[kb]
-            r = float(A.radius[ia].max() + B.radius[ib].max()) * (1 + 1e-9) + 4 * _PERTURB
+            r = float(A.radius[ia].max() + B.radius[ib].max()) * (1 + 1e-9) + 1e-9
             m = ta.sparse_distance_matrix(tb, r, output_type="ndarray")
             i, j = ia[m["i"]], ib[m["j"]]
-            keep = m["v"] <= (A.radius[i] + B.radius[j]) * (1 + 1e-9) + 4 * _PERTURB
+            keep = m["v"] <= (A.radius[i] + B.radius[j]) * (1 + 1e-9) + 1e-9
             out_a.append(i[keep])
             out_b.append(j[keep])
     return np.concatenate(out_a), np.concatenate(out_b)
