@@ -305,12 +305,16 @@ class DMAP_OT_morph_exact(bpy.types.Operator):
         if tgt is None:
             self.report({'ERROR'}, f"target object {self.target!r} not found")
             return {'CANCELLED'}
+        wm = context.window_manager
+        wm.progress_begin(0.0, 1.0)      # the cursor shows the overlay's progress (no-op headless)
         try:
             cob, rep = api.morph_exact(obj, tgt, two_step=self.two_step, use_landmarks=self.use_landmarks,
-                                       space=self.space)
+                                       space=self.space, progress=lambda s, f: wm.progress_update(f or 0.0))
         except api.MapError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
+        finally:
+            wm.progress_end()
         self.report({'INFO'}, f"Created {cob.name!r}: {rep['triangles']} triangles "
                               f"({rep['crossings']} edge crossings) in {rep['seconds']['total']:.1f} s")
         return {'FINISHED'}

@@ -418,7 +418,10 @@ def carried_edges(ov, marked, side="a"):
     mk = np.sort(np.asarray(marked, np.int64).reshape(-1, 2), axis=1)
     is_marked = np.isin(ekey, mk[:, 0] * n + mk[:, 1])
     T = ov.triangles
-    oe = np.unique(np.sort(np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2), axis=1), axis=0)
+    kk = np.int64(len(ov.kind))
+    he = np.sort(np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    uk = np.unique(he[:, 0] * kk + he[:, 1])          # each undirected overlay edge once
+    oe = np.stack([uk // kk, uk % kk], axis=1)
     k0, k1 = ov.kind[oe[:, 0]], ov.kind[oe[:, 1]]
     s0, s1 = ov.source[oe[:, 0], col], ov.source[oe[:, 1], col]
     edge = np.full(len(oe), -1, np.int64)
