@@ -2,7 +2,7 @@
 
     python addon/build_extension.py [--platform linux-x64 ...] [--dist DIR] [--wheels DIR]
 
-For each platform it downloads the scipy and pytetwild==0.2.3 wheels for cp311 (Blender 4.2-5.0)
+For each platform it downloads the scipy, pytetwild==0.2.3 and cholespy==2.2.0 wheels for cp311 (Blender 4.2-5.0)
 and cp313 (Blender 5.1+), wherever they exist, with
 `pip download --only-binary=:all: --no-deps --platform <tag> --python-version <v> --implementation cp`
 into wheels/ (never numpy: Blender ships it), writes a manifest listing only that platform's
@@ -29,8 +29,10 @@ PLATFORMS = {
 }
 PYTHONS = ("3.11", "3.13")
 # scipy for cp311 stays on the version tested with Blender's numpy 1.26 (Blender 4.2-5.0).
-REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3"],
-                "3.13": ["scipy", "pytetwild==0.2.3"]}
+# cholespy (sparse Cholesky for the membrane solvers; core falls back to SuperLU without it):
+# cp311 wheels and cp312-abi3 wheels (used for cp313) exist for all three platforms.
+REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3", "cholespy==2.2.0"],
+                "3.13": ["scipy", "pytetwild==0.2.3", "cholespy==2.2.0"]}
 EXCLUDE = ["__pycache__", "*.pyc", "build_extension.py"]
 
 

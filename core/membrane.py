@@ -18,11 +18,14 @@ det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices
 (untangling) form of Garanzha et al. 2021, where J is replaced by chi(J) = (J + sqrt(J^2 + eps^2))/2,
 to repair a flipped start before the relaxation.
 """
+import time
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .mesh import unique_edges
+from .linalg import ElementAssembly, spd_solver
 
 
 def rest_shapes(V, T, scale=1.0):
@@ -168,12 +171,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
         return X, 0, []
     G = _grad_op(B)
     dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(-1, 6)   # (x0,y0,x1,y1,x2,y2)
-    rows = np.repeat(dof, 6, axis=1).ravel()
-    cols = np.tile(dof, (1, 6)).ravel()
-    pos = np.full(2 * k, -1); pos[fdof] = np.arange(fdof.size)
-    r, c = pos[rows], pos[cols]
-    ok = (r >= 0) & (c >= 0)
-    r, c = r[ok], c[ok]
+    assemble = ElementAssembly(T, k, 2, keep=free)
     M = None
     if precond is not None:
         M = spla.LinearOperator((fdof.size,) * 2, dtype=float,
@@ -182,12 +180,13 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
     e, gF, H = _plane_terms(X, T, B, A, C10, C01, True)
     it = 0
     for it in range(1, iters + 1):
-        gx = np.einsum("mij,mi->mj", G, gF) * A[:, None]
+        # matmul, not einsum: the 3-operand einsum was 1/4 of the bunny's shell time
+        gx = (gF[:, None, :] @ G)[:, 0, :] * A[:, None]
         vecs, vals = H
-        q = np.einsum("mki,mjk->mji", G, vecs)          # (m, modes, 6): G^T w per mode
-        Hx = np.einsum("mj,mji,mjk->mik", vals * A[:, None], q, q)
+        q = vecs @ G                                    # (m, modes, 6): G^T w per mode
+        Hx = (q * (vals * A[:, None])[:, :, None]).transpose(0, 2, 1) @ q
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
-        K = sp.csr_matrix((Hx.ravel()[ok], (r, c)), shape=(fdof.size,) * 2)
+        K = assemble(Hx)
         step, _ = spla.cg(K, -grad, M=M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = float(grad @ step)
@@ -232,8 +231,7 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
     solve = None
     if fr.size:
-        # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
-        solve = spla.splu(L[fr][:, fr].tocsc(), permc_spec="COLAMD").solve
+        solve = spd_solver(L[fr][:, fr])
         rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
         X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
     return X, solve
@@ -300,7 +298,7 @@ def sphere_preconditioner(n, T, P):
     W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsc()
     d = np.asarray(W.sum(axis=1)).ravel()
     L = sp.diags(d * (1 + 1e-3)) - W
-    return spla.splu(L.tocsc(), permc_spec="COLAMD").solve
+    return spd_solver(L)
 
 
 
@@ -390,62 +388,88 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
-def newton_sphere(P, T, B, A, material=(1.0, 0.1), iters=30, tol=1e-5, precond=None, progress=None):
+def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, max_steps=500,
+                  precond=None, progress=None, iters=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
-    dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG with a
-    fixed Laplacian preconditioner (measured: on the bunny this reached 1/4 of the energy that
-    200 L-BFGS steps did). Steps are flip-free: a trial point with any J <= 0 has infinite energy
-    and is backtracked."""
+    dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG,
+    preconditioned by the factorised graph Laplacian of the start (1/edge-length weights) applied
+    to the step lifted to 3-D (Q' L^-1 Q): the tangent frames of neighbouring vertices differ,
+    so applying L^-1 to the frame coordinates directly (as before) mixed the frames. Steps are
+    flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
+
+    Stops when a step lowers the energy by less than `tol` (relative) on average over the last
+    three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
+    1 s; the factorisation is timed here), or after max_steps. Returns (P, info, J) with info =
+    dict(steps, stopped, energy_start, energy, seconds, time_budget). `iters` is max_steps
+    (the name the embedding's per-level relaxation uses)."""
     C10, C01 = material
+    max_steps = max_steps if iters is None else iters
+    t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
     terms = lambda X: _sphere_terms(X, T, B, A, C10, C01, None, S_)
     e, g, J = terms(P)
+    info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
+                time_budget=time_budget)
     if not np.isfinite(e):
-        return P, 0, J
+        return P, info, J
     if precond is None:
         precond = sphere_preconditioner(n, T, P)
+    if time_budget is None:
+        time_budget = 25.0 * (time.perf_counter() - t0) + 1.0
+    info["time_budget"] = time_budget
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
-    dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(m, 6)
-    rows = np.repeat(dof, 6, axis=1).ravel()
-    cols = np.tile(dof, (1, 6)).ravel()
-    M = spla.LinearOperator((2 * n, 2 * n), dtype=float,
-                            matvec=lambda v: precond(v.reshape(n, 2)).ravel())
+    K6 = np.repeat(np.repeat(K3, 2, axis=1), 2, axis=2)                    # (m,6,6) (corner, comp)
+    assemble = ElementAssembly(T, n, 2)
     h = np.sqrt(A.mean())
-    it = 0
-    for it in range(1, iters + 1):
+    recent = []
+    it, stopped = 0, "step limit"
+    for it in range(1, max_steps + 1):
         p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
         dJ = np.stack([np.cross(p1, p2), np.cross(p2, p0), np.cross(p0, p1)], axis=1) / (2 * A)[:, None, None]
         s = ((np.stack([p1 - p0, p2 - p0], axis=2) @ B) ** 2).sum(axis=(1, 2))
-        Jc = np.einsum("ij,ij->i", p0, dJ[:, 0]) * 1.0  # = det / (2A)
+        Jc = np.einsum("ij,ij->i", p0, dJ[:, 0])           # = det / (2A)
         _, Ws, _, _, WJJ = _dW(s, Jc, C10, C01)
         Q = _tangent_basis(P)                               # (n,3,2)
-        Qt = Q[T]                                           # (m,3,3,2)
-        QQ = np.einsum("maki,mbkj->mabij", Qt, Qt)          # (m,3,3,2,2) Q_a^T Q_b
-        qJ = np.einsum("maki,mak->mai", Qt, dJ)             # (m,3,2)
-        H = (2 * A * Ws)[:, None, None, None, None] * K3[:, :, :, None, None] * QQ \
-            + (A * WJJ)[:, None, None, None, None] * qJ[:, :, None, :, None] * qJ[:, None, :, None, :]
-        H = H.transpose(0, 1, 3, 2, 4).reshape(m, 6, 6)
-        Kmat = sp.csr_matrix((H.ravel(), (rows, cols)), shape=(2 * n, 2 * n))
-        gt = np.einsum("nki,nk->ni", Q, g).ravel()
+        Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
+        Qm = Q[T].transpose(0, 2, 1, 3).reshape(m, 3, 6)    # [xyz, (corner, comp)]
+        qJ = (Qm.reshape(m, 3, 3, 2) * dJ.transpose(0, 2, 1)[:, :, :, None]).sum(axis=1).reshape(m, 6)
+        H = (2 * A * Ws)[:, None, None] * K6 * (Qm.transpose(0, 2, 1) @ Qm) \
+            + (A * WJJ)[:, None, None] * (qJ[:, :, None] * qJ[:, None, :])
+        Kmat = assemble(H)
+        gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
+
+        def lifted(v, Q0=Q0, Q1=Q1):
+            v = v.reshape(n, 2)
+            y = precond(Q0 * v[:, :1] + Q1 * v[:, 1:])
+            return np.stack([np.einsum("ij,ij->i", Q0, y), np.einsum("ij,ij->i", Q1, y)], axis=1).ravel()
+        M = spla.LinearOperator((2 * n, 2 * n), dtype=float, matvec=lifted)
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
         d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=30)
         dec = float(gt @ d)
         if dec >= 0:
             d = -M.matvec(gt); dec = float(gt @ d)
-        D = np.einsum("nki,ni->nk", Q, d.reshape(n, 2))
-        found = _sphere_line_search(P, D, 2.0 * h, e, dec, terms)
+        d = d.reshape(n, 2)
+        # a step may move a vertex 8 rest edges: 2 (as before) cost the bunny 20% more energy at 30 steps
+        found = _sphere_line_search(P, Q0 * d[:, :1] + Q1 * d[:, 1:], 8.0 * h, e, dec, terms)
         if found is None:
-            return P, it, J
-        Pn, en, gn, Jn = found
-        rel = (e - en) / max(abs(e), 1e-30)
-        P, e, g, J = Pn, en, gn, Jn
-        if progress:
-            progress(it / iters)
-        if rel < tol:
+            stopped = "no descent"
             break
-    return P, it, J
+        Pn, en, gn, Jn = found
+        recent = (recent + [(e - en) / max(abs(e), 1e-30)])[-3:]
+        P, e, g, J = Pn, en, gn, Jn
+        used = time.perf_counter() - t0
+        if progress:
+            progress(min(1.0, max(it / max_steps, used / time_budget)))
+        if len(recent) == 3 and sum(recent) / 3 < tol:
+            stopped = "converged"
+            break
+        if used > time_budget:
+            stopped = "time budget"
+            break
+    info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0)
+    return P, info, J

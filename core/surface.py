@@ -250,12 +250,15 @@ def _pole_labels(T, south, north):
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
-                material=(1.0, 0.1), relax=True, progress=None):
+                material=(1.0, 0.1), relax=True, relax_time=None, progress=None):
     """Map a closed genus-0 triangle mesh onto a sphere without folds.
 
     material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
+    relax_time: seconds the relaxation on the sphere may take (None: scaled by the time of one
+    factorisation of the mesh Laplacian, see membrane.newton_sphere); it stops earlier once the
+    energy stops decreasing. report['relax'] says why it stopped.
     """
     t_start = time.perf_counter()
     secs = {}
@@ -272,6 +275,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     if not (C10 > 0 and C01 >= 0):
         raise MeshError(f"material constants need C10 > 0 and C01 >= 0, got {material!r}")
     material = (C10, C01)
+    if relax_time is not None and not (np.isfinite(relax_time) and relax_time > 0):
+        raise MeshError(f"relax_time must be a positive number of seconds, got {relax_time!r}")
     cap_layers = int(cap_layers)
     if cap_layers < 1:
         raise MeshError(f"cap_layers must be at least 1, got {cap_layers}")
@@ -311,15 +316,14 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     else:
         south, north = pairs[0]
         frame = _frame(V, south, north, np.array([south, north]))
-    relax_iters = 0
+    relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
         prog("relaxing on the sphere", 0.0)
         # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
-        # made its interior map solvable); large meshes get fewer steps to bound the time.
-        budget = int(np.clip(2e6 / m, 30, 150))
-        P, relax_iters, _ = membrane.newton_sphere(P, T, B, Ar, material, iters=budget, tol=1e-7,
-                                                   progress=lambda f: prog("relaxing on the sphere", f))
+        # made its interior map solvable), so it stops on the energy, within a time budget.
+        P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
+                                                  progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
@@ -361,7 +365,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["relaxed"] = bool(relax)
     rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
-    rep["relax_iterations"] = int(relax_iters)
+    rep["relax_iterations"] = int(relax_info["steps"])
+    rep["relax"] = relax_info
     rep["embedding_levels"] = int(emb.get("levels", 0))
     rep["untangled_triangles"] = 0
     rep["subdivided_for_layout"] = 0

@@ -116,6 +116,7 @@ INSTALL_SCRIPT = textwrap.dedent(r'''
         out["job"] = [st[2], type(st[3]).__name__ if not isinstance(st[3], dict) else "ok"]
         out["job_is_installed_core"] = type(st[3]["surface"]).__module__.startswith(pkg)
         out["pytetwild"] = sys.modules[pkg + ".addon.worker"].has_pytetwild()
+        out["linalg"] = sys.modules[pkg + ".core.linalg"].BACKEND
         if out["pytetwild"]:
             out["interior"] = sorted(bpy.ops.dmap.map_domain(interior=True))
             out["path"] = sorted(bpy.ops.dmap.plan_path(start=(-0.5, 0, 0), end=(0.5, 0.2, 0)))
@@ -139,6 +140,7 @@ def test_install_built_zip_and_run(tmp_path):
     wheels = [os.path.basename(w) for w in m["wheels"]]
     assert any(w.startswith("scipy-") and "cp311" in w for w in wheels)
     assert any(w.startswith("pytetwild-0.2.3-") for w in wheels)
+    assert any(w.startswith("cholespy-2.2.0-") for w in wheels)
     assert all("linux" in w for w in wheels)
     home = tmp_path / "home"
     home.mkdir()
@@ -160,6 +162,7 @@ def test_install_built_zip_and_run(tmp_path):
     assert out["animate"] == ["FINISHED"] and out["export"] == ["FINISHED"] and out["morph"] == ["FINISHED"]
     assert os.path.getsize(tmp_path / "atlas.svg") > 1000
     assert out["job"] == [True, "ok"] and out["job_is_installed_core"]
+    assert out["linalg"] == "cholespy"
     if out["pytetwild"]:
         assert out["interior"] == ["FINISHED"] and out["path"] == ["FINISHED"]
     # nothing was written into the installed extension folder except what Blender put there

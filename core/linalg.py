@@ -1,0 +1,64 @@
+"""Sparse linear algebra shared by the membrane solvers (paper Sec. 2.2: the FE systems).
+
+`spd_solver` factorises a symmetric positive definite matrix once and returns a solve function.
+It uses cholespy (sparse Cholesky, measured 4-5x faster per solve than SuperLU on a 50k-vertex
+mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise.
+`ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
+each Newton step costs one bincount instead of a COO -> CSR conversion and index sort.
+"""
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+try:  # optional: bundled with the extension, but the core must run on plain scipy
+    from cholespy import CholeskySolverD, MatrixType
+except ImportError:  # pragma: no cover - exercised where cholespy is missing
+    CholeskySolverD = None
+
+BACKEND = "cholespy" if CholeskySolverD is not None else "superlu"
+
+
+def spd_solver(A, backend=None):
+    """Factorise the SPD sparse matrix A; return solve(b) for b of shape (k,) or (k, r)."""
+    backend = backend or BACKEND
+    A = sp.coo_matrix(A)
+    if backend == "cholespy":
+        f = CholeskySolverD(A.shape[0], A.row.astype(np.int32), A.col.astype(np.int32),
+                            A.data.astype(np.float64), MatrixType.COO)
+
+        def solve(b):
+            b = np.ascontiguousarray(b, dtype=np.float64)
+            x = np.empty_like(b)
+            f.solve(b, x)
+            return x
+        return solve
+    # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
+    return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
+
+
+class ElementAssembly:
+    """Sum of per-triangle (m, 3b, 3b) matrices, rows/columns ordered (corner, component), into a
+    block-CSR matrix of (b, b) vertex blocks; vertices with keep False are eliminated. The pattern
+    is built once at the vertex level (9 blocks per triangle, not 9 b^2 entries)."""
+
+    def __init__(self, T, n, b, keep=None):
+        pos = np.arange(n)
+        if keep is not None:
+            pos = np.full(n, -1)
+            pos[np.flatnonzero(keep)] = np.arange(int(np.count_nonzero(keep)))
+            n = int(np.count_nonzero(keep))
+        r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
+        c = np.tile(pos[T], (1, 3)).ravel()
+        self.ok = (r >= 0) & (c >= 0)
+        key = r[self.ok].astype(np.int64) * n + c[self.ok]
+        uk, self.inv = np.unique(key, return_inverse=True)
+        self.indices = (uk % n).astype(np.int32)
+        self.indptr = np.searchsorted(uk // n, np.arange(n + 1)).astype(np.int32)
+        self.n, self.b = n, b
+
+    def __call__(self, H):
+        b = self.b
+        blocks = H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b)[self.ok]
+        data = np.stack([np.bincount(self.inv, blocks[:, k], minlength=self.indices.size)
+                         for k in range(b * b)], axis=1).reshape(-1, b, b)
+        return sp.bsr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))

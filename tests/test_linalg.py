@@ -1,0 +1,52 @@
+"""core.linalg: the cholespy and SuperLU back ends agree, and the surface map works on either."""
+import numpy as np
+import scipy.sparse as sp
+import pytest
+
+import core
+from core import linalg
+from core.io import read_mesh
+from core.mesh import unique_edges
+from demo_scenes.domains import icosphere_with_faces
+
+
+def _laplacian(n, T):
+    e = unique_edges(T)
+    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    return sp.diags(np.asarray(W.sum(axis=1)).ravel() * 1.001) - W
+
+
+@pytest.mark.parametrize("backend", ["superlu", "cholespy"])
+def test_spd_solver_solves(backend):
+    if backend == "cholespy" and linalg.CholeskySolverD is None:
+        pytest.fail("cholespy is in requirements.txt but not installed")
+    V, T = icosphere_with_faces(2000)
+    L = _laplacian(len(V), T).tocsr()
+    b = np.random.default_rng(0).normal(size=(len(V), 3))
+    x = linalg.spd_solver(L, backend)(b)
+    assert np.abs(L @ x - b).max() < 1e-9 * np.abs(b).max()
+    x1 = linalg.spd_solver(L, backend)(b[:, 0])
+    assert x1.shape == (len(V),) and np.allclose(x1, x[:, 0])
+
+
+def test_element_assembly_matches_coo():
+    V, T = icosphere_with_faces(500)
+    n, m = len(V), len(T)
+    H = np.random.default_rng(1).normal(size=(m, 6, 6))
+    keep = np.ones(n, dtype=bool); keep[::7] = False
+    dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(m, 6)
+    ref = sp.coo_matrix((H.ravel(), (np.repeat(dof, 6, axis=1).ravel(), np.tile(dof, (1, 6)).ravel())),
+                        shape=(2 * n, 2 * n)).tocsr()
+    kd = np.flatnonzero(np.repeat(keep, 2))
+    got = linalg.ElementAssembly(T, n, 2, keep=keep)(H)
+    assert abs(got - ref[kd][:, kd]).max() < 1e-12
+
+
+def test_surface_map_without_cholespy(monkeypatch):
+    # the extension bundles cholespy, but the core must work on scipy alone
+    monkeypatch.setattr(linalg, "BACKEND", "superlu")
+    V, T = read_mesh("tests/data/meshes/good/hand.off")
+    m = core.map_surface(V, T)
+    r = m.report
+    assert r["flipped"] == 0 and r["degenerate"] == 0 and abs(r["coverage"] - 1) < 1e-9
+    assert r["area_distortion_p95"] <= r["paper_map"]["area_distortion_p95"]
