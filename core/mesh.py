@@ -1,8 +1,10 @@
 """Mesh checks and repairs: the input contract of the boundary map (DESIGN Stage 1, "Input").
 
 A closed, oriented, 2-manifold, connected triangle mesh with Euler characteristic 2 is accepted.
-Exactly coincident vertices are welded and inconsistent or inward winding is re-oriented (both
-reported); everything else raises `MeshError` naming the problem with counts.
+Exactly coincident vertices on boundary edges are welded (that closes unwelded exports and
+triangle soups; coincident vertices of an already closed surface stay distinct) and inconsistent
+or inward winding is re-oriented (both reported); everything else raises `MeshError` naming the
+problem with counts.
 """
 import numpy as np
 import scipy.sparse as sp
@@ -54,20 +56,24 @@ def validate_arrays(vertices, triangles):
     return V, T
 
 
-def weld_coincident(V, T):
-    """Merge exactly coincident vertices. Returns (V, T, n_welded)."""
-    uniq, inv = np.unique(V, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    n = V.shape[0] - uniq.shape[0]
-    if n == 0:
-        return V, T, 0, np.arange(V.shape[0])
-    # keep the first occurrence order so indices stay stable where nothing merged
-    first = np.full(uniq.shape[0], V.shape[0], dtype=np.int64)
-    np.minimum.at(first, inv, np.arange(V.shape[0]))
-    order = np.argsort(first)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return V[first[order]], rank[inv][T], n, rank[inv]
+def weld_coincident(V, T, mask=None):
+    """Merge exactly coincident vertices, among those with mask True (all if None). Returns
+    (V, T, n_welded, vertex_map); surviving vertices keep their first-occurrence order."""
+    n = V.shape[0]
+    idx = np.arange(n) if mask is None else np.flatnonzero(mask)
+    rep = np.arange(n)
+    if idx.size:
+        uniq, inv = np.unique(V[idx], axis=0, return_inverse=True)
+        inv = inv.ravel()
+        first = np.full(uniq.shape[0], n, dtype=np.int64)
+        np.minimum.at(first, inv, idx)
+        rep[idx] = first[inv]
+    keep = rep == np.arange(n)
+    if keep.all():
+        return V, T, 0, np.arange(n)
+    rank = np.cumsum(keep) - 1
+    vmap = rank[rep]
+    return V[keep], vmap[T], int(n - keep.sum()), vmap
 
 
 def unique_rows(a, **kw):
@@ -155,7 +161,13 @@ def check_closed_genus0(vertices, triangles):
     scale = float(np.ptp(V, axis=0).max())
     if not scale > 0:
         raise MeshError("all vertices coincide: the mesh has zero extent")
-    V, T, nw, vmap = weld_coincident(V, T)
+    # Weld only where it closes cracks: coincident vertices on boundary edges (an unwelded export,
+    # a triangle soup). Vertices the connectivity already keeps apart stay apart, e.g. a closed
+    # surface that touches itself at a point (welding would make that point non-manifold).
+    e0, _, c0, _ = edge_table(T)
+    on_boundary = np.zeros(V.shape[0], dtype=bool)
+    on_boundary[e0[c0 == 1].ravel()] = True
+    V, T, nw, vmap = weld_coincident(V, T, on_boundary)
     info["welded_vertices"] = nw
     info["vertex_map"] = vmap
     rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
