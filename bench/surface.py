@@ -1,6 +1,6 @@
-"""Surface benchmark (issue 2, section 5): our sphere map against FLASH (lapy) and radial projection.
+"""Surface benchmark (issues 2 and 8): our sphere map against FLASH (lapy) and radial projection.
 
-    .venv/bin/python bench/surface.py            # every row (~5-10 min on 2 cores)
+    .venv/bin/python bench/surface.py            # every row (a few minutes on 2 cores)
     .venv/bin/python bench/surface.py --quick    # only the small rows
 
 Prints ONE markdown table (for the README) and writes it to bench/out/surface.md.
@@ -13,6 +13,12 @@ timeout). In that subprocess, on the same mesh:
   * FLASH:  lapy.conformal.spherical_conformal_map (Choi, Lam & Lui), timed including building
             the lapy.TriaMesh. Any exception is shown in the row as "error: <Type>".
   * radial: P = c + r (V - c)/|V - c| from the vertex centroid c (Blender's Cast / To Sphere).
+  * floor:  one scipy `splu` factorisation + one solve of the mesh's own graph Laplacian (uniform
+            weights, diagonal shifted by 1e-3 so it is non-singular), best of 3, in the same
+            subprocess; issue 8 asks for total <= 30 x floor + 1 s (FLASH costs about 2 floors).
+Rows: ico-spheres, the paper's domains (coarse and ~100k-triangle fine versions), the shared real
+meshes in tests/data/meshes/good, and the creatures/coil/noisy sphere of bench/creatures.py (read
+from bench/out/creatures/*.npz; generated first if missing, which needs bpy).
 Peers are judged by our own core.quality.sphere_quality on the mesh that map_surface actually
 mapped (SurfaceMap.vertices / .triangles: welded and consistently outward wound), so all three are
 measured on identical triangles with identical metric code.
@@ -36,13 +42,15 @@ import numpy as np  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out", "surface.md")
 MESH_DIR = os.path.join(ROOT, "tests", "data", "meshes", "good")
+CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
 STAGES = ["check", "dissection+shell", "sphere", "relax", "atlas+report", "total"]
 QUICK_MAX = 15000          # --quick keeps rows with at most this many triangles
 ROW_TIMEOUT = 900          # seconds per row subprocess
 
-# targets (issue 2, section 5)
+# targets (issue 2 section 5, issue 8 section 2)
 T_SECONDS_PER_100K = 10.0
 T_FLASH_RATIO = 10.0
+T_FLOOR_RATIO, T_FLOOR_PLUS = 30.0, 1.0   # total <= 30 x (LU + solve of the graph Laplacian) + 1 s
 T_AREA_P95 = 1.5
 T_ANGLE_MEAN = 15.0
 
@@ -65,7 +73,25 @@ def rows():
         except Exception:
             m = 0
         out.append((os.path.basename(p), "file", os.path.relpath(p, ROOT), m))
+    for p in _creatures():
+        with np.load(p) as z:
+            m = int(z["triangles"].shape[0])
+        out.append((os.path.basename(p)[:-4], "npz", os.path.relpath(p, ROOT), m))
     return out
+
+
+def _creatures():
+    """bench/creatures.py's meshes (Skin-modifier creatures, a coil, a noisy sphere)."""
+    gen = os.path.join(ROOT, "bench", "creatures.py")
+    found = sorted(glob.glob(os.path.join(CREATURE_DIR, "*.npz")))
+    if not found and os.path.exists(gen):
+        print("[bench] generating bench/out/creatures with bench/creatures.py ...", file=sys.stderr, flush=True)
+        r = subprocess.run([sys.executable, gen], capture_output=True, text=True, cwd=ROOT, timeout=600)
+        if r.returncode != 0:
+            print(f"[bench] bench/creatures.py failed: {(r.stderr.strip().splitlines() or [''])[-1]}",
+                  file=sys.stderr, flush=True)
+        found = sorted(glob.glob(os.path.join(CREATURE_DIR, "*.npz")))
+    return found
 
 
 def load(kind, arg):
@@ -75,6 +101,9 @@ def load(kind, arg):
     if kind == "domain":
         from demo_scenes.domains import domain
         return domain(arg[0], fine=bool(arg[1]))
+    if kind == "npz":
+        with np.load(os.path.join(ROOT, arg)) as z:
+            return z["vertices"].astype(np.float64), z["triangles"].astype(np.int64)
     from core.io import read_mesh
     return read_mesh(os.path.join(ROOT, arg))
 
@@ -115,6 +144,24 @@ class _LogCatcher(logging.Handler):
         self.msgs.append(record.getMessage()[:160])
 
 
+def laplacian_floor(V, T, repeats=3):
+    """Seconds of one scipy splu factorisation + one solve of the mesh's graph Laplacian (best of
+    `repeats`): the cost unit of issue 8's time rule."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    n = len(V)
+    e = np.unique(np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1), axis=0)
+    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
+    b = np.random.default_rng(0).normal(size=n)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        spla.splu(L).solve(b)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def run_row(kind, arg):
     import core
     V, T = load(kind, arg)
@@ -126,8 +173,10 @@ def run_row(kind, arg):
         sm = core.map_surface(V, T)
         wall = time.perf_counter() - t0
         rep = sm.report
+        relax = rep.get("relax", {})
         res["ours"] = {"seconds": {k: float(rep["seconds"].get(k, 0.0)) for k in STAGES},
-                       "wall": wall,
+                       "wall": wall, "route": rep.get("path", "paper"),
+                       "relax": {"steps": int(relax.get("steps", 0)), "stopped": str(relax.get("stopped", "-"))},
                        "paper": {k: rep["paper_map"][k] for k in (
                            "flipped", "degenerate", "coverage", "angle_distortion_mean_deg",
                            "area_distortion_p95")},
@@ -144,6 +193,8 @@ def run_row(kind, arg):
             Vc, Tc = V, T
         A = 0.5 * np.linalg.norm(np.cross(Vc[Tc[:, 1]] - Vc[Tc[:, 0]], Vc[Tc[:, 2]] - Vc[Tc[:, 0]]), axis=1)
         radius = float(np.sqrt(A.sum() / (4 * np.pi)))
+
+    res["floor"] = laplacian_floor(Vc, Tc)
 
     # FLASH (lapy)
     catcher = _LogCatcher()
@@ -190,26 +241,31 @@ def _metrics(q, mark=""):
     if q is None or "error" in q:
         e = "-" if q is None else q["error"]
         return [e, "", "", ""]
+    if q.get("flipped") is None:     # no such map (e.g. the paper's chart did not dissect)
+        return ["-", "-", "-", "-"]
     fd = f"{q['flipped']}{mark}/{q['degenerate']}"
     return [fd, _f(q["coverage"], 3), _f(q["angle_distortion_mean_deg"], 1), _f(q["area_distortion_p95"], 2)]
 
 
 def verdict(res):
-    """(cell, list of failed targets) of our map against the targets."""
+    """(cell, list of failed targets) of our returned map against the targets."""
     o = res.get("ours", {})
     if "error" in o:
         return "FAIL (" + o["error"] + ")", ["error"]
     fails = []
-    if any(o[s]["flipped"] or o[s]["degenerate"] for s in ("paper", "relaxed")):
+    r = o["relaxed"]
+    if r["flipped"] or r["degenerate"] or abs(r["coverage"] - 1) > 1e-6:
         fails.append("folds")
+    total = o["seconds"]["total"]
     budget = T_SECONDS_PER_100K * max(1.0, res["triangles"] / 1e5)
-    if o["seconds"]["total"] > budget:
+    if total > budget:
         fails.append(f"time>{budget:.0f}s")
+    if res.get("floor") and total > T_FLOOR_RATIO * res["floor"] + T_FLOOR_PLUS:
+        fails.append(f">{T_FLOOR_RATIO:.0f}xfloor+1s")
     fl = res.get("flash", {})
     if "error" not in fl and fl.get("seconds"):
-        if o["seconds"]["total"] > T_FLASH_RATIO * fl["seconds"]:
+        if total > T_FLASH_RATIO * fl["seconds"]:
             fails.append(">10xFLASH")
-    r = o["relaxed"]
     if r["area_distortion_p95"] > T_AREA_P95:
         fails.append("area p95")
     if r["angle_distortion_mean_deg"] > T_ANGLE_MEAN:
@@ -218,7 +274,7 @@ def verdict(res):
 
 
 HEAD = (["mesh", "tris"] + [f"t {s} (s)" for s in STAGES]
-        + ["paper flip/deg", "paper cov", "paper ang°", "paper area p95",
+        + ["floor (s)", "total / floor", "route", "relax steps (stop)", "paper flip/deg", "paper cov", "paper ang°", "paper area p95",
            "relaxed flip/deg", "relaxed cov", "relaxed ang°", "relaxed area p95",
            "FLASH t (s)", "FLASH flip/deg", "FLASH cov", "FLASH ang°", "FLASH area p95",
            "radial flip/deg", "radial cov", "radial ang°", "radial area p95",
@@ -236,11 +292,15 @@ def table(results):
             continue
         o, fl, ra = res["ours"], res["flash"], res["radial"]
         cells = [label, str(res["triangles"])]
+        fl_s = _f(res.get("floor"), 3)
         if "error" in o:
-            cells += [o["error"]] + [""] * (len(STAGES) - 1) + _metrics(o) + _metrics(o)
+            cells += [o["error"]] + [""] * (len(STAGES) - 1) + [fl_s, "-", "-", "-"] + _metrics(o) + _metrics(o)
             notes.append(f"{label}: ours raised {o['error'][7:]}: {o['message']}")
         else:
             cells += [_f(o["seconds"][s], 2) for s in STAGES]
+            ratio = o["seconds"]["total"] / res["floor"] if res.get("floor") else None
+            cells += [fl_s, "-" if ratio is None else f"{ratio:.0f}×", o.get("route", "-"),
+                      f"{o['relax']['steps']} ({o['relax']['stopped']})" if "relax" in o else "-"]
             cells += _metrics(o["paper"]) + _metrics(o["relaxed"])
         if "error" in fl:
             cells += [fl["error"], "-", "-", "-", "-"]
@@ -287,7 +347,7 @@ def footnote(quick):
         "",
         "Columns: stage times are `report['seconds']` of `core.map_surface(V, T)` (defaults, "
         "relax=True); *paper* = `report['paper_map']` (the paper's pipeline before relaxation), "
-        "*relaxed* = the same call's top-level report. flip/deg = flipped / degenerate triangles, "
+        "*relaxed* = the same call's top-level report (the returned map). flip/deg = flipped / degenerate triangles, "
         "cov = coverage (summed signed solid angle / 4π), ang° = mean |Δangle| in degrees, "
         "area p95 = 95th percentile of |log area ratio|. FLASH = `lapy.conformal."
         "spherical_conformal_map` (Choi, Lam & Lui), time includes building `lapy.TriaMesh`; "
@@ -298,10 +358,15 @@ def footnote(quick):
         "notes). A peer error is shown as `error: <Type>` in its row.",
         "",
         f"Targets (judged for ours, column *targets*): 0 flipped and 0 degenerate triangles "
-        f"(paper and relaxed map) on every genus-0 input; 100k triangles in <= "
+        f"(the returned map) on every genus-0 input; 100k triangles in <= "
         f"{T_SECONDS_PER_100K:.0f} s end to end (budget scaled by triangles/100k above 100k); "
+        f"time <= {T_FLOOR_RATIO:.0f}× floor + {T_FLOOR_PLUS:.0f} s (floor = one scipy splu + solve of "
+        f"the mesh's graph Laplacian, column *floor*); "
         f"time <= {T_FLASH_RATIO:.0f}× FLASH (aim 3×); relaxed area p95 <= {T_AREA_P95} and "
-        f"mean |Δangle| <= {T_ANGLE_MEAN:.0f}°.",
+        f"mean |Δangle| <= {T_ANGLE_MEAN:.0f}°. Only the returned map is judged: *paper* shows the "
+        "paper's chart (it may fold; then *route* says the fold-free start of core.embedding "
+        "was used). *relax steps (stop)*: steps of the relaxation on the sphere and why it "
+        "stopped (converged: energy decrease per step below its tolerance; time budget).",
     ]
 
 
