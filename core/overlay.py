@@ -220,10 +220,13 @@ def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
     # order the corners of each convex polygon by angle about their mean
     m = _unit((X * valid[..., None]).sum(axis=1))
     first = np.argmax(valid, axis=1)
-    e1 = X[np.arange(c2), first]
+    # tangent coordinates from differences X - m: on a polygon of size s the raw X . e1 would
+    # carry e1's radial rounding (~1e-16 / s) and misorder corners of 1e-8-sized polygons
+    Dm = X - m[:, None]
+    e1 = Dm[np.arange(c2), first]
     e1 = _unit(e1 - _dot(e1, m)[:, None] * m)
     e2 = _cross(m, e1)
-    ang = np.arctan2(_dot(X, e2[:, None]), _dot(X, e1[:, None]))
+    ang = np.arctan2(_dot(Dm, e2[:, None]), _dot(Dm, e1[:, None]))
     ang = np.where(valid, ang, np.inf)
     order = np.argsort(ang, axis=1, kind="stable")[:, :6]
     tris, tfa, tfb, cba, cbb = [], [], [], [], []

@@ -152,6 +152,17 @@ def test_identical_maps_need_the_tiny_rotation():
     np.testing.assert_array_equal(ov.triangles, ov2.triangles)
 
 
+def test_self_overlay_with_tiny_polygons_needs_one_rotation():
+    """A map on itself (poles alignment): near-coincident vertices leave polygons ~1e-8 across.
+    Their corners must be ordered from tangent differences; ordering them from raw unit vectors
+    misordered a few (flipped triangles, duplicated edges) and forced retries with other tiny
+    rotations (maze: 3 tries; fandisk: no try succeeded)."""
+    A = _map("maze")
+    ov = overlay(A, A)
+    _check_sphere_mesh(ov)
+    assert len(ov.report["perturbation"]) == 1, ov.report["perturbation"]
+
+
 def test_unresolved_degeneracy_is_detected(monkeypatch):
     """Without the tiny rotation, a map overlaid on itself has every vertex on the other's
     vertices: the predicates are exactly zero, which must be caught, not turned into a mesh."""
