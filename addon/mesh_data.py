@@ -478,6 +478,7 @@ def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
             marks[attr] = carried_edges(ov, vma[sa.edges[mask]], side="a")
     # create
     me = bpy.data.meshes.new(name)
+    created = None
     try:
         k, t = len(V), len(T)
         me.vertices.add(k)
@@ -516,7 +517,7 @@ def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
                     a.data.foreach_set("value", mask)
         me.update()
         if old is None:
-            cob = bpy.data.objects.new(name, me)
+            cob = created = bpy.data.objects.new(name, me)
             cols = obj.users_collection or (bpy.context.scene.collection,)
             cols[0].objects.link(cob)
         else:
@@ -531,6 +532,8 @@ def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
         for kname, co in keys:
             write_shape_key(cob, kname, co)
     except Exception:
+        if created is not None:             # leave nothing half made behind
+            bpy.data.objects.remove(created)
         if me.users == 0:
             bpy.data.meshes.remove(me)
         raise

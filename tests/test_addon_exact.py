@@ -188,6 +188,43 @@ def test_exact_morph_errors_create_nothing():
     assert not bpy.ops.dmap.morph_exact.poll()
 
 
+def test_sphere_to_cube_keeps_the_corners():
+    """The exact morph's last key has the cube's 8 corners; the in-place key (the sphere's own
+    vertices on the cube) cuts them off."""
+    bpy.ops.mesh.primitive_cube_add(location=(3, 0, 0))
+    cube = bpy.context.active_object
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.subdivide(number_cuts=2)
+    bpy.ops.object.mode_set(mode='OBJECT')
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3)
+    ico = bpy.context.active_object
+    assert bpy.ops.dmap.morph_exact(target=cube.name) == {'FINISHED'}
+    assert bpy.ops.dmap.morph_to_target(target=cube.name) == {'FINISHED'}
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    new = bpy.data.objects[f"{ico.name} to {cube.name}"]
+    Xb = H.key_coords(new, f"DM Morph:{cube.name}")
+    assert np.linalg.norm(Xb[:, None] - corners[None], axis=2).min(axis=0).max() < 1e-6
+    P = H.key_coords(ico, f"DM Morph:{cube.name}")
+    assert core.morph.point_mesh_distance(corners, P, tris(ico)).max() > 1e-2
+
+
+def test_failure_while_writing_leaves_nothing(monkeypatch):
+    bpy.ops.mesh.primitive_cube_add(location=(3, 0, 0))
+    cube = bpy.context.active_object
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2)
+    ico = bpy.context.active_object
+    n_obj, n_me = len(bpy.data.objects), len(bpy.data.meshes)
+    md = DM.addon.mesh_data
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+    monkeypatch.setattr(md, "write_shape_key", boom)     # fails after the object was made
+    with pytest.raises(RuntimeError, match="disk full"):
+        bpy.ops.dmap.morph_exact(target=cube.name)
+    assert len(bpy.data.objects) == n_obj and len(bpy.data.meshes) == n_me
+    assert f"{ico.name} to {cube.name}" not in bpy.data.objects
+
+
 @pytest.mark.parametrize("pair", ["paper", "shared"])
 def test_exact_morph_validates_on_real_pairs(pair):
     from demo_scenes import blend_demo, domains
