@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from .. import core
-from . import atlas_export
+from . import atlas_export, worker
 from .atlas_export import PART_COLORS  # noqa: F401
 from .cache import (DEFAULT_OPTIONS, ROOT_PACKAGE, _MEMORY, cache_dir, cache_key, compute_map,  # noqa: F401
                     core_surface_options, get_mapping, job_args, normalize_options, report_of,
@@ -229,12 +229,52 @@ def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT',
         ov = overlay(A, B, align="poles", landmarks=lm, progress=progress)
     except (core.MeshError, ValueError, RuntimeError, MemoryError) as e:
         raise MapError(f"exact morph failed: {e}") from None
+    return _write_exact(obj, target, sa, A, sb, B, ov, two_step, space), ov.report
+
+
+def _write_exact(obj, target, sa, A, sb, B, ov, two_step, space):
     keys = [(MORPH_PREFIX + target.name, _target_space(obj, target, ov.vertices_b, space))]
     if two_step:
         sphere = np.asarray(A.center, float) + float(A.radius) * np.asarray(ov.directions)
         keys.insert(0, (MORPH_PREFIX + target.name + SPHERE_SUFFIX, sphere))
-    cob = write_overlay_object(obj, target, sa, A, sb, B, ov, keys)
-    return cob, ov.report
+    return write_overlay_object(obj, target, sa, A, sb, B, ov, keys)
+
+
+class ExactTask:
+    """The exact morph with the overlay in a worker process (the modal operator), like MapTask:
+    the maps are taken (or computed) now; step() polls; finish() writes the new object after
+    checking that neither mesh changed meanwhile; cancel() ends the worker, nothing is made."""
+
+    def __init__(self, obj, target, two_step=False, use_landmarks=True, space='OBJECT'):
+        from . import jobs
+        self.sa, self.A, self.sb, self.B, lm = _two_maps(obj, target, use_landmarks, space, None)
+        self.names = (obj.name, target.name)
+        self.digests = (self.sa.digest(), self.sb.digest())
+        self.two_step, self.space = two_step, space
+        self.job = jobs.start("overlay", {"map_a": worker.pack(self.A), "map_b": worker.pack(self.B),
+                                          "landmarks": lm}, core_module=core)
+        self.stage, self.fraction, self.done, self.payload = "starting", 0.0, False, None
+
+    def step(self):
+        self.stage, self.fraction, self.done, self.payload = self.job.poll()
+        return self.stage, self.fraction, self.done
+
+    def cancel(self):
+        self.job.cancel()
+
+    def finish(self):
+        from . import jobs
+        if not self.done:
+            raise MapError("the job is still running")
+        if isinstance(self.payload, jobs.JobError):
+            raise MapError(f"exact morph failed: {self.payload.message}")
+        objs = [bpy.data.objects.get(n) for n in self.names]
+        if any(o is None or o.type != 'MESH' for o in objs) or \
+                tuple(MeshArrays(o).digest() for o in objs) != self.digests:
+            raise MapError("a mesh changed during the exact morph; nothing was made. Run it again")
+        ov = self.payload["overlay"]
+        return _write_exact(objs[0], objs[1], self.sa, self.A, self.sb, self.B, ov, self.two_step,
+                            self.space), ov.report
 
 
 def carry_objects(domain_obj, objects):

@@ -315,9 +315,66 @@ class DMAP_OT_morph_exact(bpy.types.Operator):
             return {'CANCELLED'}
         finally:
             wm.progress_end()
+        return self._done(cob, rep)
+
+    def _done(self, cob, rep):
         self.report({'INFO'}, f"Created {cob.name!r}: {rep['triangles']} triangles "
                               f"({rep['crossings']} edge crossings) in {rep['seconds']['total']:.1f} s")
         return {'FINISHED'}
+
+    _task = None
+    _timer = None
+
+    def invoke(self, context, event):
+        """The overlay in a worker process, progress in the status bar, Esc cancels."""
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        tgt = bpy.data.objects.get(self.target)
+        if tgt is None:
+            self.report({'ERROR'}, f"target object {self.target!r} not found")
+            return {'CANCELLED'}
+        try:
+            self._task = api.ExactTask(context.active_object, tgt, two_step=self.two_step,
+                                       use_landmarks=self.use_landmarks, space=self.space)
+        except (api.MapError, core.MeshError) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        task = self._task
+        if event.type == 'ESC':
+            task.cancel()
+            self._cleanup(context)
+            self.report({'WARNING'}, "Exact morph cancelled; nothing was made")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        stage, frac, done = task.step()
+        context.window_manager.progress_update(int(100 * frac))
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"Domain Mapper: {stage} {100 * frac:.0f}%  (Esc to cancel)")
+        if not done:
+            return {'RUNNING_MODAL'}
+        self._cleanup(context)
+        try:
+            return self._done(*task.finish())
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
 
 
 class DMAP_OT_export_atlas(bpy.types.Operator):

@@ -85,6 +85,11 @@ def compute(core, fn_name, args, progress=None):
             out = {"surface": sm, "domain": None}
         out["seconds"] = time.perf_counter() - t0
         return out
+    if fn_name == "overlay":  # the exact morph: maps arrive packed (see `pack`), as core objects
+        A, B = unpack(args["map_a"], core), unpack(args["map_b"], core)
+        t0 = time.perf_counter()
+        ov = core.overlay(A, B, align="poles", landmarks=args.get("landmarks"), progress=Progress(progress))
+        return {"overlay": ov, "seconds": time.perf_counter() - t0}
     if fn_name == "sleep":  # used by tests of the runner (cancel, progress)
         n = int(args.get("steps", 100))
         for i in range(n):

@@ -243,3 +243,66 @@ def test_exact_morph_validates_on_real_pairs(pair):
     X, TX = coords(new), tris(new)
     same_surface(X, TX, coords(a), tris(a), 1e-6 * diag(coords(a)))
     same_surface(H.key_coords(new, f"DM Morph:{b.name}"), TX, coords(b), tris(b), 1e-6 * diag(coords(b)))
+
+
+class _Rec:
+    """Records calls (a stand-in for the window manager / workspace a window would give)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        return lambda *a, **k: self.calls.append((name, a))
+
+
+def _harness(task):
+    import types
+    cls = bpy.types.DMAP_OT_morph_exact
+    op = types.SimpleNamespace(_task=task, _timer=None, reports=[])
+    op.report = lambda kind, msg: op.reports.append((set(kind), msg))
+    op._done = types.MethodType(cls._done, op)
+    op._cleanup = types.MethodType(cls._cleanup, op)
+    ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
+    return cls, op, ctx
+
+
+def test_modal_exact_morph_in_a_worker_without_window():
+    """invoke()'s path: the overlay runs in a worker process, modal() polls it; the result is the
+    same object as the synchronous execute() makes; Esc ends the worker and makes nothing."""
+    import time
+    import types
+    from demo_scenes import blend_demo, domains
+    a = blend_demo.object_from_arrays("star", *domains.star(3))
+    b = blend_demo.object_from_arrays("maze", *domains.maze(), location=(3.0, 0.0, 0.0))
+    cls, op, ctx = _harness(api.ExactTask(a, b, two_step=True))
+    timer = types.SimpleNamespace(type='TIMER')
+    t0 = time.perf_counter()
+    while (r := cls.modal(op, ctx, timer)) == {'RUNNING_MODAL'}:
+        assert time.perf_counter() - t0 < 120
+        time.sleep(0.05)
+    assert r == {'FINISHED'}, op.reports
+    assert any(c[0] == "progress_update" for c in ctx.window_manager.calls)
+    assert ("status_text_set", (None,)) in ctx.workspace.calls
+    new = bpy.data.objects[f"{a.name} to {b.name}"]
+    X = coords(new)
+    Xb = H.key_coords(new, f"DM Morph:{b.name}")
+    n_poly = len(new.data.polygons)
+    activate(a)
+    assert bpy.ops.dmap.morph_exact(target=b.name, two_step=True) == {'FINISHED'}   # synchronous
+    new = bpy.data.objects[f"{a.name} to {b.name}"]
+    assert len(new.data.polygons) == n_poly
+    np.testing.assert_array_equal(coords(new), X)
+    np.testing.assert_array_equal(H.key_coords(new, f"DM Morph:{b.name}"), Xb)
+    # Esc: worker ended, nothing made; a mesh edited meanwhile: refused, nothing made
+    n_obj = len(bpy.data.objects)
+    cls, op, ctx = _harness(api.ExactTask(b, a))
+    assert cls.modal(op, ctx, types.SimpleNamespace(type='MOUSEMOVE')) == {'PASS_THROUGH'}
+    assert cls.modal(op, ctx, types.SimpleNamespace(type='ESC')) == {'CANCELLED'}
+    assert not op._task.job.alive
+    assert any("cancelled" in m for _, m in op.reports)
+    cls, op, ctx = _harness(api.ExactTask(b, a))
+    b.data.vertices[0].co.x += 0.01
+    while (r := cls.modal(op, ctx, timer)) == {'RUNNING_MODAL'}:
+        time.sleep(0.05)
+    assert r == {'CANCELLED'} and any("changed" in m for _, m in op.reports)
+    assert len(bpy.data.objects) == n_obj
