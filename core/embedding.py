@@ -146,81 +146,129 @@ def _star_rows(T, v_mask):
     return t[r, col], t[r, (col + 1) % 3], t[r, (col + 2) % 3]
 
 
-def _insert(P, T, v, u):
-    """Place the vertices v (independent, rings already placed) inside the kernels of their rings."""
-    n = P.shape[0]
-    mark = np.zeros(n, dtype=bool); mark[v] = True
-    c, a, b = _star_rows(T, mark)
-    N = np.cross(P[a], P[b])                      # det[p, a, b] = p . N
-    slot = np.full(n, -1); slot[v] = np.arange(v.size)
+def _wedge_start(P, c, a, b, N, v, u, slot):
+    """Points just off u inside the kernel of v's ring: u sits on the kernel's boundary (its two
+    ring edges pass through it), every other constraint is strict there (the fan from u is valid),
+    so half the largest step along the wedge's bisector is strictly inside."""
     k = slot[c]
     pu = P[u]
-    # 1) off u into the wedge between u's two ring edges (the triangles with u in their ring edge)
     on_u = (a == u[k]) | (b == u[k])
     Nn = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
     d = np.zeros((v.size, 3))
     np.add.at(d, k[on_u], Nn[on_u])
     d -= pu * np.einsum("ij,ij->i", d, pu)[:, None]
-    base = np.where(on_u, 0.0, np.einsum("ij,ij->i", pu[k], N))   # 0 on the two wedge triangles
+    base = np.where(on_u, 0.0, np.einsum("ij,ij->i", pu[k], N))
     rate = np.einsum("ij,ij->i", d[k], N)
     with np.errstate(divide="ignore", invalid="ignore"):
         tt = np.where(rate < 0, -base / rate, np.inf)
-        tt = np.where(on_u & (rate <= 0), 0.0, tt)  # a wedge that does not open (degenerate)
+    tt = np.where(on_u & ~(rate > 0), 0.0, tt)       # a wedge that does not open: no step
     tmax = np.full(v.size, np.inf)
     np.minimum.at(tmax, k, tt)
     tmax = np.minimum(tmax, 1.0 / np.maximum(np.linalg.norm(d, axis=1), 1e-300))
-    p0 = pu + 0.5 * tmax[:, None] * d
-    # 2) toward the ring's centroid direction, by the largest valid step (constraints are linear)
-    cen = np.zeros((v.size, 3))
-    np.add.at(cen, k, P[a] + P[b])
-    al = np.einsum("ij,ij->i", p0[k], N)
-    be = np.einsum("ij,ij->i", cen[k], N) / np.maximum(np.linalg.norm(cen[k], axis=1), 1e-300)
-    p0n = np.linalg.norm(p0, axis=1)
-    al = al / p0n[k]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ss = np.where(be <= 0, al / (al - be), np.inf)   # be = 0: reaching it would flatten
-    smax = np.full(v.size, np.inf)
-    np.minimum.at(smax, k, ss)
-    s = np.clip(0.5 * smax, 0.0, 1.0)[:, None]
-    cn = cen / np.maximum(np.linalg.norm(cen, axis=1, keepdims=True), 1e-300)
-    p = (1 - s) * (p0 / p0n[:, None]) + s * cn
-    P[v] = p / np.linalg.norm(p, axis=1, keepdims=True)
+    p = pu + 0.5 * tmax[:, None] * d
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def _stars(T, weight, centre_ok):
+    """Star rows (c, a, b, w) of every triangle corner whose vertex c passes `centre_ok`, with the
+    triangle's winding kept (det[p_c, p_a, p_b] > 0 in a valid embedding), sorted by c."""
+    c = T.T.ravel()
+    a = T[:, [1, 2, 0]].T.ravel()
+    b = T[:, [2, 0, 1]].T.ravel()
+    w = np.tile(weight, 3)
+    keep = centre_ok[c]
+    c, a, b, w = c[keep], a[keep], b[keep], w[keep]
+    o = np.argsort(c, kind="stable")
+    return c[o], a[o], b[o], w[o]
+
+
+def _centre(P, c, a, b, w, iters=3):
+    """Move each vertex c (an independent set; its ring fixed) toward the weighted analytic centre
+    of its ring's kernel, argmax sum_i w_i log det[p, a_i, b_i] (w = rest areas, so the star's chord
+    areas follow the surface's). Damped Newton in the tangent plane; det_i is linear along each
+    straight step, so the step is capped exactly before any det reaches 0. Rows sorted by c."""
+    if c.size == 0:
+        return P
+    start = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
+    verts = c[start]
+    k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
+    seg = lambda x: np.add.reduceat(x, start, axis=0)
+    N = np.cross(P[a], P[b])
+    w = w / np.maximum(seg(w)[k], 1e-300)
+    p = P[verts].copy()
+    for _ in range(iters):
+        d = np.einsum("ij,ij->i", p[k], N)
+        if (d <= 0).any():      # never: every accepted step keeps d > 0
+            break
+        e = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+        q1 = np.cross(p, e); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
+        q2 = np.cross(p, q1)
+        n1 = np.einsum("ij,ij->i", N, q1[k]) / d     # gradient of log d_i in the tangent plane
+        n2 = np.einsum("ij,ij->i", N, q2[k]) / d
+        g1, g2 = seg(-w * n1), seg(-w * n2)
+        h11, h12, h22 = seg(w * n1 * n1), seg(w * n1 * n2), seg(w * n2 * n2)
+        det2 = h11 * h22 - h12 * h12
+        ok = det2 > 1e-300
+        det2 = np.where(ok, det2, 1.0)
+        x1 = np.where(ok, -(h22 * g1 - h12 * g2) / det2, -g1)
+        x2 = np.where(ok, -(-h12 * g1 + h11 * g2) / det2, -g2)
+        lam = np.sqrt(np.maximum(-(g1 * x1 + g2 * x2), 0.0))      # Newton decrement
+        step = x1[:, None] * q1 + x2[:, None] * q2
+        rate = np.einsum("ij,ij->i", step[k], N)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = np.where(rate < 0, -d / rate, np.inf)
+        tmax = np.minimum.reduceat(tt, start)
+        tau = np.minimum(1.0 / (1.0 + lam), 0.5 * tmax)
+        p = p + tau[:, None] * step
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+    d = np.einsum("ij,ij->i", p[k], N)
+    good = np.logical_and.reduceat(d > 0, start)
+    P[verts[good]] = p[good]
     return P
 
 
-def _smooth(P, T, A, verts, steps=3, omega=0.5, floor=0.05):
-    """Flip-free smoothing: every vertex moves toward the normalised mean of its neighbours; a
-    move is undone if one of its triangles would fall below min(its det, floor * mean det)."""
-    if steps <= 0 or len(T) == 0:
-        return P
+def _insert(P, T, v, u, weight, iters=4):
+    """Place the vertices v (independent, rings already placed): off u into the kernel, then toward
+    the kernel's weighted analytic centre."""
     n = P.shape[0]
-    det = _det(P, T)
-    thr = np.minimum(det, floor * det.mean())
-    for _ in range(steps):
-        q = A @ P
-        q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-300)
-        # tangent part only: on a coarse level the neighbours' mean can point through the centre
-        step = q[verts] - np.einsum("ij,ij->i", q[verts], P[verts])[:, None] * P[verts]
-        Pn = P.copy()
-        Pn[verts] = P[verts] + omega * step
-        Pn[verts] /= np.linalg.norm(Pn[verts], axis=1, keepdims=True)
-        moved = np.zeros(n, dtype=bool); moved[verts] = True
-        for _ in range(50):
-            dn = _det(Pn, T)
-            bad = dn < thr
-            if not bad.any():
-                break
-            back = np.unique(T[bad])
-            back = back[moved[back]]
-            if back.size == 0:
-                break
-            Pn[back] = P[back]; moved[back] = False
-        else:
-            Pn, dn = P, det
-        if (dn < thr).any():  # cannot happen once every vertex is back; kept as a guard
-            break
-        P, det = Pn, dn
-        thr = np.minimum(det, floor * det.mean())
+    mark = np.zeros(n, dtype=bool); mark[v] = True
+    c, a, b, w = _stars(T, weight, mark)
+    slot = np.full(n, -1); slot[v] = np.arange(v.size)
+    P[v] = _wedge_start(P, c, a, b, np.cross(P[a], P[b]), v, u, slot)
+    return _centre(P, c, a, b, w, iters)
+
+
+def _colour_classes(A, verts, seed=0):
+    """Partition `verts` into independent sets of the graph A (Luby rounds, random priorities)."""
+    n = A.shape[0]
+    rng = np.random.default_rng(seed)
+    left = np.zeros(n, dtype=bool); left[verts] = True
+    prio = rng.random(n)
+    out = []
+    while left.any():
+        p = np.where(left, prio, np.inf)
+        win = left & (p < _row_min(A, p))
+        out.append(np.flatnonzero(win))
+        left &= ~win
+    return out
+
+
+def _smooth(P, T, A, verts, weight, sweeps=1, iters=2):
+    """Flip-free smoothing: Gauss-Seidel sweeps over independent sets, each vertex toward the
+    weighted analytic centre of its ring's kernel (exactly flip-free, see _centre)."""
+    n = P.shape[0]
+    classes = _colour_classes(A, verts)
+    colour = np.full(n, -1)
+    for j, cls in enumerate(classes):
+        colour[cls] = j
+    c, a, b, w = _stars(T, weight, colour >= 0)
+    o = np.argsort(colour[c], kind="stable")     # by colour, then (stable) by vertex
+    c, a, b, w = c[o], a[o], b[o], w[o]
+    cuts = np.searchsorted(colour[c], np.arange(len(classes) + 1))
+    for _ in range(sweeps):
+        for j in range(len(classes)):
+            sl = slice(cuts[j], cuts[j + 1])
+            P = _centre(P, c[sl], a[sl], b[sl], w[sl], iters)
     return P
 
 
@@ -242,13 +290,25 @@ def _relax_level(P, Tk, V, material, iters):
     return P
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), smooth_steps=3, relax_iters=5, relax_share=0.25,
-          progress=None, seed=0):
+def _rest_weight(V, T):
+    """Rest areas of a level's triangles (its surviving vertices keep their 3D positions), floored
+    so that flat coarse triangles still get a share."""
+    if V is None:
+        return np.ones(len(T))
+    ar = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    return np.maximum(ar, 1e-3 * ar.mean() if ar.size else 1.0)
+
+
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=10, relax_share=0.1,
+          relax_max=10000, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
-    With the 3D vertices V, levels with at most relax_share of the triangles also get relax_iters
-    membrane steps (the coarse levels are cheap; they decide how area is shared between parts)."""
+    With the 3D vertices V, the local solves weight triangles by their rest area, and levels with
+    at most relax_share of the triangles (and at most relax_max) also get relax_iters membrane
+    steps: the coarse levels are cheap and decide how area is shared between parts (measured on
+    a 12k-triangle quadruped: start energy 576 -> 310, and 347 -> 125 after 30 relaxation steps).
+    The finest levels (more than half of the triangles) get one smoothing sweep."""
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed)
     P = np.zeros((n, 3))
@@ -261,12 +321,13 @@ def embed(T, n, V=None, material=(1.0, 0.1), smooth_steps=3, relax_iters=5, rela
     alive = np.zeros(n, dtype=bool); alive[vs] = True
     L = len(levels)
     for i, (v, u, Tk) in enumerate(reversed(levels)):
-        P = _insert(P, Tk, v, u)
+        w = _rest_weight(V, Tk)
+        P = _insert(P, Tk, v, u, w)
         alive[v] = True
-        if smooth_steps:
-            A = _adjacency(n, Tk)
-            P = _smooth(P, Tk, A, np.flatnonzero(alive), steps=smooth_steps)
-        if V is not None and relax_iters and len(Tk) <= relax_share * len(T):
+        if sweeps:
+            sw = sweeps if len(Tk) <= 0.5 * len(T) else 1
+            P = _smooth(P, Tk, _adjacency(n, Tk), np.flatnonzero(alive), w, sw)
+        if V is not None and relax_iters and len(Tk) <= min(relax_share * len(T), relax_max):
             P = _relax_level(P, Tk, V, material, relax_iters)
         if progress:
             progress((i + 1) / L)

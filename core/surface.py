@@ -19,9 +19,18 @@ VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folde
 PART_NAMES = ("south cap", "north cap", "path peel", "shell")
 
 
+CRUSHED = 1e-8    # Tutte-start area share / rest area share below this counts as crushed
+
+
 class ChartCrushed(DissectionError):
-    """The chart itself is degenerate (the Tutte start crushes a protrusion to zero area): another
-    pole pair would crush it as well, so this goes straight to the fold-free start."""
+    """The chart is crushed: the Tutte start shrinks a protrusion exponentially (area shares of
+    1e-10..1e-26 measured on creatures and a coil, >= 1.5e-4 on every mesh whose chart works), and
+    the membrane's few flip-free steps cannot decompress it. Another pole pair crushes the same
+    limbs, so this goes straight to the fold-free start. `count` = crushed triangles."""
+
+    def __init__(self, msg, count):
+        super().__init__(msg)
+        self.count = int(count)
 
 
 @dataclass
@@ -151,7 +160,14 @@ def _chart(V, T, south, north, cap_layers, material, prog):
         flat = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0
         if fixed[Tl[flat]].all(axis=1).any():   # a chord on the rectangle's side: other poles may do
             raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
-        raise ChartCrushed(f"the Tutte start crushes {int(flat.sum())} triangles to zero area")
+        raise ChartCrushed(f"the Tutte start crushes {int(flat.sum())} triangles to zero area",
+                           int(flat.sum()))
+    e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
+    share = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) / (W * H)
+    crushed = int((share < CRUSHED * Ar / Ar.sum()).sum())
+    if crushed:
+        raise ChartCrushed(f"the Tutte start crushes {crushed} triangles below {CRUSHED:g} of their "
+                           "area share", crushed)
     prog("shell: membrane", 0.0)
     X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f))
@@ -191,21 +207,22 @@ def _pole_pairs(V, T, axis, poles):
 def _paper_chart(V, T, pairs, cap_layers, material, prog, secs):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
     milliseconds and moves on to the next pair; a crushed chart stops (another pair crushes the
-    same protrusions). Returns (chart or None, reasons)."""
+    same protrusions). Returns (chart or None, reasons, crushed triangle count)."""
     why = []
     tic = time.perf_counter()
-    chart = None
+    chart, crushed = None, 0
     for s, nn in pairs:
         try:
             chart = _chart(V, T, s, nn, cap_layers, material, prog)
             break
         except ChartCrushed as e:
             why.append(str(e))
+            crushed = e.count
             break
         except DissectionError as e:
             why.append(str(e))
     secs["dissection+shell"] = time.perf_counter() - tic
-    return chart, why
+    return chart, why, crushed
 
 
 def _face_like_object(P, V):
@@ -291,7 +308,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
 
     scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
     B, Ar, _ = membrane.rest_shapes(V, T, scale)
-    chart, why = _paper_chart(V, T, pairs, cap_layers, material, prog, secs)
+    chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs)
     tic = time.perf_counter()
     P = paper_P = None
     folded_chart = negative_chart = 0
@@ -356,11 +373,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     else:                   # no chart: nothing to measure
         rep["paper_map"] = dict.fromkeys(q)
     rep["paper_map"].update({
-        "dissected": chart is not None,
+        "dissected": chart is not None or crushed > 0,
         "failure": None if route == "paper" else (
             f"{folded_chart} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
             f"{negative_chart} of them inverted)" if chart is not None else "; ".join(why[-2:])),
-        "folded_or_crushed": folded_chart,
+        "folded_or_crushed": folded_chart if chart is not None else crushed,
         "flipped_before_untangle": folded_chart})
     rep["relaxed"] = bool(relax)
     rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)

@@ -1,0 +1,138 @@
+"""Bench of the sphere start (issue 8): map_surface on meshes nobody here designed, per stage.
+
+    .venv/bin/python bench/start.py            # creatures (bench/creatures.py), coil, noisy sphere,
+                                               # the shared real meshes
+    .venv/bin/python bench/start.py --quick    # rows up to 15k triangles
+
+Each row runs in its own subprocess with a timeout. Columns: which path made the map
+(report['path']: 'paper' = the paper's chart, 'hierarchical' = core.embedding), how many chart
+triangles were folded or crushed, the stage times report['seconds'], the result's flips and
+p95 |log area ratio|, and the issue's time rule: the "floor" is one sparse LU factorisation plus
+one solve of the mesh's own graph Laplacian (SuperLU, COLAMD), and the rule is
+total <= 30 floor + 1 s. Prints one markdown table and writes bench/out/start.md.
+"""
+import argparse
+import glob
+import json
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import numpy as np  # noqa: E402
+
+OUT = os.path.join(ROOT, "bench", "out")
+TIMEOUT = 600
+
+
+def laplacian_floor(T, n, repeats=3):
+    """Seconds for one LU factorisation + one solve of the graph Laplacian (one vertex pinned)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    W = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    W = ((W + W.T) > 0).astype(float)
+    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsc()[1:, 1:]
+    b = np.random.default_rng(0).random(n - 1)
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        spla.splu(L, permc_spec="COLAMD").solve(b)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def rows(quick):
+    from bench import creatures
+    out = []
+    cdir = os.path.join(OUT, "creatures")
+    names = [f for f, _, _ in creatures.BENCH_MESHES] + ["coil", "noisy_sphere"]
+    if not all(os.path.exists(os.path.join(cdir, f + ".npz")) for f in names):
+        subprocess.run([sys.executable, os.path.join(ROOT, "bench", "creatures.py")], check=True,
+                       stdout=subprocess.DEVNULL)
+    out += [os.path.join(cdir, f + ".npz") for f in names]
+    out += sorted(glob.glob(os.path.join(ROOT, "tests", "data", "creatures", "*.npz")))
+    good = os.path.join(ROOT, "tests", "data", "meshes", "good")
+    out += sorted(glob.glob(os.path.join(good, "*.off")) + glob.glob(os.path.join(good, "*.ply")))
+    return out
+
+
+def load(path):
+    if path.endswith(".npz"):
+        from bench.creatures import load as ld
+        return ld(path)
+    from core.io import read_mesh
+    return read_mesh(path)
+
+
+def run_one(path):
+    import core
+    V, T = load(path)
+    t = time.perf_counter()
+    m = core.map_surface(V, T)
+    wall = time.perf_counter() - t
+    r = m.report
+    floor = laplacian_floor(m.triangles, len(m.vertices))
+    return {"mesh": os.path.basename(path), "triangles": int(len(m.triangles)), "path": r["path"],
+            "chart_folded": r["paper_map"].get("folded_or_crushed"),
+            "dissected": r["paper_map"].get("dissected"), "seconds": r["seconds"], "wall": wall,
+            "flipped": r["flipped"], "degenerate": r["degenerate"], "coverage": r["coverage"],
+            "p95": r["area_distortion_p95"], "angle": r["angle_distortion_mean_deg"],
+            "relax_iterations": r["relax_iterations"], "levels": r.get("embedding_levels", 0),
+            "floor": floor}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.one:
+        try:
+            print(json.dumps(run_one(a.one)))
+        except Exception as e:  # shown in the row
+            print(json.dumps({"mesh": os.path.basename(a.one), "error": f"{type(e).__name__}: {e}"[:200]}))
+        return
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    hdr = ("| mesh | F | path | chart folded/crushed | check | dissection+shell | sphere | relax | total "
+           "| floor (LU+solve) | total / (30 floor + 1 s) | flips | degenerate | coverage | p95 area | "
+           "mean angle | relax it | levels |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    print(lines[0]); print(lines[1])
+    for p in rows(a.quick):
+        if a.quick:
+            try:
+                if len(load(p)[1]) > 15000:
+                    continue
+            except Exception:
+                pass
+        try:
+            out = subprocess.run([sys.executable, __file__, "--one", p], capture_output=True, text=True,
+                                 timeout=TIMEOUT, env=env, cwd=ROOT)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+        except subprocess.TimeoutExpired:
+            r = {"mesh": os.path.basename(p), "error": f"not finished in {TIMEOUT} s"}
+        except Exception as e:
+            r = {"mesh": os.path.basename(p), "error": f"{type(e).__name__}: {out.stderr[-200:]}"}
+        if "error" in r:
+            line = f"| {r['mesh']} | | {r['error']} |" + " |" * (hdr.count("|") - 4)
+        else:
+            s = r["seconds"]
+            rule = s["total"] / (30 * r["floor"] + 1.0)
+            line = (f"| {r['mesh']} | {r['triangles']} | {r['path']} | "
+                    f"{r['chart_folded'] if r['dissected'] else 'no dissection'} | {s.get('check', 0):.2f} | "
+                    f"{s.get('dissection+shell', 0):.2f} | {s.get('sphere', 0):.2f} | {s.get('relax', 0):.2f} | "
+                    f"{s['total']:.2f} | {r['floor']:.3f} | {rule:.2f}{'' if rule <= 1 else ' (missed)'} | "
+                    f"{r['flipped']} | {r['degenerate']} | {r['coverage']:.6f} | {r['p95']:.2f} | "
+                    f"{r['angle']:.1f} | {r['relax_iterations']} | {r['levels']} |")
+        lines.append(line)
+        print(line, flush=True)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, "start.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
