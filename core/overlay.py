@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .mesh import MeshError, edge_table
-from .morph import _axis_angle, _bbox_diag, _directions, alignment
+from .morph import _axis_angle, _directions, alignment
 
 __all__ = ["overlay", "Overlay", "carried_edges"]
 
