@@ -277,14 +277,15 @@ def _scatter(n, T):
 def _sphere_line_search(P, D, max_move, e, dec, terms):
     """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
-    energy, so accepted points are fold-free. Returns (P, energy, grad, J) or None."""
-    t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
+    energy, so accepted points are fold-free. Returns (P, energy, grad, J, accepted fraction of the
+    first trial) or None."""
+    t = t_full = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
     while t >= 1e-14:
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
         en, gn, Jn = terms(Pn)
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
-            return Pn, en, gn, Jn
+            return Pn, en, gn, Jn, t / t_full
         t *= 0.5
     return None
 
@@ -344,7 +345,7 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
         found = _sphere_line_search(P, d, 0.5 * h, e, dec, terms)
         if found is None:
             return P, it, J
-        Pn, en, gn, Jn = found
+        Pn, en, gn, Jn, _ = found
         gn = tang(Pn, gn)
         s_vec = (Pn - P).ravel(); y_vec = (gn - tang(Pn, g)).ravel()
         if s_vec @ y_vec > 1e-16:
@@ -399,8 +400,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     so applying L^-1 to the frame coordinates directly (as before) mixed the frames. Steps are
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
-    Stops when a step lowers the energy by less than `tol` (relative) on average over the last
-    three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
+    Stops when full steps (line search t >= 1/4) lower the energy by less than `tol` (relative) on
+    average over the last three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
     1 s; the factorisation is timed here), or after max_steps. Returns (P, info, J) with info =
     dict(steps, stopped, energy_start, energy, seconds, time_budget). `iters` is max_steps
     (the name the embedding's per-level relaxation uses)."""
@@ -438,6 +439,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
         Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
         Qm = Q[T].transpose(0, 2, 1, 3).reshape(m, 3, 6)    # [xyz, (corner, comp)]
         qJ = (Qm.reshape(m, 3, 3, 2) * dJ.transpose(0, 2, 1)[:, :, :, None]).sum(axis=1).reshape(m, 6)
+        # the barrier's exact curvature (6 C10 J^-4 for J^-2) lets a Newton step grow a crushed
+        # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
+        # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
+        WJJ = np.where(Jc < 1, WJJ / 3, WJJ)
         H = (2 * A * Ws)[:, None, None] * K6 * (Qm.transpose(0, 2, 1) @ Qm) \
             + (A * WJJ)[:, None, None] * (qJ[:, :, None] * qJ[:, None, :])
         Kmat = assemble(H)
@@ -459,8 +464,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
         if found is None:
             stopped = "no descent"
             break
-        Pn, en, gn, Jn = found
-        recent = (recent + [(e - en) / max(abs(e), 1e-30)])[-3:]
+        Pn, en, gn, Jn, t = found
+        # a step cut short by the line search is a stall (crushed triangles), not convergence
+        recent = (recent + [(e - en) / max(abs(e), 1e-30) if t >= 0.25 else np.inf])[-3:]
         P, e, g, J = Pn, en, gn, Jn
         used = time.perf_counter() - t0
         if progress:
