@@ -400,8 +400,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     so applying L^-1 to the frame coordinates directly (as before) mixed the frames. Steps are
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
-    Stops when full steps (line search t >= 1/4) lower the energy by less than `tol` (relative) on
-    average over the last three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
+    Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
+    less than `tol` (relative) on average over the last three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
     1 s; the factorisation is timed here), or after max_steps. Returns (P, info, J) with info =
     dict(steps, stopped, energy_start, energy, seconds, time_budget). `iters` is max_steps
     (the name the embedding's per-level relaxation uses)."""
@@ -464,9 +464,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
         if found is None:
             stopped = "no descent"
             break
-        Pn, en, gn, Jn, t = found
-        # a step cut short by the line search is a stall (crushed triangles), not convergence
-        recent = (recent + [(e - en) / max(abs(e), 1e-30) if t >= 0.25 else np.inf])[-3:]
+        Pn, en, gn, Jn, _ = found
+        # converged = small actual and small predicted decrease: a line search that cuts a big
+        # predicted step short (crushed triangles) is a stall, not convergence
+        recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-3:]
         P, e, g, J = Pn, en, gn, Jn
         used = time.perf_counter() - t0
         if progress:
