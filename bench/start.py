@@ -87,6 +87,7 @@ def run_one(path):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", nargs="*", help="rows whose file name contains one of these")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.one:
@@ -102,6 +103,8 @@ def main():
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
     print(lines[0]); print(lines[1])
     for p in rows(a.quick):
+        if a.only and not any(k in os.path.basename(p) for k in a.only):
+            continue
         if a.quick:
             try:
                 if len(load(p)[1]) > 15000:

@@ -33,6 +33,12 @@ class EmbeddingError(RuntimeError):
     """The mesh could not be simplified to a tetrahedron (not a closed genus-0 triangulation)."""
 
 
+def _cross(a, b):
+    """Row-wise cross product (np.cross costs ~50 us of axis handling per call on small arrays)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _adjacency(n, T):
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -132,7 +138,7 @@ def simplify(T, n, seed=0):
 
 
 def _det(P, T):
-    return np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
+    return np.einsum("ij,ij->i", P[T[:, 0]], _cross(P[T[:, 1]], P[T[:, 2]]))
 
 
 def _star_rows(T, v_mask):
@@ -193,7 +199,7 @@ def _centre(P, c, a, b, w, iters=3):
     verts = c[start]
     k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
     seg = lambda x: np.add.reduceat(x, start, axis=0)
-    N = np.cross(P[a], P[b])
+    N = _cross(P[a], P[b])
     w = w / np.maximum(seg(w)[k], 1e-300)
     p = P[verts].copy()
     for _ in range(iters):
@@ -201,8 +207,8 @@ def _centre(P, c, a, b, w, iters=3):
         if (d <= 0).any():      # never: every accepted step keeps d > 0
             break
         e = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-        q1 = np.cross(p, e); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
-        q2 = np.cross(p, q1)
+        q1 = _cross(p, e); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
+        q2 = _cross(p, q1)
         n1 = np.einsum("ij,ij->i", N, q1[k]) / d     # gradient of log d_i in the tangent plane
         n2 = np.einsum("ij,ij->i", N, q2[k]) / d
         g1, g2 = seg(-w * n1), seg(-w * n2)
@@ -234,7 +240,7 @@ def _insert(P, T, v, u, weight, iters=4):
     mark = np.zeros(n, dtype=bool); mark[v] = True
     c, a, b, w = _stars(T, weight, mark)
     slot = np.full(n, -1); slot[v] = np.arange(v.size)
-    P[v] = _wedge_start(P, c, a, b, np.cross(P[a], P[b]), v, u, slot)
+    P[v] = _wedge_start(P, c, a, b, _cross(P[a], P[b]), v, u, slot)
     return _centre(P, c, a, b, w, iters)
 
 
@@ -282,7 +288,7 @@ def _relax_level(P, Tk, V, material, iters):
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
     Vl = V[idx]
-    A3 = 0.5 * np.linalg.norm(np.cross(Vl[Tl[:, 1]] - Vl[Tl[:, 0]], Vl[Tl[:, 2]] - Vl[Tl[:, 0]]), axis=1).sum()
+    A3 = 0.5 * np.linalg.norm(_cross(Vl[Tl[:, 1]] - Vl[Tl[:, 0]], Vl[Tl[:, 2]] - Vl[Tl[:, 0]]), axis=1).sum()
     B, Ar, _ = membrane.rest_shapes(Vl, Tl, np.sqrt(4 * np.pi / max(A3, 1e-300)))
     Q, _, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, iters=iters, tol=1e-4)
     if (_det(Q, Tl) > 0).all():
@@ -295,20 +301,21 @@ def _rest_weight(V, T):
     so that flat coarse triangles still get a share."""
     if V is None:
         return np.ones(len(T))
-    ar = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    ar = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
     return np.maximum(ar, 1e-3 * ar.mean() if ar.size else 1.0)
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=10, relax_share=0.1,
-          relax_max=10000, progress=None, seed=0):
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=1, relax_iters=8, relax_share=0.05,
+          relax_max=1000, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
     With the 3D vertices V, the local solves weight triangles by their rest area, and levels with
     at most relax_share of the triangles (and at most relax_max) also get relax_iters membrane
-    steps: the coarse levels are cheap and decide how area is shared between parts (measured on
-    a 12k-triangle quadruped: start energy 576 -> 310, and 347 -> 125 after 30 relaxation steps).
-    The finest levels (more than half of the triangles) get one smoothing sweep."""
+    steps: the coarse levels are cheap and decide how area is shared between parts (on a
+    12k-triangle quadruped, membrane steps on every level up to 10% of the triangles lowered the
+    start energy 576 -> 310 but cost 1 s; up to 1000 triangles they cost ~0.1-0.3 s). Levels with
+    more than half of the triangles get at most one smoothing sweep."""
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed)
     P = np.zeros((n, 3))
