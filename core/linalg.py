@@ -38,7 +38,7 @@ def spd_solver(A, backend=None):
 
 class ElementAssembly:
     """Sum of per-triangle (m, 3b, 3b) matrices, rows/columns ordered (corner, component), into a
-    block-CSR matrix of (b, b) vertex blocks; vertices with keep False are eliminated. The pattern
+    CSR matrix of (b, b) vertex blocks; vertices with keep False are eliminated. The pattern
     is built once at the vertex level (9 blocks per triangle, not 9 b^2 entries)."""
 
     def __init__(self, T, n, b, keep=None):
@@ -52,13 +52,24 @@ class ElementAssembly:
         self.ok = (r >= 0) & (c >= 0)
         key = r[self.ok].astype(np.int64) * n + c[self.ok]
         uk, self.inv = np.unique(key, return_inverse=True)
-        self.indices = (uk % n).astype(np.int32)
-        self.indptr = np.searchsorted(uk // n, np.arange(n + 1)).astype(np.int32)
-        self.n, self.b = n, b
+        bcol = uk % n
+        brow_ptr = np.searchsorted(uk // n, np.arange(n + 1))
+        # scalar CSR (its matvec measured 1.4x faster than scipy's BSR here): block k = (i, j) holds
+        # entry (r, c) at row b i + r, column b j + c, stored at row_start + b (k - brow_ptr[i]) + c
+        nb = np.diff(brow_ptr)
+        brow = np.repeat(np.arange(n), nb)
+        r_, c_ = np.meshgrid(np.arange(b), np.arange(b), indexing="ij")
+        start = (b * b * brow_ptr[brow])[:, None] + (b * nb[brow])[:, None] * r_.ravel()[None, :]
+        self.perm = (start + b * (np.arange(uk.size) - brow_ptr[brow])[:, None] + c_.ravel()[None, :]).ravel()
+        self.indices = np.empty(uk.size * b * b, dtype=np.int32)
+        self.indices[self.perm] = (b * bcol[:, None] + c_.ravel()[None, :]).ravel()
+        self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
+        self.n, self.b, self.nblocks = n, b, uk.size
 
     def __call__(self, H):
         b = self.b
         blocks = H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b)[self.ok]
-        data = np.stack([np.bincount(self.inv, blocks[:, k], minlength=self.indices.size)
-                         for k in range(b * b)], axis=1).reshape(-1, b, b)
-        return sp.bsr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))
+        data = np.empty(self.nblocks * b * b)
+        data[self.perm] = np.stack([np.bincount(self.inv, blocks[:, k], minlength=self.nblocks)
+                                    for k in range(b * b)], axis=1).ravel()
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))

@@ -239,12 +239,13 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
-def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None):
+def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None, grad=True):
+    """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P."""
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
     E = np.stack([p1 - p0, p2 - p0], axis=2)          # (m,3,2)
     F = E @ B                                         # (m,3,2)
     s = (F * F).sum(axis=(1, 2))
-    c12, c20, c01 = np.cross(p1, p2), np.cross(p2, p0), np.cross(p0, p1)
+    c12 = np.cross(p1, p2)
     det = np.einsum("ij,ij->i", p0, c12)
     J = det / (2 * A)
     if eps is None:
@@ -256,6 +257,9 @@ def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None):
         Je, dJe = 0.5 * (J + r), 0.5 * (1 + J / r)
     W, Ws, WJ, _, _ = _dW(s, Je, C10, C01)
     energy = float((A * W).sum())
+    if not grad:
+        return energy, None, J
+    c20, c01 = np.cross(p2, p0), np.cross(p0, p1)
     dsdE = 2 * F @ B.transpose(0, 2, 1)               # (m,3,2)
     gs = (A * Ws)[:, None]
     gj = (A * WJ * dJe / (2 * A))[:, None]
@@ -283,8 +287,9 @@ def _sphere_line_search(P, D, max_move, e, dec, terms):
     while t >= 1e-14:
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-        en, gn, Jn = terms(Pn)
+        en = terms(Pn, False)[0]          # the gradient only at the accepted point
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
+            en, gn, Jn = terms(Pn)
             return Pn, en, gn, Jn, t / t_full
         t *= 0.5
     return None
@@ -313,7 +318,7 @@ def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6,
     n = P.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
-    terms = lambda X: _sphere_terms(X, T, B, A, C10, C01, eps, S_)
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, eps, S_, grad)
     e, g, J = terms(P)
     if not np.isfinite(e):
         return P, 0, J
@@ -390,7 +395,7 @@ def _tangent_basis(P):
 
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, iters=None):
+                  precond=None, progress=None, iters=None, cg_steps=30, history=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -401,9 +406,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
     Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
-    less than `tol` (relative) on average over the last three steps, when `time_budget` seconds are used (None: 25 factorisations of the Laplacian plus
-    1 s; the factorisation is timed here), or after max_steps. Returns (P, info, J) with info =
-    dict(steps, stopped, energy_start, energy, seconds, time_budget). `iters` is max_steps
+    less than `tol` (relative) on average over the last three steps; when `time_budget` seconds
+    are used (None: 25 times the set-up, i.e. the Laplacian's factorisation, plus 2 s: a crushed
+    start needs ~100 steps, which small meshes can afford); or after max_steps. Returns (P, info,
+    J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget). `history`
+    (a list) collects (seconds, energy) per step; `iters` is max_steps
     (the name the embedding's per-level relaxation uses)."""
     C10, C01 = material
     max_steps = max_steps if iters is None else iters
@@ -411,7 +418,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     n, m = P.shape[0], T.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
-    terms = lambda X: _sphere_terms(X, T, B, A, C10, C01, None, S_)
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, None, S_, grad)
     e, g, J = terms(P)
     info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
                 time_budget=time_budget)
@@ -420,7 +427,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     if precond is None:
         precond = sphere_preconditioner(n, T, P)
     if time_budget is None:
-        time_budget = 25.0 * (time.perf_counter() - t0) + 1.0
+        time_budget = 25.0 * (time.perf_counter() - t0) + 2.0
     info["time_budget"] = time_budget
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
@@ -454,7 +461,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
             return np.stack([np.einsum("ij,ij->i", Q0, y), np.einsum("ij,ij->i", Q1, y)], axis=1).ravel()
         M = spla.LinearOperator((2 * n, 2 * n), dtype=float, matvec=lifted)
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
-        d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=30)
+        d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=cg_steps)
         dec = float(gt @ d)
         if dec >= 0:
             d = -M.matvec(gt); dec = float(gt @ d)
@@ -470,6 +477,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
         recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-3:]
         P, e, g, J = Pn, en, gn, Jn
         used = time.perf_counter() - t0
+        if history is not None:
+            history.append((used, e))
         if progress:
             progress(min(1.0, max(it / max_steps, used / time_budget)))
         if len(recent) == 3 and sum(recent) / 3 < tol:
