@@ -135,7 +135,34 @@ def creature(name, subdiv=1, seed=0):
     V = np.array([v.co[:] for v in bm.verts])
     T = np.array([[v.index for v in f.verts] for f in bm.faces], dtype=np.int64)
     bm.free()
-    return V, T
+    return split_pinched(V, T)
+
+
+def split_pinched(V, T):
+    """A vertex where separate sheets of triangles touch (the Skin hull of crossing limbs) becomes
+    one vertex per sheet, all at the same position: a closed manifold that touches itself at a
+    point (issue 8's two-vertices-at-one-point case)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    m = len(T)
+    # corners of one vertex are linked across every edge at it that two triangles share (either
+    # winding: the Skin hull's filled holes may be wound either way)
+    seen, src, dst = {}, [], []
+    for t, tri in enumerate(T.tolist()):
+        for i in range(3):
+            a, b = tri[i], tri[(i + 1) % 3]
+            ca, cb = 3 * t + i, 3 * t + (i + 1) % 3
+            k, c = ((a, b), (ca, cb)) if a < b else ((b, a), (cb, ca))   # corners of (lo, hi)
+            if k in seen:
+                o = seen.pop(k)
+                src += [c[0], c[1]]; dst += [o[0], o[1]]
+            else:
+                seen[k] = c
+    G = sp.coo_matrix((np.ones(len(src)), (src, dst)), shape=(3 * m, 3 * m))
+    _, lab = connected_components(G, directed=False)
+    pair = np.stack([T.ravel(), lab], axis=1)
+    uniq, inv = np.unique(pair, axis=0, return_inverse=True)
+    return V[uniq[:, 0]], inv.reshape(m, 3)
 
 
 def coil(turns=6, n_around=16, n_along=600, R=1.0, r=0.08, pitch=0.35):

@@ -4,7 +4,8 @@
                                                # the shared real meshes
     .venv/bin/python bench/start.py --quick    # rows up to 15k triangles
 
-Each row runs in its own subprocess with a timeout. Columns: which path made the map
+Each row runs in its own subprocess with a timeout (run it on a quiet machine: the times are
+wall-clock). Columns: which path made the map
 (report['path']: 'paper' = the paper's chart, 'hierarchical' = core.embedding), how many chart
 triangles were folded or crushed, the stage times report['seconds'], the result's flips and
 p95 |log area ratio|, and the issue's time rule: the "floor" is one sparse LU factorisation plus
@@ -81,6 +82,7 @@ def run_one(path):
             "flipped": r["flipped"], "degenerate": r["degenerate"], "coverage": r["coverage"],
             "p95": r["area_distortion_p95"], "angle": r["angle_distortion_mean_deg"],
             "relax_iterations": r["relax_iterations"], "levels": r.get("embedding_levels", 0),
+            "uv_flipped": r["uv_flipped"],
             "floor": floor}
 
 
@@ -99,7 +101,7 @@ def main():
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     hdr = ("| mesh | F | path | chart folded/crushed | check | dissection+shell | sphere | relax | total "
            "| floor (LU+solve) | total / (30 floor + 1 s) | flips | degenerate | coverage | p95 area | "
-           "mean angle | relax it | levels |")
+           "mean angle | relax it | levels | uv flipped |")
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
     print(lines[0]); print(lines[1])
     for p in rows(a.quick):
@@ -129,7 +131,7 @@ def main():
                     f"{s.get('dissection+shell', 0):.2f} | {s.get('sphere', 0):.2f} | {s.get('relax', 0):.2f} | "
                     f"{s['total']:.2f} | {r['floor']:.3f} | {rule:.2f}{'' if rule <= 1 else ' (missed)'} | "
                     f"{r['flipped']} | {r['degenerate']} | {r['coverage']:.6f} | {r['p95']:.2f} | "
-                    f"{r['angle']:.1f} | {r['relax_iterations']} | {r['levels']} |")
+                    f"{r['angle']:.1f} | {r['relax_iterations']} | {r['levels']} | {r['uv_flipped']} |")
         lines.append(line)
         print(line, flush=True)
     os.makedirs(OUT, exist_ok=True)

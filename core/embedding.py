@@ -13,15 +13,17 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    triangulated sphere exactly when no two collapses create the same edge (checked; clashing
    collapses are postponed to the next level).
 2. The tetrahedron is placed on the unit sphere, positively oriented.
-3. `embed`: levels are undone coarse to fine. Each re-inserted vertex v starts at the vertex u it
-   was collapsed into, is pushed into the kernel of its 1-ring polygon on the sphere, then moved
-   toward the ring's centroid direction. Every constraint det[p, a, b] > 0 (one per ring edge a-b)
-   is linear in p, and p moves along straight segments (normalised afterwards, which keeps the
-   sign), so the largest valid step is exact: no triangle ever gets det <= 0. The vertices of
-   one level are independent (their rings are already placed), so a level is one vectorised step.
-4. A few flip-free smoothing steps per level (each vertex toward its neighbours' mean; a move is
-   kept only if none of its triangles drops below a floor relative to the mean), so that
-   coarse-level crowding is not inherited exponentially by the finer levels.
+3. `embed`: levels are undone coarse to fine. Each re-inserted vertex v starts just off the
+   vertex u it was collapsed into, inside the kernel of its 1-ring polygon on the sphere, then
+   moves toward the kernel's analytic centre weighted by rest areas (damped Newton on
+   sum_i w_i log det[p, a_i, b_i]). Every constraint det[p, a, b] > 0 (one per ring edge a-b) is
+   linear in p and p moves along straight segments (normalised afterwards, which keeps the sign),
+   so the largest valid step is exact: no triangle ever gets det <= 0. The vertices of one level
+   are independent (their rings are already placed), so a level is one vectorised step.
+4. Per level, a Gauss-Seidel smoothing sweep (the same analytic-centre move, one independent set
+   of vertices at a time: exactly flip-free) and, on the coarse levels, a few membrane steps, so
+   that area goes where the surface has it and coarse crowding is not inherited exponentially by
+   the finer levels (the root cause of the crushed Tutte charts).
 
 The result goes to the flip-free membrane relaxation on the sphere (membrane.newton_sphere).
 """

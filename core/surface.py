@@ -283,56 +283,21 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     tic = time.perf_counter()
     prog("checking mesh", 0.0)
     V_in, T, info = check_closed_genus0(vertices, triangles)
-    if not (np.isfinite(area_ratio) and area_ratio > 0):
-        raise MeshError(f"area_ratio must be a positive number, got {area_ratio!r}")
-    try:
-        C10, C01 = (float(x) for x in material)
-    except (TypeError, ValueError):
-        raise MeshError(f"material must be a pair (C10, C01), got {material!r}") from None
-    if not (C10 > 0 and C01 >= 0):
-        raise MeshError(f"material constants need C10 > 0 and C01 >= 0, got {material!r}")
-    material = (C10, C01)
-    if relax_time is not None and not (np.isfinite(relax_time) and relax_time > 0):
-        raise MeshError(f"relax_time must be a positive number of seconds, got {relax_time!r}")
-    cap_layers = int(cap_layers)
-    if cap_layers < 1:
-        raise MeshError(f"cap_layers must be at least 1, got {cap_layers}")
+    material, cap_layers = _check_options(area_ratio, material, relax_time, cap_layers)
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
-    c0 = V_in.mean(axis=0)
-    L = float(np.linalg.norm(np.ptp(V_in, axis=0)))
-    V = (V_in - c0) / L
-    n, m = V.shape[0], T.shape[0]
+    V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
     pairs = _pole_pairs(V, T, axis, poles)
     secs["check"] = time.perf_counter() - tic
 
-    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
-    B, Ar, _ = membrane.rest_shapes(V, T, scale)
     chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs)
     tic = time.perf_counter()
-    P = paper_P = None
-    folded_chart = negative_chart = 0
-    if chart is not None:
-        paper_P = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
-        det = quality.chord_orientation(paper_P, T)
-        folded_chart, negative_chart = int((det <= VALID_DET).sum()), int((det <= 0).sum())
-        if folded_chart == 0:
-            P = paper_P
-    route, emb = "paper", {}
-    if P is None:
-        # the chart folds or is crushed: a start that is fold-free by construction, once (no
-        # untangling per pole pair, no subdivided retries)
-        route = "hierarchical"
-        prog("fold-free start", 0.0)
-        P, emb = embedding.embed(T, n, V, material, progress=lambda f: prog("fold-free start", f))
-        P = _face_like_object(P, V)
+    start = _sphere_start(V, T, chart, pairs, material, prog)
+    P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
-    if chart is not None:
-        south, north = int(chart["path"][0]), int(chart["path"][-1])
-        frame = chart["frame"]
-    else:
-        south, north = pairs[0]
-        frame = _frame(V, south, north, np.array([south, north]))
+
+    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
+    B, Ar, _ = membrane.rest_shapes(V, T, scale)
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
@@ -343,48 +308,30 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
+
     tic = time.perf_counter()
     area_world = _surface_area(V_in, T).sum()
     radius = float(np.sqrt(area_ratio * area_world / (4 * np.pi)))
     tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
     aw = _surface_area(V_in, T)
     center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
-    if route != "paper":
+    south, north, frame = start["south"], start["north"], start["frame"]
+    if start["route"] != "paper":
         P, nearest = _south_down(P, south, frame)
         north = north if poles is not None else nearest
     sphere = center + radius * P
-    if route == "paper":
-        labels, path, side = chart["labels"], chart["path"], chart["side"]
-        phi, theta = chart["phi"], chart["theta"]
-        uv = atlas.corner_uv(T, theta, phi, side, south, north)
-    else:
-        # no mesh edge lies on a meridian of this sphere: the atlas is read off the sphere itself
-        labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
-        path = np.array([south, north])
-        uv = _uv_from_sphere(P, T, frame, (south, north))
-        phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
-        theta = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
+    labels, path, phi, theta, uv = _parts_and_atlas(P, T, chart, start["route"], south, north, frame)
     rep = dict(info)
     q = quality.sphere_quality(V_in, T, sphere, center, radius)
     rep.update(q)
-    rep["path"] = route     # 'paper' (the paper's chart) or 'hierarchical' (core.embedding)
-    if paper_P is not None:
-        rep["paper_map"] = quality.sphere_quality(V_in, T, center + radius * paper_P, center, radius)
-    else:                   # no chart: nothing to measure
-        rep["paper_map"] = dict.fromkeys(q)
-    rep["paper_map"].update({
-        "dissected": chart is not None or crushed > 0,
-        "failure": None if route == "paper" else (
-            f"{folded_chart} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
-            f"{negative_chart} of them inverted)" if chart is not None else "; ".join(why[-2:])),
-        "folded_or_crushed": folded_chart if chart is not None else crushed,
-        "flipped_before_untangle": folded_chart})
+    rep["path"] = start["route"]     # 'paper' (the paper's chart) or 'hierarchical' (core.embedding)
+    rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q)
     rep["relaxed"] = bool(relax)
     rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
     rep["relax_iterations"] = int(relax_info["steps"])
     rep["relax"] = relax_info
-    rep["embedding_levels"] = int(emb.get("levels", 0))
+    rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
     rep["untangled_triangles"] = 0
     rep["subdivided_for_layout"] = 0
     rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
@@ -398,12 +345,90 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       frame=frame, report=rep, vertex_map=vertex_map)
 
 
+def _check_options(area_ratio, material, relax_time, cap_layers):
+    if not (np.isfinite(area_ratio) and area_ratio > 0):
+        raise MeshError(f"area_ratio must be a positive number, got {area_ratio!r}")
+    try:
+        C10, C01 = (float(x) for x in material)
+    except (TypeError, ValueError):
+        raise MeshError(f"material must be a pair (C10, C01), got {material!r}") from None
+    if not (C10 > 0 and C01 >= 0):
+        raise MeshError(f"material constants need C10 > 0 and C01 >= 0, got {material!r}")
+    if relax_time is not None and not (np.isfinite(relax_time) and relax_time > 0):
+        raise MeshError(f"relax_time must be a positive number of seconds, got {relax_time!r}")
+    cap_layers = int(cap_layers)
+    if cap_layers < 1:
+        raise MeshError(f"cap_layers must be at least 1, got {cap_layers}")
+    return (C10, C01), cap_layers
+
+
+def _sphere_start(V, T, chart, pairs, material, prog):
+    """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
+    det > VALID_DET, else (folded or crushed, or no chart) the fold-free start of core.embedding,
+    once: no untangling per pole pair, no subdivided retries."""
+    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0)
+    if chart is not None:
+        out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
+        det = quality.chord_orientation(out["paper_P"], T)
+        out["folded"], out["inverted"] = int((det <= VALID_DET).sum()), int((det <= 0).sum())
+        if out["folded"] == 0:
+            out["P"] = out["paper_P"]
+        out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
+    else:
+        s, nn = pairs[0]
+        out.update(south=s, north=nn, frame=_frame(V, s, nn, np.array([s, nn])))
+    if out["P"] is None:
+        out["route"] = "hierarchical"
+        prog("fold-free start", 0.0)
+        P, out["embedding"] = embedding.embed(T, len(V), V, material,
+                                              progress=lambda f: prog("fold-free start", f))
+        out["P"] = _face_like_object(P, V)
+    return out
+
+
+def _parts_and_atlas(P, T, chart, route, south, north, frame):
+    """(labels, path, phi, theta, uv): the paper's parts and lat-long atlas when its chart made the
+    map; otherwise the dissection's parts (or the poles' stars) and an atlas read off the sphere
+    itself (no mesh edge lies on one of its meridians)."""
+    if route == "paper":
+        phi, theta = chart["phi"], chart["theta"]
+        uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
+        return chart["labels"], chart["path"], phi, theta, uv
+    labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
+    phi, theta = _lat_long(P, frame)
+    uv = _uv_from_sphere(P, T, frame, (south, north))
+    return labels, np.array([south, north]), phi, theta, uv
+
+
+def _lat_long(P, frame):
+    """(phi, theta) of unit vectors in the pole frame; phi by atan2, since arccos loses half the
+    digits near the poles (a tiny triangle there then gets a flipped atlas triangle)."""
+    x, y, z = P @ frame[0], P @ frame[1], P @ frame[2]
+    return np.arctan2(np.hypot(x, y), -z), np.mod(np.arctan2(y, x), 2 * np.pi)
+
+
+def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q):
+    """report['paper_map']: what the paper's chart gave, honestly (quality keys None if no chart)."""
+    if start["paper_P"] is not None:
+        rep = quality.sphere_quality(V_in, T, center + radius * start["paper_P"], center, radius)
+    else:
+        rep = dict.fromkeys(q)
+    ok = start["route"] == "paper"
+    rep.update({
+        "dissected": chart is not None or crushed > 0,
+        "failure": None if ok else (
+            f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
+            f"{start['inverted']} of them inverted)" if chart is not None else "; ".join(why[-2:])),
+        "folded_or_crushed": start["folded"] if chart is not None else crushed,
+        "flipped_before_untangle": start["folded"]})
+    return rep
+
+
 def _uv_from_sphere(P, T, frame, poles=()):
     """Lat-long UVs read off sphere positions, for maps whose sphere is not the paper's chart (no
     mesh edge lies on the seam): straddling triangles are unwrapped by +1 in u, and a corner at a
     pole vertex takes the mean longitude of the triangle's other two corners."""
-    phi = np.arccos(np.clip(-(P @ frame[2]), -1, 1))
-    th = np.mod(np.arctan2(P @ frame[1], P @ frame[0]), 2 * np.pi)
+    phi, th = _lat_long(P, frame)
     tc = th[T]
     wrap = tc.max(axis=1) - tc.min(axis=1) > np.pi
     tc[wrap] = np.where(tc[wrap] < np.pi, tc[wrap] + 2 * np.pi, tc[wrap])
