@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = [
     "icosphere", "icosphere_with_faces", "geodesic_sphere", "revolution", "maze", "star",
-    "c_tube", "dumbbell", "helix", "PAPER_DOMAINS", "DOMAINS", "COARSE", "FINE", "domain",
+    "c_tube", "dumbbell", "helix", "maze7", "PAPER_DOMAINS", "DOMAINS", "COARSE", "FINE", "domain",
 ]
 
 
@@ -247,12 +247,22 @@ _MAZE_POCKETS = [
 ]
 
 
-def maze(resolution=12):
+# The paper-style maze (Fig. 5 shows a block with many blind holes): seven pockets on five faces,
+# some deep (more than half the edge), so the solid has thin walls between neighbouring holes.
+_MAZE7_POCKETS = _MAZE_POCKETS + [
+    ((2 / 12, 0.0, 2 / 12), (5 / 12, 4 / 12, 5 / 12)),       # bottom face (y = -1)
+    ((7 / 12, 2 / 12, 0.0), (10 / 12, 5 / 12, 3 / 12)),      # back face (z = -1)
+    ((0.0, 1 / 12, 7 / 12), (4 / 12, 4 / 12, 10 / 12)),      # left face (x = -1)
+]
+
+
+def maze(resolution=12, pockets=None):
     """Cube with rectangular blind holes (paper's second domain, Fig. 5).
 
-    A cube [-1,1]^3 on a uniform grid of `resolution` cells per edge; four box-shaped pockets
-    are removed from the voxel set (three of different depths in the top face +Y, one in the
-    side face +X), none going through, none touching another or a cube edge. The surface is
+    A cube [-1,1]^3 on a uniform grid of `resolution` cells per edge; box-shaped pockets are
+    removed from the voxel set (default: three of different depths in the top face +Y, one in
+    the side face +X; ``maze7`` has seven on five faces). Each pocket opens on exactly one face,
+    none goes through, none touches another or a cube edge. The surface is
     the boundary of the voxel set: every boundary voxel face is a quad on the grid, split into
     two triangles with the same diagonal, with grid-point vertices shared by index, so there
     are no T-junctions. The pocket boxes are given in twelfths of the edge, so any multiple of
@@ -264,15 +274,16 @@ def maze(resolution=12):
         raise ValueError("maze needs resolution >= 12 cells per edge")
     solid = np.ones((N, N, N), bool)
     boxes = []
-    for lo, hi in _MAZE_POCKETS:
+    for lo, hi in (_MAZE_POCKETS if pockets is None else pockets):
         lo = np.rint(np.array(lo) * N).astype(int)
         hi = np.rint(np.array(hi) * N).astype(int)
         boxes.append((lo, hi))
         solid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = False
     for i, (lo, hi) in enumerate(boxes):              # separation and margins (guards)
-        inner = (hi < N)
-        if ((lo < 1) | (inner.sum() != 2) | ((hi > N - 1) & inner)).any():
-            raise ValueError("maze pocket touches a cube edge at this resolution")
+        open_ = (lo == 0) | (hi == N)                  # the axis along which the pocket opens
+        if (open_.sum() != 1 or ((lo == 0) & (hi == N)).any()
+                or ((lo < 1) & ~open_).any() or ((hi > N - 1) & ~open_).any()):
+            raise ValueError("maze pocket touches a cube edge or goes through at this resolution")
         for lo2, hi2 in boxes[i + 1:]:
             if ((lo - 1 < hi2) & (lo2 < hi + 1)).all():
                 raise ValueError("maze pockets touch at this resolution")
@@ -442,16 +453,21 @@ def helix(n_around=12, n_along=72, turns=1.5, radius=0.22, coil_radius=0.8, pitc
 
 # ----------------------------------------------------------------------------- registry
 
-DOMAINS = {"icosphere": icosphere, **PAPER_DOMAINS,
+def maze7(resolution=12):
+    """The paper-style maze: a cube with seven blind holes on five faces (see maze)."""
+    return maze(resolution, _MAZE7_POCKETS)
+
+
+DOMAINS = {"icosphere": icosphere, **PAPER_DOMAINS, "maze7": maze7,
            "c_tube": c_tube, "dumbbell": dumbbell, "helix": helix}
 
 COARSE = {"icosphere": dict(subdivisions=3), "revolution": dict(n_around=48, n_profile=40),
-          "maze": dict(resolution=12), "star": dict(subdivisions=3),
+          "maze": dict(resolution=12), "maze7": dict(resolution=12), "star": dict(subdivisions=3),
           "c_tube": dict(n_around=16, n_along=48), "dumbbell": dict(n_around=32, n_profile=40),
           "helix": dict(n_around=12, n_along=72)}
 
 FINE = {"icosphere": dict(subdivisions=6), "revolution": dict(n_around=256, n_profile=196),
-        "maze": dict(resolution=72), "star": dict(subdivisions=6),
+        "maze": dict(resolution=72), "maze7": dict(resolution=72), "star": dict(subdivisions=6),
         "c_tube": dict(n_around=128, n_along=320), "dumbbell": dict(n_around=192, n_profile=240),
         "helix": dict(n_around=96, n_along=480)}
 
