@@ -7,8 +7,10 @@ from .mesh import MeshError
 from .surface import SurfaceMap, map_surface, SOUTH_CAP, NORTH_CAP, PEEL, SHELL, PART_NAMES
 
 from .domain import DomainMap, Path, map_domain
+from .volume import TimeBudgetExceeded
 from .morph import morph_targets
 from .overlay import Overlay, overlay
 
 __all__ = ["MeshError", "SurfaceMap", "map_surface", "SOUTH_CAP", "NORTH_CAP", "PEEL", "SHELL",
-           "PART_NAMES", "DomainMap", "Path", "map_domain", "morph_targets", "overlay", "Overlay"]
+           "PART_NAMES", "DomainMap", "Path", "map_domain", "TimeBudgetExceeded", "morph_targets",
+           "overlay", "Overlay"]

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 from . import tetrahedra as tt
 from .queries import SurfaceLocator, TetLocator, winding_number
 from .truss import truss_map
-from .volume import hyperelastic_map, untangle_map
+from .volume import TimeBudgetExceeded, hyperelastic_map, rest_energy, untangle
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 
@@ -158,7 +158,7 @@ def _tri_quality(S, F):
     return 4.0 * np.sqrt(3.0) * A / np.maximum(L2, 1e-300)
 
 
-def improve_sphere_slivers(S, F, c, R, bverts, q_min=0.15, rounds=30):
+def improve_sphere_slivers(S, F, c, R, bverts, q_min=0.15, rounds=30, max_move=0.02):
     """Tangential smoothing of the boundary triangulation on the sphere where the transferred
     triangles are slivers (quality < q_min). Why: a tet on a sliver boundary triangle must keep
     its free vertex on the inner side of that triangle's plane, and the plane of three almost
@@ -166,8 +166,9 @@ def improve_sphere_slivers(S, F, c, R, bverts, q_min=0.15, rounds=30):
     the neighbouring constraints there may be no valid position at all (oblong.off: one tet
     left inverted, its boundary face had aspect ~370 on the sphere). A vertex of a sliver moves
     to the renormalized mean of its neighbours only if that raises the minimum quality of its
-    triangles and flips none (vertices that break this are reverted). Returns S, moved count,
-    max displacement / R."""
+    triangles and flips none, and stays within max_move * R of its transferred position, so the
+    ball's boundary keeps following the surface map (vertices that break this are reverted).
+    Returns S, moved count, max displacement / R."""
     n = S.shape[0]
     E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
@@ -195,7 +196,7 @@ def improve_sphere_slivers(S, F, c, R, bverts, q_min=0.15, rounds=30):
             worse = np.zeros(n, bool)
             tri_bad = (q2 < np.minimum(q, q_min)) | fl
             worse[F[tri_bad].ravel()] = True
-            rej = cand & worse
+            rej = cand & (worse | (np.linalg.norm(Snew - S0, axis=1) > max_move * R))
             if not rej.any():
                 break
             Snew[rej] = S[rej]; cand &= ~rej
@@ -224,10 +225,67 @@ def volume_ratio_stats(X, Y, tets):
     return float(r.min()), float(np.percentile(r, 5))
 
 
+def refine_around(X, tets, boundary, Y, ring=1):
+    """Local refinement for over-constrained inverted tets (too few free vertices around them
+    to satisfy every adjacent tet against the fixed boundary): split every edge with a free end
+    among the tets within `ring` tet-neighbourhoods of the inverted ones at its midpoint, in the
+    rest mesh and in the current ball configuration alike (the halves add up to the whole, so
+    the split itself inverts nothing new). Returns X, tets, boundary, Y, new vertex count."""
+    bad = tt.signed_volumes(Y, tets) <= 0
+    n = X.shape[0]
+    region = np.zeros(n, bool); region[tets[bad].ravel()] = True
+    for _ in range(ring):
+        region[tets[region[tets].any(axis=1)].ravel()] = True
+    E = tt.edges_of(tets[region[tets].any(axis=1)])
+    E = E[region[E[:, 0]] & region[E[:, 1]] & ~(boundary[E[:, 0]] & boundary[E[:, 1]])]
+    tets, ends = tt.split_edges(tets, n, E)
+    X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
+    Y = np.vstack([Y, 0.5 * (Y[ends[:, 0]] + Y[ends[:, 1]])])
+    boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
+    return X, tets, boundary, Y, int(len(ends))
+
+
+def repair_interior(X, tets, boundary, Y, *, deadline=None, progress=None, refinements=3,
+                    polish_iter=10):
+    """One repair of an interior map with inverted tets, boundary fixed where Y has it:
+    untangle (core.volume.untangle); where the inverted count stalls, refine around the tets
+    still inverted and go on untangling from the same state and eps; once no tet is inverted,
+    polish with the flip-free barrier Newton (lifts the smallest volume ratios).
+    Returns X, tets, boundary, Y, info. Raises TimeBudgetExceeded past `deadline`."""
+    t0 = time.perf_counter()
+    info = {"method": "untangle the truss map (Garanzha et al. 2021), local refinement where "
+                      "it stalls, barrier Newton polish",
+            "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0}
+    eps, ring = None, 1
+    while True:
+        E = rest_energy(X, tets, boundary, Y)
+        Y, u = untangle(E, Y, eps=eps, deadline=deadline, progress=progress)
+        info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
+        info["untangled"] = u["untangled"]
+        if u["untangled"] or info["refinements"] >= refinements:
+            break
+        X, tets, boundary, Y, nnew = refine_around(X, tets, boundary, Y, ring)
+        if nnew == 0:
+            break
+        info["refinements"] += 1; info["new_vertices"] += nnew
+        ring += 1
+        eps = u["eps"]
+    info["seconds_untangle"] = time.perf_counter() - t0
+    if info["untangled"]:
+        bidx = np.flatnonzero(boundary)
+        left = None if deadline is None else max(0.0, deadline - time.perf_counter())
+        Y, pinfo = hyperelastic_map(X, tets, boundary, Y[bidx], Y0=Y, relax_iter=polish_iter,
+                                    time_limit=left)
+        info["polish_iterations"] = pinfo["iterations"]
+    info["seconds"] = time.perf_counter() - t0
+    return X, tets, boundary, Y, info
+
+
 def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, report=None,
-                 hyperelastic_options=None):
+                 deadline=None, hyperelastic_options=None):
     """Interior map of a tet mesh given boundary targets (positions of np.flatnonzero(boundary)).
-    Exposed for tests without fTetWild. Returns (Y, report)."""
+    Exposed for tests without fTetWild. The repair may refine the mesh locally, so it returns
+    (X, tets, boundary, Y, report)."""
     if interior not in INTERIOR_MODES:
         raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
     rep = {} if report is None else report
@@ -238,93 +296,50 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     Y_truss = truss_map(X, tets, boundary, targets)
     sec["truss"] = time.perf_counter() - t0
     rep["inverted_truss"] = count_inverted(Y_truss, tets)
+    rep["min_volume_ratio_truss"] = volume_ratio_stats(X, Y_truss, tets)[0]
     Y = Y_truss
     sec["hyperelastic"] = 0.0
     rep["hyperelastic_used"] = False
     if interior == "hyperelastic" or (interior == "auto" and rep["inverted_truss"] > 0):
         t0 = time.perf_counter()
-        if progress: progress("hyperelastic", 0.0)
-        opts = dict(hyperelastic_options or {})
-        pred = opts.pop("predictor", None)
+        if progress: progress("repair", 0.0)
         rep["hyperelastic_used"] = True
-        if interior == "auto":
-            # untangle the truss result (boundary already exact), then polish flip-free
-            Yh, info = untangle_map(X, tets, boundary, targets, Y_truss, progress=progress)
-            info["method"] = "untangle truss (Garanzha et al. 2021) + barrier Newton"
-        else:
-            info = {"boundary_reached": False}
-        if count_inverted(Yh if interior == "auto" else Y_truss, tets) > 0 or not info["boundary_reached"]:
+        info = {}
+        if interior == "hyperelastic":
             # incremental loading from the identity (always valid), barrier Newton
-            Yi, info2 = hyperelastic_map(X, tets, boundary, targets, predictor=pred,
-                                         progress=progress, **opts)
-            info2["method"] = "incremental loading from identity, barrier Newton"
-            if not info2["boundary_reached"]:
-                # finish: snap the boundary and untangle whatever is left
-                Yu, info3 = untangle_map(X, tets, boundary, targets, Yi, progress=progress)
-                info2["untangle_after"] = info3
-                Yi = Yu
-                info2["boundary_reached"] = info3["boundary_reached"]
-            if interior == "auto":
-                info2["first_attempt"] = info
-            Yh, info = Yi, info2
+            opts = dict(hyperelastic_options or {})
+            Y, info = hyperelastic_map(X, tets, boundary, targets, progress=progress, **opts)
+            info["method"] = "incremental loading from identity, barrier Newton"
+            if not info["boundary_reached"]:
+                Y = Y.copy(); Y[np.flatnonzero(boundary)] = targets
+        if count_inverted(Y, tets) > 0:
+            X, tets, boundary, Y, rinfo = repair_interior(X, tets, boundary, Y, deadline=deadline,
+                                                          progress=progress)
+            if interior == "hyperelastic":
+                info["repair_after"] = rinfo
+            else:
+                info = rinfo
         rep["hyperelastic"] = info
-        Y = Yh
         sec["hyperelastic"] = time.perf_counter() - t0
     rep["inverted_final"] = count_inverted(Y, tets)
     rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)
-    return Y, rep
-
-
-def refine_and_repair(X, tets, boundary, Y, rep, rounds=2, progress=None):
-    """Last line of defence when the interior solve leaves inverted tets (their free vertices
-    are over-constrained: too few free vertices around them to satisfy every adjacent tet
-    against the fixed boundary). Split every interior edge (an edge with a free end) of the
-    tets around the inverted ones at its midpoint, in the rest mesh and in the current ball
-    configuration alike (the halves add up to the whole, so nothing new inverts), which gives
-    the neighbourhood new free vertices; then untangle again with the boundary fixed. The ring
-    grows each round. Updates rep; returns X, tets, boundary, Y."""
-    info = {"rounds": 0, "new_vertices": 0, "inverted_before": int(rep["inverted_final"])}
-    t0 = time.perf_counter()
-    ring = 1
-    for r in range(rounds):
-        bad = tt.signed_volumes(Y, tets) <= 0
-        if not bad.any():
-            break
-        n = X.shape[0]
-        region = np.zeros(n, bool); region[tets[bad].ravel()] = True
-        for _ in range(ring):
-            near = region[tets].any(axis=1)
-            region[tets[near].ravel()] = True
-        E = tt.edges_of(tets[region[tets].any(axis=1)])
-        E = E[region[E[:, 0]] & region[E[:, 1]] & ~(boundary[E[:, 0]] & boundary[E[:, 1]])]
-        tets, ends = tt.split_edges(tets, n, E)
-        X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
-        Y = np.vstack([Y, 0.5 * (Y[ends[:, 0]] + Y[ends[:, 1]])])
-        boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
-        bidx = np.flatnonzero(boundary)
-        Y, uinfo = untangle_map(X, tets, boundary, Y[bidx], Y, progress=progress)
-        info["rounds"] = r + 1
-        info["new_vertices"] += int(len(ends))
-        info["untangled"] = uinfo["untangled"]
-        ring += 1
-    rep["inverted_final"] = count_inverted(Y, tets)
-    rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)
-    info["inverted_after"] = rep["inverted_final"]
-    info["seconds"] = time.perf_counter() - t0
-    rep["refinement"] = info
-    rep["seconds"]["hyperelastic"] = rep["seconds"].get("hyperelastic", 0.0) + info["seconds"]
-    return X, tets, boundary, Y
+    return X, tets, boundary, Y, rep
 
 
 def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
-               stop_energy=10.0, num_threads=0, progress=None, **surface_options):
+               stop_energy=10.0, num_opt_iter=80, coarsen=False, num_threads=1,
+               time_budget=120.0, progress=None, **surface_options):
     """Map the solid bounded by a closed genus-0 surface onto the ball.
 
     tet_edge_length: fTetWild ideal edge length relative to the bbox diagonal (edge_length_fac).
-    0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~15k tets: a few seconds of
-    tetrahedralization, which dominates the run, so it is the interactive default; use 0.02-0.03
-    for finer interiors. stop_energy / num_threads are passed to fTetWild (num_threads=0: all
-    cores). Remaining keyword options go to map_surface.
+    0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~20k tets: the interactive
+    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter and coarsen are
+    passed to fTetWild (bench/domain.py measures them). num_threads=1 by default because
+    fTetWild with several threads is not deterministic (same input, different tets each run).
+    time_budget (seconds, None = unlimited) bounds the whole call: fTetWild cannot be
+    interrupted, so it is checked after it, and the interior repair checks it every Newton
+    step; when it runs out, TimeBudgetExceeded (a RuntimeError) says where and how far it got.
+    Remaining keyword options go to map_surface.
     """
     if interior not in INTERIOR_MODES:
         raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
@@ -332,6 +347,14 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
         raise tt.TetrahedralizationUnavailable(
             "interior features (map_domain, plan_path) need pytetwild (fTetWild), which is not "
             "installed on this platform; the surface map (map_surface) still works")
+    t_start = time.perf_counter()
+    deadline = None if time_budget is None else t_start + float(time_budget)
+
+    def over_budget(where, detail=""):
+        return TimeBudgetExceeded(
+            f"map_domain: the time budget of {float(time_budget):.0f} s ran out {where} "
+            f"after {time.perf_counter() - t_start:.1f} s{detail}; give a larger time_budget or "
+            "a coarser tet_edge_length")
     from .surface import map_surface
     rep = {"interior": interior, "seconds": {}}
     sec = rep["seconds"]
@@ -349,8 +372,11 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     t0 = time.perf_counter()
     prog("tetrahedralize", 0.0)
     X, tets = tt.tetrahedralize(surface.vertices, surface.triangles, edge_length=tet_edge_length,
-                                stop_energy=stop_energy, num_threads=num_threads)
+                                stop_energy=stop_energy, num_opt_iter=num_opt_iter,
+                                coarsen=coarsen, num_threads=num_threads)
     sec["tetrahedralize"] = time.perf_counter() - t0
+    if deadline is not None and time.perf_counter() > deadline:
+        raise over_budget("in tetrahedralization (fTetWild)", f" ({tets.shape[0]} tets)")
     rep["tets_fTetWild"] = int(tets.shape[0])
 
     t0 = time.perf_counter()
@@ -383,15 +409,18 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
 
     rep["tets_without_free_vertex"] = int(boundary[tets].all(axis=1).sum())
 
-    Y, rep = map_interior(X, tets, boundary, targets, interior=interior, progress=progress, report=rep)
-    if interior != "truss" and rep["inverted_final"] > 0:
-        X, tets, boundary, Y = refine_and_repair(X, tets, boundary, Y, rep, progress=progress)
-        if rep["inverted_final"] > 0:
-            msg = (f"map_domain: {rep['inverted_final']} of {tets.shape[0]} tets are still "
-                   "inverted in the ball after local refinement; the map is NOT bijective there "
-                   "(report['valid'] is False). Try another tet_edge_length.")
-            rep.setdefault("warnings", []).append(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    try:
+        X, tets, boundary, Y, rep = map_interior(X, tets, boundary, targets, interior=interior,
+                                                 progress=progress, report=rep, deadline=deadline)
+    except TimeBudgetExceeded as e:
+        raise over_budget("in the interior repair",
+                          f" ({e}; the truss left {rep['inverted_truss']} inverted)") from None
+    if rep["inverted_final"] > 0:
+        msg = (f"map_domain: {rep['inverted_final']} of {tets.shape[0]} tets are still inverted "
+               "in the ball; the map is NOT bijective there (report['valid'] is False). Try "
+               "another tet_edge_length.")
+        rep.setdefault("warnings", []).append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
     rep["valid"] = bool(rep["inverted_final"] == 0 and rep["boundary_flipped"] == 0)
     rep["tets"] = int(tets.shape[0])
     rep["tet_vertices"] = int(X.shape[0])
@@ -403,5 +432,11 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     prog("queries", 0.0)
     dm._locators(); dm._surface_locator()
     sec["queries"] = time.perf_counter() - t0
+    # how far the ball map of the user's surface is from the surface map (boundary smoothing,
+    # fTetWild's remeshed boundary): max |to_ball(v) - sphere(v)| / R over the input vertices
+    Q = dm.to_ball(surface.vertices)
+    ok = np.all(np.isfinite(Q), axis=1)
+    rep["surface_map_deviation"] = float(np.linalg.norm(Q[ok] - surface.sphere[ok], axis=1).max()
+                                         / surface.radius) if ok.any() else float("nan")
     prog("done", 1.0)
     return dm

@@ -37,8 +37,8 @@ def orient_positive(X, tets):
     return tets
 
 
-def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_threads=0, epsilon=1e-3,
-                   optimize=True):
+def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80, coarsen=False,
+                   num_threads=1, epsilon=1e-3, optimize=True):
     try:
         import pytetwild
     except ImportError as e:  # pragma: no cover - depends on the platform
@@ -49,7 +49,8 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_threads=0, e
                                        edge_length_fac=float(edge_length),
                                        stop_energy=float(stop_energy),
                                        num_threads=int(num_threads), epsilon=float(epsilon),
-                                       optimize=bool(optimize), quiet=True)
+                                       optimize=bool(optimize), coarsen=bool(coarsen),
+                                       num_opt_iter=int(num_opt_iter), quiet=True)
     X = np.asarray(X, np.float64)
     tets = np.asarray(tets, np.int64)
     if tets.size == 0:

@@ -216,22 +216,45 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
     return 0.0
 
 
-def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
+class TimeBudgetExceeded(RuntimeError):
+    """The interior repair ran out of its time budget (map_domain's time_budget)."""
+
+
+def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, stall=5,
+             inner=3, shrink=0.3):
     """Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov, "Foldover-free maps in 50 lines
-    of code" (2021): minimize the energy with J replaced by chi(J, eps) (finite for inverted
-    tets), boundary fixed, shrinking eps by their rule until every tet is positive.
-    Returns (Y, outer iterations, success)."""
+    of code" (2021): minimize the energy with J replaced by chi(J, eps) = (J + sqrt(eps^2+J^2))/2
+    (finite for inverted tets), boundary fixed, shrinking eps until every tet is positive.
+
+    Their rule shrinks eps by sigma = relative energy decrease, floored at 0.1, i.e. eps *= ~0.95
+    per round when, as on big meshes, the energy of the many good tets hides the decrease
+    (measured on the 7-hole maze: 60 rounds, 13 s, and still 1 tet inverted). Here eps shrinks
+    by `shrink` per round (0.3: 4-6 rounds; 0.1 stalled the line search at steps ~1e-3), and by
+    only 0.7 after a round whose line search was cut short (the configuration lags behind eps).
+    A round is a few projected Newton steps at fixed eps.
+
+    Returns (Y, info) with info["untangled"], info["stalled"] (the inverted count did not fall
+    for `stall` rounds: over-constrained tets, the caller refines), info["eps"] to resume with.
+    Raises TimeBudgetExceeded past `deadline` (time.perf_counter() value)."""
     n = Y.shape[0]
     J = det3(E.F(Y))
-    E.eps = float(np.sqrt(1e-12 + 0.04 * min(J.min(), 0.0) ** 2)) or 1e-10
-    e_prev = E.energy(Y)
-    ok = False
-    outer = 0
-    for outer in range(max_outer):
+    inv0 = int((J <= 0).sum())
+    if eps is None:
+        eps = float(np.sqrt(1e-12 + 0.04 * min(J.min(), 0.0) ** 2)) or 1e-10
+    E.eps = eps
+    best, since_best, newton = inv0, 0, 0
+    info = {"untangled": False, "stalled": False, "rounds": 0}
+    for rnd in range(max_rounds):
+        a = 1.0
         for _ in range(inner):
+            if deadline is not None and time.perf_counter() > deadline:
+                E.eps = None
+                raise TimeBudgetExceeded(
+                    f"{int((det3(E.F(Y)) <= 0).sum())} of {len(E.tets)} tets still inverted "
+                    f"after {rnd} untangling rounds ({newton} Newton steps)")
             g, H12 = E.grad_hess(Y)
-            A = E.assemble_free(H12)
-            di = _solve(A, -g[E.fmask])
+            newton += 1
+            di = _solve(E.assemble_free(H12), -g[E.fmask])
             d = np.zeros(3 * n); d[E.fmask] = di
             D = d.reshape(n, 3)
             gd = float(np.dot(g[E.fmask], di))
@@ -245,23 +268,29 @@ def untangle(E, Y, fixed_mask, *, max_outer=60, inner=5, progress=None):
                 break
             Y = Y + a * D
             # leave as soon as nothing is inverted; stop inner work that no longer pays
-            if det3(E.F(Y)).min() > 0 or e0 - en < 1e-4 * abs(e0):
+            if det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0):
                 break
         J = det3(E.F(Y))
-        if J.min() > 0:
-            ok = True
-            break
-        en = E.energy(Y)
-        sigma = max(1.0 - en / e_prev, 0.1)
-        jmin = J.min()
-        mu = (1.0 - sigma) * 0.5 * (jmin + np.sqrt(E.eps ** 2 + jmin ** 2))
-        # floor: eps = 0 would make chi = 0 (infinite energy) for a still-inverted tet
-        E.eps = max(float(2.0 * np.sqrt(mu * (mu - jmin))), 1e-10) if jmin < mu else 1e-10
-        e_prev = E.energy(Y)
+        ninv = int((J <= 0).sum())
+        info["rounds"] = rnd + 1
         if progress is not None:
-            progress("hyperelastic", min(0.99, (outer + 1) / max_outer))
+            progress("repair", min(0.9, max((rnd + 1) / max_rounds,
+                                            1.0 - np.log1p(ninv) / np.log1p(max(inv0, 1)))))
+        if ninv == 0:
+            info["untangled"] = True
+            break
+        if ninv < best:
+            best, since_best = ninv, 0
+        else:
+            since_best += 1
+            if since_best >= stall:
+                info["stalled"] = True
+                break
+        eps = max(eps * (shrink if a >= 0.25 else 0.7), 1e-10)
+        E.eps = eps
     E.eps = None
-    return Y, outer + 1, ok
+    info.update(newton_steps=newton, eps=float(eps), inverted=int((det3(E.F(Y)) <= 0).sum()))
+    return Y, info
 
 
 def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max_iter=200,
@@ -357,21 +386,10 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
     return Y, info
 
 
-def untangle_map(X, tets, boundary, targets, Y_start, *, progress=None, polish_iter=10):
-    """Boundary at its targets from the start; untangle Y_start (e.g. the truss result), then
-    polish with the flip-free barrier Newton. Returns (Y, info)."""
-    t0 = time.perf_counter()
-    bidx = np.flatnonzero(boundary)
+def rest_energy(X, tets, boundary, Y):
+    """Barrier energy with the rest shape scaled to the volume the boundary of Y encloses
+    (so J ~ 1 is attainable), boundary vertices fixed."""
     vol_rest = signed_volumes(X, tets).sum()
-    Y = Y_start.astype(np.float64).copy(); Y[bidx] = targets
-    vol_target = signed_volumes(Y, tets).sum()
+    vol_target = signed_volumes(Y, tets).sum()     # = volume enclosed by the boundary of Y
     s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
-    E = BarrierEnergy(X * s, tets, ~boundary)
-    Y, outer, ok = untangle(E, Y, boundary, progress=progress)
-    info = {"untangle_outer_iterations": outer, "untangled": bool(ok)}
-    if ok:
-        Y, pinfo = hyperelastic_map(X, tets, boundary, targets, Y0=Y, relax_iter=polish_iter)
-        info["polish_iterations"] = pinfo["iterations"]
-    info["boundary_reached"] = bool(np.all(Y[bidx] == targets))
-    info["seconds"] = time.perf_counter() - t0
-    return Y, info
+    return BarrierEnergy(X * s, tets, ~boundary)
