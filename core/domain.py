@@ -23,12 +23,72 @@ INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 
 @dataclass
 class Path:
+    """A planned path. `points` is the path to follow: the smooth path by default, else the raw
+    one. The raw path is the image of the straight ball segment under the piecewise-linear map:
+    its curvature spikes where it crosses tet faces. The smooth path is a cubic spline fitted
+    to it (knots about two tet edges apart), checked to stay inside, blended back towards the
+    raw path where it would not, and sampled at equal arc length (a follower moves evenly)."""
     points: np.ndarray        # (s,3) in the domain, points[0] == start, points[-1] == end
-    ball_points: np.ndarray   # (s,3) the straight (or inward-bent) segment in the ball
-    clearance: np.ndarray     # (s,) distance to the input surface
+    ball_points: np.ndarray   # (s,3) the straight (or inward-bent) segment in the ball (raw path)
+    clearance: np.ndarray     # (s,) distance of `points` to the input surface
     curvature: np.ndarray     # (s,) turning angle / mean adjacent segment length (0 at ends)
     length: float
     bend: float = 0.0         # inward bend applied in the ball (0 = straight segment)
+    smooth: bool = False      # `points` is the smooth path
+    raw_points: np.ndarray = None      # the raw path (from_ball of ball_points)
+    raw_clearance: np.ndarray = None
+    raw_curvature: np.ndarray = None
+    raw_length: float = 0.0
+    smooth_fallback: float = 0.0       # fraction of the smooth path blended back towards raw
+
+    @property
+    def max_curvature(self):
+        return float(np.max(self.curvature))
+
+    @property
+    def raw_max_curvature(self):
+        return float(np.max(self.raw_curvature))
+
+
+def polyline_curvature(P):
+    """Discrete curvature of a polyline: turning angle / mean adjacent segment length (0 at the
+    two ends). Returns (curvature, total length)."""
+    d = np.diff(P, axis=0)
+    seglen = np.linalg.norm(d, axis=1)
+    curv = np.zeros(P.shape[0])
+    if P.shape[0] > 2:
+        u = d / np.maximum(seglen, 1e-300)[:, None]
+        cosang = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
+        curv[1:-1] = np.arccos(cosang) / np.maximum(0.5 * (seglen[:-1] + seglen[1:]), 1e-300)
+    return curv, float(seglen.sum())
+
+
+def _arclength(P):
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    return s / max(s[-1], 1e-300)
+
+
+def _resample(P, u, t):
+    """Points of the polyline P (parameter u, increasing) at parameters t (linear)."""
+    return np.stack([np.interp(t, u, P[:, k]) for k in range(3)], axis=1)
+
+
+def smooth_polyline(P, spacing, samples):
+    """Least-squares cubic B-spline through the polyline P with interior knots `spacing` apart in
+    arc length (clamped ends, ends pinned exactly by a linear correction), sampled at `samples`
+    points of equal arc length. Returns (samples,3)."""
+    from scipy.interpolate import make_lsq_spline
+    u = _arclength(P)
+    L = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
+    m = int(np.clip(np.floor(L / max(spacing, 1e-300)) - 1, 0, max(0, P.shape[0] // 3 - 4)))
+    inner = np.linspace(0.0, 1.0, m + 2)[1:-1]
+    knots = np.concatenate([[0.0] * 4, inner, [1.0] * 4])
+    w = np.ones(P.shape[0]); w[[0, -1]] = 1e3
+    spl = make_lsq_spline(u, P, knots, k=3, w=w)
+    t = np.linspace(0.0, 1.0, 8 * samples)
+    Q = spl(t)
+    Q += (1.0 - t)[:, None] * (P[0] - Q[0]) + t[:, None] * (P[-1] - Q[-1])
+    return _resample(Q, _arclength(Q), np.linspace(0.0, 1.0, samples))
 
 
 @dataclass
@@ -67,7 +127,17 @@ class DomainMap:
     def clearance(self, points):
         return self._surface_locator().distance(np.asarray(points, np.float64).reshape(-1, 3))
 
-    def plan_path(self, start, end, samples=200):
+    def _inside(self, P):
+        """Samples strictly inside the user's surface (clearance > 0 and winding number > 1/2)."""
+        V, T = self.surface.vertices, self.surface.triangles
+        clr = self.clearance(P)
+        return (clr > 0) & (winding_number(P, V, T) > 0.5), clr
+
+    def plan_path(self, start, end, samples=200, smooth=True):
+        """Path from start to end through the domain (paper, Fig. 4): the image of the straight
+        ball segment between their images (bent towards the centre where the chord leaves the
+        inscribed polyhedron). smooth=True (default) makes `points` the smooth path; the raw
+        path is always in raw_points / raw_clearance / raw_curvature."""
         start = np.asarray(start, np.float64).reshape(3)
         end = np.asarray(end, np.float64).reshape(3)
         samples = max(2, int(samples))
@@ -81,7 +151,7 @@ class DomainMap:
         t = np.linspace(0.0, 1.0, samples)
         seg = a + t[:, None] * (b - a)
         bump = np.sin(np.pi * t)[:, None]
-        V, T = self.surface.vertices, self.surface.triangles
+        inner = slice(1, samples - 1)
         # The ball image is a polyhedron inscribed in the sphere, star-shaped about the centre
         # (no flipped boundary triangle), not convex: if the chord leaves it, bend the segment
         # towards the centre with a smooth sin bump (end points fixed) until every sample maps
@@ -92,24 +162,53 @@ class DomainMap:
             if not np.all(np.isfinite(P[1:-1])):
                 continue
             P[0], P[-1] = start, end
-            clr = self.clearance(P)
-            inner = slice(1, samples - 1)
-            if samples > 2 and not (np.all(clr[inner] > 0) and
-                                    np.all(winding_number(P[inner], V, T) > 0.5)):
+            ok, clr = self._inside(P)
+            if samples > 2 and not np.all(ok[inner]):
                 continue
             break
         else:
             raise RuntimeError("could not find a path inside the domain between these points")
         Q[0], Q[-1] = a, b
-        d = np.diff(P, axis=0)
-        seglen = np.linalg.norm(d, axis=1)
-        curv = np.zeros(samples)
-        if samples > 2:
-            u = d / np.maximum(seglen, 1e-300)[:, None]
-            cosang = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
-            curv[1:-1] = np.arccos(cosang) / np.maximum(0.5 * (seglen[:-1] + seglen[1:]), 1e-300)
-        return Path(points=P, ball_points=Q, clearance=clr, curvature=curv,
-                    length=float(seglen.sum()), bend=float(delta))
+        curv, length = polyline_curvature(P)
+        path = Path(points=P, ball_points=Q, clearance=clr, curvature=curv, length=length,
+                    bend=float(delta), raw_points=P, raw_clearance=clr, raw_curvature=curv,
+                    raw_length=length)
+        if smooth and samples > 3:
+            self._smooth_path(path)
+        return path
+
+    def _smooth_path(self, path):
+        """Spline the raw path (knots two mean tet edges apart); where a sample of the spline is
+        not strictly inside, blend towards the raw path (same arc-length parameter) with a
+        smooth weight around it, widening until every sample is inside."""
+        P = path.raw_points
+        s = P.shape[0]
+        X, tt_ = self.tet_vertices, self.tets
+        h = 2.0 * float(np.mean(np.linalg.norm(X[tt_[:, 0]] - X[tt_[:, 1]], axis=1)))
+        S = smooth_polyline(P, h, s)
+        R = _resample(P, _arclength(P), np.linspace(0.0, 1.0, s))   # raw at equal arc length
+        u = np.linspace(0.0, 1.0, s)
+        w = np.zeros(s)
+        width = h / max(path.raw_length, 1e-300)
+        for _ in range(8):
+            C = S + w[:, None] * (R - S)
+            C[0], C[-1] = P[0], P[-1]
+            ok, clr = self._inside(C)
+            ok[[0, -1]] = True
+            if ok.all():
+                break
+            # raised-cosine bumps of weight 1 at the outside samples
+            bad = u[~ok]
+            dist = np.abs(u[:, None] - bad[None]).min(axis=1)
+            w = np.maximum(w, np.where(dist < width, 0.5 * (1 + np.cos(np.pi * dist / width)), 0.0))
+            w[~ok] = 1.0
+            width *= 2.0
+        else:
+            return                    # keep the raw path as `points`
+        curv, length = polyline_curvature(C)
+        path.points, path.clearance, path.curvature, path.length = C, clr, curv, length
+        path.smooth = True
+        path.smooth_fallback = float(np.mean(w > 0))
 
 
 def count_inverted(Y, tets):
@@ -327,15 +426,16 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
 
 
 def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
-               stop_energy=10.0, num_opt_iter=80, coarsen=False, num_threads=1,
-               time_budget=120.0, progress=None, **surface_options):
+               stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=True, num_threads=1,
+               time_budget=120.0, tet_cache_dir=None, progress=None, **surface_options):
     """Map the solid bounded by a closed genus-0 surface onto the ball.
 
     tet_edge_length: fTetWild ideal edge length relative to the bbox diagonal (edge_length_fac).
     0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~20k tets: the interactive
-    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter and coarsen are
-    passed to fTetWild (bench/domain.py measures them). num_threads=1 by default because
-    fTetWild with several threads is not deterministic (same input, different tets each run).
+    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter, coarsen, simplify
+    and num_threads are passed to fTetWild (bench/domain.py measures them). fTetWild is not
+    deterministic, so its tets are cached by input and options (in memory, and in
+    tet_cache_dir if given): the same input gives the same tets and the same map.
     time_budget (seconds, None = unlimited) bounds the whole call: fTetWild cannot be
     interrupted, so it is checked after it, and the interior repair checks it every Newton
     step; when it runs out, TimeBudgetExceeded (a RuntimeError) says where and how far it got.
@@ -371,9 +471,11 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
 
     t0 = time.perf_counter()
     prog("tetrahedralize", 0.0)
-    X, tets = tt.tetrahedralize(surface.vertices, surface.triangles, edge_length=tet_edge_length,
-                                stop_energy=stop_energy, num_opt_iter=num_opt_iter,
-                                coarsen=coarsen, num_threads=num_threads)
+    X, tets, cached = tt.tetrahedralize(
+        surface.vertices, surface.triangles, edge_length=tet_edge_length, stop_energy=stop_energy,
+        num_opt_iter=num_opt_iter, coarsen=coarsen, simplify=simplify, num_threads=num_threads,
+        cache_dir=tet_cache_dir)
+    rep["tets_from_cache"] = bool(cached)
     sec["tetrahedralize"] = time.perf_counter() - t0
     if deadline is not None and time.perf_counter() > deadline:
         raise over_budget("in tetrahedralization (fTetWild)", f" ({tets.shape[0]} tets)")
@@ -408,6 +510,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     sec["boundary_transfer"] = time.perf_counter() - t0
 
     rep["tets_without_free_vertex"] = int(boundary[tets].all(axis=1).sum())
+    if deadline is not None and time.perf_counter() > deadline:
+        raise over_budget("before the interior solve", f" ({tets.shape[0]} tets)")
 
     try:
         X, tets, boundary, Y, rep = map_interior(X, tets, boundary, targets, interior=interior,

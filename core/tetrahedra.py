@@ -37,25 +37,68 @@ def orient_positive(X, tets):
     return tets
 
 
+_MEMO = {}          # tet meshes of this process, by input + options (see tetrahedralize)
+_MEMO_SIZE = 8
+
+
 def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80, coarsen=False,
-                   num_threads=1, epsilon=1e-3, optimize=True):
+                   simplify=True, num_threads=1, epsilon=1e-3, optimize=True, cache_dir=None):
+    """fTetWild tets of the solid bounded by (V, T), cleaned (see clean). Returns X, tets, and
+    whether they came from the cache.
+
+    fTetWild 0.2.3 is not deterministic, not even on one thread (measured: three runs on the
+    same maze gave 2182, 2253 and 2360 tets). So the same input and options must not run it
+    twice: the result is kept by a hash of the input and options, in memory (the last few) and,
+    with cache_dir, as .npz files there (the add-on passes its user folder), so the same input
+    always gets the same tets and therefore the same map."""
+    V = np.ascontiguousarray(V, np.float64); T = np.ascontiguousarray(T, np.int32)
+    opts = dict(edge_length_fac=float(edge_length), stop_energy=float(stop_energy),
+                num_opt_iter=int(num_opt_iter), coarsen=bool(coarsen), simplify=bool(simplify),
+                num_threads=int(num_threads), epsilon=float(epsilon), optimize=bool(optimize))
+    import hashlib
+    h = hashlib.sha1(V.tobytes() + T.tobytes() + repr(sorted(opts.items())).encode()).hexdigest()
+    if h in _MEMO:
+        X, tets = _MEMO[h]
+        return X.copy(), tets.copy(), True
+    path = None
+    if cache_dir:
+        import os
+        path = os.path.join(cache_dir, f"tets-{h[:20]}.npz")
+        if os.path.exists(path):
+            try:
+                with np.load(path) as z:
+                    X, tets = z["X"], z["tets"]
+                _remember(h, X, tets)
+                return X.copy(), tets.copy(), True
+            except (OSError, KeyError, ValueError):
+                pass                                   # unreadable: compute it again
     try:
         import pytetwild
     except ImportError as e:  # pragma: no cover - depends on the platform
         raise TetrahedralizationUnavailable(
             "interior features (map_domain, paths) need pytetwild (fTetWild), which is not "
             "installed on this platform; the surface map still works") from e
-    X, tets = pytetwild.tetrahedralize(np.asarray(V, np.float64), np.asarray(T, np.int32),
-                                       edge_length_fac=float(edge_length),
-                                       stop_energy=float(stop_energy),
-                                       num_threads=int(num_threads), epsilon=float(epsilon),
-                                       optimize=bool(optimize), coarsen=bool(coarsen),
-                                       num_opt_iter=int(num_opt_iter), quiet=True)
+    X, tets = pytetwild.tetrahedralize(V, T, quiet=True, **opts)
     X = np.asarray(X, np.float64)
     tets = np.asarray(tets, np.int64)
     if tets.size == 0:
         raise RuntimeError("fTetWild produced no tetrahedra for this surface")
-    return clean(X, tets)
+    X, tets = clean(X, tets)
+    _remember(h, X, tets)
+    if path is not None:
+        try:
+            import os
+            os.makedirs(cache_dir, exist_ok=True)
+            np.savez(path, X=X, tets=tets)
+        except OSError:
+            pass                                       # a cache that cannot be written is no error
+    return X.copy(), tets.copy(), False
+
+
+def _remember(h, X, tets):
+    _MEMO[h] = (X, tets)
+    while len(_MEMO) > _MEMO_SIZE:
+        _MEMO.pop(next(iter(_MEMO)))
 
 
 def clean(X, tets):

@@ -91,6 +91,10 @@ class BarrierEnergy:
         return float(np.dot(self.vol, psi))
 
     def grad_hess(self, Y, hessian=True, project=True):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            return self._grad_hess(Y, hessian, project)
+
+    def _grad_hess(self, Y, hessian, project):
         F = self.F(Y)
         J = Jraw = det3(F)
         if self.eps is not None:

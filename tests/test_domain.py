@@ -14,10 +14,10 @@ from core.tetrahedra import grid_tets, boundary_faces, signed_volumes
 from demo_scenes import domains as D
 
 MESHES = "tests/data/meshes/good/"
-SHAPES = ["revolution", "maze", "star", "hand.off", "blobby_shuffled_orientation.off", "dumbbell",
+SHAPES = ["revolution", "maze", "maze7", "star", "hand.off", "blobby_shuffled_orientation.off", "dumbbell",
           "c_tube", "helix", "oblong.off"]
 # coarse tets keep fTetWild at a few seconds per shape
-EDGE = {"maze": 0.12}
+EDGE = {"maze": 0.12, "maze7": 0.1}
 
 
 def _load(name):
@@ -67,7 +67,9 @@ def test_ball_boundary_and_no_inverted_tets(name):
     assert rep["inverted_final"] == 0
     assert isinstance(rep["inverted_truss"], int) and rep["inverted_truss"] >= 0
     assert rep["tets"] == dm.tets.shape[0] > 100
-    assert rep["min_volume_ratio"] > 0 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
+    assert rep["min_volume_ratio"] >= 1e-3 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
+    assert rep["valid"] and rep["boundary_smoothing_max_displacement"] <= 0.02 + 1e-12
+    assert np.isfinite(rep["surface_map_deviation"])
     for k in ("tetrahedralize", "boundary_transfer", "truss", "hyperelastic", "queries"):
         assert rep["seconds"][k] >= 0
     # interior vertices are strictly inside the ball
@@ -124,6 +126,16 @@ def test_path_stays_inside(name):
     seg = np.linalg.norm(np.diff(path.points, axis=0), axis=1).sum()
     assert path.length == pytest.approx(seg) and path.length >= np.linalg.norm(end - start) * (1 - 1e-12)
     assert np.all(np.isfinite(path.curvature)) and path.curvature[0] == 0 and path.curvature[-1] == 0
+    # the smooth path (the default) is inside, evenly sampled and less curved than the raw one
+    assert path.smooth
+    assert np.all(winding_number(path.raw_points, s.vertices, s.triangles) > 0.5)
+    assert np.all(path.raw_clearance > 0)
+    assert path.max_curvature < path.raw_max_curvature
+    seg = np.linalg.norm(np.diff(path.points, axis=0), axis=1)
+    if path.smooth_fallback == 0:
+        assert seg.max() <= 1.01 * seg.min()            # equal arc length: a follower moves evenly
+    raw = dm.plan_path(start, end, samples=120, smooth=False)
+    assert not raw.smooth and np.array_equal(raw.points, path.raw_points)
 
 
 def test_path_outside_point_raises():
@@ -152,11 +164,13 @@ def test_truss_inverts_twist_and_auto_repairs():
     # collapses the core: it inverts tets. 'auto' must end with none.
     X, tets, b, Xt = _twisted_box()
     assert count_inverted(Xt, tets) == 0            # a valid map with this boundary exists
-    Yt, rep_t = map_interior(X, tets, b, Xt[b], interior="truss")
+    _, _, _, Yt, rep_t = map_interior(X, tets, b, Xt[b], interior="truss")
     assert rep_t["inverted_truss"] > 0 and rep_t["inverted_final"] == rep_t["inverted_truss"]
     assert (signed_volumes(Yt, tets) <= 0).sum() == rep_t["inverted_truss"]
-    Y, rep = map_interior(X, tets, b, Xt[b], interior="auto")
+    X2, t2, b2, Y, rep = map_interior(X, tets, b, Xt[b], interior="auto")
     assert rep["inverted_truss"] == rep_t["inverted_truss"]
+    assert t2.shape == tets.shape and np.array_equal(b2, b)   # solved without refinement
+    tets = t2
     assert rep["hyperelastic_used"] and rep["inverted_final"] == 0
     assert np.all(signed_volumes(Y, tets) > 0)
     assert np.array_equal(Y[b], Xt[b])                 # boundary condition met exactly
@@ -164,7 +178,7 @@ def test_truss_inverts_twist_and_auto_repairs():
 
 def test_hyperelastic_from_identity():
     X, tets, b, Xt = _twisted_box(n=5, degrees=120.0)
-    Y, rep = map_interior(X, tets, b, Xt[b], interior="hyperelastic")
+    _, _, _, Y, rep = map_interior(X, tets, b, Xt[b], interior="hyperelastic")
     assert rep["hyperelastic_used"] and rep["hyperelastic"]["boundary_reached"]
     assert np.all(signed_volumes(Y, tets) > 0) and np.array_equal(Y[b], Xt[b])
 
@@ -174,7 +188,7 @@ def test_truss_exact_for_affine_boundary():
     X, tets = grid_tets(4, 4, 4)
     b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
     A = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
-    Y, rep = map_interior(X, tets, b, X[b] @ A.T + 0.3, interior="auto")
+    _, _, _, Y, rep = map_interior(X, tets, b, X[b] @ A.T + 0.3, interior="auto")
     assert np.abs(Y - (X @ A.T + 0.3)).max() < 1e-6
     assert rep["inverted_truss"] == 0 and not rep["hyperelastic_used"]
 
@@ -249,18 +263,75 @@ def test_tet_without_free_vertex_is_split():
     assert key(boundary_faces(t2)) == key(bF)                  # the boundary is untouched
 
 
-def test_refinement_repairs_overconstrained_vertex():
-    # one free vertex (the centre of a 2x2x2 box) whose boundary is moved so that no position
-    # of it is valid: the centre is pushed next to a face and the opposite half collapses
-    # onto it. Local refinement adds free vertices; the untangler then finds a valid map.
-    from core.domain import refine_and_repair
+def test_repair_moves_misplaced_vertex_and_refines_locally():
+    # the centre of a 2x2x2 box (its only free vertex) put outside a squashed box: the repair
+    # must find its valid place (the squashed box is convex, so one exists)
+    from core.domain import repair_interior, refine_around
     X, tets = grid_tets(2, 2, 2, lo=(-1, -1, -1), hi=(1, 1, 1))
     b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
     Yt = X.copy()
-    Yt[:, 2] = np.where(X[:, 2] > 0, 0.2 * X[:, 2], X[:, 2])   # a valid boundary (squashed box)
+    Yt[:, 2] = np.where(X[:, 2] > 0, 0.2 * X[:, 2], X[:, 2])
     Y = X.copy(); Y[b] = Yt[b]; Y[~b] = [0.0, 0.0, 0.6]         # centre outside: inverted
-    rep = {"inverted_final": count_inverted(Y, tets), "seconds": {}}
-    assert rep["inverted_final"] > 0
-    X2, t2, b2, Y2 = refine_and_repair(X, tets, b, Y, rep)
-    assert rep["inverted_final"] == 0 == count_inverted(Y2, t2)
+    assert count_inverted(Y, tets) > 0
+    X2, t2, b2, Y2, info = repair_interior(X, tets, b, Y)
+    assert info["untangled"] and count_inverted(Y2, t2) == 0
     assert np.array_equal(Y2[b2], Yt[b])
+    # the refinement used where untangling stalls: new free vertices around the inverted tets,
+    # every tet split so that volumes add up in the rest mesh and in the ball alike
+    X3, t3, b3, Y3, nnew = refine_around(X, tets, b, Y)
+    assert nnew > 0 and len(X3) == len(X) + nnew and not b3[len(X):].any()
+    assert np.all(signed_volumes(X3, t3) > 0)
+    assert signed_volumes(X3, t3).sum() == pytest.approx(signed_volumes(X, tets).sum())
+    assert signed_volumes(Y3, t3).sum() == pytest.approx(signed_volumes(Y, tets).sum())
+    assert np.array_equal(Y3[b3], Y[b])
+
+
+def test_time_budget_raises_clearly():
+    # the twisted box needs a repair; a budget that is already spent must stop it with an
+    # error that says where it stopped and how many tets were left, not return a silent result
+    from core.domain import repair_interior
+    from core.truss import truss_map
+    import time
+    X, tets, b, Xt = _twisted_box()
+    Y = truss_map(X, tets, b, Xt[b])
+    n_inv = count_inverted(Y, tets)
+    assert n_inv > 0
+    with pytest.raises(core.TimeBudgetExceeded, match=f"{n_inv} of {len(tets)} tets still inverted"):
+        repair_interior(X, tets, b, Y, deadline=time.perf_counter())
+
+
+def test_same_input_same_interior(tmp_path):
+    # fTetWild is not deterministic (not even on one thread), so its tets are kept by input and
+    # options: in memory, and in a cache folder across processes (the memory is cleared here
+    # to stand for a new session). Everything after it is deterministic: two runs give the
+    # same tets and the same ball positions, bit for bit.
+    from core import tetrahedra
+    V, T = D.domain("maze7")
+    tetrahedra._MEMO.clear()
+    a = core.map_domain(V, T, tet_edge_length=0.15, tet_cache_dir=str(tmp_path))
+    assert not a.report["tets_from_cache"] and len(list(tmp_path.glob("tets-*.npz"))) == 1
+    tetrahedra._MEMO.clear()
+    b = core.map_domain(V, T, tet_edge_length=0.15, tet_cache_dir=str(tmp_path))
+    c = core.map_domain(V, T, tet_edge_length=0.15)
+    assert b.report["tets_from_cache"] and c.report["tets_from_cache"]
+    for d in (b, c):
+        assert np.array_equal(a.tets, d.tets) and np.array_equal(a.tet_vertices, d.tet_vertices)
+        assert np.array_equal(a.ball, d.ball)
+    # other options are another input
+    e = core.map_domain(V, T, surface=a.surface, tet_edge_length=0.16)
+    assert not e.report["tets_from_cache"]
+
+
+def test_noisy_sphere_within_budget_or_clear_error():
+    # an ico-sphere with 60 % radial noise: spiky, far from star-shaped locally. It must end
+    # with a valid map inside its time budget, or stop with an error that names the budget
+    import time
+    V, T = D.icosphere(3)
+    V = V * (1 + 0.6 * np.random.default_rng(0).random(len(V)))[:, None]
+    try:
+        dm = core.map_domain(V, T, tet_edge_length=0.1, time_budget=60.0)
+    except core.TimeBudgetExceeded as e:
+        assert "time budget of 60 s ran out" in str(e)
+        return
+    assert dm.report["valid"] and dm.report["inverted_final"] == 0
+    assert count_inverted(dm.ball, dm.tets) == 0 and dm.report["min_volume_ratio"] >= 1e-3
