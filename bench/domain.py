@@ -1,15 +1,23 @@
-"""Benchmark of the inside mapping (solid -> ball): time and peak memory per stage at about 10k,
-50k and 200k tets (fTetWild on the paper's surface of revolution), truss vs final inverted
-counts, a synthetic tet-subdivided grid (no fTetWild) for the 100k targets and the 1M-tet memory
-estimate, and a clearance/curvature table along a planned path (paper Fig. 4(d)).
+"""Benchmark of the inside mapping (solid -> ball), issue 10.
 
-Each case runs in its own subprocess so ru_maxrss is that case's peak. Per-stage peaks are
-tracemalloc peaks (numpy buffers; fTetWild's C++ heap is only in ru_maxrss).
+1. The issue's table for the current defaults: shape, tets, surface, fTetWild, repair, total
+   (plus the truss's inverted count, the final one and the minimum volume ratio) on the
+   paper-style maze (7 blind holes), the quadruped and octopus creatures of bench/creatures.py
+   and an ico-sphere with 60 % radial noise.
+2. fTetWild's knobs (stop_energy, num_opt_iter, coarsen, edge_length) against tet count,
+   fTetWild time, the truss's inverted tets and the repair time they cause.
+3. Reproducibility: fTetWild with all threads vs one thread (time, and whether two runs give
+   the same tets).
+4. A twisted grid of ~105k tets (no fTetWild): the repair at 100k tets.
+5. A path through the maze: raw vs smooth curvature and the Fig. 4(d) plot (matplotlib).
 
-    python bench/domain.py                 # 10k, 50k, 200k + grids + path
-    python bench/domain.py --quick         # 10k only + 100k grid + path
+Each case runs in its own subprocess (ru_maxrss is that case's peak).
+
+    python bench/domain.py            # everything (about 5-8 min on 2 quiet cores)
+    python bench/domain.py --quick    # the issue's table and the path only
 """
 import argparse
+import glob
 import json
 import os
 import resource
@@ -20,41 +28,67 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if __name__ == "__main__":
     sys.path.insert(0, ROOT)  # bench script, not part of the add-on
-
-# fTetWild's count is dominated by the surface envelope, not the edge length (measured on the
-# fine revolution: 0.095 -> 9.9k, 0.055 -> 12.4k, 0.035 -> 26.7k tets); the finer two factors
-# below are extrapolations aimed at ~50k / ~200k and were not run in the last measurement.
-EDGE_FOR = {"10k": 0.095, "50k": 0.018, "200k": 0.008}
+CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
+SHAPES = ["maze7", "quadruped", "octopus", "noisy_sphere"]
+TARGETS = "targets: repair <= 10 s for <= 20k tets; total <= 20 s; min volume ratio >= 1e-3; 0 inverted"
 
 
 def _rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def case_ftetwild(label):
-    import tracemalloc
+def load_shape(name):
+    import numpy as np
+    if name == "maze7":
+        from demo_scenes.domains import maze7
+        return maze7(12)
+    if name == "noisy_sphere":
+        from demo_scenes.domains import icosphere
+        V, T = icosphere(4)
+        return V * (1 + 0.6 * np.random.default_rng(0).random(len(V)))[:, None], T
+    path = os.path.join(CREATURE_DIR, name + ".npz")
+    if not os.path.exists(path):
+        subprocess.run([sys.executable, os.path.join(ROOT, "bench", "creatures.py")], cwd=ROOT,
+                       capture_output=True, timeout=600)
+    with np.load(path) as z:
+        return z["vertices"].astype(np.float64), z["triangles"].astype(np.int64)
+
+
+def case_map(shape, options=None, repeat=1):
     import numpy as np
     import core
-    from demo_scenes import domains as D
-    V, T = D.domain("revolution", fine=True)
-    peaks, cur = {}, {"stage": None}
-    tracemalloc.start()
-
-    def progress(stage, f):
-        if stage != cur["stage"]:
-            if cur["stage"] is not None:
-                peaks[cur["stage"]] = max(peaks.get(cur["stage"], 0), tracemalloc.get_traced_memory()[1])
-            tracemalloc.reset_peak()
-            cur["stage"] = stage
+    V, T = load_shape(shape)
+    options = dict(options or {})
     t0 = time.perf_counter()
-    dm = core.map_domain(V, T, tet_edge_length=EDGE_FOR[label], progress=progress)
-    total = time.perf_counter() - t0
-    peaks[cur["stage"]] = tracemalloc.get_traced_memory()[1]
+    surface = core.map_surface(V, T)
+    t_surface = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        try:
+            dm = core.map_domain(V, T, surface=surface, **options)
+        except core.TimeBudgetExceeded as e:
+            return {"shape": shape, "options": options, "error": str(e)}
+        runs.append((time.perf_counter() - t0, dm))
+    total, dm = runs[0]
     r = dm.report
-    return {"case": f"revolution l={EDGE_FOR[label]} (~{label})", "tets": r["tets"], "seconds": r["seconds"], "total": total,
-            "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
-            "min_vr": r["min_volume_ratio"], "peak_mb": {k: v / 2 ** 20 for k, v in peaks.items()},
-            "rss_mb": _rss_mb(), "method": r.get("hyperelastic", {}).get("method", "-")}
+    s = r["seconds"]
+    out = {"shape": shape, "options": options, "triangles": int(len(T)), "tets": r["tets"],
+           "tets_fTetWild": r["tets_fTetWild"], "surface": t_surface,
+           "tetrahedralize": s["tetrahedralize"], "repair": s["hyperelastic"],
+           "truss": s["truss"], "total": t_surface + total,
+           "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
+           "min_vr": r["min_volume_ratio"], "min_vr_truss": r["min_volume_ratio_truss"],
+           "valid": r["valid"], "surface_map_deviation": r["surface_map_deviation"],
+           "refinements": r.get("hyperelastic", {}).get("refinements", 0),
+           "rss_mb": _rss_mb()}
+    if repeat > 1:
+        a, b = runs[0][1], runs[1][1]
+        out["identical"] = bool(a.tets.shape == b.tets.shape and np.array_equal(a.tets, b.tets)
+                                and np.array_equal(a.ball, b.ball))
+        out["tets_second_run"] = int(b.tets.shape[0])
+        out["tetrahedralize_second_run"] = b.report["seconds"]["tetrahedralize"]
+    return out
 
 
 def _twisted_grid(n, degrees=150.0):
@@ -69,102 +103,131 @@ def _twisted_grid(n, degrees=150.0):
     return X, tets, b, Xt[b]
 
 
-def case_grid(n, max_iter):
-    """Twisted box (the truss provably inverts it): truss + hyperelastic without fTetWild."""
+def case_grid(n):
+    """Twisted box (the truss provably inverts it): truss + repair without fTetWild."""
     from core.domain import map_interior
     X, tets, b, targets = _twisted_grid(n)
     t0 = time.perf_counter()
-    opts = {"max_iter": max_iter} if max_iter else None
-    Y, r = map_interior(X, tets, b, targets, interior="hyperelastic" if max_iter else "auto",
-                        hyperelastic_options=opts)
-    total = time.perf_counter() - t0
-    return {"case": f"twisted grid n={n}" + (f" ({max_iter} Newton it.)" if max_iter else ""),
-            "tets": int(tets.shape[0]), "seconds": r["seconds"], "total": total,
+    X, tets, b, Y, r = map_interior(X, tets, b, targets, interior="auto")
+    return {"shape": f"twisted grid n={n}", "tets": int(tets.shape[0]), "repair": r["seconds"]["hyperelastic"],
+            "truss": r["seconds"]["truss"], "total": time.perf_counter() - t0,
             "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
-            "min_vr": r["min_volume_ratio"], "peak_mb": {}, "rss_mb": _rss_mb(),
-            "method": r.get("hyperelastic", {}).get("method", "-")}
+            "min_vr": r["min_volume_ratio"], "rss_mb": _rss_mb()}
 
 
 def case_path():
     import numpy as np
     import core
-    from demo_scenes import domains as D
-    V, T = D.domain("maze")
-    dm = core.map_domain(V, T, tet_edge_length=0.08)
+    V, T = load_shape("maze7")
+    dm = core.map_domain(V, T)
     C = dm.tet_vertices[dm.tets[::5]].mean(axis=1)
     clr = dm.clearance(C)
     lo, hi = np.percentile(C[:, 0], [15, 85])
     a = np.flatnonzero(C[:, 0] <= lo); b = np.flatnonzero(C[:, 0] >= hi)
+    t0 = time.perf_counter()
     p = dm.plan_path(C[a[np.argmax(clr[a])]], C[b[np.argmax(clr[b])]], samples=200)
-    return {"case": "path", "length": p.length, "bend": p.bend, "clearance": p.clearance.tolist(),
-            "curvature": p.curvature.tolist(), "tets": dm.report["tets"],
-            "inverted_final": dm.report["inverted_final"]}
+    t_path = time.perf_counter() - t0
+    fig = None
+    try:
+        from demo_scenes.figures import path_profile
+        fig = path_profile(p, os.path.join(ROOT, "bench", "out", "domain_path.png"),
+                           title=f"maze7 ({dm.report['tets']} tets): clearance and curvature along the path")
+    except ImportError as e:
+        fig = f"no plot ({e})"
+    return {"tets": dm.report["tets"], "seconds": t_path, "length": p.length, "raw_length": p.raw_length,
+            "bend": p.bend, "smooth": p.smooth, "fallback": p.smooth_fallback,
+            "max_curv": p.max_curvature, "raw_max_curv": p.raw_max_curvature,
+            "min_clr": float(p.clearance.min()), "raw_min_clr": float(p.raw_clearance.min()),
+            "clearance": p.clearance.tolist(), "curvature": p.curvature.tolist(),
+            "raw_curvature": p.raw_curvature.tolist(), "plot": fig}
 
 
 def _run(args):
     out = subprocess.run([sys.executable, os.path.abspath(__file__), "--case", json.dumps(args)],
-                         capture_output=True, text=True, cwd=ROOT)
+                         capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")})
     if out.returncode != 0:
-        return {"case": str(args), "error": out.stderr.strip().splitlines()[-1:]}
+        return {"shape": str(args), "error": " ".join(out.stderr.strip().splitlines()[-1:])}
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _table(rows, knobs=False):
+    hdr = (f"| {'shape':14s} | {'options':34s} | " if knobs else f"| {'shape':14s} | ") + \
+          "tets | surface s | fTetWild s | repair s | total s | inv truss | inv final | min vol ratio |"
+    print(hdr)
+    print("|" + "|".join("---" if i < (2 if knobs else 1) else "--:" for i in range(hdr.count("|") - 1)) + "|")
+    for r in rows:
+        opt = json.dumps(r.get("options", {})).replace('"', "") if knobs else None
+        if "error" in r:
+            print(f"| {r['shape']:14s} | " + (f"{opt:34s} | " if knobs else "") + f"ERROR: {r['error']} |")
+            continue
+        print(f"| {r['shape']:14s} | " + (f"{opt:34s} | " if knobs else "")
+              + f"{r['tets']} | {r.get('surface', float('nan')):.1f} | {r.get('tetrahedralize', float('nan')):.1f} | "
+              f"{r['repair']:.1f} | {r['total']:.1f} | {r['inverted_truss']} | {r['inverted_final']} | "
+              f"{r['min_vr']:.3g} |")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--case")
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-1m", action="store_true")
     a = ap.parse_args()
     if a.case:
         c = json.loads(a.case)
         kind = c.pop("kind")
-        res = {"ftetwild": case_ftetwild, "grid": case_grid, "path": case_path}[kind](**c)
+        res = {"map": case_map, "grid": case_grid, "path": case_path}[kind](**c)
         print(json.dumps(res))
         return
-    cases = [{"kind": "ftetwild", "label": "10k"}]
-    if not a.quick:
-        cases += [{"kind": "ftetwild", "label": "50k"}, {"kind": "ftetwild", "label": "200k"}]
-    cases += [{"kind": "grid", "n": 26, "max_iter": 0}]          # ~105k tets, full solve
-    if not (a.quick or a.no_1m):
-        cases += [{"kind": "grid", "n": 55, "max_iter": 2}]      # ~1M tets, memory estimate
-    rows = [_run(c) for c in cases]
-    stages = ["tetrahedralize", "boundary_transfer", "truss", "hyperelastic", "queries"]
-    hdr = (f"{'case':34s} {'tets':>8s} " + " ".join(f"{s[:10]:>10s}" for s in stages)
-           + f" {'total s':>8s} {'inv truss':>9s} {'inv final':>9s} {'min vr':>8s} {'peak MB':>8s} {'rss MB':>8s}")
-    print("Inside mapping benchmark (seconds per stage; peak MB = max tracemalloc peak over stages)")
-    print(hdr); print("-" * len(hdr))
+    print("Inside mapping benchmark (issue 10), default options of map_domain "
+          f"({os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '1')})\n")
+    rows = [_run({"kind": "map", "shape": s}) for s in SHAPES]
+    _table(rows)
     for r in rows:
-        if "error" in r:
-            print(f"{r['case']:34s} ERROR {r['error']}"); continue
-        sec = r["seconds"]
-        pk = max(r["peak_mb"].values()) if r["peak_mb"] else float("nan")
-        print(f"{r['case']:34s} {r['tets']:8d} " + " ".join(f"{sec.get(s, float('nan')):10.2f}" for s in stages)
-              + f" {r['total']:8.1f} {r['inverted_truss']:9d} {r['inverted_final']:9d} {r['min_vr']:8.3f}"
-              + f" {pk:8.0f} {r['rss_mb']:8.0f}")
-    print("targets: truss+transfer for 100k tets <= 5 s; hyperelastic repair of 100k <= 60 s; "
-          "peak memory for 1M tets <= 8 GB (1M row: synthetic grid, no fTetWild; rss after truss + 2 "
-          "Newton iterations, which allocate the same per-iteration buffers as a full run)")
+        if "error" not in r:
+            print(f"  {r['shape']}: {r['triangles']} triangles, truss min volume ratio "
+                  f"{r['min_vr_truss']:.3g}, refinements {r['refinements']}, ball map of the surface "
+                  f"vs surface map: max {r['surface_map_deviation']:.3g} R, valid {r['valid']}, "
+                  f"peak RSS {r['rss_mb']:.0f} MB")
+    print(TARGETS)
+    if not a.quick:
+        print("\nfTetWild's knobs (maze7 and octopus): tets, fTetWild time, and the repair they cause")
+        knob_sets = [{}, {"stop_energy": 20.0}, {"stop_energy": 50.0}, {"num_opt_iter": 20},
+                     {"num_opt_iter": 5}, {"coarsen": True}, {"tet_edge_length": 0.08},
+                     {"tet_edge_length": 0.035}]
+        krows = [_run({"kind": "map", "shape": s, "options": k}) for s in ("maze7", "octopus")
+                 for k in knob_sets]
+        _table(krows, knobs=True)
+        print("\nReproducibility: fTetWild on all cores (num_threads=0) vs one thread (the default), "
+              "two runs each")
+        for s in ("maze7", "octopus"):
+            for nt in (0, 1):
+                r = _run({"kind": "map", "shape": s, "options": {"num_threads": nt}, "repeat": 2})
+                if "error" in r:
+                    print(f"  {s} num_threads={nt}: ERROR {r['error']}"); continue
+                print(f"  {s:8s} num_threads={nt}: fTetWild {r['tetrahedralize']:.1f} s / "
+                      f"{r['tetrahedralize_second_run']:.1f} s, tets {r['tets']} / {r['tets_second_run']}, "
+                      f"identical tets and ball: {r['identical']}")
+        g = _run({"kind": "grid", "n": 26})
+        print("\nRepair without fTetWild (twisted grid, the truss inverts its core):")
+        if "error" in g:
+            print("  ERROR", g["error"])
+        else:
+            print(f"  {g['shape']}: {g['tets']} tets, truss {g['truss']:.1f} s, repair {g['repair']:.1f} s, "
+                  f"inverted {g['inverted_truss']} -> {g['inverted_final']}, min volume ratio "
+                  f"{g['min_vr']:.3g}, peak RSS {g['rss_mb']:.0f} MB")
     p = _run({"kind": "path"})
     if "error" in p:
         print("path: ERROR", p["error"]); return
-    print(f"\nPath through the maze ({p['tets']} tets, inverted {p['inverted_final']}): "
-          f"length {p['length']:.4f}, inward bend {p['bend']}")
-    print(f"{'sample':>6s} {'clearance':>10s} {'curvature':>10s}")
-    for i in range(0, len(p["clearance"]), 10):
-        print(f"{i:6d} {p['clearance'][i]:10.5f} {p['curvature'][i]:10.3f}")
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
-        ax[0].plot(p["clearance"]); ax[0].set_ylabel("clearance")
-        ax[1].plot(p["curvature"]); ax[1].set_ylabel("curvature"); ax[1].set_xlabel("sample")
-        fig.tight_layout()
-        fn = os.path.join(ROOT, "bench", "domain_path.png")
-        fig.savefig(fn, dpi=100)
-        print("plot:", fn)
-    except ImportError:
-        print("(matplotlib not installed: no plot)")
+    print(f"\nPath through maze7 ({p['tets']} tets), paper Fig. 4(d): planned in {p['seconds']:.2f} s, "
+          f"inward bend {p['bend']}")
+    print(f"  raw path (PL image of the ball segment): length {p['raw_length']:.4f}, max curvature "
+          f"{p['raw_max_curv']:.3g}, min clearance {p['raw_min_clr']:.4f}")
+    print(f"  smooth path (default): length {p['length']:.4f}, max curvature {p['max_curv']:.3g}, "
+          f"min clearance {p['min_clr']:.4f}, blended back to raw on {100 * p['fallback']:.0f}% of it")
+    print(f"{'sample':>6s} {'clearance':>10s} {'curv smooth':>12s} {'curv raw':>10s}")
+    for i in range(0, len(p["clearance"]), 20):
+        print(f"{i:6d} {p['clearance'][i]:10.5f} {p['curvature'][i]:12.3f} {p['raw_curvature'][i]:10.3f}")
+    print("plot:", p["plot"])
 
 
 if __name__ == "__main__":
