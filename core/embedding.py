@@ -307,7 +307,7 @@ def _rest_weight(V, T):
     return np.maximum(ar, 1e-3 * ar.mean() if ar.size else 1.0)
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=1, relax_iters=8, relax_share=0.05,
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=8, relax_share=0.05,
           relax_max=1000, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
@@ -316,8 +316,9 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=1, relax_iters=8, relax_shar
     at most relax_share of the triangles (and at most relax_max) also get relax_iters membrane
     steps: the coarse levels are cheap and decide how area is shared between parts (on a
     12k-triangle quadruped, membrane steps on every level up to 10% of the triangles lowered the
-    start energy 576 -> 310 but cost 1 s; up to 1000 triangles they cost ~0.1-0.3 s). Levels with
-    more than half of the triangles get at most one smoothing sweep."""
+    start energy 576 -> 310 but cost 1 s; up to 1000 triangles they cost ~0.1-0.3 s). The
+    smoothing sweeps matter most on the finest levels: on a 99k-triangle octopus, no sweep on the
+    two finest levels left a start energy of 8.4e6, one sweep 1.1e4, two sweeps 1.0e3."""
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed)
     P = np.zeros((n, 3))
@@ -334,8 +335,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=1, relax_iters=8, relax_shar
         P = _insert(P, Tk, v, u, w)
         alive[v] = True
         if sweeps:
-            sw = sweeps if len(Tk) <= 0.5 * len(T) else 1
-            P = _smooth(P, Tk, _adjacency(n, Tk), np.flatnonzero(alive), w, sw)
+            P = _smooth(P, Tk, _adjacency(n, Tk), np.flatnonzero(alive), w, sweeps)
         if V is not None and relax_iters and len(Tk) <= min(relax_share * len(T), relax_max):
             P = _relax_level(P, Tk, V, material, relax_iters)
         if progress:
