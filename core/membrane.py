@@ -195,14 +195,15 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
             D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
             dec = float(grad @ step)
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
-        while True:
+        while True:   # the projected Hessian only at the accepted point
             Xn = X + t * D
-            en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True)
+            en = _plane_terms(Xn, T, B, A, C10, C01, False)[0]
             if en <= e + 1e-4 * t * dec or t < 1e-12:
                 break
             t *= 0.5
         if not np.isfinite(en) or en > e:
             break
+        en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True)
         rel = (e - en) / max(abs(e), 1e-30)
         X, e, gF, H = Xn, en, gFn, Hn
         energies.append(e)
