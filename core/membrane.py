@@ -395,7 +395,7 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
-def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, max_steps=500,
+def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, iters=None, cg_steps=30, history=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
@@ -408,8 +408,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
 
     Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
     less than `tol` (relative) on average over the last three steps; when `time_budget` seconds
-    are used (None: 25 times the set-up, i.e. the Laplacian's factorisation, plus 2 s: a crushed
-    start needs ~100 steps, which small meshes can afford); or after max_steps. Returns (P, info,
+    are used (None: 30 times the set-up, i.e. the Laplacian's factorisation, plus 3 s: the bunny's
+    chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
+    max_steps. Returns (P, info,
     J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget). `history`
     (a list) collects (seconds, energy) per step; `iters` is max_steps
     (the name the embedding's per-level relaxation uses)."""
@@ -428,7 +429,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=1e-3, time_budget=None, m
     if precond is None:
         precond = sphere_preconditioner(n, T, P)
     if time_budget is None:
-        time_budget = 25.0 * (time.perf_counter() - t0) + 2.0
+        time_budget = 30.0 * (time.perf_counter() - t0) + 3.0
     info["time_budget"] = time_budget
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
