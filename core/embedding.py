@@ -321,6 +321,8 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=8, relax_shar
     two finest levels left a start energy of 8.4e6, one sweep 1.1e4, two sweeps 1.0e3."""
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed)
+    if progress:
+        progress(0.15)    # simplification costs about a sixth of the whole (measured at 12k-99k)
     P = np.zeros((n, 3))
     vs = np.unique(T4)
     P[vs] = _TET
@@ -339,7 +341,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=8, relax_shar
         if V is not None and relax_iters and len(Tk) <= min(relax_share * len(T), relax_max):
             P = _relax_level(P, Tk, V, material, relax_iters)
         if progress:
-            progress((i + 1) / L)
+            progress(0.15 + 0.85 * (i + 1) / L)
     d = _det(P, T)
     info = {"levels": L, "min_det": float(d.min()) if d.size else 0.0,
             "folded": int((d <= 0).sum())}

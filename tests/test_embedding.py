@@ -72,8 +72,12 @@ def test_simplify_reaches_a_tetrahedron_through_valid_meshes():
 @pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
 def test_creature_with_crushed_chart_maps_fold_free(name):
     V, T = _creature(name)
-    m = core.map_surface(V, T)
+    calls = []
+    m = core.map_surface(V, T, progress=lambda s, f: calls.append((s, f)))
     rep = m.report
+    start = [f for s, f in calls if s == "fold-free start"]
+    assert start and start == sorted(start) and 0 <= start[0] and start[-1] == 1.0
+    assert calls[-1] == ("done", 1.0)
     # the paper's chart is crushed on these limbs (measured: hundreds of triangles), and says so
     assert rep["path"] == "hierarchical"
     pm = rep["paper_map"]
