@@ -14,9 +14,9 @@ a flip-free line search capped at the first det F = 0, then Armijo backtracking)
 `newton_sphere` minimises the same energy between every input triangle and its chord triangle on
 the unit sphere (DESIGN "relaxation on the sphere"); J is the signed chord area ratio (via
 det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices stay on the sphere
-(tangent steps + normalisation). `relax_sphere` (L-BFGS) with `eps` minimises the regularised
-(untangling) form of Garanzha et al. 2021, where J is replaced by chi(J) = (J + sqrt(J^2 + eps^2))/2,
-to repair a flipped start before the relaxation.
+(tangent steps + normalisation). A folded start is never repaired here: map_surface starts from
+a fold-free embedding instead (core.embedding). `_sphere_terms` with `eps` evaluates the
+regularised (untangling) form of Garanzha et al. 2021, J -> chi(J) = (J + sqrt(J^2 + eps^2))/2.
 """
 import time
 
@@ -297,8 +297,8 @@ def _sphere_line_search(P, D, max_move, e, dec, terms):
 
 
 def sphere_preconditioner(n, T, P):
-    """Factorised graph Laplacian (1/edge-length weights, small shift) used as the L-BFGS initial
-    inverse Hessian: the membrane's stiffness is Laplacian-like, so this removes most of the
+    """Factorised graph Laplacian (1/edge-length weights, small shift), the relaxation's CG
+    preconditioner: the membrane's stiffness is Laplacian-like, so this removes most of the
     mesh-size dependence of the iteration count."""
     e = unique_edges(T)
     w = 1.0 / np.maximum(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1), 1e-12)
@@ -306,85 +306,6 @@ def sphere_preconditioner(n, T, P):
     d = np.asarray(W.sum(axis=1)).ravel()
     L = sp.diags(d * (1 + 1e-3)) - W
     return spd_solver(L)
-
-
-
-
-def relax_sphere(P, T, B, A, material=(1.0, 0.1), iters=200, eps=None, tol=1e-6, progress=None,
-                 stop_when_valid=False, precond=None, min_det=0.0):
-    """L-BFGS on the unit sphere (tangent projection, normalising retraction), with a Laplacian
-    initial inverse Hessian. Without eps every accepted step keeps all chord triangles outward
-    (backtracking rejects any step with some J <= 0)."""
-    C10, C01 = material
-    n = P.shape[0]
-    P = P / np.linalg.norm(P, axis=1, keepdims=True)
-    S_ = _scatter(n, T)
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, eps, S_, grad)
-    e, g, J = terms(P)
-    if not np.isfinite(e):
-        return P, 0, J
-    if precond is None:
-        precond = sphere_preconditioner(n, T, P)
-    elif precond is False:  # plain gradient scaling (the untangling phase prefers it)
-        precond = lambda v: v
-    tang = lambda X, v: v - X * np.einsum("ij,ij->i", X, v)[:, None]
-    g = tang(P, g)
-    S, Y = [], []
-    it = 0
-    h = np.sqrt(A.mean())
-    for it in range(1, iters + 1):
-        q = g.ravel().copy()
-        al = []
-        for s_, y_ in reversed(list(zip(S, Y))):
-            a = (s_ @ q) / (y_ @ s_); al.append(a); q -= a * y_
-        q = precond(q.reshape(n, 3)).ravel()
-        if S:
-            q *= gamma
-        for (s_, y_), a in zip(zip(S, Y), reversed(al)):
-            b = (y_ @ q) / (y_ @ s_); q += s_ * (a - b)
-        d = tang(P, -q.reshape(n, 3))
-        dec = float((g * d).sum())
-        if dec >= 0:
-            d, S, Y = tang(P, -precond(g)), [], []
-            dec = float((g * d).sum())
-        # no vertex moves more than ~ a rest edge per step: keeps the retraction well-behaved
-        found = _sphere_line_search(P, d, 0.5 * h, e, dec, terms)
-        if found is None:
-            return P, it, J
-        Pn, en, gn, Jn, _ = found
-        gn = tang(Pn, gn)
-        s_vec = (Pn - P).ravel(); y_vec = (gn - tang(Pn, g)).ravel()
-        if s_vec @ y_vec > 1e-16:
-            S.append(s_vec); Y.append(y_vec)
-            gamma = (s_vec @ y_vec) / (y_vec @ precond(y_vec.reshape(n, 3)).ravel())
-            if len(S) > 8:
-                S.pop(0); Y.pop(0)
-        rel = (e - en) / max(abs(e), 1e-30)
-        P, e, g, J = Pn, en, gn, Jn
-        if progress:
-            progress(it / iters)
-        if stop_when_valid and (J * 2 * A > min_det).all():
-            break
-        if rel < tol:
-            break
-    return P, it, J
-
-
-def untangle_sphere(P, T, B, A, material=(1.0, 0.1), rounds=30, iters=150, min_det=1e-11):
-    """Garanzha-style untangling: minimise the eps-regularised energy with eps shrinking each
-    round until every chord triangle faces outward. Returns (P, n_flipped_left)."""
-    P = P / np.linalg.norm(P, axis=1, keepdims=True)
-    _, _, J = _sphere_terms(P, T, B, A, material[0], material[1], 1.0)
-    precond = False
-    for _ in range(rounds):
-        if (J * 2 * A > min_det).all():
-            break
-        neg = J[J <= 0]
-        eps = float(np.sqrt(1e-8 + (neg.min() if neg.size else 0) ** 2)) if neg.size else 1e-3
-        eps = max(eps, 1e-4)
-        P, _, J = relax_sphere(P, T, B, A, material, iters=iters, eps=eps, stop_when_valid=True,
-                               precond=precond, min_det=min_det)
-    return P, int((J * 2 * A <= min_det).sum())
 
 
 def _tangent_basis(P):
