@@ -65,11 +65,13 @@ class ElementAssembly:
         self.indices[self.perm] = (b * bcol[:, None] + c_.ravel()[None, :]).ravel()
         self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
         self.n, self.b, self.nblocks = n, b, uk.size
+        # block sums as one sparse product (faster than a bincount per entry of the block)
+        self.S = sp.csr_matrix((np.ones(self.inv.size), (self.inv.ravel(), np.flatnonzero(self.ok))),
+                               shape=(uk.size, self.ok.size))
 
     def __call__(self, H):
         b = self.b
-        blocks = H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b)[self.ok]
+        blocks = H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b)
         data = np.empty(self.nblocks * b * b)
-        data[self.perm] = np.stack([np.bincount(self.inv, blocks[:, k], minlength=self.nblocks)
-                                    for k in range(b * b)], axis=1).ravel()
+        data[self.perm] = (self.S @ blocks).ravel()
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))
