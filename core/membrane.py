@@ -367,8 +367,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         _, Ws, _, _, WJJ = _dW(s, Jc, C10, C01)
         Q = _tangent_basis(P)                               # (n,3,2)
         Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
-        Qm = Q[T].transpose(0, 2, 1, 3).reshape(m, 3, 6)    # [xyz, (corner, comp)]
-        qJ = (Qm.reshape(m, 3, 3, 2) * dJ.transpose(0, 2, 1)[:, :, :, None]).sum(axis=1).reshape(m, 6)
+        QT = Q[T]                                           # (m, corner, xyz, comp)
+        Qm = QT.transpose(0, 2, 1, 3).reshape(m, 3, 6)      # [xyz, (corner, comp)]
+        qJ = np.einsum("maki,mak->mai", QT, dJ).reshape(m, 6)
         # the barrier's exact curvature (6 C10 J^-4 for J^-2) lets a Newton step grow a crushed
         # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
         # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
