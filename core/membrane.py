@@ -316,6 +316,11 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
+# mean energy density below which the sphere map is within ~1% strain of an isometry (a round
+# input): nothing is left to relax (ico-sphere 100k: p95 |log area| 0.009 after 3 steps, not 8)
+ISOMETRIC = 1e-3
+
+
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, iters=None, cg_steps=30, history=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
@@ -328,7 +333,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
     Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
-    less than `tol` (relative) on average over the last three steps; when `time_budget` seconds
+    less than `tol` (relative) on average over the last three steps; when the map is nearly an
+    isometry (mean energy density below ISOMETRIC; W = 0 only at an isometry); when `time_budget` seconds
     are used (None: 30 times the set-up, i.e. the Laplacian's factorisation, plus 3 s: the bunny's
     chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
     max_steps. Returns (P, info,
@@ -407,6 +413,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             progress(min(1.0, max(it / max_steps, used / time_budget)))
         if len(recent) == 3 and sum(recent) / 3 < tol:
             stopped = "converged"
+            break
+        if e < ISOMETRIC * A.sum():
+            stopped = "isometric"
             break
         if used > time_budget:
             stopped = "time budget"
