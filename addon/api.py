@@ -27,7 +27,15 @@ from .mesh_data import (LANDMARK_GROUP, MORPH_PREFIX, PART_ATTR, PATH_SUFFIX, SP
 
 
 def write_map(obj, arrays, result, options):
-    """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the path seams; store the mapping."""
+    """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the path seams; store the mapping.
+    An interior map that is not valid (inverted tets left) is an error: nothing is written."""
+    dm = result.get("domain")
+    if dm is not None and not dm.report.get("valid", False):
+        r = dm.report
+        raise MapError(f"Interior map is not valid: {r.get('inverted_final', '?')} of "
+                       f"{r.get('tets', '?')} tets inverted, {r.get('boundary_flipped', '?')} "
+                       "boundary triangles flipped on the sphere; nothing was written. Try another "
+                       "Tet Size")
     write_map_outputs(obj, arrays, result)
     store_mapping(obj, arrays, result, options)
     return report_of(obj)
@@ -79,23 +87,20 @@ class MapTask:
 
 # -- path planning ----------------------------------------------------------------------------
 
-def plan_path(obj, start, end, samples=200, progress=None):
+def plan_path(obj, start, end, samples=200, progress=None, smooth=True):
     """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space)
-    from core DomainMap.plan_path. start/end are in obj's object space."""
+    from core DomainMap.plan_path (smooth by default). start/end are in obj's object space."""
     arrays, res = get_mapping(obj, need_domain=True, progress=progress)
     dm = res["domain"]
     try:
         path = dm.plan_path(np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64),
-                            samples=int(samples))
+                            samples=int(samples), smooth=bool(smooth))
     except (core.MeshError, ValueError, RuntimeError) as e:
         raise MapError(f"path planning failed: {e}") from None
     pts = np.asarray(path.points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2 or not np.isfinite(pts).all():
         raise MapError("path planning returned no usable points")
-    clearance = np.asarray(getattr(path, "clearance", np.zeros(len(pts))), dtype=np.float64)
-    curvature = np.asarray(getattr(path, "curvature", np.zeros(len(pts))), dtype=np.float64)
-    length = float(getattr(path, "length", np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()))
-    return write_path_curve(obj, pts, clearance, curvature, length, start, end)
+    return write_path_curve(obj, path, start, end)
 
 
 # -- animation --------------------------------------------------------------------------------

@@ -16,7 +16,8 @@ from .mesh_data import MapError, MeshArrays, pole_vertices
 ROOT_PACKAGE = __name__.rsplit(".", 2)[0]     # "bl_ext.<repo>.domain_mapper" when installed
 
 DEFAULT_OPTIONS = {"axis": "AUTO", "pole_source": "AUTO", "pole_group": "", "cap_layers": 3,
-                   "area_ratio": 1.0, "relax": True, "interior": False, "tet_edge_length": 0.05}
+                   "area_ratio": 1.0, "relax": True, "interior": False, "tet_edge_length": 0.05,
+                   "time_budget": 120.0}
 
 _MEMORY = {}          # cache key -> result dict (this session)
 _MEMORY_MAX = 8
@@ -30,6 +31,7 @@ def normalize_options(options=None):
     o["relax"] = bool(o["relax"])
     o["interior"] = bool(o["interior"])
     o["tet_edge_length"] = float(o["tet_edge_length"])
+    o["time_budget"] = float(o["time_budget"])
     return o
 
 
@@ -46,7 +48,10 @@ def job_args(obj, options, arrays=None, surface=None):
     o = normalize_options(options)
     opts = core_surface_options(obj, o, arrays)
     if o["interior"]:
-        opts.update(interior=True, tet_edge_length=o["tet_edge_length"])
+        # fTetWild is not deterministic: its tets are kept in the user folder by input and
+        # options, so mapping the same mesh again gives the same interior
+        opts.update(interior=True, tet_edge_length=o["tet_edge_length"],
+                    time_budget=o["time_budget"], tet_cache_dir=cache_dir())
     return arrays, {"vertices": arrays.vertices, "triangles": arrays.triangles, "options": opts,
                     "surface": surface}
 

@@ -291,22 +291,35 @@ def write_map_outputs(obj, arrays, result):
         me.update()
 
 
-def write_path_curve(obj, pts, clearance, curvature, length, start, end):
-    """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space)."""
+def write_path_curve(obj, path, start, end):
+    """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space) from a
+    core Path. The smooth path (equal arc-length samples of a spline) becomes a cubic NURBS
+    with end points, so a follower's tangent turns continuously; the raw path a poly line."""
     name = obj.name + PATH_SUFFIX
     cob = bpy.data.objects.get(name)
     if cob is not None and cob.get("dm_path_of") is None:
         raise MapError(f"an object named {name!r} exists and is not a Domain Mapper path")
+    pts = np.asarray(path.points, dtype=np.float64)
+    clearance = np.asarray(path.clearance, dtype=np.float64)
+    curvature = np.asarray(path.curvature, dtype=np.float64)
+    raw_curv = np.asarray(path.raw_curvature if path.raw_curvature is not None else curvature)
+    length = float(path.length)
     cu = bpy.data.curves.new(name, 'CURVE')
     cu.dimensions = '3D'
-    sp = cu.splines.new('POLY')
+    sp = cu.splines.new('NURBS' if path.smooth else 'POLY')
     sp.points.add(len(pts) - 1)
     co4 = np.concatenate([pts, np.ones((len(pts), 1))], axis=1).astype(np.float32)
     sp.points.foreach_set("co", co4.ravel())
+    if path.smooth:
+        sp.order_u = min(4, len(pts))
+        sp.use_endpoint_u = True
+        sp.resolution_u = 4
     cu.use_path = True
     cu.path_duration = max(1, len(pts))
     cu["dm_clearance"] = clearance.tolist()
     cu["dm_curvature"] = curvature.tolist()
+    cu["dm_raw_curvature"] = raw_curv.tolist()
+    cu["dm_smooth"] = bool(path.smooth)
     cu["dm_length"] = length
     cu["dm_start"] = [float(x) for x in start]
     cu["dm_end"] = [float(x) for x in end]
@@ -324,8 +337,11 @@ def write_path_curve(obj, pts, clearance, curvature, length, start, end):
     cob.matrix_parent_inverse.identity()
     cob.matrix_basis.identity()
     obj["dm_path_report"] = json.dumps({"length": length, "samples": int(len(pts)),
+                                        "smooth": bool(path.smooth),
                                         "min_clearance": float(clearance.min()) if clearance.size else 0.0,
-                                        "max_curvature": float(curvature.max()) if curvature.size else 0.0})
+                                        "max_curvature": float(curvature.max()) if curvature.size else 0.0,
+                                        "raw_max_curvature": float(raw_curv.max()) if raw_curv.size else 0.0,
+                                        "smooth_fallback": float(path.smooth_fallback)})
     return cob
 
 

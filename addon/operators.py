@@ -156,6 +156,9 @@ class DMAP_OT_plan_path(bpy.types.Operator):
     use_scene: BoolProperty(name="From Panel Picks", default=False,
                             description="Take start/end from the panel's Empties (or the 3D cursor)")
     samples: IntProperty(name="Samples", default=200, min=2, max=10000)
+    smooth: BoolProperty(name="Smooth", default=True,
+                         description="Smooth curve fitted to the mapped segment (checked to stay "
+                                     "inside); off: the raw piecewise-linear image")
 
     @classmethod
     def poll(cls, context):
@@ -182,13 +185,14 @@ class DMAP_OT_plan_path(bpy.types.Operator):
         if space == "WORLD":
             start, end = api.world_to_object(obj, start), api.world_to_object(obj, end)
         try:
-            cob = api.plan_path(obj, start, end, samples=self.samples)
+            cob = api.plan_path(obj, start, end, samples=self.samples, smooth=self.smooth)
         except api.MapError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         r = json.loads(obj["dm_path_report"])
-        self.report({'INFO'}, f"Path {cob.name!r}: length {r['length']:.3g}, "
-                              f"min clearance {r['min_clearance']:.3g}")
+        self.report({'INFO'}, f"Path {cob.name!r} ({'smooth' if r['smooth'] else 'raw'}): length "
+                              f"{r['length']:.3g}, min clearance {r['min_clearance']:.3g}, max "
+                              f"curvature {r['max_curvature']:.3g} (raw {r['raw_max_curvature']:.3g})")
         return {'FINISHED'}
 
 

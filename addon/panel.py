@@ -80,6 +80,7 @@ class DMAP_PT_panel(bpy.types.Panel):
         row.prop(s, "interior")
         if s.interior:
             col.prop(s, "tet_edge_length")
+            col.prop(s, "time_budget")
             col.prop(s, "carry")
             if s.carry == "COLLECTION":
                 col.prop(s, "carry_collection")
@@ -94,6 +95,7 @@ class DMAP_PT_panel(bpy.types.Panel):
             for k, v in (("axis", s.axis), ("pole_source", s.pole_source), ("pole_group", s.pole_group),
                          ("cap_layers", s.cap_layers), ("area_ratio", s.area_ratio), ("relax", s.relax),
                          ("interior", s.interior), ("tet_edge_length", s.tet_edge_length),
+                         ("time_budget", s.time_budget),
                          ("carry", s.carry if s.interior else "NONE"),
                          ("carry_collection", s.carry_collection.name if s.carry_collection else "")):
                 setattr(op, k, v)
@@ -103,8 +105,9 @@ class DMAP_PT_panel(bpy.types.Panel):
         box.prop(s, "start_object")
         box.prop(s, "end_object")
         box.prop(s, "samples")
+        box.prop(s, "smooth_path")
         op = box.operator("dmap.plan_path", text="Plan Path", icon='CURVE_PATH')
-        op.use_scene, op.samples = True, s.samples
+        op.use_scene, op.samples, op.smooth = True, s.samples, s.smooth_path
 
         box = layout.box()
         box.label(text="Morph")

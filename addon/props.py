@@ -36,12 +36,16 @@ def map_option_props():
         "tet_edge_length": FloatProperty(name="Tet Size", default=0.05, min=0.005, max=0.5,
                                          description="Tetrahedron edge length relative to the bounding-box diagonal "
                                                      "(smaller = denser, slower)"),
+        "time_budget": FloatProperty(name="Time Budget", default=120.0, min=1.0, max=3600.0,
+                                     subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE',
+                                     description="Seconds the interior map may take; when they run "
+                                                 "out the map stops with an error and nothing is written"),
     }
 
 
 def options_from(src):
     keys = ("axis", "pole_source", "pole_group", "cap_layers", "area_ratio", "relax", "interior",
-            "tet_edge_length")
+            "tet_edge_length", "time_budget")
     return {k: getattr(src, k) for k in keys}
 
 
@@ -61,6 +65,10 @@ class DMAP_PG_settings(bpy.types.PropertyGroup):
                                       description="Empty (or any object) at the path's end; none = 3D cursor"),
         "samples": IntProperty(name="Samples", default=200, min=2, max=10000,
                                description="Points sampled along the path"),
+        "smooth_path": BoolProperty(name="Smooth Path", default=True,
+                                    description="A smooth curve fitted to the mapped segment (checked to "
+                                                "stay inside); off: the raw piecewise-linear image, whose "
+                                                "curvature spikes at tet faces"),
         "frame_start": IntProperty(name="Start", default=1, description="First frame of the morph animation"),
         "frame_end": IntProperty(name="End", default=100, description="Last frame of the morph animation"),
         "target": PointerProperty(type=bpy.types.Object, name="Target", poll=_mesh_poll,

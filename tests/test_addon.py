@@ -405,6 +405,18 @@ def test_plan_path_and_carry():
     assert clr.shape == (50,) and (clr[1:-1] > 0).all()
     np.testing.assert_allclose(clr, ref.clearance, atol=1e-9)
     assert cob.data["dm_length"] == pytest.approx(ref.length)
+    # the smooth path (default) is a cubic NURBS through equal arc-length points; its curvature
+    # and the raw path's are both stored, the smooth one lower
+    assert ref.smooth and cob.data["dm_smooth"]
+    sp = cob.data.splines[0]
+    assert sp.type == 'NURBS' and sp.order_u == 4 and sp.use_endpoint_u
+    assert max(cob.data["dm_curvature"]) < max(cob.data["dm_raw_curvature"])
+    # the raw path on request: a poly line through the raw points
+    assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50, smooth=False) == {'FINISHED'}
+    raw = bpy.data.objects[obj.name + " DM Path"].data
+    assert raw.splines[0].type == 'POLY' and not raw["dm_smooth"]
+    np.testing.assert_allclose(np.array([p.co[:3] for p in raw.splines[0].points]), ref.raw_points, atol=1e-5)
+    assert bpy.ops.dmap.plan_path(start=start, end=end, samples=50) == {'FINISHED'}
     # from the panel picks (Empties, world space)
     bpy.ops.object.empty_add(location=start)
     e1 = bpy.context.active_object
@@ -521,4 +533,30 @@ def test_reference_key_named_like_ours_is_refused():
     obj.shape_key_add(name="DM Sphere")
     before = H.mesh_state(obj)
     assert "rename" in _refused()
+    assert H.mesh_state(obj) == before
+
+
+def test_interior_time_budget_is_an_error_and_leaves_the_object():
+    # a budget that runs out is an ERROR (not a warning) and writes nothing
+    obj = ico(subdivisions=3)
+    before = H.mesh_state(obj)
+    with pytest.raises(RuntimeError, match="time budget of 1 s ran out"):
+        bpy.ops.dmap.map_domain(interior=True, time_budget=1.0, tet_edge_length=0.03)
+    assert H.mesh_state(obj) == before
+
+
+def test_invalid_interior_is_an_error(monkeypatch):
+    # an interior map that ends with inverted tets (valid False) must not be written
+    obj = ico(subdivisions=3)
+    real = core.map_domain
+
+    def broken(*a, **k):
+        dm = real(*a, **k)
+        dm.report["valid"] = False
+        dm.report["inverted_final"] = 3
+        return dm
+    monkeypatch.setattr(core, "map_domain", broken)
+    before = H.mesh_state(obj)
+    with pytest.raises(RuntimeError, match="Interior map is not valid: 3 of"):
+        bpy.ops.dmap.map_domain(interior=True, tet_edge_length=0.2)
     assert H.mesh_state(obj) == before
