@@ -20,6 +20,7 @@ test: venv
 	$(VPY) -m pytest -q tests
 
 demo: venv
+	$(VPY) -m pip install -q -r bench/requirements.txt
 	$(VPY) -m demo_scenes.run_demo
 
 bench: venv

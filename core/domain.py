@@ -426,14 +426,19 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
 
 
 def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
-               stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=True, num_threads=1,
+               stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=False, tet_envelope=3e-3,
+               num_threads=1,
                time_budget=120.0, tet_cache_dir=None, progress=None, **surface_options):
     """Map the solid bounded by a closed genus-0 surface onto the ball.
 
     tet_edge_length: fTetWild ideal edge length relative to the bbox diagonal (edge_length_fac).
     0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~20k tets: the interactive
-    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter, coarsen, simplify
-    and num_threads are passed to fTetWild (bench/domain.py measures them). fTetWild is not
+    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter, coarsen, simplify,
+    num_threads and tet_envelope (fTetWild's epsilon: how far, relative to the bbox diagonal,
+    its boundary may stray from the surface) are passed to fTetWild; bench/domain.py measures
+    them. The defaults differ from fTetWild's (simplify on, envelope 1e-3): thin limbs inside a
+    1e-3 envelope gave 432k tets for a quadruped, and simplifying a flat-faced maze took 3x
+    longer; the boundary is projected onto the user's surface anyway. fTetWild is not
     deterministic, so its tets are cached by input and options (in memory, and in
     tet_cache_dir if given): the same input gives the same tets and the same map.
     time_budget (seconds, None = unlimited) bounds the whole call: fTetWild cannot be
@@ -474,7 +479,7 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     X, tets, cached = tt.tetrahedralize(
         surface.vertices, surface.triangles, edge_length=tet_edge_length, stop_energy=stop_energy,
         num_opt_iter=num_opt_iter, coarsen=coarsen, simplify=simplify, num_threads=num_threads,
-        cache_dir=tet_cache_dir)
+        epsilon=tet_envelope, cache_dir=tet_cache_dir)
     rep["tets_from_cache"] = bool(cached)
     sec["tetrahedralize"] = time.perf_counter() - t0
     if deadline is not None and time.perf_counter() > deadline:

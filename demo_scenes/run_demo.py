@@ -31,7 +31,7 @@ TET_EDGE = {"revolution": 0.08, "maze": 0.12, "star": 0.08}
 # render-only object rotation: the surface of revolution is about Y; stand it up in Blender's Z-up
 RENDER_ROTATION = {"revolution": (np.pi / 2, 0.0, 0.0)}
 FRAMES = (1, 120)
-SIZE = (400, 400)
+SIZE = (800, 800)           # README pictures are at least 800 px wide
 SAMPLES = 12
 DOC_PICTURES = {   # out/<file> -> docs/<file>
     "star_parts.png": "star_parts.png",
@@ -178,9 +178,14 @@ def render_domain(name, info, log):
         scene.frame_set(int(FRAMES[0] + 0.6 * (FRAMES[1] - FRAMES[0])))
         files.append(R.render_to(scene, os.path.join(OUT, f"{name}_path.png")))
         obj.modifiers.remove(wire)
-        pts = np.array([tuple(p.co)[:3] for p in cob.data.splines[0].points])
-        img = R.plot_path_profile(pts, cob.data["dm_clearance"], cob.data["dm_curvature"])
-        files.append(R.write_png(os.path.join(OUT, f"{name}_clearance.png"), img))
+        # Fig. 4(d): the same path from the core (raw and smooth) drawn with matplotlib
+        from demo_scenes.blend_demo import load_addon
+        from demo_scenes.figures import path_profile
+        _, res = load_addon().addon.api.get_mapping(obj, need_domain=True)
+        path = res["domain"].plan_path(np.array(cob.data["dm_start"]), np.array(cob.data["dm_end"]),
+                                       samples=len(cob.data["dm_clearance"]))
+        files.append(path_profile(path, os.path.join(OUT, f"{name}_clearance.png"),
+                                  title=f"{name}: clearance and curvature along the planned path"))
     log.append(f"{name}: rendered {len(files)} pictures in {time.perf_counter() - t0:.1f} s")
     return files
 

@@ -538,8 +538,12 @@ def test_reference_key_named_like_ours_is_refused():
 
 def test_interior_time_budget_is_an_error_and_leaves_the_object():
     # a budget that runs out is an ERROR (not a warning) and writes nothing
+    import glob
     obj = ico(subdivisions=3)
     before = H.mesh_state(obj)
+    for f in glob.glob(os.path.join(DM.addon.cache.cache_dir(), "tets-*.npz")):
+        os.remove(f)                      # no cached tets: fTetWild must run (seconds)
+    core.tetrahedra._MEMO.clear()
     with pytest.raises(RuntimeError, match="time budget of 1 s ran out"):
         bpy.ops.dmap.map_domain(interior=True, time_budget=1.0, tet_edge_length=0.03)
     assert H.mesh_state(obj) == before
