@@ -344,7 +344,7 @@ def refine_around(X, tets, boundary, Y, ring=1):
     return X, tets, boundary, Y, int(len(ends))
 
 
-def repair_interior(X, tets, boundary, Y, *, deadline=None, progress=None, refinements=3,
+def repair_interior(X, tets, boundary, Y, *, deadline=None, progress=None, refinements=2,
                     polish_iter=10):
     """One repair of an interior map with inverted tets, boundary fixed where Y has it:
     untangle (core.volume.untangle); where the inverted count stalls, refine around the tets
@@ -361,21 +361,29 @@ def repair_interior(X, tets, boundary, Y, *, deadline=None, progress=None, refin
         Y, u = untangle(E, Y, eps=eps, deadline=deadline, progress=progress)
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
         info["untangled"] = u["untangled"]
-        if u["untangled"] or info["refinements"] >= refinements:
+        # refinement is for a few over-constrained tets; when many stay inverted the boundary
+        # itself leaves them no room (e.g. limbs crushed on the sphere by the surface map)
+        if (u["untangled"] or info["refinements"] >= refinements
+                or u["inverted"] > max(50, 0.01 * tets.shape[0])):
             break
         X, tets, boundary, Y, nnew = refine_around(X, tets, boundary, Y, ring)
         if nnew == 0:
             break
+        # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
         info["refinements"] += 1; info["new_vertices"] += nnew
-        ring += 1
         eps = u["eps"]
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
         bidx = np.flatnonzero(boundary)
         left = None if deadline is None else max(0.0, deadline - time.perf_counter())
-        Y, pinfo = hyperelastic_map(X, tets, boundary, Y[bidx], Y0=Y, relax_iter=polish_iter,
-                                    time_limit=left)
-        info["polish_iterations"] = pinfo["iterations"]
+        info["polish_iterations"] = 0
+        for _ in range(3):         # more polish while the worst tet is flatter than 1e-3
+            Y, pinfo = hyperelastic_map(X, tets, boundary, Y[bidx], Y0=Y, relax_iter=polish_iter,
+                                        time_limit=left)
+            info["polish_iterations"] += pinfo["iterations"]
+            left = None if deadline is None else deadline - time.perf_counter()
+            if volume_ratio_stats(X, Y, tets)[0] >= 1e-3 or (left is not None and left <= 0):
+                break
     info["seconds"] = time.perf_counter() - t0
     return X, tets, boundary, Y, info
 

@@ -220,6 +220,9 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
     return 0.0
 
 
+EPS_FLOOR = 0.1
+
+
 class TimeBudgetExceeded(RuntimeError):
     """The interior repair ran out of its time budget (map_domain's time_budget)."""
 
@@ -290,7 +293,10 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
             if since_best >= stall:
                 info["stalled"] = True
                 break
-        eps = max(eps * (shrink if a >= 0.25 else 0.7), 1e-10)
+        # never far below the worst inversion: with eps << |J_min| the regularized energy of
+        # the still-inverted tets explodes and Newton stalls (measured on a quadruped: eps at
+        # 1e-10 and 917 tets stuck inverted)
+        eps = max(eps * (shrink if a >= 0.25 else 0.7), EPS_FLOOR * max(-float(J.min()), 0.0), 1e-10)
         E.eps = eps
     E.eps = None
     info.update(newton_steps=newton, eps=float(eps), inverted=int((det3(E.F(Y)) <= 0).sum()))
