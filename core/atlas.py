@@ -8,6 +8,9 @@ r (sin phi cos theta, sin phi sin theta, -cos phi) in the pole frame, with 4 pi 
 (eq. 1). The UV atlas is u = theta / 2 pi, v = phi / pi per triangle corner.
 """
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 TWO_PI = 2 * np.pi
 
@@ -56,3 +59,217 @@ def corner_uv(T, theta, phi, side, south, north):
 def chart_areas(uv):
     e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+# ---- lat-long atlas of a fold-free sphere image (the hierarchical route, core.embedding)
+
+def _wrap(a):
+    return (a + np.pi) % TWO_PI - np.pi
+
+
+def pole_lat_long(P, south, north, frame):
+    """(phi, theta) per vertex of a unit sphere image whose south vertex sits at -frame[2]: an
+    orientation-preserving Moebius map of the sphere (stereographic from the north pole,
+    z -> z w / (w - z)) keeps S at phi = 0 and puts N exactly at phi = pi. Written as
+    z' = z / (1 - z / w) in the southern hemisphere and 1/z' = 1/z - 1/w in the northern one, so
+    neither form divides by a stereographic coordinate near its infinity."""
+    x, y, z = P @ frame[0], P @ frame[1], P @ frame[2]
+    zeta = (x + 1j * y) / np.maximum(1.0 - z, 1e-300)       # from the north pole: S -> 0
+    eta = (x - 1j * y) / np.maximum(1.0 + z, 1e-300)        # = 1 / zeta, small near the north pole
+    zeta[south] = 0.0
+    eta_n = eta[north]
+    south_half = z <= 0
+    phi, theta = np.empty(len(P)), np.empty(len(P))
+    zs = zeta[south_half] / (1.0 - zeta[south_half] * eta_n)
+    phi[south_half], theta[south_half] = 2 * np.arctan(np.abs(zs)), np.angle(zs)
+    en = eta[~south_half] - eta_n
+    phi[~south_half], theta[~south_half] = np.pi - 2 * np.arctan(np.abs(en)), -np.angle(en)
+    phi[south], phi[north] = 0.0, np.pi
+    theta[[south, north]] = 0.0
+    return phi, np.mod(theta, TWO_PI)
+
+
+def ascending_path(n, edges, phi, Q, south, north):
+    """Seam S -> N along mesh edges: steepest ascent of phi (per vertex, the neighbour with the
+    largest phi gain per chord length on Q), else the shortest path on edges that gain phi, else
+    the shortest path; never the edge S-N itself (the cut would not be a disc). Then chords are
+    short-cut, so no mesh edge joins two non-consecutive seam vertices (they would lie on one
+    side of the atlas rectangle). Returns vertex indices S..N."""
+    keep = ~(((edges[:, 0] == south) & (edges[:, 1] == north)) | ((edges[:, 0] == north) & (edges[:, 1] == south)))
+    edges = edges[keep]
+    a, b = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+    length = np.linalg.norm(Q[a] - Q[b], axis=1)
+    score = (phi[b] - phi[a]) / np.maximum(length, 1e-300)
+    o = np.lexsort((-score, a))
+    first = o[np.r_[True, a[o][1:] != a[o][:-1]]]
+    best = np.full(n, -1); best[a[first]] = np.where(score[first] > 0, b[first], -1)
+    path = [int(south)]
+    while path[-1] != north and best[path[-1]] >= 0 and len(path) <= n:
+        path.append(int(best[path[-1]]))
+    if path[-1] != north:
+        for up in (True, False):
+            sel = phi[b] > phi[a] if up else np.ones(a.size, dtype=bool)
+            G = sp.csr_matrix((length[sel] + 1e-300, (a[sel], b[sel])), shape=(n, n))
+            d, pred = dijkstra(G, directed=True, indices=south, return_predecessors=True)
+            if np.isfinite(d[north]):
+                path = [int(north)]
+                while path[-1] != south:
+                    path.append(int(pred[path[-1]]))
+                path = path[::-1]
+                break
+        else:
+            raise ValueError("the mesh graph does not connect the poles")
+    path = np.array(path, dtype=np.int64)
+    pos = np.full(n, -1); pos[path] = np.arange(path.size)
+    on = (pos[a] >= 0) & (pos[b] > pos[a])
+    far = np.arange(path.size)
+    np.maximum.at(far, pos[a[on]], pos[b[on]])
+    k, short = 0, [0]
+    while k < path.size - 1:
+        k = int(far[k]); short.append(k)
+    return path[short]
+
+
+def lift_theta(Tc, theta_raw, skip):
+    """A continuous lift of theta on a cut mesh (triangles Tc into cut vertices with raw longitudes
+    theta_raw): wrapped differences integrated over a BFS forest, one level at a time. Vertices in
+    `skip` (the poles, where theta is undefined) are left out. Returns (lift, component label)."""
+    nc = theta_raw.size
+    e = np.concatenate([Tc[:, [0, 1]], Tc[:, [1, 2]], Tc[:, [2, 0]]])
+    e = e[~(skip[e[:, 0]] | skip[e[:, 1]])]
+    G = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nc, nc))
+    _, comp = connected_components(G, directed=False)
+    roots = np.unique(comp, return_index=True)[1]
+    depth, pred = dijkstra(G, directed=False, unweighted=True, indices=roots,
+                           return_predecessors=True, min_only=True)[:2]
+    lift = theta_raw.astype(float).copy()
+    depth = np.where(np.isfinite(depth), depth, -1).astype(np.int64)
+    order = np.argsort(depth, kind="stable")
+    bounds = np.searchsorted(depth[order], np.arange(1, depth.max() + 2))
+    for k in range(depth.max()):
+        v = order[bounds[k]:bounds[k + 1]]
+        p = pred[v]
+        lift[v] = lift[p] + _wrap(theta_raw[v] - theta_raw[p])
+    return lift, comp
+
+
+def _pole_fan(T, pole, p1, side):
+    """The pole's triangles in order of increasing u (from the seam's right side, u = 0, to its
+    left side, u = 1), and the link vertex shared by each consecutive pair."""
+    rows, cols = np.nonzero(T == pole)
+    nxt = dict(zip(T[rows, (cols + 1) % 3].tolist(), rows.tolist()))   # (pole, a, b): keyed by a
+    tri_of_b = dict(zip(T[rows, (cols + 2) % 3].tolist(), rows.tolist()))
+    r_p1 = [t for t in (nxt.get(int(p1)), tri_of_b.get(int(p1))) if t is not None]
+    right = [t for t in r_p1 if (side[t][T[t] == p1] < 0).all()][0]
+    forward = nxt.get(int(p1)) == right     # right triangle is (pole, p1, b): go on through b
+    order, t = [right], right
+    for _ in range(rows.size - 1):
+        c = int(np.flatnonzero(T[t] == pole)[0])
+        shared = int(T[t, (c + 2) % 3] if forward else T[t, (c + 1) % 3])
+        t = nxt[shared] if forward else tri_of_b[shared]
+        order.append(t)
+    order = np.array(order)
+    links = []
+    for t0, t1 in zip(order[:-1], order[1:]):
+        links.append(int(np.intersect1d(T[t0], T[t1])[~np.isin(np.intersect1d(T[t0], T[t1]), [pole])][0]))
+    return order, np.array(links, dtype=np.int64)
+
+
+def _mean_value_weights(Ta, X):
+    """Mean value weights (Floater 2003) of every vertex's neighbours, from layout X, with unsigned
+    angles: positive everywhere, and they reproduce X wherever its 1-ring is a positive fan."""
+    W_rows, W_cols, W_vals = [], [], []
+    for c in range(3):
+        i, j, k = Ta[:, c], Ta[:, (c + 1) % 3], Ta[:, (c + 2) % 3]
+        e1, e2 = X[j] - X[i], X[k] - X[i]
+        l1, l2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+        ang = np.arctan2(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]), (e1 * e2).sum(axis=1))
+        t = np.tan(np.minimum(ang, np.pi - 1e-9) / 2)
+        tiny = 1e-300
+        W_rows += [i, i]; W_cols += [j, k]
+        W_vals += [t / np.maximum(l1, tiny), t / np.maximum(l2, tiny)]
+    n = int(Ta.max()) + 1
+    W = sp.csr_matrix((np.concatenate(W_vals), (np.concatenate(W_rows), np.concatenate(W_cols))), shape=(n, n))
+    return W
+
+
+def sphere_atlas(P, T, south, north, frame, edges, side_fn):
+    """Lat-long atlas of a fold-free unit sphere image P with the poles at the vertices `south`
+    and `north` and the seam on mesh edges (DESIGN Stage 1 step 10, for maps the paper's chart
+    did not make). Returns (path, phi, theta, uv (m,3,2), info).
+
+    phi, theta: `pole_lat_long`; the seam: `ascending_path`; theta is lifted on the mesh cut open
+    along the seam and sheared by the seam's own theta (piecewise linear in phi, det 1) so the
+    seam sits at u = 0 (its right side) and u = 1 (its left side). That layout X0 is lat-long, but
+    a straight triangle between lat-long images of a wide spherical triangle can flip. So X0 gives
+    the mean value weights of a Tutte map (Floater) onto the rectangle [0,1]^2 with the seam on its
+    sides and one corner per pole triangle on its bottom/top: X0 is reproduced wherever it is
+    fold-free, and the result is fold-free by Floater's theorem. It is solved as a correction to
+    X0, so the digits of tiny (crushed) triangles are not lost. side_fn = dissection.path_sides.
+    The returned phi, theta are the atlas coordinates (v = phi / pi, u = theta / 2 pi)."""
+    n = len(P)
+    phi, theta = pole_lat_long(P, south, north, frame)
+    Q = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), -np.cos(phi)], axis=1)
+    path = ascending_path(n, edges, phi, Q, south, north)
+    side = side_fn(T, path)
+    inner = path[1:-1]
+    nin = inner.size
+    copy_of = np.full(n, -1); copy_of[inner] = n + np.arange(nin)
+    Tc = np.where(side > 0, copy_of[T], T)
+    orig = np.r_[np.arange(n), inner]
+    skip = np.zeros(orig.size, dtype=bool); skip[[south, north]] = True
+    lift, comp = lift_theta(Tc, theta[orig], skip)
+    vp = phi[inner]
+    monotone = bool(np.all(np.diff(np.r_[0.0, vp, np.pi]) > 0))
+    if monotone:
+        lift -= np.interp(phi[orig], vp, lift[inner])
+    else:   # the seam's latitude on the rectangle's sides by arc length instead
+        lift -= lift[inner[0]]
+        cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(Q[path], axis=0), axis=1))]
+        vp = np.pi * cum[1:-1] / cum[-1]
+    # each component of the cut mesh (more than one only when an edge joins S and N) in one period
+    for c in np.unique(comp[~skip]):
+        sel = (comp == c) & ~skip
+        if not comp[inner[0]] == c:
+            lift[sel] -= TWO_PI * np.floor(np.median(lift[sel]) / TWO_PI)
+    X0 = np.stack([lift / TWO_PI, phi[orig] / np.pi], axis=1)
+    X0[inner] = np.stack([np.zeros(nin), vp / np.pi], axis=1)
+    X0[n:] = np.stack([np.ones(nin), vp / np.pi], axis=1)
+    # one atlas vertex per pole triangle, on the bottom (S) / top (N) side, at the mean u of the
+    # triangle's other corners; consecutive ones and their shared link vertex close the side
+    Ta, fixed, extra = Tc.copy(), np.zeros(orig.size, dtype=bool), []
+    fixed[inner] = fixed[n:] = fixed[[south, north]] = True
+    nv = orig.size
+    for pole, p1, v in ((south, path[1], 0.0), (north, path[-2], 1.0)):
+        order, links = _pole_fan(T, pole, p1, side)
+        c = np.argmax(T[order] == pole, axis=1)
+        others = X0[Ta[order]][:, :, 0]
+        u = (others.sum(axis=1) - others[np.arange(order.size), c]) / 2
+        both = np.isin(T[order], [south, north]).sum(axis=1) == 2   # a triangle with both poles
+        u = np.where(both, np.nan, u)
+        if not (np.all(np.diff(u) > 0) and u[0] > 0 and u[-1] < 1):
+            u = (np.arange(order.size) + 0.5) / order.size
+        ids = nv + np.arange(order.size)
+        Ta[order, c] = ids
+        extra.append(np.stack([ids[:-1], ids[1:], links], axis=1))
+        X0 = np.r_[X0, np.stack([u, np.full(order.size, v)], axis=1)]
+        fixed = np.r_[fixed, np.ones(order.size, dtype=bool)]
+        nv += order.size
+    Tall = np.r_[Ta, *extra]
+    W = _mean_value_weights(Tall, X0)
+    free = np.flatnonzero(~fixed)
+    Wf = W[free]
+    deg = np.asarray(Wf.sum(axis=1)).ravel()
+    A = sp.csr_matrix((deg, (np.arange(free.size), free)), shape=(free.size, nv)) - Wf
+    r = -(A @ X0)                      # zero where X0 is reproduced
+    d = spla.splu(sp.csc_matrix(A[:, free]), permc_spec="COLAMD").solve(r)
+    X = X0.copy(); X[free] += d
+    uv = X[Ta]
+    phi_v = np.pi * X[:n, 1]
+    theta_v = TWO_PI * X[:n, 0]
+    phi_v[[south, north]] = 0.0, np.pi
+    theta_v[[south, north]] = 0.0
+    moved = np.linalg.norm(d, axis=1)
+    info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone,
+                moved_vertices=int((moved > 1e-9).sum()), max_move=float(moved.max(initial=0.0)))
+    return path, phi_v, np.mod(theta_v, TWO_PI), uv, info

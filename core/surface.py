@@ -320,7 +320,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         P, nearest = _south_down(P, south, frame)
         north = north if poles is not None else nearest
     sphere = center + radius * P
-    labels, path, phi, theta, uv = _parts_and_atlas(P, T, chart, start["route"], south, north, frame)
+    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start["route"], south, north, frame)
     rep = dict(info)
     q = quality.sphere_quality(V_in, T, sphere, center, radius)
     rep.update(q)
@@ -335,6 +335,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["untangled_triangles"] = 0
     rep["subdivided_for_layout"] = 0
     rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
+    rep["atlas"] = atlas_info
     secs["atlas+report"] = time.perf_counter() - tic
     secs["total"] = time.perf_counter() - t_start
     rep["seconds"] = secs
@@ -387,24 +388,17 @@ def _sphere_start(V, T, chart, pairs, material, prog):
 
 
 def _parts_and_atlas(P, T, chart, route, south, north, frame):
-    """(labels, path, phi, theta, uv): the paper's parts and lat-long atlas when its chart made the
-    map; otherwise the dissection's parts (or the poles' stars) and an atlas read off the sphere
-    itself (no mesh edge lies on one of its meridians)."""
+    """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
+    made the map; otherwise the dissection's parts (or the poles' stars) and a lat-long atlas of
+    the sphere itself with its poles at S and N and its seam on mesh edges (atlas.sphere_atlas)."""
     if route == "paper":
         phi, theta = chart["phi"], chart["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
-        return chart["labels"], chart["path"], phi, theta, uv
+        return chart["labels"], chart["path"], phi, theta, uv, {}
     labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
-    phi, theta = _lat_long(P, frame)
-    uv = _uv_from_sphere(P, T, frame, (south, north))
-    return labels, np.array([south, north]), phi, theta, uv
-
-
-def _lat_long(P, frame):
-    """(phi, theta) of unit vectors in the pole frame; phi by atan2, since arccos loses half the
-    digits near the poles (a tiny triangle there then gets a flipped atlas triangle)."""
-    x, y, z = P @ frame[0], P @ frame[1], P @ frame[2]
-    return np.arctan2(np.hypot(x, y), -z), np.mod(np.arctan2(y, x), 2 * np.pi)
+    _, edges = dis.adjacency(len(P), T)
+    path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dis.path_sides)
+    return labels, path, phi, theta, uv, info
 
 
 def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q):
@@ -422,19 +416,3 @@ def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q):
         "folded_or_crushed": start["folded"] if chart is not None else crushed,
         "flipped_before_untangle": start["folded"]})
     return rep
-
-
-def _uv_from_sphere(P, T, frame, poles=()):
-    """Lat-long UVs read off sphere positions, for maps whose sphere is not the paper's chart (no
-    mesh edge lies on the seam): straddling triangles are unwrapped by +1 in u, and a corner at a
-    pole vertex takes the mean longitude of the triangle's other two corners."""
-    phi, th = _lat_long(P, frame)
-    tc = th[T]
-    wrap = tc.max(axis=1) - tc.min(axis=1) > np.pi
-    tc[wrap] = np.where(tc[wrap] < np.pi, tc[wrap] + 2 * np.pi, tc[wrap])
-    for p in poles:
-        rows, cols = np.nonzero(T == p)
-        o1, o2 = tc[rows, (cols + 1) % 3], tc[rows, (cols + 2) % 3]
-        o2 = np.where(np.abs(o2 - o1) > np.pi, o2 + np.where(o2 < o1, 2 * np.pi, -2 * np.pi), o2)
-        tc[rows, cols] = 0.5 * (o1 + o2)
-    return np.stack([tc / (2 * np.pi), phi[T] / np.pi], axis=2)

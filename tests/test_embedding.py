@@ -83,10 +83,10 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
     pm = rep["paper_map"]
     assert (pm["dissected"] and pm["folded_or_crushed"] > 0) or not pm["dissected"]
     assert pm["failure"]
-    assert_valid_map(m, V, check_uv=False)
+    # the atlas too is fold-free, with its seam on the path's mesh edges (assert_valid_map)
+    assert_valid_map(m, V)
     assert rep["untangled_triangles"] == 0 and rep["subdivided_for_layout"] == 0
-    # the atlas is read off the sphere: finite, and its v is the latitude
-    assert np.isfinite(m.uv).all() and m.uv[:, :, 1].min() >= 0 and m.uv[:, :, 1].max() <= 1
+    assert rep["atlas"]["seam_phi_monotone"] and rep["atlas"]["seam_edges"] == len(m.path) - 1
 
 
 def test_paper_path_is_kept_when_the_chart_is_fold_free():

@@ -29,7 +29,7 @@ def test_closed_mesh_touching_itself_at_a_point_maps():
     m = core.map_surface(V, T)
     assert m.report["welded_vertices"] == 0
     assert len(m.vertices) == len(V) and m.vertex_map[a] != m.vertex_map[b]
-    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
+    assert_valid_map(m, V)
     # the two coincident input vertices have distinct images on the sphere
     assert np.linalg.norm(m.sphere[a] - m.sphere[b]) > 0.1 * m.radius
 
@@ -66,5 +66,5 @@ def test_two_vertices_across_an_edge_at_one_position_map():
     V[b] = V[a]
     m = core.map_surface(V, T)
     assert m.report["welded_vertices"] == 0
-    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
+    assert_valid_map(m, V)
     assert np.linalg.norm(m.sphere[a] - m.sphere[b]) > 1e-3 * m.radius

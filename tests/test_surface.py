@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import core
+from core import dissection
 from core.io import read_mesh
 from demo_scenes import domains
 
@@ -49,16 +50,30 @@ def assert_valid_map(m, V_input, area_ratio=1.0, check_uv=True):
         assert np.unique(shell).size - len(ue) + len(shell) == 1, "shell Euler characteristic != 1"
         bnd = ue[cnt == 1]
         assert np.all(np.bincount(bnd.ravel())[np.unique(bnd)] == 2), "shell boundary is not a simple loop"
-    if check_uv:  # only the paper's chart has the seam on mesh edges (the path)
+    if check_uv:
         uv = m.uv
         assert uv.shape == (len(T), 3, 2)
         assert uv.min() >= 0 and uv.max() <= 1
         e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
-        assert (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0).all(), "UV triangle with non-positive area"
+        area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        assert (area > 0).all(), f"{int((area <= 0).sum())} UV triangles with non-positive area"
+        assert rep["uv_flipped"] == 0
         assert np.ptp(uv[:, :, 0], axis=1).max() < 0.5, "UV triangle wider than half the atlas"
-    # the path is the theta = 0 meridian from S to N along mesh edges
-    assert m.path[0] == m.south and m.path[-1] == m.north
-    assert np.allclose(m.theta[m.path[1:-1]], 0)
+        # the seam is the path: its corners sit at u = 0 right of it and u = 1 left of it
+        side = dissection.path_sides(T, m.path)
+        u = uv[:, :, 0]
+        assert (side != 0).any() and np.allclose(u[side > 0], 1) and np.allclose(u[side < 0], 0)
+        # and the atlas is v = phi / pi per corner
+        assert np.allclose(uv[:, :, 1], m.phi[T] / np.pi)
+    # the path is the theta = 0 meridian from S to N along mesh edges, a simple path
+    path = np.asarray(m.path)
+    assert path[0] == m.south and path[-1] == m.north and len(path) >= 3
+    assert np.unique(path).size == path.size
+    e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1)
+    key = set((e[:, 0] * len(P) + e[:, 1]).tolist())
+    pe = np.sort(np.stack([path[:-1], path[1:]], axis=1), axis=1)
+    assert all(k in key for k in (pe[:, 0] * len(P) + pe[:, 1]).tolist()), "a path step is not a mesh edge"
+    assert np.allclose(m.theta[path[1:-1]], 0)
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -89,14 +104,14 @@ def test_paper_domains(name):
 def test_far_from_star_shaped(name):
     V, T = domains.domain(name)
     m = core.map_surface(V, T)
-    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
+    assert_valid_map(m, V)
 
 
 @pytest.mark.parametrize("path", GOOD, ids=lambda p: p.name)
 def test_shared_good_meshes(path):
     V, T = read_mesh(path)
     m = core.map_surface(V, T)
-    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
+    assert_valid_map(m, V)
     if "shuffled" in path.name:
         assert m.report["reoriented_triangles"] > 0
 
@@ -148,7 +163,7 @@ def _octa():
 def test_very_coarse_meshes_map(mesh):
     V, T = mesh()
     m = core.map_surface(V, T)
-    assert_valid_map(m, V, check_uv=False)
+    assert_valid_map(m, V)
     # too coarse to dissect: the fold-free start maps them directly (no subdivided copies)
     assert m.report["path"] == "hierarchical" and m.report["paper_map"]["dissected"] is False
     assert m.report["subdivided_for_layout"] == 0
@@ -263,4 +278,4 @@ def _cone_with_ngon_base(k=32):
 def test_cone_with_fan_base(axis):
     V, T = _cone_with_ngon_base()
     m = core.map_surface(V, T, axis=axis)
-    assert_valid_map(m, V, check_uv=m.report["path"] == "paper")
+    assert_valid_map(m, V)
