@@ -201,7 +201,8 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     phi, theta: `pole_lat_long`; the seam: `ascending_path`; theta is lifted on the mesh cut open
     along the seam and sheared by the seam's own theta (piecewise linear in phi, det 1) so the
     seam sits at u = 0 (its right side) and u = 1 (its left side). That layout X0 is lat-long, but
-    a straight triangle between lat-long images of a wide spherical triangle can flip. So X0 gives
+    the straight triangle between the lat-long images of a wide or a thin (crushed) spherical
+    triangle can flip (measured: 2.5% of a quadruped's triangles, 16% of a spider's). So X0 gives
     the mean value weights of a Tutte map (Floater) onto the rectangle [0,1]^2 with the seam on its
     sides and one corner per pole triangle on its bottom/top: X0 is reproduced wherever it is
     fold-free, and the result is fold-free by Floater's theorem. It is solved as a correction to
@@ -256,6 +257,8 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
         fixed = np.r_[fixed, np.ones(order.size, dtype=bool)]
         nv += order.size
     Tall = np.r_[Ta, *extra]
+    e1, e2 = X0[Tall[:, 1]] - X0[Tall[:, 0]], X0[Tall[:, 2]] - X0[Tall[:, 0]]
+    folded = int((e1[:len(T), 0] * e2[:len(T), 1] - e1[:len(T), 1] * e2[:len(T), 0] <= 0).sum())
     W = _mean_value_weights(Tall, X0)
     free = np.flatnonzero(~fixed)
     Wf = W[free]
@@ -269,7 +272,9 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     theta_v = TWO_PI * X[:n, 0]
     phi_v[[south, north]] = 0.0, np.pi
     theta_v[[south, north]] = 0.0
-    moved = np.linalg.norm(d, axis=1)
-    info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone,
-                moved_vertices=int((moved > 1e-9).sum()), max_move=float(moved.max(initial=0.0)))
+    moved = np.linalg.norm(d, axis=1) if free.size else np.zeros(1)
+    # how far the repair moved vertices off the lat-long layout X0 (atlas units)
+    info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone, lat_long_folded=folded,
+                repair_move_p50=float(np.median(moved)), repair_move_p95=float(np.percentile(moved, 95)),
+                repair_move_max=float(moved.max()))
     return path, phi_v, np.mod(theta_v, TWO_PI), uv, info
