@@ -111,6 +111,44 @@ def test_map_uv_sphere_and_cube_with_quads():
     assert len(cube.data.vertices) == len(arrays.vertices)
 
 
+def test_creature_atlas_on_the_hierarchical_route_is_written_fold_free_with_its_seam():
+    """A creature whose paper chart is crushed: its atlas comes from the sphere itself and must
+    reach Blender fold-free, with the seam marked on exactly the path's edges."""
+    from pathlib import Path
+    with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
+        V, F = z["vertices"].astype(np.float64), z["triangles"].astype(np.int64)
+    me = bpy.data.meshes.new("quadruped")
+    me.from_pydata(V.tolist(), [], F.tolist())
+    obj = bpy.data.objects.new("quadruped", me)
+    bpy.context.collection.objects.link(obj)
+    arrays, sm = core_map(obj)
+    assert sm.report["path"] == "hierarchical"
+    assert sm.report["uv_flipped"] == 0, sm.report["atlas"]
+    api.write_map_outputs(obj, arrays, {"surface": sm})
+    T, L = H.loop_tris(obj)
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
+    t = uv.reshape(-1, 2).astype(np.float64)[L]
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    # faces wound against the surface (this mesh has some; the core re-orients them) carry a
+    # mirrored UV triangle in their own loop order: compare in the core's (outward) order
+    j = np.argmax(sm.vertex_map[T][:, :, None] == sm.triangles[:, None, :], axis=2)
+    same = (j[:, 1] - j[:, 0]) % 3 == 1
+    assert sm.report["reoriented_triangles"] == int((~same).sum())
+    area = np.where(same, area, -area)
+    assert (area > 0).all(), f"{int((area <= 0).sum())} flipped atlas triangles in Blender"
+    assert t.min() >= 0 and t.max() <= 1
+    seams = np.zeros(len(me.edges), dtype=bool)
+    me.edges.foreach_get("use_seam", seams)
+    E = np.empty(2 * len(me.edges), dtype=np.int32)
+    me.edges.foreach_get("vertices", E)
+    E = np.sort(E.reshape(-1, 2), axis=1)
+    path = np.asarray(sm.path)
+    pe = {tuple(sorted(p)) for p in zip(path[:-1].tolist(), path[1:].tolist())}
+    assert {tuple(e) for e in E[seams].tolist()} == pe and seams.sum() == len(path) - 1
+
+
 def test_rerun_replaces_only_own_outputs():
     obj = ico(subdivisions=2)
     me = obj.data
