@@ -48,22 +48,14 @@ def map_object(obj, options=None, progress=None):
     return write_map(obj, arrays, res, o)
 
 
-class MapTask:
-    """The background Map, as used by the modal operator (and drivable without a window):
+class _WorkerTask:
+    """A core job in a worker process: step() polls it, cancel() ends it, _result() is the
+    payload once it is done (a worker failure becomes a MapError naming `what`)."""
+    what = "the job"
 
-        task = MapTask(obj, options)          # takes the mesh arrays now, starts the worker
-        stage, fraction, done = task.step()   # non-blocking, call from a timer
-        report = task.finish()                # writes the outputs (main thread) or raises MapError
-        task.cancel()                         # ends the worker; the object is untouched
-    """
-
-    def __init__(self, obj, options=None):
+    def _start(self, kind, args):
         from . import jobs
-        self.obj_name = obj.name
-        self.options = normalize_options(options)
-        self.arrays, args = job_args(obj, self.options)
-        self.digest = self.arrays.digest()
-        self.job = jobs.start("map", args, core_module=core)
+        self.job = jobs.start(kind, args, core_module=core)
         self.stage, self.fraction, self.done, self.payload = "starting", 0.0, False, None
 
     def step(self):
@@ -73,16 +65,39 @@ class MapTask:
     def cancel(self):
         self.job.cancel()
 
-    def finish(self):
+    def _result(self):
         from . import jobs
         if not self.done:
             raise MapError("the job is still running")
         if isinstance(self.payload, jobs.JobError):
-            raise MapError(f"Domain mapping failed: {self.payload.message}")
+            raise MapError(f"{self.what} failed: {self.payload.message}")
+        return self.payload
+
+
+class MapTask(_WorkerTask):
+    """The background Map, as used by the modal operator (and drivable without a window):
+
+        task = MapTask(obj, options)          # takes the mesh arrays now, starts the worker
+        stage, fraction, done = task.step()   # non-blocking, call from a timer
+        report = task.finish()                # writes the outputs (main thread) or raises MapError
+        task.cancel()                         # ends the worker; the object is untouched
+    """
+
+    def __init__(self, obj, options=None):
+        self.obj_name = obj.name
+        self.options = normalize_options(options)
+        self.arrays, args = job_args(obj, self.options)
+        self.digest = self.arrays.digest()
+        self._start("map", args)
+
+    what = "Domain mapping"
+
+    def finish(self):
+        payload = self._result()
         obj = bpy.data.objects.get(self.obj_name)
         if obj is None or obj.type != 'MESH' or MeshArrays(obj).digest() != self.digest:
             raise MapError("the mesh changed while mapping; nothing was written. Run Map again")
-        return obj, write_map(obj, self.arrays, self.payload, self.options)
+        return obj, write_map(obj, self.arrays, payload, self.options)
 
 
 # -- path planning ----------------------------------------------------------------------------
@@ -245,34 +260,23 @@ def _write_exact(obj, target, sa, A, sb, B, ov, two_step, space):
     return write_overlay_object(obj, target, sa, A, sb, B, ov, keys)
 
 
-class ExactTask:
+class ExactTask(_WorkerTask):
     """The exact morph with the overlay in a worker process (the modal operator), like MapTask:
     the maps are taken (or computed) now; step() polls; finish() writes the new object after
     checking that neither mesh changed meanwhile; cancel() ends the worker, nothing is made."""
 
     def __init__(self, obj, target, two_step=False, use_landmarks=True, space='OBJECT'):
-        from . import jobs
         self.sa, self.A, self.sb, self.B, lm = _two_maps(obj, target, use_landmarks, space, None)
         self.names = (obj.name, target.name)
         self.digests = (self.sa.digest(), self.sb.digest())
         self.two_step, self.space = two_step, space
-        self.job = jobs.start("overlay", {"map_a": worker.pack(self.A), "map_b": worker.pack(self.B),
-                                          "landmarks": lm}, core_module=core)
-        self.stage, self.fraction, self.done, self.payload = "starting", 0.0, False, None
+        self._start("overlay", {"map_a": worker.pack(self.A), "map_b": worker.pack(self.B),
+                                "landmarks": lm})
 
-    def step(self):
-        self.stage, self.fraction, self.done, self.payload = self.job.poll()
-        return self.stage, self.fraction, self.done
-
-    def cancel(self):
-        self.job.cancel()
+    what = "exact morph"
 
     def finish(self):
-        from . import jobs
-        if not self.done:
-            raise MapError("the job is still running")
-        if isinstance(self.payload, jobs.JobError):
-            raise MapError(f"exact morph failed: {self.payload.message}")
+        self._result()
         objs = [bpy.data.objects.get(n) for n in self.names]
         if any(o is None or o.type != 'MESH' for o in objs) or \
                 tuple(MeshArrays(o).digest() for o in objs) != self.digests:

@@ -38,7 +38,59 @@ def _carry_list(context, obj, mode, collection):
     return []
 
 
-class DMAP_OT_map_domain(bpy.types.Operator):
+class _WorkerModal:
+    """The modal half shared by operators whose core job runs in a worker process: a timer polls
+    the task, the status bar and the progress cursor show its stage, Esc cancels it. Subclasses
+    set `_cancelled` (the message) and `_finish(context, task)`, and may override `_on_step`."""
+    _task = None
+    _timer = None
+    _cancelled = "Cancelled; nothing was changed"
+
+    def _start_modal(self, context, task):
+        self._task = task
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def _on_step(self, context, stage, frac):
+        pass
+
+    def modal(self, context, event):
+        task = self._task
+        if event.type == 'ESC':
+            task.cancel()
+            self._cleanup(context)
+            self.report({'WARNING'}, self._cancelled)
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        stage, frac, done = task.step()
+        context.window_manager.progress_update(int(100 * frac))
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"Domain Mapper: {stage} {100 * frac:.0f}%  (Esc to cancel)")
+        self._on_step(context, stage, frac)
+        if not done:
+            return {'RUNNING_MODAL'}
+        self._cleanup(context)
+        try:
+            return self._finish(context, task)
+        except api.MapError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+
+
+class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
     """Map the active closed genus-0 mesh onto the sphere (and its solid onto the ball): writes the 'DM Sphere' shape key, the 'DM Atlas' UV map and the 'dm_part' face attribute"""
     bl_idname = "dmap.map_domain"
     bl_label = "Map Domain"
@@ -48,9 +100,6 @@ class DMAP_OT_map_domain(bpy.types.Operator):
                               description="Objects inside the domain that follow its volumetric map"),
         "carry_collection": StringProperty(name="Carry Collection", default=""),
     })
-
-    _task = None
-    _timer = None
 
     @classmethod
     def poll(cls, context):
@@ -95,51 +144,27 @@ class DMAP_OT_map_domain(bpy.types.Operator):
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         RUNNING[self._task.obj_name] = {"stage": "starting", "fraction": 0.0}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0, 100)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
+        return self._start_modal(context, self._task)
 
-    def _cleanup(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
-        RUNNING.pop(self._task.obj_name, None)
-        for area in context.screen.areas if context.screen else ():
-            area.tag_redraw()
+    _cancelled = "Domain mapping cancelled; the object is unchanged"
 
-    def modal(self, context, event):
-        task = self._task
-        if event.type == 'ESC':
-            task.cancel()
-            self._cleanup(context)
-            self.report({'WARNING'}, "Domain mapping cancelled; the object is unchanged")
-            return {'CANCELLED'}
-        if event.type != 'TIMER':
-            return {'PASS_THROUGH'}
-        stage, frac, done = task.step()
-        RUNNING[task.obj_name] = {"stage": stage, "fraction": frac}
-        context.window_manager.progress_update(int(100 * frac))
-        if context.workspace is not None:
-            context.workspace.status_text_set(
-                f"Domain Mapper: {stage} {100 * frac:.0f}%  (Esc to cancel)")
+    def _redraw(self, context):
         for area in context.screen.areas if context.screen else ():
             if area.type == 'VIEW_3D':
                 area.tag_redraw()
-        if not done:
-            return {'RUNNING_MODAL'}
-        self._cleanup(context)
-        try:
-            obj, rep = task.finish()
-            return self._after_write(context, obj, rep)
-        except api.MapError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+
+    def _on_step(self, context, stage, frac):
+        RUNNING[self._task.obj_name] = {"stage": stage, "fraction": frac}
+        self._redraw(context)
+
+    def _cleanup(self, context):
+        _WorkerModal._cleanup(self, context)
+        RUNNING.pop(self._task.obj_name, None)
+        self._redraw(context)
+
+    def _finish(self, context, task):
+        obj, rep = task.finish()
+        return self._after_write(context, obj, rep)
 
 
 class DMAP_OT_plan_path(bpy.types.Operator):
@@ -279,7 +304,7 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DMAP_OT_morph_exact(bpy.types.Operator):
+class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
     """Exact morph into another mesh of any topology: a NEW object '<active> to <target>' built from the overlay of both sphere maps, whose Basis is the active mesh exactly and whose key 'DM Morph:<target>' is the target exactly. Both objects stay unchanged"""
     bl_idname = "dmap.morph_exact"
     bl_label = "Exact Morph (New Object)"
@@ -326,9 +351,6 @@ class DMAP_OT_morph_exact(bpy.types.Operator):
                               f"({rep['crossings']} edge crossings) in {rep['seconds']['total']:.1f} s")
         return {'FINISHED'}
 
-    _task = None
-    _timer = None
-
     def invoke(self, context, event):
         """The overlay in a worker process, progress in the status bar, Esc cancels."""
         if context.window is None or bpy.app.background:
@@ -343,42 +365,12 @@ class DMAP_OT_morph_exact(bpy.types.Operator):
         except (api.MapError, core.MeshError) as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0, 100)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
+        return self._start_modal(context, self._task)
 
-    def _cleanup(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
+    _cancelled = "Exact morph cancelled; nothing was made"
 
-    def modal(self, context, event):
-        task = self._task
-        if event.type == 'ESC':
-            task.cancel()
-            self._cleanup(context)
-            self.report({'WARNING'}, "Exact morph cancelled; nothing was made")
-            return {'CANCELLED'}
-        if event.type != 'TIMER':
-            return {'PASS_THROUGH'}
-        stage, frac, done = task.step()
-        context.window_manager.progress_update(int(100 * frac))
-        if context.workspace is not None:
-            context.workspace.status_text_set(f"Domain Mapper: {stage} {100 * frac:.0f}%  (Esc to cancel)")
-        if not done:
-            return {'RUNNING_MODAL'}
-        self._cleanup(context)
-        try:
-            return self._done(*task.finish())
-        except api.MapError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+    def _finish(self, context, task):
+        return self._done(*task.finish())
 
 
 class DMAP_OT_export_atlas(bpy.types.Operator):

@@ -260,8 +260,9 @@ def _harness(task):
     cls = bpy.types.DMAP_OT_morph_exact
     op = types.SimpleNamespace(_task=task, _timer=None, reports=[])
     op.report = lambda kind, msg: op.reports.append((set(kind), msg))
-    op._done = types.MethodType(cls._done, op)
-    op._cleanup = types.MethodType(cls._cleanup, op)
+    for name in ("_done", "_cleanup", "_on_step", "_finish"):
+        setattr(op, name, types.MethodType(getattr(cls, name), op))
+    op._cancelled = cls._cancelled
     ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
     return cls, op, ctx
 

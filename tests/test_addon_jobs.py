@@ -175,8 +175,9 @@ def _modal_harness(task):
     cls = bpy.types.DMAP_OT_map_domain
     op = types.SimpleNamespace(_task=task, _timer=None, carry="NONE", carry_collection="", reports=[])
     op.report = lambda kind, msg: op.reports.append((set(kind), msg))
-    op._after_write = types.MethodType(cls._after_write, op)
-    op._cleanup = types.MethodType(cls._cleanup, op)
+    for name in ("_after_write", "_cleanup", "_on_step", "_redraw", "_finish"):
+        setattr(op, name, types.MethodType(getattr(cls, name), op))
+    op._cancelled = cls._cancelled
     ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
     return cls, op, ctx
 
