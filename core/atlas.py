@@ -6,6 +6,10 @@ the ring from its path vertex; path vertices have theta = 0 and phi by arc lengt
 the caps, cut open along the path, fills the rectangle [0, 2 pi] x [phi_S, phi_N]. The sphere is
 r (sin phi cos theta, sin phi sin theta, -cos phi) in the pole frame, with 4 pi r^2 = lambda A
 (eq. 1). The UV atlas is u = theta / 2 pi, v = phi / pi per triangle corner.
+
+When the map comes from the fold-free start instead (core.embedding), `sphere_atlas` makes the same
+kind of atlas from the sphere image itself: poles at the S and N vertices, seam on mesh edges, and
+a Floater repair where lat-long would fold (README, method step 8).
 """
 import numpy as np
 import scipy.sparse as sp
