@@ -176,6 +176,7 @@ def run_row(kind, arg):
         relax = rep.get("relax", {})
         res["ours"] = {"seconds": {k: float(rep["seconds"].get(k, 0.0)) for k in STAGES},
                        "wall": wall, "route": rep.get("path", "paper"),
+                       "uv_flipped": int(rep.get("uv_flipped", -1)),
                        "relax": {"steps": int(relax.get("steps", 0)), "stopped": str(relax.get("stopped", "-"))},
                        "paper": {k: rep["paper_map"][k] for k in (
                            "flipped", "degenerate", "coverage", "angle_distortion_mean_deg",
@@ -266,6 +267,8 @@ def verdict(res):
     if "error" not in fl and fl.get("seconds"):
         if total > T_FLASH_RATIO * fl["seconds"]:
             fails.append(">10xFLASH")
+    if o.get("uv_flipped", 0):
+        fails.append("UV folds")
     if r["area_distortion_p95"] > T_AREA_P95:
         fails.append("area p95")
     if r["angle_distortion_mean_deg"] > T_ANGLE_MEAN:
@@ -274,7 +277,7 @@ def verdict(res):
 
 
 HEAD = (["mesh", "tris"] + [f"t {s} (s)" for s in STAGES]
-        + ["floor (s)", "total / floor", "route", "relax steps (stop)", "paper flip/deg", "paper cov", "paper ang°", "paper area p95",
+        + ["floor (s)", "total / floor", "route", "relax steps (stop)", "UV flipped", "paper flip/deg", "paper cov", "paper ang°", "paper area p95",
            "relaxed flip/deg", "relaxed cov", "relaxed ang°", "relaxed area p95",
            "FLASH t (s)", "FLASH flip/deg", "FLASH cov", "FLASH ang°", "FLASH area p95",
            "radial flip/deg", "radial cov", "radial ang°", "radial area p95",
@@ -294,13 +297,14 @@ def table(results):
         cells = [label, str(res["triangles"])]
         fl_s = _f(res.get("floor"), 3)
         if "error" in o:
-            cells += [o["error"]] + [""] * (len(STAGES) - 1) + [fl_s, "-", "-", "-"] + _metrics(o) + _metrics(o)
+            cells += [o["error"]] + [""] * (len(STAGES) - 1) + [fl_s, "-", "-", "-", "-"] + _metrics(o) + _metrics(o)
             notes.append(f"{label}: ours raised {o['error'][7:]}: {o['message']}")
         else:
             cells += [_f(o["seconds"][s], 2) for s in STAGES]
             ratio = o["seconds"]["total"] / res["floor"] if res.get("floor") else None
             cells += [fl_s, "-" if ratio is None else f"{ratio:.0f}×", o.get("route", "-"),
-                      f"{o['relax']['steps']} ({o['relax']['stopped']})" if "relax" in o else "-"]
+                      f"{o['relax']['steps']} ({o['relax']['stopped']})" if "relax" in o else "-",
+                      str(o.get("uv_flipped", "-"))]
             cells += _metrics(o["paper"]) + _metrics(o["relaxed"])
         if "error" in fl:
             cells += [fl["error"], "-", "-", "-", "-"]
