@@ -42,6 +42,9 @@ def load_shape(name):
     if name == "maze7":
         from demo_scenes.domains import maze7
         return maze7(12)
+    if name == "revolution":
+        from demo_scenes.domains import domain
+        return domain("revolution")
     if name == "noisy_sphere":
         from demo_scenes.domains import icosphere
         V, T = icosphere(4)
@@ -89,6 +92,26 @@ def case_map(shape, options=None, repeat=1):
         out["tets_second_run"] = int(b.tets.shape[0])
         out["tetrahedralize_second_run"] = b.report["seconds"]["tetrahedralize"]
     return out
+
+
+def case_ftw_repeat(shape, num_threads):
+    """fTetWild alone, twice on the same input (its cache cleared): time and sameness."""
+    import numpy as np
+    import core
+    from core import tetrahedra as tt
+    V, T = load_shape(shape)
+    S = core.map_surface(V, T)
+    out = []
+    for _ in range(2):
+        tt._MEMO.clear()
+        t0 = time.perf_counter()
+        X, tets, _ = tt.tetrahedralize(S.vertices, S.triangles, edge_length=0.05, simplify=False,
+                                       epsilon=3e-3, num_threads=num_threads)
+        out.append((time.perf_counter() - t0, X, tets))
+    (t1, X1, k1), (t2, X2, k2) = out
+    same = bool(k1.shape == k2.shape and np.array_equal(k1, k2) and np.array_equal(X1, X2))
+    return {"shape": shape, "num_threads": num_threads, "seconds": [t1, t2],
+            "tets": [int(len(k1)), int(len(k2))], "identical": same}
 
 
 def _twisted_grid(n, degrees=150.0):
@@ -175,7 +198,8 @@ def main():
     if a.case:
         c = json.loads(a.case)
         kind = c.pop("kind")
-        res = {"map": case_map, "grid": case_grid, "path": case_path}[kind](**c)
+        res = {"map": case_map, "grid": case_grid, "path": case_path,
+               "ftw_repeat": case_ftw_repeat}[kind](**c)
         print(json.dumps(res))
         return
     print("Inside mapping benchmark (issue 10), default options of map_domain "
@@ -190,23 +214,27 @@ def main():
                   f"peak RSS {r['rss_mb']:.0f} MB")
     print(TARGETS)
     if not a.quick:
-        print("\nfTetWild's knobs (maze7 and octopus): tets, fTetWild time, and the repair they cause")
+        print("\nfTetWild's knobs (maze7 and the paper's surface of revolution): tets, fTetWild "
+              "time, and the repair they cause (defaults: stop_energy 10, num_opt_iter 80, no "
+              "coarsen, no simplify, envelope 3e-3, edge 0.05)")
         knob_sets = [{}, {"stop_energy": 20.0}, {"stop_energy": 50.0}, {"num_opt_iter": 20},
-                     {"num_opt_iter": 5}, {"coarsen": True}, {"tet_edge_length": 0.08},
+                     {"num_opt_iter": 5}, {"coarsen": True}, {"simplify": True},
+                     {"tet_envelope": 1e-3}, {"tet_edge_length": 0.08},
                      {"tet_edge_length": 0.035}]
-        krows = [_run({"kind": "map", "shape": s, "options": k}) for s in ("maze7", "octopus")
+        krows = [_run({"kind": "map", "shape": s, "options": k}) for s in ("maze7", "revolution")
                  for k in knob_sets]
         _table(krows, knobs=True)
-        print("\nReproducibility: fTetWild on all cores (num_threads=0) vs one thread (the default), "
-              "two runs each")
-        for s in ("maze7", "octopus"):
+        print("\nReproducibility: fTetWild alone, twice on the same input, all cores "
+              "(num_threads=0) vs one thread (the default)")
+        for s in ("maze7", "revolution"):
             for nt in (0, 1):
-                r = _run({"kind": "map", "shape": s, "options": {"num_threads": nt}, "repeat": 2})
+                r = _run({"kind": "ftw_repeat", "shape": s, "num_threads": nt})
                 if "error" in r:
                     print(f"  {s} num_threads={nt}: ERROR {r['error']}"); continue
-                print(f"  {s:8s} num_threads={nt}: fTetWild {r['tetrahedralize']:.1f} s / "
-                      f"{r['tetrahedralize_second_run']:.1f} s, tets {r['tets']} / {r['tets_second_run']}, "
-                      f"identical tets and ball: {r['identical']}")
+                print(f"  {s:10s} num_threads={nt}: {r['seconds'][0]:.1f} s / {r['seconds'][1]:.1f} s, "
+                      f"tets {r['tets'][0]} / {r['tets'][1]}, identical: {r['identical']}")
+        print("  map_domain keeps fTetWild's tets by input and options (memory, tet_cache_dir), "
+              "so a second map of the same input is identical by construction (tests check it)")
         g = _run({"kind": "grid", "n": 26})
         print("\nRepair without fTetWild (twisted grid, the truss inverts its core):")
         if "error" in g:
