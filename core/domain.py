@@ -1,11 +1,13 @@
 """Inside mapping: solid -> ball, and path planning through it (paper, Sec. 3 and its
 path-planning application, Fig. 4).
 
-Pipeline: surface map (Sec. 2) -> fTetWild tets -> transfer the surface map onto the tet
-boundary (nearest point on the input surface, barycentric sphere position, renormalized) with a
-flip check/repair on the sphere -> truss FE interior (the paper) -> if any tet inverted, the
-flip-free hyperelastic interior (core.volume) -> point queries and straight-line paths in the
-ball mapped back into the domain.
+Pipeline: surface map (Sec. 2) -> fTetWild tets (cached by input and options: fTetWild is not
+deterministic) -> transfer the surface map onto the tet boundary (nearest point on the input
+surface, barycentric sphere position, renormalized) with a flip check/repair on the sphere ->
+truss FE interior (the paper) -> if any tet inverted, one repair (repair_interior: untangling,
+local refinement where it stalls, a flip-free barrier polish; core.volume) within the time
+budget -> point queries, and straight-line paths in the ball mapped back into the domain, raw
+(piecewise linear) and smoothed (a spline checked to stay inside).
 """
 import time
 import warnings

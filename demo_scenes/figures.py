@@ -29,7 +29,7 @@ def path_profile(path, out_png, title=None, width_px=1000, dpi=125):
     ax2 = ax.twinx()
     inner = slice(1, -1)
     l3 = ax2.semilogy(raw_s[inner], np.maximum(path.raw_curvature[inner], 1e-3), color="#c0392b",
-                      lw=0.9, alpha=0.7, label=f"curvature, raw (max {path.raw_max_curvature:.3g})")
+                      lw=0.9, alpha=0.7, label=f"curvature, raw (max {path.raw_max_curvature:.3g}; 0 drawn at 1e-3)")
     l4 = ax2.semilogy(sm_s[inner], np.maximum(path.curvature[inner], 1e-3), color="#c0392b", lw=2.0,
                       label=f"curvature, smooth (max {path.max_curvature:.3g})")
     ax2.set_ylabel("curvature (1 / length, log scale)", color="#c0392b")
