@@ -1,5 +1,6 @@
 """Inside mapping (solid -> ball) and path planning: properties checked with independent code
 (signed volumes, sphere radii, winding numbers, brute-force distances)."""
+import os
 import sys
 
 import numpy as np
@@ -29,18 +30,18 @@ def _load(name):
 _CACHE = {}
 
 
-# fTetWild is not deterministic: the mazes' tets are stored (the map's own tet cache), so their
-# tests see the same interior every run. Measured on fresh draws at these coarse sizes: about 1
-# in 6 of the 4-pocket maze ends with ~50 tets still inverted (valid False), about 1 in 8 of the
-# 7-hole maze at a minimum volume ratio just under 1e-3. The other shapes get fresh tets.
-TET_CACHE = {"maze": "tests/data/tets", "maze7": "tests/data/tets"}
+# fTetWild is not deterministic, so every shape's tets are stored (the map's own tet cache) and
+# the tests see the same interior every run; a fresh draw can be harder (measured at these coarse
+# sizes: about 1 in 6 of the 4-pocket maze ends with ~50 tets still inverted, about 1 in 8 of the
+# 7-hole maze at a minimum volume ratio just under 1e-3). bench/domain.py measures fresh draws.
+TET_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "tets")
 
 
 def _dm(name):
     if name not in _CACHE:
         V, T = _load(name)
         _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE.get(name, 0.15),
-                                       tet_cache_dir=TET_CACHE.get(name))
+                                       tet_cache_dir=TET_CACHE)
     return _CACHE[name]
 
 
