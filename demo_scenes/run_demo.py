@@ -151,7 +151,7 @@ def render_domain(name, info, log):
     files.append(R.render_to(scene, os.path.join(OUT, f"{name}_checker.png")))
     bpy.context.view_layer.objects.active = obj
     small = os.path.join(OUT, f"{name}_atlas_small.png")
-    bpy.ops.dmap.export_atlas(filepath=small, size=480)
+    bpy.ops.dmap.export_atlas(filepath=small, size=800)
     files.append(small)
     # (c) the path with its follower + the clearance/curvature plot (Fig. 4(d))
     if cob is not None:
@@ -226,6 +226,7 @@ def morph_strip(star, maze, log):
     log.append(f"exact morph strip: frames {frames} in {time.perf_counter() - t0:.1f} s")
     # the same frame (the maze) of both morphs, same camera: A's vertices on B vs the overlay
     scene.frame_set(mid)
+    R.setup_render(scene, 480, 480, samples=SAMPLES)   # the pair is 960 px wide: the facets show
     pair = []
     for obj, tag in ((a, "inplace"), (ex, "exact")):
         a.hide_render, ex.hide_render = obj is not a, obj is not ex
