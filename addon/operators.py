@@ -95,11 +95,7 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
     bl_idname = "dmap.map_domain"
     bl_label = "Map Domain"
     bl_options = {'REGISTER', 'UNDO'}
-    __annotations__ = dict(props.map_option_props(), **{
-        "carry": EnumProperty(name="Carry", items=props.CARRY_ITEMS, default="NONE",
-                              description="Objects inside the domain that follow its volumetric map"),
-        "carry_collection": StringProperty(name="Carry Collection", default=""),
-    })
+    __annotations__ = dict(props.map_option_props(), **props.carry_props())
 
     @classmethod
     def poll(cls, context):
@@ -267,19 +263,7 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
     bl_label = "Morph to Target"
     bl_options = {'REGISTER', 'UNDO'}
 
-    target: StringProperty(name="Target", default="", description="Name of the target mesh object")
-    two_step: BoolProperty(name="Two-step", default=False,
-                           description="Also write 'DM Morph:<target> sphere' (this object's own sphere) for A -> sphere -> B")
-    use_landmarks: BoolProperty(name="Landmarks", default=True,
-                                description="Align with the 'DM Landmark' vertex groups of both objects")
-    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target as modelled: its object-space coordinates, "
-                                                                 "at this object's place, not turned by the alignment"),
-                                             ("WORLD", "In Place", "Land on the target where it stands in the scene")),
-                        default="OBJECT",
-                        description="Where the morph lands; the two-step sphere key is always this object's own sphere")
-    carry: EnumProperty(name="Carry", items=props.CARRY_ITEMS, default="NONE",
-                        description="Objects inside the domain that follow its volumetric map")
-    carry_collection: StringProperty(name="Carry Collection", default="")
+    __annotations__ = dict(props.morph_props(), **props.carry_props())
 
     @classmethod
     def poll(cls, context):
@@ -310,14 +294,7 @@ class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
     bl_label = "Exact Morph (New Object)"
     bl_options = {'REGISTER', 'UNDO'}
 
-    target: StringProperty(name="Target", default="", description="Name of the target mesh object")
-    two_step: BoolProperty(name="Two-step", default=False,
-                           description="Also write 'DM Morph:<target> sphere' (the active object's sphere) for A -> sphere -> B")
-    use_landmarks: BoolProperty(name="Landmarks", default=True,
-                                description="Align with the 'DM Landmark' vertex groups of both objects")
-    space: EnumProperty(name="Space", items=(("OBJECT", "Shape", "The target as modelled (its object-space coordinates)"),
-                                             ("WORLD", "In Place", "The target where it stands in the scene")),
-                        default="OBJECT", description="Where the last key lands")
+    __annotations__ = props.morph_props()
 
     @classmethod
     def poll(cls, context):

@@ -43,6 +43,32 @@ def map_option_props():
     }
 
 
+def carry_props():
+    """Annotations of the operators that can carry objects inside the domain along."""
+    return {
+        "carry": EnumProperty(name="Carry", items=CARRY_ITEMS, default="NONE",
+                              description="Objects inside the domain that follow its volumetric map"),
+        "carry_collection": StringProperty(name="Carry Collection", default=""),
+    }
+
+
+def morph_props():
+    """Annotations shared by Morph to Target and Exact Morph."""
+    return {
+        "target": StringProperty(name="Target", default="", description="Name of the target mesh object"),
+        "two_step": BoolProperty(name="Two-step", default=False,
+                                 description="Also write 'DM Morph:<target> sphere' (this object's own "
+                                             "sphere) for A -> sphere -> B"),
+        "use_landmarks": BoolProperty(name="Landmarks", default=True,
+                                      description="Align with the 'DM Landmark' vertex groups of both objects"),
+        "space": EnumProperty(name="Space", default="OBJECT", items=(
+            ("OBJECT", "Shape", "The target as modelled: its object-space coordinates, at this "
+                                "object's place, not turned by the alignment"),
+            ("WORLD", "In Place", "Land on the target where it stands in the scene")),
+            description="Where the last key lands; the two-step sphere key is always this object's own sphere"),
+    }
+
+
 def options_from(src):
     keys = ("axis", "pole_source", "pole_group", "cap_layers", "area_ratio", "relax", "interior",
             "tet_edge_length", "time_budget")
