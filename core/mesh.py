@@ -182,7 +182,11 @@ def check_closed_genus0(vertices, triangles):
     nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
     if nb:
         loops = _boundary_loops(edges, counts)
-        raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); the mesh must be closed")
+        zero = np.flatnonzero(_zero_area(V, T, scale))
+        also = (f"; it also has {zero.size} zero-area triangle{'s' if zero.size != 1 else ''} "
+                f"(e.g. {_sample(zero)})") if zero.size else ""
+        raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); "
+                        f"the mesh must be closed{also}")
     n = V.shape[0]
     used = np.zeros(n, dtype=bool); used[T.ravel()] = True
     if not used.all():
@@ -210,9 +214,13 @@ def check_closed_genus0(vertices, triangles):
         T = T[:, ::-1].copy()
         nf = T.shape[0] - nf
     info["reoriented_triangles"] = int(nf)
-    a = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
-    info["degenerate_input_triangles"] = int((a <= 1e-14 * scale * scale).sum())
+    info["degenerate_input_triangles"] = int(_zero_area(V, T, scale).sum())
     return V, T, info
+
+
+def _zero_area(V, T, scale):
+    a = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    return a <= 1e-14 * scale * scale
 
 
 def _vertex_fan_count(n, T, tri_edge, edges):

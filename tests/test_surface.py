@@ -134,7 +134,7 @@ BAD_EXPECT = {
     "elephant_with_holes_open.off": ["open", "106 holes"],
     "open_cube.off": ["open", "1 hole"],
     "bones_26_components.off": ["26", "components"],
-    "degenerate_triangles.off": ["open"],
+    "degenerate_triangles.off": ["open", "1 hole", "4 zero-area triangles"],
 }
 
 
