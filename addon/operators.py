@@ -27,6 +27,14 @@ def _poll_mesh(cls, context):
     return True
 
 
+def _target(op):
+    """The morph operators' target object, or None after reporting that it is missing."""
+    tgt = bpy.data.objects.get(op.target)
+    if tgt is None:
+        op.report({'ERROR'}, f"target object {op.target!r} not found")
+    return tgt
+
+
 def _carry_list(context, obj, mode, collection):
     if mode == "CHILDREN":
         return [o for o in obj.children_recursive if o.type == 'MESH']
@@ -271,9 +279,8 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
 
     def execute(self, context):
         obj = context.active_object
-        tgt = bpy.data.objects.get(self.target)
+        tgt = _target(self)
         if tgt is None:
-            self.report({'ERROR'}, f"target object {self.target!r} not found")
             return {'CANCELLED'}
         try:
             kb = api.morph_to_target(obj, tgt, two_step=self.two_step, use_landmarks=self.use_landmarks,
@@ -307,9 +314,8 @@ class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
 
     def execute(self, context):
         obj = context.active_object
-        tgt = bpy.data.objects.get(self.target)
+        tgt = _target(self)
         if tgt is None:
-            self.report({'ERROR'}, f"target object {self.target!r} not found")
             return {'CANCELLED'}
         wm = context.window_manager
         wm.progress_begin(0.0, 1.0)      # the cursor shows the overlay's progress (no-op headless)
@@ -332,9 +338,8 @@ class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
         """The overlay in a worker process, progress in the status bar, Esc cancels."""
         if context.window is None or bpy.app.background:
             return self.execute(context)
-        tgt = bpy.data.objects.get(self.target)
+        tgt = _target(self)
         if tgt is None:
-            self.report({'ERROR'}, f"target object {self.target!r} not found")
             return {'CANCELLED'}
         try:
             self._task = api.ExactTask(context.active_object, tgt, two_step=self.two_step,

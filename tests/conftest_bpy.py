@@ -9,6 +9,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PKG = "domain_mapper"
@@ -36,6 +37,15 @@ def load_addon():
 def reset():
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+@pytest.fixture(autouse=True)
+def clean():
+    """Each test of a module that imports this fixture starts from an empty scene, an empty
+    mapping cache and a registered add-on."""
+    reset()
+    load_addon().addon.api._MEMORY.clear()
+    yield
 
 
 def mesh_state(obj):

@@ -8,18 +8,11 @@ import pytest
 
 import bpy  # noqa: E402  (a requirement: a missing bpy must fail, not skip)
 import conftest_bpy as H  # noqa: E402
+from conftest_bpy import clean  # noqa: E402,F401  (autouse: each test starts from an empty scene)
 
 DM = H.load_addon()
 api = DM.addon.api
 core = DM.core
-
-
-@pytest.fixture(autouse=True)
-def clean():
-    H.reset()
-    api._MEMORY.clear()
-    H.load_addon()
-    yield
 
 
 def ico(subdivisions=3, **kw):

@@ -6,19 +6,12 @@ import pytest
 
 import bpy  # noqa: E402  (a requirement: a missing bpy must fail, not skip)
 import conftest_bpy as H  # noqa: E402
+from conftest_bpy import clean  # noqa: E402,F401  (autouse: each test starts from an empty scene)
 
 DM = H.load_addon()
 api = DM.addon.api
 core = DM.core
 MESHES = os.path.join(os.path.dirname(__file__), "data", "meshes", "good")
-
-
-@pytest.fixture(autouse=True)
-def clean():
-    H.reset()
-    api._MEMORY.clear()
-    H.load_addon()
-    yield
 
 
 def activate(obj):

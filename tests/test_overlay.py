@@ -105,21 +105,16 @@ def test_overlay_is_exactly_a_then_exactly_b(a, b):
     _check_sphere_mesh(ov)
     assert ov.report["check"]["ok"]
     VA, VB = np.asarray(A.vertices), np.asarray(B.vertices)
-    # t = 0 is A: every A vertex is an overlay vertex (bit for bit), surfaces coincide
-    ia = ov.kind == KIND_A
-    np.testing.assert_array_equal(np.sort(ov.source[ia, 0]), np.arange(len(VA)))
-    np.testing.assert_array_equal(ov.vertices_a[ia], VA[ov.source[ia, 0]])
-    _matches(ov.vertices_a, ov.triangles, VA, A.triangles, 1e-9 * _diag(VA))
-    # ... and tiles each face of A exactly once
-    per_face = np.bincount(ov.face_a, _area(ov.vertices_a, ov.triangles), minlength=len(A.triangles))
-    np.testing.assert_allclose(per_face, _area(VA, np.asarray(A.triangles)), rtol=1e-7, atol=1e-14)
-    # t = 1 is B, with every vertex of B (its sharp corners) present
-    ib = ov.kind == KIND_B
-    np.testing.assert_array_equal(np.sort(ov.source[ib, 1]), np.arange(len(VB)))
-    np.testing.assert_array_equal(ov.vertices_b[ib], VB[ov.source[ib, 1]])
-    _matches(ov.vertices_b, ov.triangles, VB, B.triangles, 1e-9 * _diag(VB))
-    per_face = np.bincount(ov.face_b, _area(ov.vertices_b, ov.triangles), minlength=len(B.triangles))
-    np.testing.assert_allclose(per_face, _area(VB, np.asarray(B.triangles)), rtol=1e-7, atol=1e-14)
+    # t = 0 is A and t = 1 is B: every vertex of each (B's sharp corners too) is an overlay vertex
+    # bit for bit, the surfaces coincide, and the overlay tiles each of its faces exactly once
+    for kind, col, V, T, X, face in ((KIND_A, 0, VA, A.triangles, ov.vertices_a, ov.face_a),
+                                     (KIND_B, 1, VB, B.triangles, ov.vertices_b, ov.face_b)):
+        own = ov.kind == kind
+        np.testing.assert_array_equal(np.sort(ov.source[own, col]), np.arange(len(V)))
+        np.testing.assert_array_equal(X[own], V[ov.source[own, col]])
+        _matches(X, ov.triangles, V, T, 1e-9 * _diag(V))
+        per_face = np.bincount(face, _area(X, ov.triangles), minlength=len(T))
+        np.testing.assert_allclose(per_face, _area(V, np.asarray(T)), rtol=1e-7, atol=1e-14)
     # barycentrics agree with the positions
     np.testing.assert_allclose(np.einsum("ki,kij->kj", ov.bary_b, VB[np.asarray(B.triangles)[ov.vface_b]]),
                                ov.vertices_b, atol=1e-12 * _diag(VB))
