@@ -143,17 +143,6 @@ def _det(P, T):
     return np.einsum("ij,ij->i", P[T[:, 0]], _cross(P[T[:, 1]], P[T[:, 2]]))
 
 
-def _star_rows(T, v_mask):
-    """For the triangles of T that contain a marked vertex (one per triangle): (vertex, a, b) with
-    the triangle's winding kept, i.e. det[p_vertex, p_a, p_b] > 0 in a valid embedding."""
-    hit = v_mask[T]
-    rows = np.flatnonzero(hit.any(axis=1))
-    col = np.argmax(hit[rows], axis=1)
-    t = T[rows]
-    r = np.arange(rows.size)
-    return t[r, col], t[r, (col + 1) % 3], t[r, (col + 2) % 3]
-
-
 def _wedge_start(P, c, a, b, N, v, u, slot):
     """Points just off u inside the kernel of v's ring: u sits on the kernel's boundary (its two
     ring edges pass through it), every other constraint is strict there (the fan from u is valid),
@@ -292,7 +281,7 @@ def _relax_level(P, Tk, V, material, iters):
     Vl = V[idx]
     A3 = 0.5 * np.linalg.norm(_cross(Vl[Tl[:, 1]] - Vl[Tl[:, 0]], Vl[Tl[:, 2]] - Vl[Tl[:, 0]]), axis=1).sum()
     B, Ar, _ = membrane.rest_shapes(Vl, Tl, np.sqrt(4 * np.pi / max(A3, 1e-300)))
-    Q, _, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, iters=iters, tol=1e-4)
+    Q, _, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=iters, tol=1e-4)
     if (_det(Q, Tl) > 0).all():
         P[idx] = Q
     return P

@@ -49,9 +49,9 @@ class ElementAssembly:
             n = int(np.count_nonzero(keep))
         r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
         c = np.tile(pos[T], (1, 3)).ravel()
-        self.ok = (r >= 0) & (c >= 0)
-        key = r[self.ok].astype(np.int64) * n + c[self.ok]
-        uk, self.inv = np.unique(key, return_inverse=True)
+        ok = (r >= 0) & (c >= 0)
+        key = r[ok].astype(np.int64) * n + c[ok]
+        uk, inv = np.unique(key, return_inverse=True)
         bcol = uk % n
         brow_ptr = np.searchsorted(uk // n, np.arange(n + 1))
         # scalar CSR (its matvec measured 1.4x faster than scipy's BSR here): block k = (i, j) holds
@@ -66,8 +66,8 @@ class ElementAssembly:
         self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
         self.n, self.b, self.nblocks = n, b, uk.size
         # block sums as one sparse product (faster than a bincount per entry of the block)
-        self.S = sp.csr_matrix((np.ones(self.inv.size), (self.inv.ravel(), np.flatnonzero(self.ok))),
-                               shape=(uk.size, self.ok.size))
+        self.S = sp.csr_matrix((np.ones(inv.size), (inv.ravel(), np.flatnonzero(ok))),
+                               shape=(uk.size, ok.size))
 
     def __call__(self, H):
         b = self.b

@@ -15,8 +15,7 @@ a flip-free line search capped at the first det F = 0, then Armijo backtracking)
 the unit sphere (DESIGN "relaxation on the sphere"); J is the signed chord area ratio (via
 det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices stay on the sphere
 (tangent steps + normalisation). A folded start is never repaired here: map_surface starts from
-a fold-free embedding instead (core.embedding). `_sphere_terms` with `eps` evaluates the
-regularised (untangling) form of Garanzha et al. 2021, J -> chi(J) = (J + sqrt(J^2 + eps^2))/2.
+a fold-free embedding instead (core.embedding).
 """
 import time
 
@@ -240,7 +239,7 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
-def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None, grad=True):
+def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True):
     """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P."""
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
     E = np.stack([p1 - p0, p2 - p0], axis=2)          # (m,3,2)
@@ -249,21 +248,16 @@ def _sphere_terms(P, T, B, A, C10, C01, eps=None, scatter=None, grad=True):
     c12 = np.cross(p1, p2)
     det = np.einsum("ij,ij->i", p0, c12)
     J = det / (2 * A)
-    if eps is None:
-        if (J <= 0).any():
-            return np.inf, None, J
-        Je, dJe = J, 1.0
-    else:
-        r = np.sqrt(J * J + eps * eps)
-        Je, dJe = 0.5 * (J + r), 0.5 * (1 + J / r)
-    W, Ws, WJ, _, _ = _dW(s, Je, C10, C01)
+    if (J <= 0).any():
+        return np.inf, None, J
+    W, Ws, WJ, _, _ = _dW(s, J, C10, C01)
     energy = float((A * W).sum())
     if not grad:
         return energy, None, J
     c20, c01 = np.cross(p2, p0), np.cross(p0, p1)
     dsdE = 2 * F @ B.transpose(0, 2, 1)               # (m,3,2)
     gs = (A * Ws)[:, None]
-    gj = (A * WJ * dJe / (2 * A))[:, None]
+    gj = (A * WJ / (2 * A))[:, None]
     g1 = gs * dsdE[:, :, 0] + gj * c20
     g2 = gs * dsdE[:, :, 1] + gj * c01
     g0 = -gs * (dsdE[:, :, 0] + dsdE[:, :, 1]) + gj * c12
@@ -282,16 +276,15 @@ def _scatter(n, T):
 def _sphere_line_search(P, D, max_move, e, dec, terms):
     """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
-    energy, so accepted points are fold-free. Returns (P, energy, grad, J, accepted fraction of the
-    first trial) or None."""
-    t = t_full = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
+    energy, so accepted points are fold-free. Returns (P, energy, grad, J) or None."""
+    t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
     while t >= 1e-14:
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
         en = terms(Pn, False)[0]          # the gradient only at the accepted point
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
             en, gn, Jn = terms(Pn)
-            return Pn, en, gn, Jn, t / t_full
+            return Pn, en, gn, Jn
         t *= 0.5
     return None
 
@@ -322,7 +315,7 @@ ISOMETRIC = 1e-3
 
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, iters=None, cg_steps=30, history=None):
+                  precond=None, progress=None, cg_steps=30, history=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -339,15 +332,13 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
     max_steps. Returns (P, info,
     J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget). `history`
-    (a list) collects (seconds, energy) per step; `iters` is max_steps
-    (the name the embedding's per-level relaxation uses)."""
+    (a list) collects (seconds, energy) per step."""
     C10, C01 = material
-    max_steps = max_steps if iters is None else iters
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, None, S_, grad)
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad)
     e, g, J = terms(P)
     info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
                 time_budget=time_budget)
@@ -401,7 +392,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         if found is None:
             stopped = "no descent"
             break
-        Pn, en, gn, Jn, _ = found
+        Pn, en, gn, Jn = found
         # converged = small actual and small predicted decrease: a line search that cuts a big
         # predicted step short (crushed triangles) is a stall, not convergence
         recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-3:]
