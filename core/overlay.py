@@ -35,8 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .mesh import MeshError, edge_table
-from .morph import _axis_angle, _directions, alignment
+from .mesh import MeshError, edge_table, unique_edges
+from .morph import _axis_angle, _directions, _unit, alignment
+from .quality import solid_angles
 
 __all__ = ["overlay", "Overlay", "carried_edges"]
 
@@ -81,10 +82,6 @@ def _cross(a, b):
 def _dot(a, b):
     # fixed summation order: the same (edge, point) gives bit-identical predicates everywhere
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _unit(x):
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
 
 
 class _Side:
@@ -251,13 +248,6 @@ def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
             np.concatenate(cba), np.concatenate(cbb), vert)
 
 
-def _solid_angles(a, b, c):
-    # Van Oosterom & Strackee: tan(omega/2) = det / (1 + a.b + b.c + c.a) for unit vectors
-    num = _dot(a, _cross(b, c))
-    den = 1.0 + _dot(a, b) + _dot(b, c) + _dot(c, a)
-    return 2.0 * np.arctan2(num, den)
-
-
 def _check(tris, nverts, X):
     """Closed, manifold, Euler 2, orientation and total solid angle; returns a report dict."""
     t = len(tris)
@@ -275,7 +265,7 @@ def _check(tris, nverts, X):
     a, b, c = X[tris[:, 0]], X[tris[:, 1]], X[tris[:, 2]]
     # orientation from edge vectors: accurate for tiny slivers where det(a, b, c) is all rounding
     det = _dot(a, _cross(b - a, c - a))
-    om = _solid_angles(a, b, c)
+    om = solid_angles(X, tris)
     rep = {"duplicate_half_edges": dup, "unmatched_half_edges": unmatched,
            "unused_vertices": int((~used).sum()), "euler": euler,
            "flipped": int((det < 0).sum()), "degenerate": int((det == 0).sum()),
@@ -421,10 +411,7 @@ def carried_edges(ov, marked, side="a"):
     mk = np.sort(np.asarray(marked, np.int64).reshape(-1, 2), axis=1)
     is_marked = np.isin(ekey, mk[:, 0] * n + mk[:, 1])
     T = ov.triangles
-    kk = np.int64(len(ov.kind))
-    he = np.sort(np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
-    uk = np.unique(he[:, 0] * kk + he[:, 1])          # each undirected overlay edge once
-    oe = np.stack([uk // kk, uk % kk], axis=1)
+    oe = unique_edges(T)                               # each undirected overlay edge once
     k0, k1 = ov.kind[oe[:, 0]], ov.kind[oe[:, 1]]
     s0, s1 = ov.source[oe[:, 0], col], ov.source[oe[:, 1], col]
     edge = np.full(len(oe), -1, np.int64)
