@@ -15,14 +15,12 @@ import numpy as np
 
 from .. import core
 from . import atlas_export, worker
-from .atlas_export import PART_COLORS  # noqa: F401
-from .cache import (DEFAULT_OPTIONS, ROOT_PACKAGE, _MEMORY, cache_dir, cache_key, compute_map,  # noqa: F401
-                    core_surface_options, get_mapping, job_args, normalize_options, report_of,
-                    store_mapping, stored_options)
-from .mesh_data import (LANDMARK_GROUP, MORPH_PREFIX, PART_ATTR, PATH_SUFFIX, SPHERE_KEY,  # noqa: F401
-                        SPHERE_SUFFIX, UV_NAME, MapError, MeshArrays, _key_value, _ObjectMode,
-                        atlas_segments, corner_uvs, ensure_basis, landmark_pairs, path_edge_mask,
-                        pole_vertices, polygon_labels, world_to_object, write_map_outputs,
+# names the operators, panel and tests reach through api (the add-on's one public surface)
+from .cache import (_MEMORY, cache_dir, compute_map, core_surface_options, get_mapping,  # noqa: F401
+                    job_args, normalize_options, report_of, store_mapping)
+from .mesh_data import (MORPH_PREFIX, PATH_SUFFIX, SPHERE_KEY, SPHERE_SUFFIX, UV_NAME,  # noqa: F401
+                        MapError, MeshArrays, _key_value, _ObjectMode, atlas_segments, corner_uvs,
+                        landmark_pairs, path_edge_mask, world_to_object, write_map_outputs,
                         write_overlay_object, write_path_curve, write_shape_key)
 
 
