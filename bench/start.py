@@ -24,25 +24,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 
+from bench.surface import laplacian_floor  # noqa: E402  (one definition of issue 8's cost unit)
+
 OUT = os.path.join(ROOT, "bench", "out")
 TIMEOUT = 600
-
-
-def laplacian_floor(T, n, repeats=3):
-    """Seconds for one LU factorisation + one solve of the graph Laplacian (one vertex pinned)."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    W = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    W = ((W + W.T) > 0).astype(float)
-    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsc()[1:, 1:]
-    b = np.random.default_rng(0).random(n - 1)
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        spla.splu(L, permc_spec="COLAMD").solve(b)
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def rows(quick):
@@ -75,7 +60,7 @@ def run_one(path):
     m = core.map_surface(V, T)
     wall = time.perf_counter() - t
     r = m.report
-    floor = laplacian_floor(m.triangles, len(m.vertices))
+    floor = laplacian_floor(m.vertices, m.triangles)
     return {"mesh": os.path.basename(path), "triangles": int(len(m.triangles)), "path": r["path"],
             "chart_folded": r["paper_map"].get("folded_or_crushed"),
             "dissected": r["paper_map"].get("dissected"), "seconds": r["seconds"], "wall": wall,

@@ -150,7 +150,8 @@ def laplacian_floor(V, T, repeats=3):
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
     n = len(V)
-    e = np.unique(np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1), axis=0)
+    from core.mesh import unique_edges
+    e = unique_edges(T)
     W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
     b = np.random.default_rng(0).normal(size=n)
