@@ -20,7 +20,7 @@ from .cache import (_MEMORY, cache_dir, compute_map, core_surface_options, get_m
                     job_args, normalize_options, report_of, store_mapping)
 from .mesh_data import (MORPH_PREFIX, PATH_SUFFIX, SPHERE_KEY, SPHERE_SUFFIX, UV_NAME,  # noqa: F401
                         MapError, MeshArrays, _key_value, _ObjectMode, atlas_segments, corner_uvs,
-                        landmark_pairs, path_edge_mask, world_to_object, write_map_outputs,
+                        landmark_pairs, path_edge_mask, vertex_map, world_to_object, write_map_outputs,
                         write_overlay_object, write_path_curve, write_shape_key)
 
 
@@ -181,7 +181,7 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
     except (core.MeshError, ValueError, RuntimeError) as e:
         raise MapError(f"morph failed: {e}") from None
     pts = _target_space(obj, target, mr.points, space)
-    vm = _vertex_map(A, sa)
+    vm = vertex_map(A, sa)
     co = np.asarray(pts, dtype=np.float64)[vm]
     mid = np.asarray(A.sphere, dtype=np.float64)[vm] if two_step else None
     for arr in (co, mid):
@@ -192,10 +192,6 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
         if mid is not None:
             write_shape_key(obj, MORPH_PREFIX + target.name + SPHERE_SUFFIX, mid)
     return kb
-
-
-def _vertex_map(sm, arrays):
-    return np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
 
 
 def _two_maps(obj, target, use_landmarks, space, progress):
@@ -218,7 +214,7 @@ def _two_maps(obj, target, use_landmarks, space, progress):
     A, B = ra["surface"], rb["surface"]
     lm = landmark_pairs(obj, target) if use_landmarks else None
     if lm:
-        vma, vmb = _vertex_map(A, sa), _vertex_map(B, sb)
+        vma, vmb = vertex_map(A, sa), vertex_map(B, sb)
         lm = [(int(vma[i]), int(vmb[j])) for i, j in lm]
     return sa, A, sb, B, lm or None
 

@@ -154,6 +154,11 @@ def _mode_set(obj, mode):
         vl.objects.active = prev
 
 
+def vertex_map(sm, arrays):
+    """Blender vertex -> the core's (welded) vertex of the surface map `sm`."""
+    return np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+
+
 def corner_uvs(arrays, sm):
     """Per-loop UVs (n_loops, 2) in [0, 1] from the core's per-corner atlas, and the per-corner
     values used (m, 3, 2).
@@ -172,7 +177,7 @@ def corner_uvs(arrays, sm):
     m = len(T)
     if sm.triangles.shape != (m, 3) or sm.uv.shape != (m, 3, 2):
         raise MapError(f"core returned {len(sm.triangles)} triangles for {m} input triangles")
-    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    vm = vertex_map(sm, arrays)
     Tw = vm[T]
     match = Tw[:, :, None] == np.asarray(sm.triangles)[:, None, :]
     if not match.any(axis=2).all():
@@ -214,7 +219,7 @@ def polygon_labels(arrays, sm):
 
 
 def path_edge_mask(arrays, sm):
-    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    vm = vertex_map(sm, arrays)
     path = np.asarray(sm.path, dtype=np.int64)
     n = int(max(vm.max(), path.max())) + 1
     pe = np.sort(np.stack([path[:-1], path[1:]], axis=1), axis=1)
@@ -247,7 +252,7 @@ def write_map_outputs(obj, arrays, result):
     """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the path seams (all checked first)."""
     sm = result["surface"]
     me = obj.data
-    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    vm = vertex_map(sm, arrays)
     # compute and check everything first
     sphere = np.asarray(sm.sphere, dtype=np.float64)[vm]
     if sphere.shape != arrays.vertices.shape or not np.isfinite(sphere).all():
@@ -417,7 +422,7 @@ def _core_corner_loops(arrays, sm, who):
     St = np.asarray(sm.triangles)
     if St.shape != T.shape:
         raise MapError(f"{who}: the core returned {len(St)} triangles for {len(T)} loop triangles")
-    vm = np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
+    vm = vertex_map(sm, arrays)
     match = vm[T][:, :, None] == St[:, None, :]            # (m, loop corner j, core corner c)
     if not match.any(axis=1).all():
         raise MapError(f"{who}: core triangles do not correspond to the mesh's triangles")

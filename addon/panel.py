@@ -1,7 +1,7 @@
 """View3D > Sidebar > 'Domain Map' tab."""
 import bpy
 
-from . import api, operators, worker
+from . import api, operators, props, worker
 
 _HINTS = {
     "flipped": "folds on the sphere: try Relax, other poles or more cap layers",
@@ -92,12 +92,9 @@ class DMAP_PT_panel(bpy.types.Panel):
             layout.label(text=f"{run['stage']}: {100 * run['fraction']:.0f}%  (Esc cancels)", icon='TIME')
         else:
             op = layout.operator("dmap.map_domain", text="Map", icon='SPHERE')
-            for k, v in (("axis", s.axis), ("pole_source", s.pole_source), ("pole_group", s.pole_group),
-                         ("cap_layers", s.cap_layers), ("area_ratio", s.area_ratio), ("relax", s.relax),
-                         ("interior", s.interior), ("tet_edge_length", s.tet_edge_length),
-                         ("time_budget", s.time_budget),
-                         ("carry", s.carry if s.interior else "NONE"),
-                         ("carry_collection", s.carry_collection.name if s.carry_collection else "")):
+            opts = dict(props.options_from(s), carry=s.carry if s.interior else "NONE",
+                        carry_collection=s.carry_collection.name if s.carry_collection else "")
+            for k, v in opts.items():
                 setattr(op, k, v)
 
         box = layout.box()
