@@ -6,6 +6,9 @@ list, signed volumes, and a clean-up that splits interior edges joining two boun
 that every tet keeps at least one free vertex (a tet whose four corners all lie on the boundary
 is fixed by the boundary condition and could be inverted with nothing left to repair it).
 """
+import hashlib
+import os
+
 import numpy as np
 
 _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for positive tets
@@ -55,14 +58,12 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
     opts = dict(edge_length_fac=float(edge_length), stop_energy=float(stop_energy),
                 num_opt_iter=int(num_opt_iter), coarsen=bool(coarsen), simplify=bool(simplify),
                 num_threads=int(num_threads), epsilon=float(epsilon), optimize=bool(optimize))
-    import hashlib
     h = hashlib.sha1(V.tobytes() + T.tobytes() + repr(sorted(opts.items())).encode()).hexdigest()
     if h in _MEMO:
         X, tets = _MEMO[h]
         return X.copy(), tets.copy(), True
     path = None
     if cache_dir:
-        import os
         path = os.path.join(cache_dir, f"tets-{h[:20]}.npz")
         if os.path.exists(path):
             try:
@@ -87,7 +88,6 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
     _remember(h, X, tets)
     if path is not None:
         try:
-            import os
             os.makedirs(cache_dir, exist_ok=True)
             np.savez(path, X=X, tets=tets)
         except OSError:

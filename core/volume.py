@@ -211,7 +211,6 @@ def _solve(A, b, method="cg"):
 
 def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
     """Largest alpha = 2^-k <= 1 with every det(Y + alpha D) > margin*rest (vectorized check)."""
-    tets = E.tets
     while alpha >= min_alpha:
         J = det3(E.F(Y + alpha * D))
         if np.all(J > margin):
@@ -311,14 +310,9 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
     Returns (Y, info)."""
     t0 = time.perf_counter()
     n = X.shape[0]
-    free = ~boundary
     bidx = np.flatnonzero(boundary)
-    # rest shape scaled to the target volume so J ~ 1 is attainable
-    vol_rest = signed_volumes(X, tets).sum()
     Yt = X.copy(); Yt[bidx] = targets
-    vol_target = signed_volumes(Yt, tets).sum()   # = volume enclosed by the boundary targets
-    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
-    E = BarrierEnergy(X * s, tets, free)
+    E = rest_energy(X, tets, boundary, Yt)
     Y = (X if Y0 is None else Y0).astype(np.float64).copy()
     if not np.all(signed_volumes(Y, tets) > 0):
         raise ValueError("hyperelastic_map needs a valid (all positive) starting configuration")
