@@ -18,9 +18,11 @@ import scipy.sparse as sp
 from . import tetrahedra as tt
 from .queries import SurfaceLocator, TetLocator, winding_number
 from .truss import truss_map
+from . import volume
 from .volume import TimeBudgetExceeded, hyperelastic_map, rest_energy, untangle
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
+MIN_VOLUME_RATIO = 1e-3     # issue 10: no tet flatter than this share of its rest volume
 
 
 @dataclass
@@ -222,33 +224,45 @@ def _sphere_flips(S, F, c):
     return np.einsum("ij,ij->i", a, np.cross(b, d)) <= 0
 
 
-def repair_sphere_flips(S, F, c, R, bverts, max_rounds=200):
-    """Untangle flipped boundary triangles on the sphere by tangential smoothing (move a vertex
-    to the renormalized mean of its neighbours) on a neighbourhood of the flips that grows while
-    flips remain. Only vertices near flips move. Returns S, number of moved vertices."""
-    n = S.shape[0]
+def _boundary_adjacency(F, n):
     E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
-    A = ((A + A.T) > 0).astype(np.float64)
-    deg = np.asarray(A.sum(axis=1)).ravel()
+    return ((A + A.T) > 0).astype(np.float64)
+
+
+def _grow(A, mask, rings):
+    for _ in range(rings):
+        mask = mask | ((A @ mask.astype(np.float64)) > 0)
+    return mask
+
+
+def unfold_sphere(S, F, X, c, R, bverts, *, deadline=None, ring=2, max_rounds=5):
+    """Unfold the boundary triangles F that the transfer left flipped on the sphere (fTetWild's
+    boundary projected onto a crushed surface map folds where a thin limb is squeezed into a
+    tiny patch). Garanzha untangling of the cones (centre, triangle) (volume.cone_energy: a
+    cone is positive iff its triangle is) over the flipped triangles and `ring` rings around
+    them, the vertices there sliding on the sphere, the rest fixed; the ring doubles while
+    flips remain. Only vertices near flips move. Returns S, moved count, info."""
+    n = S.shape[0]
+    A = _boundary_adjacency(F, n)
+    Y = np.vstack([S, c])
     moved = np.zeros(n, bool)
-    ring = 1
-    for r in range(max_rounds):
-        flip = _sphere_flips(S, F, c)
+    info = {"rounds": 0, "flipped": int(_sphere_flips(S, F, c).sum())}
+    for _ in range(max_rounds):
+        flip = _sphere_flips(Y[:n], F, c)
         if not flip.any():
             break
         region = np.zeros(n, bool); region[F[flip].ravel()] = True
-        for _ in range(ring):
-            region |= (A @ region.astype(np.float64)) > 0
-        region &= bverts
-        for _ in range(5):
-            m = (A @ S) / np.maximum(deg, 1)[:, None]
-            u = m[region] - c
-            S[region] = c + R * u / np.linalg.norm(u, axis=1, keepdims=True)
-        moved |= region
-        if r % 10 == 9:
-            ring += 1
-    return S, int(moved.sum())
+        region = _grow(A, region, ring) & bverts
+        faces = F[region[F].any(axis=1)]
+        E = volume.cone_energy(X, faces, n, R, region)
+        sph = volume.Sphere(np.concatenate([region, [False]]), c, R)
+        Y, _ = untangle(E, Y, deadline=deadline, sphere=sph)
+        moved |= region & (np.linalg.norm(Y[:n] - S, axis=1) > 0)
+        info["rounds"] += 1
+        ring *= 2
+    info["flipped_after"] = int(_sphere_flips(Y[:n], F, c).sum())
+    return Y[:n], int(moved.sum()), info
 
 
 def _tri_quality(S, F):
@@ -346,52 +360,95 @@ def refine_around(X, tets, boundary, Y, ring=1):
     return X, tets, boundary, Y, int(len(ends))
 
 
-def repair_interior(X, tets, boundary, Y, *, deadline=None, progress=None, refinements=2,
-                    polish_iter=10):
-    """One repair of an interior map with inverted tets, boundary fixed where Y has it:
-    untangle (core.volume.untangle); where the inverted count stalls, refine around the tets
-    still inverted and go on untangling from the same state and eps; once no tet is inverted,
-    polish with the flip-free barrier Newton (lifts the smallest volume ratios).
-    Returns X, tets, boundary, Y, info. Raises TimeBudgetExceeded past `deadline`."""
+def _near(tets, bad, rings):
+    """Vertices of the tets `bad` and of `rings` vertex-rings of tets around them."""
+    v = np.zeros(tets.max() + 1, bool); v[tets[bad].ravel()] = True
+    for _ in range(rings):
+        v[tets[v[tets].any(axis=1)].ravel()] = True
+    return v
+
+
+def _ratios(X, Y, tets):
+    v0 = tt.signed_volumes(X, tets); v1 = tt.signed_volumes(Y, tets)
+    return (v1 / v0) / (v1.sum() / v0.sum())
+
+
+def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
+                    refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
+    """One repair of an interior map with inverted (or near-flat) tets.
+
+    Untangle (core.volume.untangle) with the boundary where Y has it. With sphere=(c, R,
+    boundary faces), the boundary is on that sphere: where the untangle stalls, the boundary
+    vertices near the tets still inverted slide on the sphere (volume.Sphere, no boundary
+    triangle may flip) and it goes on; without, it refines around them (refine_around). Then a
+    flip-free barrier polish (volume.polish) while any tet's volume ratio is below min_ratio,
+    sliding the boundary vertices near the flattest tets when on a sphere: with the boundary
+    fixed at a crushed surface map a tet under a triangle of 1e-9 of its area share cannot
+    reach 1e-3 of its volume share. Returns X, tets, boundary, Y, info; info["slid_vertices"]
+    counts the boundary vertices allowed to slide. Raises TimeBudgetExceeded past `deadline`."""
     t0 = time.perf_counter()
-    info = {"method": "untangle the truss map (Garanzha et al. 2021), local refinement where "
-                      "it stalls, barrier Newton polish",
-            "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0}
+    info = {"method": "untangle the truss map (Garanzha et al. 2021), the boundary sliding on "
+                      "the sphere where it stalls (else local refinement), barrier Newton polish"
+                      + (" with the boundary sliding near the flattest tets" if sphere else ""),
+            "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0,
+            "slid_vertices": 0, "untangled": True}
+    slid = np.zeros(X.shape[0], bool)
     eps, ring = None, 1
-    while True:
-        E = rest_energy(X, tets, boundary, Y)
-        Y, u = untangle(E, Y, eps=eps, deadline=deadline, progress=progress)
+    def energy(slide):
+        """Energy, the sphere (None: boundary fixed) and the configuration it works on."""
+        if not slide.any():
+            return rest_energy(X, tets, boundary, Y), None, Y
+        c, R, faces = sphere
+        E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces)
+        return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
+
+    while count_inverted(Y, tets) > 0:
+        if sphere is not None and info["rounds"] > 0:
+            slid |= _near(tets, tt.signed_volumes(Y, tets) <= 0, 2 * ring) & boundary
+        E, sph, Yw = energy(slid)
+        Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph)
+        Y = Yw[:X.shape[0]]
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
         info["untangled"] = u["untangled"]
+        eps = u["eps"]
+        if u["untangled"]:
+            break
+        if sphere is not None:
+            if sph is not None:
+                ring += 1
+            if ring > 3:
+                break
+            continue
         # refinement is for a few over-constrained tets; when many stay inverted the boundary
-        # itself leaves them no room (e.g. limbs crushed on the sphere by the surface map)
-        if (u["untangled"] or info["refinements"] >= refinements
-                or u["inverted"] > max(50, 0.01 * tets.shape[0])):
+        # itself leaves them no room
+        if info["refinements"] >= refinements or u["inverted"] > max(50, 0.01 * tets.shape[0]):
             break
         X, tets, boundary, Y, nnew = refine_around(X, tets, boundary, Y, ring)
         if nnew == 0:
             break
         # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
         info["refinements"] += 1; info["new_vertices"] += nnew
-        eps = u["eps"]
+        slid = np.concatenate([slid, np.zeros(nnew, bool)])
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
-        bidx = np.flatnonzero(boundary)
-        left = None if deadline is None else max(0.0, deadline - time.perf_counter())
         info["polish_iterations"] = 0
-        for _ in range(3):         # more polish while the worst tet is flatter than 1e-3
-            Y, pinfo = hyperelastic_map(X, tets, boundary, Y[bidx], Y0=Y, relax_iter=polish_iter,
-                                        time_limit=left)
-            info["polish_iterations"] += pinfo["iterations"]
-            left = None if deadline is None else deadline - time.perf_counter()
-            if volume_ratio_stats(X, Y, tets)[0] >= 1e-3 or (left is not None and left <= 0):
+        for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
+            if sphere is not None:
+                slid |= _near(tets, _ratios(X, Y, tets) < 10 * min_ratio, 2) & boundary
+            E, sph, Yw = energy(slid)
+            Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, deadline=deadline)
+            Y = Yw[:X.shape[0]]
+            info["polish_iterations"] += steps
+            if _ratios(X, Y, tets).min() >= min_ratio or (
+                    deadline is not None and time.perf_counter() > deadline):
                 break
+    info["slid_vertices"] = int(slid.sum())
     info["seconds"] = time.perf_counter() - t0
     return X, tets, boundary, Y, info
 
 
 def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, report=None,
-                 deadline=None, hyperelastic_options=None):
+                 deadline=None, hyperelastic_options=None, sphere=None):
     """Interior map of a tet mesh given boundary targets (positions of np.flatnonzero(boundary)).
     Exposed for tests without fTetWild. The repair may refine the mesh locally, so it returns
     (X, tets, boundary, Y, report)."""
@@ -409,7 +466,8 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     Y = Y_truss
     sec["hyperelastic"] = 0.0
     rep["hyperelastic_used"] = False
-    if interior == "hyperelastic" or (interior == "auto" and rep["inverted_truss"] > 0):
+    if interior == "hyperelastic" or (interior == "auto" and (
+            rep["inverted_truss"] > 0 or rep["min_volume_ratio_truss"] < MIN_VOLUME_RATIO)):
         t0 = time.perf_counter()
         if progress: progress("repair", 0.0)
         rep["hyperelastic_used"] = True
@@ -421,9 +479,9 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
             info["method"] = "incremental loading from identity, barrier Newton"
             if not info["boundary_reached"]:
                 Y = Y.copy(); Y[np.flatnonzero(boundary)] = targets
-        if count_inverted(Y, tets) > 0:
-            X, tets, boundary, Y, rinfo = repair_interior(X, tets, boundary, Y, deadline=deadline,
-                                                          progress=progress)
+        if count_inverted(Y, tets) > 0 or _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO:
+            X, tets, boundary, Y, rinfo = repair_interior(X, tets, boundary, Y, sphere=sphere,
+                                                          deadline=deadline, progress=progress)
             if interior == "hyperelastic":
                 info["repair_after"] = rinfo
             else:
@@ -509,7 +567,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     rep["boundary_flipped_before_repair"] = int(flips.sum())
     moved = 0
     if flips.any():
-        S, moved = repair_sphere_flips(S, bF, c, R, boundary)
+        S, moved, rep["boundary_unfold"] = unfold_sphere(S, bF, X, c, R, boundary,
+                                                         deadline=deadline)
     rep["boundary_repaired_vertices"] = moved
     rep["boundary_min_quality_before_smoothing"] = float(_tri_quality(S, bF).min())
     S, nsm, dsm = improve_sphere_slivers(S, bF, c, R, boundary)
@@ -530,7 +589,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
 
     try:
         X, tets, boundary, Y, rep = map_interior(X, tets, boundary, targets, interior=interior,
-                                                 progress=progress, report=rep, deadline=deadline)
+                                                 progress=progress, report=rep, deadline=deadline,
+                                                 sphere=(c, R, tt.boundary_faces(tets)))
     except TimeBudgetExceeded as e:
         raise over_budget("in the interior repair",
                           f" ({e}; the truss left {rep['inverted_truss']} inverted)") from None

@@ -41,17 +41,21 @@ def _cross_mat(v):
 
 
 class BarrierEnergy:
-    def __init__(self, X_rest, tets, free, kappa=KAPPA):
+    def __init__(self, X_rest, tets, free, kappa=KAPPA, Dm=None, weight=None):
+        """Dm: per-tet rest edge matrices (t,3,3), instead of the edges of X_rest's tets;
+        weight: per-tet factors on the rest volumes."""
         self.eps = None   # None: pure barrier; > 0: Garanzha et al. regularized J (untangling)
         self.tets = tets
-        Dm = _ds(X_rest, tets)
+        Dm = _ds(X_rest, tets) if Dm is None else Dm
         self.vol = det3(Dm) / 6.0
+        if weight is not None:
+            self.vol = self.vol * weight
         Bm = inv3(Dm)
         # dF/dx: F[:, j] = sum_v x_v M[v, j]
         self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
         self.Bm = Bm
         self.kappa = kappa
-        n = X_rest.shape[0]
+        n = free.shape[0]
         self.n = n
         # int32 index arrays: the 144-per-tet pattern arrays dominate memory at 1M tets
         dof = (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12).astype(np.int32)  # (t,12)
@@ -227,7 +231,7 @@ class TimeBudgetExceeded(RuntimeError):
 
 
 def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, stall=5,
-             inner=3, shrink=0.3):
+             inner=3, shrink=0.3, sphere=None):
     """Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov, "Foldover-free maps in 50 lines
     of code" (2021): minimize the energy with J replaced by chi(J, eps) = (J + sqrt(eps^2+J^2))/2
     (finite for inverted tets), boundary fixed, shrinking eps until every tet is positive.
@@ -239,10 +243,12 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     only 0.7 after a round whose line search was cut short (the configuration lags behind eps).
     A round is a few projected Newton steps at fixed eps.
 
+    sphere (a Sphere): its vertices slide on the sphere instead of staying fixed (E must treat
+    them as free), and no boundary triangle positive on the sphere may turn.
+
     Returns (Y, info) with info["untangled"], info["stalled"] (the inverted count did not fall
-    for `stall` rounds: over-constrained tets, the caller refines), info["eps"] to resume with.
+    for `stall` rounds), info["eps"] to resume with.
     Raises TimeBudgetExceeded past `deadline` (time.perf_counter() value)."""
-    n = Y.shape[0]
     J = det3(E.F(Y))
     inv0 = int((J <= 0).sum())
     if eps is None:
@@ -258,21 +264,19 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                 raise TimeBudgetExceeded(
                     f"{int((det3(E.F(Y)) <= 0).sum())} of {len(E.tets)} tets still inverted "
                     f"after {rnd} untangling rounds ({newton} Newton steps)")
-            g, H12 = E.grad_hess(Y)
+            D, gd = newton_direction(E, Y, sphere)
             newton += 1
-            di = _solve(E.assemble_free(H12), -g[E.fmask])
-            d = np.zeros(3 * n); d[E.fmask] = di
-            D = d.reshape(n, 3)
-            gd = float(np.dot(g[E.fmask], di))
             a, e0 = 1.0, E.energy(Y)
             while a > 1e-10:
-                en = E.energy(Y + a * D)
-                if en <= e0 + 1e-4 * a * gd:
-                    break
+                Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
+                if sphere is None or sphere.keeps_orientation(Y, Yn):
+                    en = E.energy(Yn)
+                    if en <= e0 + 1e-4 * a * gd:
+                        break
                 a *= 0.5
             else:
                 break
-            Y = Y + a * D
+            Y = Yn
             # leave as soon as nothing is inverted; stop inner work that no longer pays
             if det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0):
                 break
@@ -300,6 +304,123 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     E.eps = None
     info.update(newton_steps=newton, eps=float(eps), inverted=int((det3(E.F(Y)) <= 0).sum()))
     return Y, info
+
+
+class Sphere:
+    """Boundary vertices that slide on the sphere |y - c| = R while the interior is solved (the
+    issue-10 fix for crushed surface maps: a thin limb mapped to a patch of 1e-9 of its area
+    share leaves its tets no room with the boundary fixed). Newton works in each sliding
+    vertex's tangent plane (2 DOFs, orthonormal basis); a step is renormalised onto the sphere
+    (a retraction), so the vertices stay on it to rounding. `faces` (the boundary triangles)
+    that are positively oriented seen from c must stay so: the ball's boundary keeps being a
+    fold-free sphere map (faces=None: no such check, e.g. when E's cones already hold it)."""
+
+    def __init__(self, slide, c, R, faces=None):
+        self.slide = np.asarray(slide, bool)
+        self.idx = np.flatnonzero(self.slide)
+        self.c = np.asarray(c, np.float64)
+        self.R = float(R)
+        self.faces = None if faces is None else np.asarray(faces)
+
+    def orientation(self, Y):
+        a, b, d = (Y[self.faces[:, i]] - self.c for i in range(3))
+        return np.einsum("ij,ij->i", a, np.cross(b, d))
+
+    def keeps_orientation(self, Y0, Y1):
+        if self.faces is None:
+            return True
+        return not np.any((self.orientation(Y1) <= 0) & (self.orientation(Y0) > 0))
+
+    def basis(self, Y):
+        """Unit normals (s,3) and orthonormal tangent bases (s,3,2) at the sliding vertices."""
+        nrm = Y[self.idx] - self.c
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        e = np.zeros_like(nrm)
+        e[np.arange(len(nrm)), np.argmin(np.abs(nrm), axis=1)] = 1.0
+        t1 = e - np.einsum("ij,ij->i", e, nrm)[:, None] * nrm
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        return nrm, np.stack([t1, np.cross(nrm, t1)], axis=2)
+
+    def move(self, Y, D, a):
+        Z = Y + a * D
+        p = Z[self.idx] - self.c
+        Z[self.idx] = self.c + self.R * p / np.linalg.norm(p, axis=1, keepdims=True)
+        return Z
+
+
+def newton_direction(E, Y, sphere=None):
+    """Projected Newton direction (n,3) on E's free DOFs and its slope g.d. With a Sphere, the
+    sliding vertices (free in E) are reduced to their tangent planes, y = x + T u: the reduced
+    Hessian is P^T H P plus the retraction's curvature term max(0, -g.n/R) I_2 (the second-order
+    part of the renormalisation), solved by sparse Cholesky (linalg.spd_solver)."""
+    n = Y.shape[0]
+    g, H12 = E.grad_hess(Y)
+    A = E.assemble_free(H12)
+    gf = g[E.fmask]
+    if sphere is None:
+        di = _solve(A, -gf)
+        d = np.zeros(3 * n); d[E.fmask] = di
+        return d.reshape(n, 3), float(np.dot(gf, di))
+    from .linalg import spd_solver
+    mov = E.fmask.reshape(n, 3)[:, 0]
+    sl = sphere.slide & mov
+    width = np.where(sl, 2, 3) * mov
+    col0 = np.concatenate([[0], np.cumsum(width)])[:-1]
+    m = int(width.sum())
+    fv = np.flatnonzero(mov & ~sl)
+    rows = [E.fidx[3 * fv[:, None] + np.arange(3)].ravel()]
+    cols = [(col0[fv][:, None] + np.arange(3)).ravel()]
+    vals = [np.ones(3 * fv.size)]
+    nrm, Tb = sphere.basis(Y)
+    pos = np.full(n, -1); pos[sphere.idx] = np.arange(sphere.idx.size)
+    sv = np.flatnonzero(sl)
+    Ts = Tb[pos[sv]]                                               # (s,3,2)
+    rows.append(np.repeat(E.fidx[3 * sv[:, None] + np.arange(3)], 2, axis=1).ravel())
+    cols.append(np.tile(col0[sv][:, None] + np.arange(2), (1, 3)).ravel())
+    vals.append(Ts.reshape(-1))
+    P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(E.nf, m))
+    gr = P.T @ gf
+    Ar = (P.T @ A @ P).tocsr()
+    gv = g.reshape(n, 3)[sv]
+    curv = np.maximum(0.0, -np.einsum("ij,ij->i", gv, nrm[pos[sv]]) / sphere.R)
+    dg = np.zeros(m)
+    dg[(col0[sv][:, None] + np.arange(2)).ravel()] = np.repeat(curv, 2)
+    diag = Ar.diagonal()
+    dg += 1e-9 * (diag.mean() if diag.size else 1.0)
+    dr = spd_solver(Ar + sp.diags(dg))(-gr)
+    d = np.zeros(3 * n); d[E.fmask] = P @ dr
+    return d.reshape(n, 3), float(np.dot(gr, dr))
+
+
+def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
+    """Flip-free barrier Newton from a valid Y (every tet positive), boundary fixed or sliding:
+    the step is cut to keep every tet positive (and, sliding, every boundary triangle's
+    orientation on the sphere), then Armijo backtracking. Returns (Y, steps)."""
+    E.eps = None
+    e0 = E.energy(Y)
+    steps = 0
+    for _ in range(iters):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        D, gd = newton_direction(E, Y, sphere)
+        a = 1.0
+        while a > 1e-12:
+            Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
+            if sphere is None or sphere.keeps_orientation(Y, Yn):
+                en = E.energy(Yn)             # inf when a tet inverts
+                if en <= e0 + 1e-4 * a * gd:
+                    break
+            a *= 0.5
+        else:
+            break
+        Y = Yn
+        steps += 1
+        dec = (e0 - en) / max(abs(e0), 1e-300)
+        e0 = en
+        if dec < tol:
+            break
+    return Y, steps
 
 
 def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max_iter=200,
@@ -397,3 +518,46 @@ def rest_energy(X, tets, boundary, Y):
     vol_target = signed_volumes(Y, tets).sum()     # = volume enclosed by the boundary of Y
     s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
     return BarrierEnergy(X * s, tets, ~boundary)
+
+
+def _cone_rest(X, faces, R):
+    """Rest edge matrices of the cones (centre, triangle) over boundary triangles: the
+    triangle's shape in X, scaled so that all the triangles' area is the sphere's, at height R
+    above the apex."""
+    p = X[faces]
+    nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    s = np.sqrt(4.0 * np.pi * R * R / (0.5 * np.linalg.norm(nrm, axis=1).sum()))
+    apex = s * p.mean(axis=1) - R * nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    return np.stack([s * p[:, i] - apex for i in range(3)], axis=2)
+
+
+def _cones(faces, centre):
+    return np.concatenate([np.full((len(faces), 1), centre), faces], axis=1)
+
+
+def cone_energy(X, faces, n_vertices, R, movable):
+    """Barrier energy of the cones (centre, triangle) over boundary triangles on the sphere of
+    radius R (rest: _cone_rest): a cone is positive iff its triangle is positively oriented on
+    the sphere, so untangling them unfolds a sphere map. The centre is vertex n_vertices
+    (fixed)."""
+    return BarrierEnergy(None, _cones(faces, n_vertices), np.concatenate([movable, [False]]),
+                         Dm=_cone_rest(X, faces, R))
+
+
+CONE_WEIGHT = 0.1
+
+
+def sliding_energy(X, tets, boundary, Y, slide, R, faces, cone_weight=CONE_WEIGHT):
+    """rest_energy's barrier with the boundary vertices `slide` free (a Sphere keeps them on
+    it), plus the cones over the boundary triangles around them (weight cone_weight): their
+    barrier keeps those triangles positively oriented on the sphere, so the ball's boundary
+    stays a fold-free sphere map. Vertex n = len(X) is the centre: Y must be (n+1, 3)."""
+    n = X.shape[0]
+    vol_rest = signed_volumes(X, tets).sum()
+    vol_target = signed_volumes(Y, tets).sum()
+    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
+    f = faces[slide[faces].any(axis=1)]
+    allt = np.concatenate([tets, _cones(f, n)])
+    Dm = np.concatenate([_ds(X * s, tets), _cone_rest(X, f, R)])
+    w = np.concatenate([np.ones(len(tets)), np.full(len(f), cone_weight)])
+    return BarrierEnergy(None, allt, np.concatenate([~boundary | slide, [False]]), Dm=Dm, weight=w)
