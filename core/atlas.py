@@ -65,6 +65,69 @@ def chart_areas(uv):
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
 
 
+# ---- local repair of a chart that folds in a few places (the paper route's cheap fallback)
+
+def _kernel_centre(N):
+    """argmax over unit p of min_i N_i . p for unit ring normals N (k,3), and that value: > 0
+    exactly when the 1-ring's kernel on the sphere is non-empty. Exact: at the optimum at most
+    three constraints are active, so it is a normal, the bisector of two, or the point equidistant
+    from three; every candidate is evaluated at once."""
+    k = len(N)
+    i, j = np.triu_indices(k, 1)
+    cands = [N, N[i] + N[j]]
+    a, b, c = (x.ravel() for x in np.meshgrid(np.arange(k), np.arange(k), np.arange(k), indexing="ij"))
+    tri = (a < b) & (b < c)
+    M = np.stack([N[a[tri]], N[b[tri]], N[c[tri]]], axis=1)
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    if ok.any():
+        cands.append(np.linalg.solve(M[ok], np.ones((int(ok.sum()), 3, 1)))[:, :, 0])
+    C = np.concatenate(cands)
+    C /= np.maximum(np.linalg.norm(C, axis=1, keepdims=True), 1e-300)
+    val = (C @ N.T).min(axis=1)
+    best = int(np.argmax(val))
+    return C[best], float(val[best])
+
+
+def repair_folds(P, T, fixed, valid_det, rounds=2, max_moves=64):
+    """Move the vertices of the few chord triangles of a chart that fold on the sphere (det <=
+    valid_det) into the kernel of their 1-ring, one vertex after the other (Gauss-Seidel), to the
+    point of the kernel farthest from its bounding great circles. A move only changes the moved
+    vertex's star and leaves every triangle of that star facing outward when the kernel is not
+    empty, so it never creates a fold elsewhere. A second round also moves the neighbours of what
+    still folds. `fixed` vertices (the path, the poles) never move. Returns the repaired copy of P,
+    or None when folds remain after `rounds` or more than `max_moves` moves would be needed (then
+    the caller takes the fold-free start of core.embedding); a bounded number of small solves."""
+    P = P.copy()
+    n, m = len(P), len(T)
+    star = sp.csr_matrix((np.ones(3 * m), (T.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
+    keep = np.ones(n, dtype=bool); keep[fixed] = False
+
+    def det(t):
+        return np.einsum("ij,ij->i", P[T[t, 0]], np.cross(P[T[t, 1]], P[T[t, 2]]))
+
+    bad = np.flatnonzero(det(np.arange(m)) <= valid_det)
+    movers = np.unique(T[bad])
+    moves = 0
+    for _ in range(rounds):
+        movers = movers[keep[movers]]
+        moves += movers.size
+        if movers.size == 0 or moves > max_moves:
+            return None
+        for v in movers:
+            t = star.indices[star.indptr[v]:star.indptr[v + 1]]
+            c = np.argmax(T[t] == v, axis=1)
+            N = np.cross(P[T[t, (c + 1) % 3]], P[T[t, (c + 2) % 3]])
+            N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+            p, val = _kernel_centre(N)
+            if val > (N @ P[v]).min():       # never worse than where it is
+                P[v] = p
+        bad = np.flatnonzero(det(np.arange(m)) <= valid_det)
+        if bad.size == 0:
+            return P
+        movers = np.unique(T[np.unique(star[np.unique(T[bad])].indices)])
+    return None
+
+
 # ---- lat-long atlas of a fold-free sphere image (the hierarchical route, core.embedding)
 
 def _wrap(a):

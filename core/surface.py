@@ -316,15 +316,17 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     aw = _surface_area(V_in, T)
     center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
     south, north, frame = start["south"], start["north"], start["frame"]
-    if start["route"] != "paper":
+    if start["route"] == "hierarchical":
         P, nearest = _south_down(P, south, frame)
         north = north if poles is not None else nearest
     sphere = center + radius * P
-    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start["route"], south, north, frame)
+    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame)
     rep = dict(info)
     q = quality.sphere_quality(V_in, T, sphere, center, radius)
     rep.update(q)
-    rep["path"] = start["route"]     # 'paper' (the paper's chart) or 'hierarchical' (core.embedding)
+    # 'paper' (the paper's chart), 'paper+repair' (it, with the vertices of its few folds moved into
+    # their 1-ring kernels) or 'hierarchical' (core.embedding)
+    rep["path"] = start["route"]
     rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q)
     rep["relaxed"] = bool(relax)
     rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
@@ -365,15 +367,20 @@ def _check_options(area_ratio, material, relax_time, cap_layers):
 
 def _sphere_start(V, T, chart, pairs, material, prog):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
-    det > VALID_DET, else (folded or crushed, or no chart) the fold-free start of core.embedding,
+    det > VALID_DET; if a few fold, the chart with those vertices moved into the kernels of their
+    1-rings (atlas.repair_folds, milliseconds) when that leaves the sphere and the lat-long atlas
+    fold-free; else (many folds, crushed, or no chart) the fold-free start of core.embedding,
     once: no untangling per pole pair, no subdivided retries."""
-    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0)
+    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
         out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
+        out.update(phi=chart["phi"], theta=chart["theta"])
         det = quality.chord_orientation(out["paper_P"], T)
         out["folded"], out["inverted"] = int((det <= VALID_DET).sum()), int((det <= 0).sum())
         if out["folded"] == 0:
             out["P"] = out["paper_P"]
+        else:
+            _repair(out, T, chart)
         out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
     else:
         s, nn = pairs[0]
@@ -387,12 +394,32 @@ def _sphere_start(V, T, chart, pairs, material, prog):
     return out
 
 
-def _parts_and_atlas(P, T, chart, route, south, north, frame):
+def _repair(out, T, chart):
+    """Try the local repair of a folded chart; on success set out's P, phi, theta and route.
+    Measured against the fold-free start, from which the relaxation reaches the same quality:
+    hand (1 fold) 2 ms instead of 0.22 s, fandisk (1 fold) 3 ms instead of 0.52 s; on the oblong
+    (17 folds, an inverted patch) it fails in ~10 ms and the fold-free start is taken."""
+    path = chart["path"]
+    P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
+    if P is None:
+        return
+    moved = np.flatnonzero((P != out["paper_P"]).any(axis=1))
+    local = P[moved] @ chart["frame"].T
+    phi, theta = chart["phi"].copy(), chart["theta"].copy()
+    phi[moved] = np.arccos(np.clip(-local[:, 2], -1.0, 1.0))
+    theta[moved] = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
+    uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
+    if (atlas.chart_areas(uv) <= 0).any():     # the atlas must stay fold-free too
+        return
+    out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
+
+
+def _parts_and_atlas(P, T, chart, start, south, north, frame):
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
-    made the map; otherwise the dissection's parts (or the poles' stars) and a lat-long atlas of
+    (repaired or not) made the map; otherwise the dissection's parts (or the poles' stars) and a lat-long atlas of
     the sphere itself with its poles at S and N and its seam on mesh edges (atlas.sphere_atlas)."""
-    if route == "paper":
-        phi, theta = chart["phi"], chart["theta"]
+    if start["route"] != "hierarchical":
+        phi, theta = start["phi"], start["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
         return chart["labels"], chart["path"], phi, theta, uv, {}
     labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
@@ -408,11 +435,14 @@ def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q):
     else:
         rep = dict.fromkeys(q)
     ok = start["route"] == "paper"
+    fail = (f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
+            f"{start['inverted']} of them inverted)")
+    if start["repaired"]:
+        fail += f"; repaired locally by moving {start['repaired']} vertices into their 1-ring kernels"
     rep.update({
         "dissected": chart is not None or crushed > 0,
-        "failure": None if ok else (
-            f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
-            f"{start['inverted']} of them inverted)" if chart is not None else "; ".join(why[-2:])),
+        "failure": None if ok else (fail if chart is not None else "; ".join(why[-2:])),
         "folded_or_crushed": start["folded"] if chart is not None else crushed,
+        "repaired_vertices": start["repaired"],
         "flipped_before_untangle": start["folded"]})
     return rep

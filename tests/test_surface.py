@@ -279,3 +279,41 @@ def test_cone_with_fan_base(axis):
     V, T = _cone_with_ngon_base()
     m = core.map_surface(V, T, axis=axis)
     assert_valid_map(m, V)
+
+
+def test_chart_with_a_few_folds_is_repaired_locally():
+    # measured: the paper's chart of hand.off folds one chord triangle on the sphere; moving its 3
+    # vertices into their 1-ring kernels keeps the paper route, fold-free on sphere and atlas
+    V, T = read_mesh(MESHES / "good" / "hand.off")
+    for relax in (False, True):
+        m = core.map_surface(V, T, relax=relax)
+        assert_valid_map(m, V)
+        rep = m.report
+        assert rep["path"] == "paper+repair"
+        pm = rep["paper_map"]    # honest: the paper's own chart folded
+        assert pm["folded_or_crushed"] > 0 and pm["flipped"] > 0 and "repaired locally" in pm["failure"]
+        assert 0 < pm["repaired_vertices"] <= 10
+
+
+def test_repair_folds_moves_only_what_folds_and_fails_cleanly():
+    from core import atlas, quality
+    V, T = domains.icosphere_with_faces(1000, exact=True)
+    P = V / np.linalg.norm(V, axis=1, keepdims=True)
+    assert (quality.chord_orientation(P, T) > 0).all()
+    # push two non-adjacent vertices across their rings: their stars fold
+    Q = P.copy()
+    nb = {int(x) for x in T[(T == 0).any(axis=1)].ravel()}
+    far = next(v for v in range(1, len(P)) if v not in nb and P[v] @ P[0] < 0.5)
+    for v in (0, far):
+        ring = np.unique(T[(T == v).any(axis=1)])
+        Q[v] = Q[ring[ring != v][0]] * 2 - Q[v]
+        Q[v] /= np.linalg.norm(Q[v])
+    folded = quality.chord_orientation(Q, T) <= 1e-11
+    assert folded.sum() >= 2
+    R = atlas.repair_folds(Q, T, np.array([5]), 1e-11)
+    assert R is not None and (quality.chord_orientation(R, T) > 1e-11).all()
+    assert np.allclose(np.linalg.norm(R, axis=1), 1)
+    moved = np.flatnonzero((R != Q).any(axis=1))
+    assert set(moved.tolist()) <= set(np.unique(T[folded]).tolist())
+    # a fold among fixed vertices only cannot be repaired: None, for the caller's fallback
+    assert atlas.repair_folds(Q, T, np.unique(T[folded]), 1e-11) is None
