@@ -236,6 +236,57 @@ def _grow(A, mask, rings):
     return mask
 
 
+def _greedy_moves(Y, elems, movable, A, project=None, rounds=60, seed=0):
+    """Greedy clean-up of the few inversions Newton leaves where the map squeezes elements to
+    ~1e-10 of their volume share (the untangling stalls there: with J ~ -1e-11 its Hessian
+    spans ~30 orders of magnitude). elems are tets (positive = positive signed volume; cones
+    (centre, triangle) stand for triangles on a sphere). A movable vertex of an inverted
+    element tries, in order: the mean of its neighbours, then steps of 1, 0.3, 0.1, 0.03 and
+    0.01 of its mean edge length along the sum of its inverted elements' volume gradients
+    (off the plane they lie flat in); `project` maps a try back (e.g. onto the sphere). The
+    first try that lowers the number of inverted elements around it is kept. Moves are made
+    on an independent set (no two adjacent, so no element sees two moves), chosen by seeded
+    random priorities; vectorised per round."""
+    n = Y.shape[0]
+    deg = np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1)
+    rng = np.random.default_rng(seed)
+    ev = np.repeat(np.arange(len(elems)), 4); vv = elems.ravel()
+    Ar, Ac = A.nonzero()
+    for r in range(rounds):
+        bad = tt.signed_volumes(Y, elems) <= 0
+        if not bad.any():
+            break
+        cand = np.zeros(n, bool); cand[elems[bad].ravel()] = True
+        if r % 2:                     # every other round, their neighbours too
+            cand = _grow(A, cand, 1)
+        cand &= movable
+        pri = np.where(cand, rng.random(n) + 1.0, 0.0)
+        nb_max = np.asarray(A.multiply(pri[None, :]).max(axis=1).todense()).ravel()
+        win = np.flatnonzero(cand & (pri > nb_max))
+        if win.size == 0:
+            continue
+        # volume gradient of each inverted element at each corner: minus its face's normal
+        Fc = Y[elems[bad][:, tt._FACES]]                                  # (b,4,3,3)
+        grad = -np.cross(Fc[:, :, 1] - Fc[:, :, 0], Fc[:, :, 2] - Fc[:, :, 0])
+        G = np.zeros((n, 3))
+        np.add.at(G, elems[bad].ravel(), grad.reshape(-1, 3))
+        G = G[win] / np.maximum(np.linalg.norm(G[win], axis=1, keepdims=True), 1e-300)
+        mean = (A @ Y) / deg[:, None]
+        h = (np.bincount(Ar, np.linalg.norm(Y[Ar] - Y[Ac], axis=1), n) / deg)[win]
+        old = np.bincount(vv, bad[ev], n)[win]
+        done = np.zeros(win.size, bool)
+        for t in [None, 1.0, 0.3, 0.1, 0.03, 0.01]:
+            P = mean[win] if t is None else Y[win] + t * h[:, None] * G
+            if project is not None:
+                P = project(P)
+            Y2 = Y.copy(); Y2[win] = P
+            bad2 = tt.signed_volumes(Y2, elems) <= 0
+            ok = ~done & (np.bincount(vv, bad2[ev], n)[win] < old)
+            Y[win[ok]] = P[ok]
+            done |= ok
+    return Y
+
+
 def unfold_sphere(S, F, X, c, R, bverts, *, deadline=None, ring=2, max_rounds=5):
     """Unfold the boundary triangles F that the transfer left flipped on the sphere (fTetWild's
     boundary projected onto a crushed surface map folds where a thin limb is squeezed into a
@@ -261,8 +312,18 @@ def unfold_sphere(S, F, X, c, R, bverts, *, deadline=None, ring=2, max_rounds=5)
         moved |= region & (np.linalg.norm(Y[:n] - S, axis=1) > 0)
         info["rounds"] += 1
         ring *= 2
-    info["flipped_after"] = int(_sphere_flips(Y[:n], F, c).sum())
-    return Y[:n], int(moved.sum()), info
+    S1 = Y[:n]
+    left = _sphere_flips(S1, F, c)
+    info["flipped_after_untangle"] = int(left.sum())
+    if left.any():
+        Ac = sp.bmat([[A, None], [None, sp.csr_matrix((1, 1))]]).tocsr()
+        Yc = _greedy_moves(np.vstack([S1, c]), volume._cones(F, n), np.append(bverts, False), Ac,
+                           project=lambda P: c + R * (P - c) / np.linalg.norm(P - c, axis=1,
+                                                                              keepdims=True))
+        moved |= np.linalg.norm(Yc[:n] - S1, axis=1) > 0
+        S1 = Yc[:n]
+    info["flipped_after"] = int(_sphere_flips(S1, F, c).sum())
+    return S1, int(moved.sum()), info
 
 
 def _tri_quality(S, F):
@@ -402,9 +463,15 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces)
         return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
 
-    while count_inverted(Y, tets) > 0:
+    def flipped():
+        return np.zeros(0, bool) if sphere is None else _sphere_flips(Y, sphere[2], sphere[0])
+
+    if flipped().any():                # folds the unfolding left: slide those from the start
+        slid[sphere[2][flipped()].ravel()] = True
+    while count_inverted(Y, tets) > 0 or flipped().any():
         if sphere is not None and info["rounds"] > 0:
             slid |= _near(tets, tt.signed_volumes(Y, tets) <= 0, 2 * ring) & boundary
+            slid[sphere[2][flipped()].ravel()] = True
         E, sph, Yw = energy(slid)
         Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph)
         Y = Yw[:X.shape[0]]
@@ -429,6 +496,15 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
         info["refinements"] += 1; info["new_vertices"] += nnew
         slid = np.concatenate([slid, np.zeros(nnew, bool)])
+    if not info["untangled"]:
+        # the last few, in patches too crushed for Newton: greedy moves of interior vertices
+        n = X.shape[0]
+        Et = tt.edges_of(tets)
+        At = sp.coo_matrix((np.ones(len(Et)), (Et[:, 0], Et[:, 1])), shape=(n, n)).tocsr()
+        At = ((At + At.T) > 0).astype(np.float64)
+        Y = _greedy_moves(Y.copy(), tets, ~boundary, At)
+        info["untangled"] = count_inverted(Y, tets) == 0 and not flipped().any()
+        info["greedy_moves"] = True
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
         info["polish_iterations"] = 0
@@ -466,8 +542,10 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     Y = Y_truss
     sec["hyperelastic"] = 0.0
     rep["hyperelastic_used"] = False
+    flips = 0 if sphere is None else int(_sphere_flips(Y_truss, sphere[2], sphere[0]).sum())
     if interior == "hyperelastic" or (interior == "auto" and (
-            rep["inverted_truss"] > 0 or rep["min_volume_ratio_truss"] < MIN_VOLUME_RATIO)):
+            rep["inverted_truss"] > 0 or rep["min_volume_ratio_truss"] < MIN_VOLUME_RATIO
+            or flips > 0)):
         t0 = time.perf_counter()
         if progress: progress("repair", 0.0)
         rep["hyperelastic_used"] = True
@@ -479,7 +557,8 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
             info["method"] = "incremental loading from identity, barrier Newton"
             if not info["boundary_reached"]:
                 Y = Y.copy(); Y[np.flatnonzero(boundary)] = targets
-        if count_inverted(Y, tets) > 0 or _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO:
+        if (count_inverted(Y, tets) > 0 or _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO
+                or (sphere is not None and _sphere_flips(Y, sphere[2], sphere[0]).any())):
             X, tets, boundary, Y, rinfo = repair_interior(X, tets, boundary, Y, sphere=sphere,
                                                           deadline=deadline, progress=progress)
             if interior == "hyperelastic":
@@ -561,6 +640,7 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     bidx = np.flatnonzero(boundary)
     S_b, dist = transfer_boundary(surface, X, bidx)
     S = np.zeros_like(X); S[bidx] = S_b
+    bidx0, S_transfer = bidx, S_b.copy()
     rep["boundary_projection_max_distance"] = float(dist.max())
     c, R = surface.center, surface.radius
     flips = _sphere_flips(S, bF, c)
@@ -575,7 +655,7 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     rep["boundary_smoothed_vertices"] = nsm
     rep["boundary_smoothing_max_displacement"] = dsm        # relative to the sphere radius
     rep["boundary_min_quality"] = float(_tri_quality(S, bF).min())
-    rep["boundary_flipped"] = int(_sphere_flips(S, bF, c).sum())
+    rep["boundary_flipped_after_unfold"] = int(_sphere_flips(S, bF, c).sum())
     bedges = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1), axis=0)
     X, tets, boundary, nsplit = tt.split_boundary_spanning_edges(X, tets, boundary, bedges)
     rep["split_edges"] = int(nsplit)
@@ -600,6 +680,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
                "another tet_edge_length.")
         rep.setdefault("warnings", []).append(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    # the ball's own boundary (the repair may slide it): on the sphere and fold-free
+    rep["boundary_flipped"] = int(_sphere_flips(Y, tt.boundary_faces(tets), c).sum())
     rep["valid"] = bool(rep["inverted_final"] == 0 and rep["boundary_flipped"] == 0)
     rep["tets"] = int(tets.shape[0])
     rep["tet_vertices"] = int(X.shape[0])
@@ -611,11 +693,19 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     prog("queries", 0.0)
     dm._locators(); dm._surface_locator()
     sec["queries"] = time.perf_counter() - t0
-    # how far the ball map of the user's surface is from the surface map (boundary smoothing,
-    # fTetWild's remeshed boundary): max |to_ball(v) - sphere(v)| / R over the input vertices
+    # how far the ball's boundary is from the transferred surface map (unfolding, sliver
+    # smoothing, sliding): |ball - transferred| / R over the tet boundary vertices
+    slide = np.linalg.norm(Y[bidx0] - S_transfer, axis=1) / R
+    rep["boundary_slide"] = float(slide.max())
+    rep["boundary_slide_p95"] = float(np.percentile(slide, 95))
+    # how far the ball map of the user's surface is from the surface map: max |to_ball(v) -
+    # sphere(v)| / R over the input vertices inside the tets (fTetWild's boundary strays from
+    # the surface inside its envelope, so a vertex can sit in a tet whose other corners are
+    # interior: a thin limb reaches deep into the ball and its surface points with it)
     Q = dm.to_ball(surface.vertices)
     ok = np.all(np.isfinite(Q), axis=1)
-    rep["surface_map_deviation"] = float(np.linalg.norm(Q[ok] - surface.sphere[ok], axis=1).max()
-                                         / surface.radius) if ok.any() else float("nan")
+    dev = np.linalg.norm(Q[ok] - surface.sphere[ok], axis=1) / surface.radius
+    rep["surface_map_deviation"] = float(dev.max()) if ok.any() else float("nan")
+    rep["surface_map_deviation_p95"] = float(np.percentile(dev, 95)) if ok.any() else float("nan")
     prog("done", 1.0)
     return dm

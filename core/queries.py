@@ -7,6 +7,8 @@
   DomainMap.to_ball / from_ball.
 All vectorized over query points.
 """
+import itertools
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -121,7 +123,7 @@ class TetLocator:
         self.rad = float(np.max(np.linalg.norm(self.X[self.tets] - cent[:, None], axis=2)))
         self.scale = float(np.ptp(self.X, axis=0).max())
 
-    def locate(self, P, tol=1e-10, loose_tol=1e-7, k=8, kmax=512):
+    def locate(self, P, tol=1e-10, loose_tol=1e-7, k=8, kmax=32):
         """(tet index or -1, barycentrics). A point on a face shared by very skinny tets can
         miss every tet by rounding at `tol`; such points take their best candidate if it is
         within `loose_tol` (true outside points miss by far more)."""
@@ -153,23 +155,29 @@ class TetLocator:
             exhausted = (~valid).any(axis=1) | (kk >= nt) | (kk >= kmax)
             todo = todo[~hit & ~exhausted]
             k *= 4
-        # rare stragglers (a point in a long skinny tet whose centroid is beyond the kmax nearest,
-        # as in strongly distorted ball meshes): exact search among tets whose box holds them
+        # stragglers (a point in a long skinny tet whose centroid is beyond the kmax nearest, as
+        # in strongly distorted ball meshes, or a point just outside the mesh): every tet that
+        # holds a point has its centroid within `rad` of it, so test all of those at once
+        # (a per-point loop here took 3.4 s for the 11k octopus vertices outside its tets)
         miss = np.flatnonzero(finite & (best_s < -tol))
         if miss.size:
-            if not hasattr(self, "_bb"):
-                xt = self.X[self.tets]
-                self._bb = (xt.min(axis=1), xt.max(axis=1))
-            lo, hi = self._bb
-            for i in miss:
-                cand = np.flatnonzero(np.all((lo <= P[i] + tol * self.scale) & (P[i] - tol * self.scale <= hi), axis=1))
-                if cand.size == 0:
-                    continue
-                lam = np.einsum("jab,jb->ja", self.Dinv[cand], P[i] - self.x0[cand])
-                bary = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
-                j = int(np.argmax(bary.min(axis=1)))
-                if bary[j].min() > best_s[i]:
-                    best_s[i], best_t[i], best_b[i] = bary[j].min(), cand[j], bary[j]
+            lists = self.tree.query_ball_point(P[miss], r=self.rad * 1.0001 + 1e-300)
+            cnt = np.fromiter((len(x) for x in lists), np.int64, miss.size)
+            if cnt.sum():
+                cand = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
+                own = np.repeat(np.arange(miss.size), cnt)
+                sc = np.empty(cand.size); bb = np.empty((cand.size, 4))
+                for s0 in range(0, cand.size, 1 << 20):      # chunks bound the memory
+                    cs, os_ = cand[s0:s0 + (1 << 20)], own[s0:s0 + (1 << 20)]
+                    lam = np.einsum("jab,jb->ja", self.Dinv[cs], P[miss[os_]] - self.x0[cs])
+                    bb[s0:s0 + cs.size] = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+                    sc[s0:s0 + cs.size] = bb[s0:s0 + cs.size].min(axis=1)
+                order = np.lexsort((-sc, own))                # per point, best candidate first
+                first = order[np.concatenate([[0], np.cumsum(cnt[cnt > 0])[:-1]])]
+                pts = miss[own[first]]
+                better = sc[first] > best_s[pts]
+                pts, first = pts[better], first[better]
+                best_s[pts], best_t[pts], best_b[pts] = sc[first], cand[first], bb[first]
         ok = best_s >= -loose_tol
         t_out[ok] = best_t[ok]; b_out[ok] = best_b[ok]
         return t_out, b_out

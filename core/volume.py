@@ -224,6 +224,7 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
 
 
 EPS_FLOOR = 0.1
+EPS_MIN = 1e-4
 
 
 class TimeBudgetExceeded(RuntimeError):
@@ -266,7 +267,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                     f"after {rnd} untangling rounds ({newton} Newton steps)")
             D, gd = newton_direction(E, Y, sphere)
             newton += 1
-            a, e0 = 1.0, E.energy(Y)
+            a, e0 = 1.0 if sphere is None else sphere.max_step(D), E.energy(Y)
             while a > 1e-10:
                 Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
                 if sphere is None or sphere.keeps_orientation(Y, Yn):
@@ -299,7 +300,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
         # never far below the worst inversion: with eps << |J_min| the regularized energy of
         # the still-inverted tets explodes and Newton stalls (measured on a quadruped: eps at
         # 1e-10 and 917 tets stuck inverted)
-        eps = max(eps * (shrink if a >= 0.25 else 0.7), EPS_FLOOR * max(-float(J.min()), 0.0), 1e-10)
+        eps = max(eps * (shrink if a >= 0.25 else 0.7), EPS_FLOOR * max(-float(J.min()), 0.0), EPS_MIN)
         E.eps = eps
     E.eps = None
     info.update(newton_steps=newton, eps=float(eps), inverted=int((det3(E.F(Y)) <= 0).sum()))
@@ -340,6 +341,13 @@ class Sphere:
         t1 = e - np.einsum("ij,ij->i", e, nrm)[:, None] * nrm
         t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
         return nrm, np.stack([t1, np.cross(nrm, t1)], axis=2)
+
+    def max_step(self, D, cap=0.05):
+        """Largest step <= 1 along D that moves no sliding vertex by more than cap * R in its
+        tangent plane: a trust region, since a long tangent step could carry a vertex across
+        the sphere (measured: cones untangling to J ~ -1e4, the triangulation turned over)."""
+        m = float(np.linalg.norm(D[self.idx], axis=1).max()) if self.idx.size else 0.0
+        return min(1.0, cap * self.R / m) if m > 0 else 1.0
 
     def move(self, Y, D, a):
         Z = Y + a * D
@@ -387,8 +395,17 @@ def newton_direction(E, Y, sphere=None):
     dg = np.zeros(m)
     dg[(col0[sv][:, None] + np.arange(2)).ravel()] = np.repeat(curv, 2)
     diag = Ar.diagonal()
-    dg += 1e-9 * (diag.mean() if diag.size else 1.0)
-    dr = spd_solver(Ar + sp.diags(dg))(-gr)
+    scale = diag.mean() if diag.size else 1.0
+    for shift in (1e-9, 1e-6, 1e-3):
+        try:       # a projected Hessian is PSD; rounding on a huge range of scales may not be
+            dr = spd_solver(Ar + sp.diags(dg + shift * scale))(-gr)
+            break
+        except ValueError:
+            continue
+    else:
+        dr = solve_spd(Ar + sp.diags(dg + 1e-3 * scale), -gr, rtol=1e-6)
+    if not np.all(np.isfinite(dr)):
+        dr = -gr / np.maximum(diag + dg, 1e-300)      # a diagonally scaled gradient step
     d = np.zeros(3 * n); d[E.fmask] = P @ dr
     return d.reshape(n, 3), float(np.dot(gr, dr))
 
@@ -404,7 +421,7 @@ def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
         if deadline is not None and time.perf_counter() > deadline:
             break
         D, gd = newton_direction(E, Y, sphere)
-        a = 1.0
+        a = 1.0 if sphere is None else sphere.max_step(D)
         while a > 1e-12:
             Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
             if sphere is None or sphere.keeps_orientation(Y, Yn):
@@ -523,7 +540,9 @@ def rest_energy(X, tets, boundary, Y):
 def _cone_rest(X, faces, R):
     """Rest edge matrices of the cones (centre, triangle) over boundary triangles: the
     triangle's shape in X, scaled so that all the triangles' area is the sphere's, at height R
-    above the apex."""
+    above the apex. (Measured: scaling each to its current local area on the sphere instead
+    conditions the crushed patches better but let the unfolding run away elsewhere, the
+    octopus's boundary turning over.)"""
     p = X[faces]
     nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     s = np.sqrt(4.0 * np.pi * R * R / (0.5 * np.linalg.norm(nrm, axis=1).sum()))

@@ -346,3 +346,36 @@ def test_noisy_sphere_within_budget_or_clear_error():
         return
     assert dm.report["valid"] and dm.report["inverted_final"] == 0
     assert count_inverted(dm.ball, dm.tets) == 0 and dm.report["min_volume_ratio"] >= 1e-3
+
+
+def _creature(name):
+    with np.load(os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "creatures",
+                              name + ".npz")) as z:
+        return z["vertices"].astype(np.float64), z["triangles"].astype(np.int64)
+
+
+def test_creature_interior_valid():
+    # a Skin-modifier quadruped: the surface map squeezes its thin legs, horns and tail, so
+    # the transferred tet boundary folds on the sphere and, with the boundary fixed there,
+    # tets stayed inverted (issue 10: 1003 on the bench quadruped). The boundary is unfolded
+    # and slides on the sphere where needed: 0 inverted, no near-flat tet, a fold-free boundary
+    V, T = _creature("quadruped_small")
+    dm = core.map_domain(V, T, tet_edge_length=0.08, tet_cache_dir=TET_CACHE)
+    rep, s = dm.report, dm.surface
+    assert rep["boundary_flipped_before_repair"] > 0 and rep["inverted_truss"] > 0
+    assert rep["valid"] and rep["inverted_final"] == 0
+    assert np.all(_vol(dm.ball, dm.tets) > 0) and np.all(_vol(dm.tet_vertices, dm.tets) > 0)
+    assert rep["min_volume_ratio"] >= 1e-3
+    bF = boundary_faces(dm.tets)
+    bv = np.unique(bF)
+    assert np.all(np.abs(np.linalg.norm(dm.ball[bv] - s.center, axis=1) - s.radius) < 1e-9 * s.radius)
+    a, b, c = (dm.ball[bF[:, i]] - s.center for i in range(3))
+    assert np.all(np.einsum("ij,ij->i", a, np.cross(b, c)) > 0)
+    iv = np.setdiff1d(np.arange(dm.ball.shape[0]), bv)
+    assert np.all(np.linalg.norm(dm.ball[iv] - s.center, axis=1) < s.radius)
+    # how far the ball's boundary left the transferred surface map is reported, not hidden
+    assert 0 < rep["boundary_slide"] < 2.0 and rep["boundary_slide_p95"] <= rep["boundary_slide"]
+    assert np.isfinite(rep["surface_map_deviation"])
+    # queries work through the repaired interior
+    P = _interior_points(dm, 200)
+    assert np.abs(dm.from_ball(dm.to_ball(P)) - P).max() <= 1e-9 * np.ptp(dm.tet_vertices, axis=0).max()
