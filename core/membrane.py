@@ -96,6 +96,11 @@ def _plane_terms(X, T, B, A, C10, C01, want_hess):
     energy = float((A * W).sum())
     if not want_hess:
         return energy, gF, None
+    # as on the sphere (newton_sphere): with the barrier's exact curvature a Newton step grows a
+    # crushed triangle's J by only 4/3 and the energy of a Tutte start halves per step (measured on
+    # every mesh); a third of it doubles J. Measured at the 15-step cap: maze fine 2281 -> 6.1,
+    # bunny 22008 -> 333, and the relaxation on the sphere then takes 10 steps instead of 19 (maze fine)
+    WJJ = np.where(J < 1, WJJ / 3, WJJ)
     return energy, gF, _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ)
 
 
