@@ -65,13 +65,22 @@ class ElementAssembly:
         self.indices[self.perm] = (b * bcol[:, None] + c_.ravel()[None, :]).ravel()
         self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
         self.n, self.b, self.nblocks = n, b, uk.size
+        self.block_rows, self.block_cols = uk // n, bcol   # vertex pair of each block
         # block sums as one sparse product (faster than a bincount per entry of the block)
         self.S = sp.csr_matrix((np.ones(inv.size), (inv.ravel(), np.flatnonzero(ok))),
                                shape=(uk.size, ok.size))
 
     def __call__(self, H):
         b = self.b
-        blocks = H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b)
+        return self.from_blocks(H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b))
+
+    def from_blocks(self, blocks, extra=None):
+        """The same from per-triangle blocks laid out (triangle, row corner, column corner) x
+        (r, c) as a (9m, b*b) array, plus `extra` (nblocks, b*b) added per vertex pair."""
+        b = self.b
+        summed = self.S @ blocks
+        if extra is not None:
+            summed += extra
         data = np.empty(self.nblocks * b * b)
-        data[self.perm] = (self.S @ blocks).ravel()
+        data[self.perm] = summed.ravel()
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))

@@ -244,12 +244,15 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
-def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True):
-    """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P."""
+def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
+    """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P. With `grad`,
+    `keep` (a dict) receives s and the corners' cross products for the Hessian (newton_sphere)."""
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
-    E = np.stack([p1 - p0, p2 - p0], axis=2)          # (m,3,2)
-    F = E @ B                                         # (m,3,2)
-    s = (F * F).sum(axis=(1, 2))
+    e1, e2 = p1 - p0, p2 - p0
+    # F = [e1 e2] B column by column (a batched (m,3,2)@(m,2,2) matmul was 3x slower)
+    f0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
+    f1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
+    s = (f0 * f0).sum(axis=1) + (f1 * f1).sum(axis=1)
     c12 = np.cross(p1, p2)
     det = np.einsum("ij,ij->i", p0, c12)
     J = det / (2 * A)
@@ -260,12 +263,16 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True):
     if not grad:
         return energy, None, J
     c20, c01 = np.cross(p2, p0), np.cross(p0, p1)
-    dsdE = 2 * F @ B.transpose(0, 2, 1)               # (m,3,2)
+    # ds/d[e1 e2] = 2 F B^T
+    d1 = 2 * (f0 * B[:, 0, 0, None] + f1 * B[:, 0, 1, None])
+    d2 = 2 * (f0 * B[:, 1, 0, None] + f1 * B[:, 1, 1, None])
     gs = (A * Ws)[:, None]
-    gj = (A * WJ / (2 * A))[:, None]
-    g1 = gs * dsdE[:, :, 0] + gj * c20
-    g2 = gs * dsdE[:, :, 1] + gj * c01
-    g0 = -gs * (dsdE[:, :, 0] + dsdE[:, :, 1]) + gj * c12
+    gj = (WJ / 2)[:, None]
+    g1 = gs * d1 + gj * c20
+    g2 = gs * d2 + gj * c01
+    g0 = -gs * (d1 + d2) + gj * c12
+    if keep is not None:
+        keep.update(s=s, c=(c12, c20, c01))
     n = P.shape[0]
     if scatter is None:
         scatter = _scatter(n, T)
@@ -343,7 +350,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     n, m = P.shape[0], T.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad)
+    keep = {}    # s and the cross products at the current point, for the Hessian
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep)
     e, g, J = terms(P)
     info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
                 time_budget=time_budget)
@@ -356,29 +364,31 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     info["time_budget"] = time_budget
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
-    K6 = np.repeat(np.repeat(K3, 2, axis=1), 2, axis=2)                    # (m,6,6) (corner, comp)
     assemble = ElementAssembly(T, n, 2)
+    br, bc = assemble.block_rows, assemble.block_cols
     h = np.sqrt(A.mean())
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
-        p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
-        dJ = np.stack([np.cross(p1, p2), np.cross(p2, p0), np.cross(p0, p1)], axis=1) / (2 * A)[:, None, None]
-        s = ((np.stack([p1 - p0, p2 - p0], axis=2) @ B) ** 2).sum(axis=(1, 2))
-        Jc = np.einsum("ij,ij->i", p0, dJ[:, 0])           # = det / (2A)
-        _, Ws, _, _, WJJ = _dW(s, Jc, C10, C01)
-        Q = _tangent_basis(P)                               # (n,3,2)
-        Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
-        QT = Q[T]                                           # (m, corner, xyz, comp)
-        Qm = QT.transpose(0, 2, 1, 3).reshape(m, 3, 6)      # [xyz, (corner, comp)]
-        qJ = np.einsum("maki,mak->mai", QT, dJ).reshape(m, 6)
+        _, Ws, _, _, WJJ = _dW(keep["s"], J, C10, C01)
         # the barrier's exact curvature (6 C10 J^-4 for J^-2) lets a Newton step grow a crushed
         # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
         # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
-        WJJ = np.where(Jc < 1, WJJ / 3, WJJ)
-        H = (2 * A * Ws)[:, None, None] * K6 * (Qm.transpose(0, 2, 1) @ Qm) \
-            + (A * WJJ)[:, None, None] * (qJ[:, :, None] * qJ[:, None, :])
-        Kmat = assemble(H)
+        WJJ = np.where(J < 1, WJJ / 3, WJJ)
+        Q = _tangent_basis(P)                               # (n,3,2)
+        Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
+        # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
+        qJ = np.empty((m, 3, 2))
+        for a, c in enumerate(keep["c"]):
+            qJ[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
+            qJ[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
+        qJ *= (np.sqrt(A * WJJ) / (2 * A))[:, None, None]
+        Hb = qJ[:, :, None, :, None] * qJ[:, None, :, None, :]   # (m, a, b, i, j)
+        # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
+        # then one 2x2 frame product per pair (4x fewer than per triangle corner pair)
+        kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
+        QQ = np.stack([np.einsum("ij,ij->i", Q[br, :, i], Q[bc, :, j]) for i in (0, 1) for j in (0, 1)], axis=1)
+        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ)
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
         def lifted(v, Q0=Q0, Q1=Q1):
