@@ -285,12 +285,34 @@ def _scatter(n, T):
     return sp.csr_matrix((np.ones(3 * m), (T.T.ravel(), np.arange(3 * m))), shape=(n, 3 * m))
 
 
-def _sphere_line_search(P, D, max_move, e, dec, terms):
+def _det_along(P, D, T, c):
+    """Coefficients (4, m) of the cubic det[p0 + t d0, p1 + t d1, p2 + t d2] in t (the normalising
+    retraction does not change its sign); c = the corners' cross products at P (p1xp2, p2xp0, p0xp1)."""
+    p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+    d0, d1, d2 = D[T[:, 0]], D[T[:, 1]], D[T[:, 2]]
+    dot = lambda u, v: np.einsum("ij,ij->i", u, v)
+    x12 = np.cross(d1, d2)
+    return np.stack([dot(p0, c[0]), dot(d0, c[0]) + dot(d1, c[1]) + dot(d2, c[2]),
+                     dot(p0, x12) + dot(p1, np.cross(d2, d0)) + dot(p2, np.cross(d0, d1)), dot(d0, x12)])
+
+
+def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
     """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
-    energy, so accepted points are fold-free. Returns (P, energy, grad, J) or None."""
+    energy, so accepted points are fold-free. With T and the cross products at P, trials that the
+    cubic det along the step shows folded are skipped without an energy evaluation (measured: most
+    rejected trials on the bunny). Returns (P, energy, grad, J) or None."""
     t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
+    cubic = None
+    if T is not None:
+        c = _det_along(P, D, T, cross)
+        risky = np.abs(c[1]) * t + np.abs(c[2]) * t * t + np.abs(c[3]) * t ** 3 >= c[0]
+        cubic = c[:, risky]
     while t >= 1e-14:
+        if cubic is not None and cubic.shape[1] and \
+                (cubic[0] + t * (cubic[1] + t * (cubic[2] + t * cubic[3])) <= 0).any():
+            t *= 0.5
+            continue
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
         en = terms(Pn, False)[0]          # the gradient only at the accepted point
@@ -403,7 +425,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             d = -M.matvec(gt); dec = float(gt @ d)
         d = d.reshape(n, 2)
         # a step may move a vertex 8 rest edges: 2 (as before) cost the bunny 20% more energy at 30 steps
-        found = _sphere_line_search(P, Q0 * d[:, :1] + Q1 * d[:, 1:], 8.0 * h, e, dec, terms)
+        found = _sphere_line_search(P, Q0 * d[:, :1] + Q1 * d[:, 1:], 8.0 * h, e, dec, terms,
+                                    T, keep["c"])
         if found is None:
             stopped = "no descent"
             break
