@@ -83,10 +83,15 @@ def _grad_op(B):
 
 
 def _plane_terms(X, T, B, A, C10, C01, want_hess):
-    E = np.stack([X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]], axis=2)  # (m,2,2) columns = edges
-    F = E @ B
-    f = F.reshape(-1, 4)
-    J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+    """(energy, dW/dF (m,4), projected Hessian) of the plane energy at X; without `want_hess` the
+    third item is a function that computes the Hessian later (the line search needs it only at
+    the accepted point, and then without evaluating the energy again)."""
+    e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
+    # F = [e1 e2] B column by column (3x faster than a batched (m,2,2) matmul); f = vec F row-major
+    c0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
+    c1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
+    f = np.stack([c0[:, 0], c1[:, 0], c0[:, 1], c1[:, 1]], axis=1)
+    J = f[:, 0] * f[:, 3] - f[:, 1] * f[:, 2]
     if (J <= 0).any():
         return np.inf, None, None
     s = (f * f).sum(axis=1)
@@ -94,14 +99,12 @@ def _plane_terms(X, T, B, A, C10, C01, want_hess):
     g = np.stack([f[:, 3], -f[:, 2], -f[:, 1], f[:, 0]], axis=1)
     gF = (2 * Ws)[:, None] * f + WJ[:, None] * g
     energy = float((A * W).sum())
-    if not want_hess:
-        return energy, gF, None
     # as on the sphere (newton_sphere): with the barrier's exact curvature a Newton step grows a
     # crushed triangle's J by only 4/3 and the energy of a Tutte start halves per step (measured on
     # every mesh); a third of it doubles J. Measured at the 15-step cap: maze fine 2281 -> 6.1,
     # bunny 22008 -> 333, and the relaxation on the sphere then takes 10 steps instead of 19 (maze fine)
-    WJJ = np.where(J < 1, WJJ / 3, WJJ)
-    return energy, gF, _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ)
+    hess = lambda: _projected_hessian(f, s, J, Ws, WJ, WsJ, np.where(J < 1, WJJ / 3, WJJ))
+    return energy, gF, (hess() if want_hess else hess)
 
 
 _S2 = 1 / np.sqrt(2)
@@ -201,13 +204,13 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
         while True:   # the projected Hessian only at the accepted point
             Xn = X + t * D
-            en = _plane_terms(Xn, T, B, A, C10, C01, False)[0]
+            en, gFn, hess = _plane_terms(Xn, T, B, A, C10, C01, False)
             if en <= e + 1e-4 * t * dec or t < 1e-12:
                 break
             t *= 0.5
         if not np.isfinite(en) or en > e:
             break
-        en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True)
+        Hn = hess()
         rel = (e - en) / max(abs(e), 1e-30)
         X, e, gF, H = Xn, en, gFn, Hn
         energies.append(e)
