@@ -15,6 +15,7 @@ Each case runs in its own subprocess (ru_maxrss is that case's peak).
 
     python bench/domain.py            # everything (about 5-8 min on 2 quiet cores)
     python bench/domain.py --quick    # the issue's table and the path only
+    python bench/domain.py --shape octopus [--shape maze7 ...]   # only these rows of the table
 """
 import argparse
 import glob
@@ -83,6 +84,12 @@ def case_map(shape, options=None, repeat=1):
            "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
            "min_vr": r["min_volume_ratio"], "min_vr_truss": r["min_volume_ratio_truss"],
            "valid": r["valid"], "surface_map_deviation": r["surface_map_deviation"],
+           "surface_map_deviation_p95": r["surface_map_deviation_p95"],
+           "boundary_slide": r["boundary_slide"], "boundary_slide_p95": r["boundary_slide_p95"],
+           "flipped_transfer": r["boundary_flipped_before_repair"],
+           "slid": r.get("hyperelastic", {}).get("slid_vertices", 0),
+           "boundary_vertices": r["boundary_vertices"],
+           "unfold": r["seconds"].get("boundary_transfer", 0.0),
            "refinements": r.get("hyperelastic", {}).get("refinements", 0),
            "rss_mb": _rss_mb()}
     if repeat > 1:
@@ -194,6 +201,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--case")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--shape", action="append", choices=SHAPES + ["revolution"],
+                    help="only the issue table's row for this shape (repeatable)")
     a = ap.parse_args()
     if a.case:
         c = json.loads(a.case)
@@ -204,15 +213,22 @@ def main():
         return
     print("Inside mapping benchmark (issue 10), default options of map_domain "
           f"({os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '1')})\n")
-    rows = [_run({"kind": "map", "shape": s}) for s in SHAPES]
+    rows = [_run({"kind": "map", "shape": s}) for s in (a.shape or SHAPES)]
     _table(rows)
     for r in rows:
         if "error" not in r:
             print(f"  {r['shape']}: {r['triangles']} triangles, truss min volume ratio "
-                  f"{r['min_vr_truss']:.3g}, refinements {r['refinements']}, ball map of the surface "
-                  f"vs surface map: max {r['surface_map_deviation']:.3g} R, valid {r['valid']}, "
-                  f"peak RSS {r['rss_mb']:.0f} MB")
+                  f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
+                  f"boundary transfer + unfolding {r['unfold']:.1f} s "
+                  f"({r['flipped_transfer']} boundary triangles folded by the transfer); "
+                  f"{r['slid']} of {r['boundary_vertices']} boundary vertices slid; the ball's "
+                  f"boundary vs the transferred surface map: max {r['boundary_slide']:.3g} R, "
+                  f"p95 {r['boundary_slide_p95']:.3g} R; to_ball of the input vertices vs the "
+                  f"surface map: max {r['surface_map_deviation']:.3g} R, p95 "
+                  f"{r['surface_map_deviation_p95']:.3g} R")
     print(TARGETS)
+    if a.shape:
+        return
     if not a.quick:
         print("\nfTetWild's knobs (maze7 and the paper's surface of revolution): tets, fTetWild "
               "time, and the repair they cause (defaults: stop_energy 10, num_opt_iter 80, no "

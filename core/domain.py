@@ -23,6 +23,9 @@ from .volume import TimeBudgetExceeded, hyperelastic_map, rest_energy, untangle
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 MIN_VOLUME_RATIO = 1e-3     # issue 10: no tet flatter than this share of its rest volume
+LOCAL_RINGS = 3      # the repair moves the vertices this many tet-rings around the bad tets
+POLISH_BELOW = 0.05  # the polish works around the tets flatter than this volume ratio
+STALL = 10         # unfolding: its trust region lets the fold count rise for a while first
 
 
 @dataclass
@@ -308,7 +311,7 @@ def unfold_sphere(S, F, X, c, R, bverts, *, deadline=None, ring=2, max_rounds=5)
         faces = F[region[F].any(axis=1)]
         E = volume.cone_energy(X, faces, n, R, region)
         sph = volume.Sphere(np.concatenate([region, [False]]), c, R)
-        Y, _ = untangle(E, Y, deadline=deadline, sphere=sph)
+        Y, _ = untangle(E, Y, deadline=deadline, sphere=sph, stall=STALL)
         moved |= region & (np.linalg.norm(Y[:n] - S, axis=1) > 0)
         info["rounds"] += 1
         ring *= 2
@@ -454,13 +457,14 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
             "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0,
             "slid_vertices": 0, "untangled": True}
     slid = np.zeros(X.shape[0], bool)
-    eps, ring = None, 1
-    def energy(slide):
+    eps, ring, rings = None, 1, LOCAL_RINGS
+
+    def energy(slide, free):
         """Energy, the sphere (None: boundary fixed) and the configuration it works on."""
         if not slide.any():
-            return rest_energy(X, tets, boundary, Y), None, Y
+            return rest_energy(X, tets, boundary, Y, free), None, Y
         c, R, faces = sphere
-        E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces)
+        E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces, free)
         return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
 
     def flipped():
@@ -472,14 +476,19 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         if sphere is not None and info["rounds"] > 0:
             slid |= _near(tets, tt.signed_volumes(Y, tets) <= 0, 2 * ring) & boundary
             slid[sphere[2][flipped()].ravel()] = True
-        E, sph, Yw = energy(slid)
-        Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph)
+        # a local solve: only the vertices within `rings` tet-rings of the inverted tets move
+        # (the noisy sphere: 1.3 s per Newton step over all its 59k tets)
+        free = _near(tets, tt.signed_volumes(Y, tets) <= 0, rings)
+        E, sph, Yw = energy(slid, free)
+        Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph,
+                         n_tets=len(tets))
         Y = Yw[:X.shape[0]]
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
         info["untangled"] = u["untangled"]
         eps = u["eps"]
         if u["untangled"]:
             break
+        rings *= 2
         if sphere is not None:
             if sph is not None:
                 ring += 1
@@ -496,22 +505,13 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
         info["refinements"] += 1; info["new_vertices"] += nnew
         slid = np.concatenate([slid, np.zeros(nnew, bool)])
-    if not info["untangled"]:
-        # the last few, in patches too crushed for Newton: greedy moves of interior vertices
-        n = X.shape[0]
-        Et = tt.edges_of(tets)
-        At = sp.coo_matrix((np.ones(len(Et)), (Et[:, 0], Et[:, 1])), shape=(n, n)).tocsr()
-        At = ((At + At.T) > 0).astype(np.float64)
-        Y = _greedy_moves(Y.copy(), tets, ~boundary, At)
-        info["untangled"] = count_inverted(Y, tets) == 0 and not flipped().any()
-        info["greedy_moves"] = True
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
         info["polish_iterations"] = 0
         for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
             if sphere is not None:
                 slid |= _near(tets, _ratios(X, Y, tets) < 10 * min_ratio, 2) & boundary
-            E, sph, Yw = energy(slid)
+            E, sph, Yw = energy(slid, _near(tets, _ratios(X, Y, tets) < POLISH_BELOW, LOCAL_RINGS))
             Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, deadline=deadline)
             Y = Yw[:X.shape[0]]
             info["polish_iterations"] += steps

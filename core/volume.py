@@ -224,6 +224,9 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
 
 
 EPS_FLOOR = 0.1
+# eps never below this (J is relative to the rest shape): at 1e-10 the untangling stalled with
+# tets at J ~ -1e-11 (a Hessian spanning ~30 orders of magnitude; quadruped_small: 2 left);
+# at 1e-7 one stayed; 1e-5..1e-3 untangled it (measured)
 EPS_MIN = 1e-4
 
 
@@ -232,7 +235,7 @@ class TimeBudgetExceeded(RuntimeError):
 
 
 def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, stall=5,
-             inner=3, shrink=0.3, sphere=None):
+             inner=3, shrink=0.3, sphere=None, n_tets=None):
     """Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov, "Foldover-free maps in 50 lines
     of code" (2021): minimize the energy with J replaced by chi(J, eps) = (J + sqrt(eps^2+J^2))/2
     (finite for inverted tets), boundary fixed, shrinking eps until every tet is positive.
@@ -245,7 +248,8 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     A round is a few projected Newton steps at fixed eps.
 
     sphere (a Sphere): its vertices slide on the sphere instead of staying fixed (E must treat
-    them as free), and no boundary triangle positive on the sphere may turn.
+    them as free), and no boundary triangle positive on the sphere may turn. n_tets: the mesh's
+    tet count for messages when E holds only part of it.
 
     Returns (Y, info) with info["untangled"], info["stalled"] (the inverted count did not fall
     for `stall` rounds), info["eps"] to resume with.
@@ -263,7 +267,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
             if deadline is not None and time.perf_counter() > deadline:
                 E.eps = None
                 raise TimeBudgetExceeded(
-                    f"{int((det3(E.F(Y)) <= 0).sum())} of {len(E.tets)} tets still inverted "
+                    f"{int((det3(E.F(Y)) <= 0).sum())} of {n_tets or len(E.tets)} tets still inverted "
                     f"after {rnd} untangling rounds ({newton} Newton steps)")
             D, gd = newton_direction(E, Y, sphere)
             newton += 1
@@ -528,13 +532,21 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
     return Y, info
 
 
-def rest_energy(X, tets, boundary, Y):
-    """Barrier energy with the rest shape scaled to the volume the boundary of Y encloses
-    (so J ~ 1 is attainable), boundary vertices fixed."""
+def _rest_scale(X, tets, Y):
     vol_rest = signed_volumes(X, tets).sum()
     vol_target = signed_volumes(Y, tets).sum()     # = volume enclosed by the boundary of Y
-    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
-    return BarrierEnergy(X * s, tets, ~boundary)
+    return (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
+
+
+def rest_energy(X, tets, boundary, Y, free=None):
+    """Barrier energy with the rest shape scaled to the volume the boundary of Y encloses
+    (so J ~ 1 is attainable), boundary vertices fixed. free (vertex mask, within ~boundary):
+    only those move, and only the tets touching them are in the energy (a local solve)."""
+    s = _rest_scale(X, tets, Y)
+    if free is None:
+        return BarrierEnergy(X * s, tets, ~boundary)
+    sub = tets[free[tets].any(axis=1)]
+    return BarrierEnergy(X * s, sub, free & ~boundary)
 
 
 def _cone_rest(X, faces, R):
@@ -566,17 +578,18 @@ def cone_energy(X, faces, n_vertices, R, movable):
 CONE_WEIGHT = 0.1
 
 
-def sliding_energy(X, tets, boundary, Y, slide, R, faces, cone_weight=CONE_WEIGHT):
+def sliding_energy(X, tets, boundary, Y, slide, R, faces, free=None, cone_weight=CONE_WEIGHT):
     """rest_energy's barrier with the boundary vertices `slide` free (a Sphere keeps them on
     it), plus the cones over the boundary triangles around them (weight cone_weight): their
     barrier keeps those triangles positively oriented on the sphere, so the ball's boundary
-    stays a fold-free sphere map. Vertex n = len(X) is the centre: Y must be (n+1, 3)."""
+    stays a fold-free sphere map. Vertex n = len(X) is the centre: Y must be (n+1, 3). free as
+    in rest_energy (None: every interior vertex)."""
     n = X.shape[0]
-    vol_rest = signed_volumes(X, tets).sum()
-    vol_target = signed_volumes(Y, tets).sum()
-    s = (vol_target / vol_rest) ** (1.0 / 3.0) if vol_target > 0 else 1.0
+    s = _rest_scale(X, tets, Y[:n])
+    mov = (~boundary if free is None else free & ~boundary) | slide
+    sub = tets[mov[tets].any(axis=1)]
     f = faces[slide[faces].any(axis=1)]
-    allt = np.concatenate([tets, _cones(f, n)])
-    Dm = np.concatenate([_ds(X * s, tets), _cone_rest(X, f, R)])
-    w = np.concatenate([np.ones(len(tets)), np.full(len(f), cone_weight)])
-    return BarrierEnergy(None, allt, np.concatenate([~boundary | slide, [False]]), Dm=Dm, weight=w)
+    allt = np.concatenate([sub, _cones(f, n)])
+    Dm = np.concatenate([_ds(X * s, sub), _cone_rest(X, f, R)])
+    w = np.concatenate([np.ones(len(sub)), np.full(len(f), cone_weight)])
+    return BarrierEnergy(None, allt, np.concatenate([mov, [False]]), Dm=Dm, weight=w)
