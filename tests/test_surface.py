@@ -128,6 +128,17 @@ def test_relax_off_is_the_paper_map():
     assert np.allclose(phi, m.phi, atol=1e-9)
 
 
+
+def test_paper_chart_membrane_decompresses_the_tutte_start():
+    # measured: with the barrier's exact curvature the maze's chart stopped at the 15-step cap
+    # with area p95 1.63 (the Tutte start's energy only halved per step); with a third of it for
+    # crushed triangles the same steps reach 0.71
+    V, T = domains.domain("maze")
+    m = core.map_surface(V, T, relax=False)
+    assert_valid_map(m, V)
+    assert m.report["path"] == "paper"
+    assert m.report["paper_map"]["area_distortion_p95"] < 1.0
+
 BAD_EXPECT = {
     "double_torus_genus2.off": ["genus 2", "genus 0"],
     "torus_quad_genus1.off": ["genus 1"],
