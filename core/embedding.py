@@ -8,22 +8,26 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
 
 1. `simplify`: half-edge collapses v -> u that keep the link condition (u and v share exactly the
    two opposite vertices of their edge), one independent set of vertices per level (no two
-   adjacent, low degree first), checked and applied with array operations, until a tetrahedron
-   is left. A collapse only replaces v by u in v's star, so a level's result is a valid
-   triangulated sphere exactly when no two collapses create the same edge (checked; clashing
-   collapses are postponed to the next level).
+   adjacent, low degree and short edges first, u the nearest valid neighbour), checked and
+   applied with array operations, until a tetrahedron is left. A collapse only replaces v by u in
+   v's star, so a level's result is a valid triangulated sphere exactly when no two collapses
+   create the same edge (checked; clashing collapses are postponed to the next level).
 2. The tetrahedron is placed on the unit sphere, positively oriented.
-3. `embed`: levels are undone coarse to fine. Each re-inserted vertex v starts just off the
-   vertex u it was collapsed into, inside the kernel of its 1-ring polygon on the sphere, then
-   moves toward the kernel's analytic centre weighted by rest areas (damped Newton on
-   sum_i w_i log det[p, a_i, b_i]). Every constraint det[p, a, b] > 0 (one per ring edge a-b) is
-   linear in p and p moves along straight segments (normalised afterwards, which keeps the sign),
-   so the largest valid step is exact: no triangle ever gets det <= 0. The vertices of one level
-   are independent (their rings are already placed), so a level is one vectorised step.
-4. Per level, a Gauss-Seidel smoothing sweep (the same analytic-centre move, one independent set
-   of vertices at a time: exactly flip-free) and, on the coarse levels, a few membrane steps, so
-   that area goes where the surface has it and coarse crowding is not inherited exponentially by
-   the finer levels (the root cause of the crushed Tutte charts).
+3. `embed`: levels are undone coarse to fine, each with its own membrane energy (paper Sec. 2.2,
+   the energy of membrane.newton_sphere): rest shapes from the surviving vertices, rest areas
+   from the fine surface each coarse triangle stands for (area mass carried through the
+   collapses). Each re-inserted vertex v starts just off the vertex u it was collapsed into,
+   inside the kernel of its 1-ring polygon on the sphere, moves to the kernel's analytic centre
+   (damped Newton on sum_i w_i log det[p, a_i, b_i]) and then to the minimum of its star's
+   membrane energy. Every constraint det[p, a, b] > 0 (one per ring edge a-b) is linear in p and
+   p moves along straight segments (normalised afterwards, which keeps the sign), so the largest
+   valid step is exact: no triangle ever gets det <= 0. The vertices of one level are
+   independent (their rings are already placed), so a level is one vectorised step.
+4. Per level, Gauss-Seidel sweeps of the same local energy minimisation (one independent set of
+   vertices at a time: exactly flip-free) and, on the small levels, membrane steps on the whole
+   level (newton_sphere), which move area between parts: so coarse crowding is not inherited
+   exponentially by the finer levels (the root cause of the crushed Tutte charts) and the start
+   is near the rest shape.
 
 The result goes to the flip-free membrane relaxation on the sphere (membrane.newton_sphere).
 """
@@ -68,11 +72,17 @@ def _edge_counts_ok(T, n):
     return ok.reshape(3, -1).all(axis=0)
 
 
-def simplify(T, n, seed=0):
+def simplify(T, n, seed=0, V=None, rounds=6):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
-    Returns (levels, T4): levels[k] = (v, u, T_k) from fine to coarse, where T_k are the
-    triangles before the level's collapses v[i] -> u[i]; T4 is the remaining tetrahedron."""
+    With the 3D vertices V, each vertex goes into its nearest valid neighbour, and short
+    collapses go first among vertices of equal degree: the coarse levels then stay close to the
+    surface. Collapsing into the lowest-degree neighbour instead (topology only) made coarse
+    triangles that fold in the converged map (793 of 9350 one level up on a 12.4k-triangle
+    quadruped, 320 this way), so the coarse levels steered toward another map: start energy
+    118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k) from fine to
+    coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
+    remaining tetrahedron."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
@@ -91,11 +101,18 @@ def simplify(T, n, seed=0):
         if not collapsible.any():
             raise EmbeddingError(f"no collapse keeps the link condition with {int(alive.sum())} vertices left")
         # independent set: a collapsible vertex whose priority beats every collapsible neighbour;
-        # three rounds, each excluding the chosen vertices and their neighbours
-        prio = np.where(collapsible, deg + jitter, np.inf)
+        # a few rounds, each excluding the chosen vertices and their neighbours (6 rounds: 26
+        # levels on a 25k-triangle octopus, 3 rounds with shortest-first priorities: 48)
+        if V is None:
+            prio = np.where(collapsible, deg + jitter, np.inf)
+        else:   # degree first (keeps the levels' valences even), then the shortest collapse
+            he_len = np.linalg.norm(V[v_he] - V[u_he], axis=1)
+            short = np.full(n, np.inf); np.minimum.at(short, v_he, he_len)
+            rel = np.minimum(short / max(np.median(he_len), 1e-300), 3.0)
+            prio = np.where(collapsible, deg + rel + 1e-3 * jitter, np.inf)
         chosen = np.zeros(n, dtype=bool)
         blocked = ~collapsible
-        for _ in range(3):
+        for _ in range(rounds):
             p = np.where(blocked, np.inf, prio)
             win = ~blocked & (p < _row_min(A, p))
             if not win.any():
@@ -106,10 +123,10 @@ def simplify(T, n, seed=0):
         if chosen.sum() > room:
             keep = np.flatnonzero(chosen)[np.argsort(prio[chosen], kind="stable")[:room]]
             chosen[:] = False; chosen[keep] = True
-        # target u: the valid neighbour of lowest degree
+        # target u: the nearest valid neighbour (without V: the one of lowest degree)
         sel = chosen[v_he]
         vv, uu = v_he[sel], u_he[sel]
-        o = np.lexsort((deg[uu] + jitter[uu], vv))
+        o = np.lexsort((deg[uu] + jitter[uu] if V is None else he_len[sel], vv))
         vv, uu = vv[o], uu[o]
         first = np.r_[True, vv[1:] != vv[:-1]]
         vv, uu = vv[first], uu[first]
@@ -224,17 +241,6 @@ def _centre(P, c, a, b, w, iters=3):
     return P
 
 
-def _insert(P, T, v, u, weight, iters=4):
-    """Place the vertices v (independent, rings already placed): off u into the kernel, then toward
-    the kernel's weighted analytic centre."""
-    n = P.shape[0]
-    mark = np.zeros(n, dtype=bool); mark[v] = True
-    c, a, b, w = _stars(T, weight, mark)
-    slot = np.full(n, -1); slot[v] = np.arange(v.size)
-    P[v] = _wedge_start(P, c, a, b, _cross(P[a], P[b]), v, u, slot)
-    return _centre(P, c, a, b, w, iters)
-
-
 def _colour_classes(A, verts, seed=0):
     """Partition `verts` into independent sets of the graph A (Luby rounds, random priorities)."""
     n = A.shape[0]
@@ -250,68 +256,200 @@ def _colour_classes(A, verts, seed=0):
     return out
 
 
-def _smooth(P, T, A, verts, weight, sweeps=1, iters=2):
-    """Flip-free smoothing: Gauss-Seidel sweeps over independent sets, each vertex toward the
-    weighted analytic centre of its ring's kernel (exactly flip-free, see _centre)."""
+_TET = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)
+_EQUILATERAL = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]])
+
+
+def _level_rest(V, Tk, mass):
+    """Rest shapes (B, areas) of one level's triangles for the membrane energy, scaled to a total of
+    4 pi (the unit sphere). Shapes come from the surviving vertices' 3D positions (equilateral
+    without V). Areas come from the fine surface each triangle stands for: every vertex carries the
+    fine area collapsed into it (`mass`), shared among its triangles. A thin limb's coarse
+    triangles are slivers of small 3D area; with their own area the limb is crushed on the coarse
+    levels and every finer level inherits it (measured on an octopus: the tentacles' area share
+    in the start rose from 0.4-0.6 to 0.8-0.9 of the converged map's, start energy 450 -> 250)."""
+    from . import membrane
+    m = len(Tk)
+    if V is None:
+        B = np.broadcast_to(np.linalg.inv(_EQUILATERAL), (m, 2, 2)).copy()
+        Ar = np.full(m, np.sqrt(3) / 4)
+    else:
+        B, Ar, _ = membrane.rest_shapes(V, Tk)
+    deg = np.bincount(Tk.ravel(), minlength=mass.size)
+    target = (mass / np.maximum(deg, 1))[Tk].sum(axis=1)
+    target *= 4 * np.pi / target.sum()
+    B = B / np.sqrt(target / Ar)[:, None, None]
+    return B, target
+
+
+def _corner_rows(Tk, B, Ar, centre_ok):
+    """Corner rows of the triangles around the vertices c passing `centre_ok`, sorted by c:
+    (c, a, b) keeps the winding; with F = [p1-p0, p2-p0] B = p_c g' + p_a g_a' + p_b g_b' (rows
+    of [-(B0+B1); B0; B1]), the row also holds A and the products of g, g_a, g_b that
+    _membrane_move needs (so |F|^2 is a quadratic in p_c without forming F)."""
+    m = len(Tk)
+    c = Tk.T.ravel()
+    keep = np.flatnonzero(centre_ok[c])
+    keep = keep[np.argsort(c[keep], kind="stable")]
+    t, j = keep % m, keep // m
+    G = np.stack([-(B[:, 0] + B[:, 1]), B[:, 0], B[:, 1]], axis=1)   # (m, corner, 2)
+    g, ga, gb = G[t, j], G[t, (j + 1) % 3], G[t, (j + 2) % 3]
+    dot = lambda x, y: (x * y).sum(axis=1)
+    return (c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t],
+            np.stack([dot(g, g), dot(g, ga), dot(g, gb), dot(ga, ga), dot(gb, gb), dot(ga, gb)], axis=1))
+
+
+def _membrane_move(P, rows, material, iters):
+    """Move each vertex c (an independent set: no triangle holds two of them) toward the minimum of
+    the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
+    (the same Hessian terms as newton_sphere, per vertex in closed form). J = det[p, a, b] / (2 A)
+    is linear in p, so the step is capped exactly before any J reaches 0, and a trial is
+    accepted only if the star's energy drops (Armijo): no triangle ever folds. Returns P."""
+    c, a, b, A, gp = rows
+    if c.size == 0:
+        return P
+    C10, C01 = material
+    start = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
+    verts = c[start]
+    k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
+    seg = lambda x: np.add.reduceat(x, start, axis=0)
+    dot = lambda x, y: np.einsum("ij,ij->i", x, y)
+    pa, pb = P[a], P[b]
+    N = _cross(pa, pb) / (2 * A)[:, None]                   # dJ/dp
+    gg = gp[:, 0]
+    Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
+    RR = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5]    # |R|^2 (unit p_a, p_b)
+
+    def energy(x):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+        s = RR + 2 * dot(x, Rg) + gg
+        J = dot(x, N)
+        Js = np.where(J > 0, J, 1.0)
+        W = C10 * (s + Js ** -2 - 3) + C01 * (Js * Js + s * Js ** -2 - 3)
+        return seg(np.where(J > 0, A * W, np.inf)), s, J
+
+    p = P[verts].copy()
+    e, s, J = energy(p[k])
+    for _ in range(iters):
+        ok = np.isfinite(e)
+        Js = np.where(ok[k], J, 1.0)
+        Jm2 = Js ** -2
+        Jm3 = Jm2 / Js
+        Ws = C10 + C01 * Jm2
+        WJ = -2 * C10 * Jm3 + C01 * (2 * Js - 2 * s * Jm3)
+        WJJ = 6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)
+        WJJ = np.where(Js < 1, WJJ / 3, WJJ)     # as newton_sphere: lets a crushed J double per step
+        grad = seg(A[:, None] * (2 * Ws[:, None] * (Rg + gg[:, None] * p[k]) + WJ[:, None] * N))
+        e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+        q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
+        q2 = _cross(p, q1)
+        n1, n2 = dot(N, q1[k]), dot(N, q2[k])
+        aw = A * WJJ
+        iso = seg(2 * A * Ws * gg)
+        h11, h22, h12 = iso + seg(aw * n1 * n1), iso + seg(aw * n2 * n2), seg(aw * n1 * n2)
+        g1, g2 = dot(grad, q1), dot(grad, q2)
+        det2 = h11 * h22 - h12 * h12
+        good = ok & (det2 > 1e-300)
+        det2 = np.where(good, det2, 1.0)
+        x1 = np.where(good, -(h22 * g1 - h12 * g2) / det2, 0.0)
+        x2 = np.where(good, -(-h12 * g1 + h11 * g2) / det2, 0.0)
+        dec = g1 * x1 + g2 * x2
+        step = x1[:, None] * q1 + x2[:, None] * q2
+        rate = dot(step[k], N)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = np.where(rate < 0, -J / rate, np.inf)
+        tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
+        todo = good & (dec < 0)
+        for _ls in range(6):
+            if not todo.any():
+                break
+            pn = p + tau[:, None] * step
+            pn /= np.linalg.norm(pn, axis=1, keepdims=True)
+            en, sn, Jn = energy(pn[k])
+            acc = todo & (en <= e + 1e-4 * tau * dec)
+            p[acc], e[acc] = pn[acc], en[acc]
+            r = acc[k]
+            s[r], J[r] = sn[r], Jn[r]
+            todo &= ~acc
+            tau *= 0.5
+    P[verts] = p
+    return P
+
+
+def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1):
+    """Nonlinear Gauss-Seidel on the membrane energy: sweeps over independent sets of `verts`,
+    each vertex to the energy minimum of its star (exactly flip-free, see _membrane_move). It
+    removes the local (high-frequency) excess of an insertion; the global share of area between
+    parts is left to the membrane steps on whole levels (embed)."""
     n = P.shape[0]
     classes = _colour_classes(A, verts)
     colour = np.full(n, -1)
     for j, cls in enumerate(classes):
         colour[cls] = j
-    c, a, b, w = _stars(T, weight, colour >= 0)
-    o = np.argsort(colour[c], kind="stable")     # by colour, then (stable) by vertex
-    c, a, b, w = c[o], a[o], b[o], w[o]
-    cuts = np.searchsorted(colour[c], np.arange(len(classes) + 1))
+    rows = _corner_rows(Tk, B, Ar, colour >= 0)
+    o = np.argsort(colour[rows[0]], kind="stable")     # by colour, then (stable) by vertex
+    rows = tuple(r[o] for r in rows)
+    cuts = np.searchsorted(colour[rows[0]], np.arange(len(classes) + 1))
     for _ in range(sweeps):
         for j in range(len(classes)):
             sl = slice(cuts[j], cuts[j + 1])
-            P = _centre(P, c[sl], a[sl], b[sl], w[sl], iters)
+            P = _membrane_move(P, tuple(r[sl] for r in rows), material, iters)
     return P
 
 
-_TET = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)
+def _insert(P, Tk, B, Ar, v, u, material, iters=4):
+    """Place the vertices v (independent, rings already placed): off u into the kernel, to the
+    kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
+    stars' membrane energy."""
+    n = P.shape[0]
+    mark = np.zeros(n, dtype=bool); mark[v] = True
+    c, a, b, w = _stars(Tk, Ar, mark)
+    slot = np.full(n, -1); slot[v] = np.arange(v.size)
+    P[v] = _wedge_start(P, c, a, b, _cross(P[a], P[b]), v, u, slot)
+    P = _centre(P, c, a, b, w, iters)
+    return _membrane_move(P, _corner_rows(Tk, B, Ar, mark), material, iters)
 
 
-def _relax_level(P, Tk, V, material, iters):
-    """A few flip-free membrane steps on one level's mesh (its own vertices, rest shapes from their
-    3D positions): spreads area to where the 3D surface has it before the next level is inserted."""
+def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
+    """Membrane steps (membrane.newton_sphere) on one whole level: move area between parts (the
+    low frequencies the local moves cannot) while the level is small. Returns (P, steps)."""
     from . import membrane
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
-    Vl = V[idx]
-    A3 = 0.5 * np.linalg.norm(_cross(Vl[Tl[:, 1]] - Vl[Tl[:, 0]], Vl[Tl[:, 2]] - Vl[Tl[:, 0]]), axis=1).sum()
-    B, Ar, _ = membrane.rest_shapes(Vl, Tl, np.sqrt(4 * np.pi / max(A3, 1e-300)))
-    Q, _, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=iters, tol=1e-4)
+    Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=1e-3,
+                                        time_budget=time_budget)
     if (_det(Q, Tl) > 0).all():
         P[idx] = Q
-    return P
+    return P, info["steps"]
 
 
-def _rest_weight(V, T):
-    """Rest areas of a level's triangles (its surviving vertices keep their 3D positions), floored
-    so that flat coarse triangles still get a share."""
-    if V is None:
-        return np.ones(len(T))
-    ar = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
-    return np.maximum(ar, 1e-3 * ar.mean() if ar.size else 1.0)
-
-
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=8, relax_share=0.05,
-          relax_max=1000, progress=None, seed=0):
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1, relax_steps=60,
+          min_relax=64, time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
-    With the 3D vertices V, the local solves weight triangles by their rest area, and levels with
-    at most relax_share of the triangles (and at most relax_max) also get relax_iters membrane
-    steps: the coarse levels are cheap and decide how area is shared between parts (on a
-    12k-triangle quadruped, membrane steps on every level up to 10% of the triangles lowered the
-    start energy 576 -> 310 but cost 1 s; up to 1000 triangles they cost ~0.1-0.3 s). The
-    smoothing sweeps matter most on the finest levels: on a 99k-triangle octopus, no sweep on the
-    two finest levels left a start energy of 8.4e6, one sweep 1.1e4, two sweeps 1.0e3."""
+    Every level is undone with its own membrane energy (_level_rest): insertion, then `sweeps`
+    Gauss-Seidel sweeps of local energy minima; levels of at least `min_relax` triangles, `grow`
+    times the last relaxed level and at most `relax_share` of the input's triangles also get up
+    to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
+    (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 77
+    (55), 25k octopus 709 -> 217 (121), 2.4k hand 23 -> 11 (5.4). Relaxing levels up to 40% of
+    the triangles lowered it further (71, 184) but cost more than the relaxation it saved; four
+    sweeps instead of two lowered the octopus's 347 -> 299 for 0.2 s. `time_budget` (seconds,
+    None: no limit) bounds the whole-level steps; the local moves cost a few passes per level."""
+    import time
+    t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
-    levels, T4 = simplify(T, n, seed)
+    levels, T4 = simplify(T, n, seed, V)
     if progress:
-        progress(0.15)    # simplification costs about a sixth of the whole (measured at 12k-99k)
+        progress(0.1)    # simplification costs about a tenth of the whole (measured at 12k-99k)
+    if V is None:
+        mass = np.zeros(n); np.add.at(mass, T.ravel(), 1.0)
+    else:
+        ar = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+        mass = np.bincount(T.ravel(), np.repeat(ar / 3, 3), minlength=n)
+    mass = np.maximum(mass, 1e-3 * mass.mean() if mass.any() else 1.0)   # zero-area fans get a share
+    for v, u, _ in levels:            # u takes v's mass; v's own stays as it was when it went
+        np.add.at(mass, u, mass[v])
     P = np.zeros((n, 3))
     vs = np.unique(T4)
     P[vs] = _TET
@@ -320,18 +458,24 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=2, relax_iters=8, relax_shar
     if (_det(P, T4) <= 0).any():
         raise EmbeddingError("the coarsest mesh is not a tetrahedron")
     alive = np.zeros(n, dtype=bool); alive[vs] = True
-    L = len(levels)
+    work = np.cumsum([len(Tk) for _, _, Tk in reversed(levels)], dtype=np.float64)
+    last, relaxed, steps = len(T4), [], 0
     for i, (v, u, Tk) in enumerate(reversed(levels)):
-        w = _rest_weight(V, Tk)
-        P = _insert(P, Tk, v, u, w)
+        np.subtract.at(mass, u, mass[v])
+        B, Ar = _level_rest(V, Tk, mass)
+        P = _insert(P, Tk, B, Ar, v, u, material)
         alive[v] = True
         if sweeps:
-            P = _smooth(P, Tk, _adjacency(n, Tk), np.flatnonzero(alive), w, sweeps)
-        if V is not None and relax_iters and len(Tk) <= min(relax_share * len(T), relax_max):
-            P = _relax_level(P, Tk, V, material, relax_iters)
+            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sweeps)
+        left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
+        if (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
+                and (left is None or left > 0)):
+            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left)
+            last = len(Tk)
+            relaxed.append(len(Tk)); steps += k
         if progress:
-            progress(0.15 + 0.85 * (i + 1) / L)
+            progress(min(1.0, 0.1 + 0.9 * work[i] / work[-1]))
     d = _det(P, T)
-    info = {"levels": L, "min_det": float(d.min()) if d.size else 0.0,
-            "folded": int((d <= 0).sum())}
+    info = {"levels": len(levels), "min_det": float(d.min()) if d.size else 0.0,
+            "folded": int((d <= 0).sum()), "relaxed_levels": relaxed, "relax_steps": steps}
     return P, info
