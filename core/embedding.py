@@ -260,14 +260,37 @@ _TET = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)
 _EQUILATERAL = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]])
 
 
+def _level_masses(T, levels, area):
+    """Per level, the fine area each triangle stands for: a collapse v -> u removes the two
+    triangles on the edge u-v and hands their area to the triangles of v's star that survive (in
+    proportion to their own), so every level holds the whole surface's area and a coarse
+    triangle's share is that of the fine triangles it replaced. Returns [mass of T_k] per level."""
+    out = []
+    mass = area
+    for v, u, Tk in levels:
+        out.append(mass)
+        n = int(max(Tk.max(), v.max()) + 1)
+        mp = np.arange(n); mp[v] = u
+        T2 = mp[Tk]
+        keep = (T2[:, 0] != T2[:, 1]) & (T2[:, 1] != T2[:, 2]) & (T2[:, 2] != T2[:, 0])
+        src = np.full(n, -1); src[v] = np.arange(v.size)
+        owner = src[Tk].max(axis=1)          # a triangle holds at most one v (independent set)
+        lost = np.bincount(owner[~keep], mass[~keep], minlength=v.size)
+        fan = keep & (owner >= 0)
+        fan_mass = np.bincount(owner[fan], mass[fan], minlength=v.size)
+        grow = np.ones(len(Tk))
+        grow[fan] += lost[owner[fan]] / np.maximum(fan_mass[owner[fan]], 1e-300)
+        mass = (mass * grow)[keep]
+    return out
+
+
 def _level_rest(V, Tk, mass):
     """Rest shapes (B, areas) of one level's triangles for the membrane energy, scaled to a total of
     4 pi (the unit sphere). Shapes come from the surviving vertices' 3D positions (equilateral
-    without V). Areas come from the fine surface each triangle stands for: every vertex carries the
-    fine area collapsed into it (`mass`), shared among its triangles. A thin limb's coarse
-    triangles are slivers of small 3D area; with their own area the limb is crushed on the coarse
-    levels and every finer level inherits it (measured on an octopus: the tentacles' area share
-    in the start rose from 0.4-0.6 to 0.8-0.9 of the converged map's, start energy 450 -> 250)."""
+    without V); areas are the fine areas the triangles stand for (_level_masses). With their own
+    3D area instead, a thin limb's coarse triangles are slivers of small area, the limb is crushed
+    on the coarse levels and every finer level inherits it (measured on an octopus: the
+    tentacles' area share in the start rose from 0.4-0.6 to 0.8-0.9 of the converged map's)."""
     from . import membrane
     m = len(Tk)
     if V is None:
@@ -275,9 +298,7 @@ def _level_rest(V, Tk, mass):
         Ar = np.full(m, np.sqrt(3) / 4)
     else:
         B, Ar, _ = membrane.rest_shapes(V, Tk)
-    deg = np.bincount(Tk.ravel(), minlength=mass.size)
-    target = (mass / np.maximum(deg, 1))[Tk].sum(axis=1)
-    target *= 4 * np.pi / target.sum()
+    target = mass * (4 * np.pi / mass.sum())
     B = B / np.sqrt(target / Ar)[:, None, None]
     return B, target
 
@@ -443,13 +464,11 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1
     if progress:
         progress(0.1)    # simplification costs about a tenth of the whole (measured at 12k-99k)
     if V is None:
-        mass = np.zeros(n); np.add.at(mass, T.ravel(), 1.0)
+        area = np.ones(len(T))
     else:
-        ar = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
-        mass = np.bincount(T.ravel(), np.repeat(ar / 3, 3), minlength=n)
-    mass = np.maximum(mass, 1e-3 * mass.mean() if mass.any() else 1.0)   # zero-area fans get a share
-    for v, u, _ in levels:            # u takes v's mass; v's own stays as it was when it went
-        np.add.at(mass, u, mass[v])
+        area = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+        area = np.maximum(area, 1e-3 * area.mean() if area.any() else 1.0)  # zero-area ones get a share
+    masses = _level_masses(T, levels, area)
     P = np.zeros((n, 3))
     vs = np.unique(T4)
     P[vs] = _TET
@@ -461,8 +480,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1
     work = np.cumsum([len(Tk) for _, _, Tk in reversed(levels)], dtype=np.float64)
     last, relaxed, steps = len(T4), [], 0
     for i, (v, u, Tk) in enumerate(reversed(levels)):
-        np.subtract.at(mass, u, mass[v])
-        B, Ar = _level_rest(V, Tk, mass)
+        B, Ar = _level_rest(V, Tk, masses[-1 - i])
         P = _insert(P, Tk, B, Ar, v, u, material)
         alive[v] = True
         if sweeps:

@@ -54,10 +54,11 @@ def test_embedding_of_coarse_meshes(mesh):
         _assert_embedding(P, T)
 
 
-def test_simplify_reaches_a_tetrahedron_through_valid_meshes():
+@pytest.mark.parametrize("geometry", [False, True], ids=["topology", "nearest-neighbour"])
+def test_simplify_reaches_a_tetrahedron_through_valid_meshes(geometry):
     V, T = _creature("quadruped_small")
     V, T, _ = check_closed_genus0(V, T)
-    levels, T4 = embedding.simplify(T, len(V))
+    levels, T4 = embedding.simplify(T, len(V), V=V if geometry else None)
     assert len(T4) == 4 and np.unique(T4).size == 4
     removed = np.concatenate([v for v, _, _ in levels])
     assert removed.size == np.unique(removed).size == len(V) - 4
@@ -87,6 +88,58 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
     assert_valid_map(m, V)
     assert rep["untangled_triangles"] == 0 and rep["subdivided_for_layout"] == 0
     assert rep["atlas"]["seam_phi_monotone"] and rep["atlas"]["seam_edges"] == len(m.path) - 1
+
+
+def _energy(P, T, B, Ar):
+    from core import membrane
+    return membrane._sphere_terms(P, T, B, Ar, 1.0, 0.1, grad=False)[0]
+
+
+def test_local_membrane_moves_lower_the_energy_and_never_fold():
+    """Gauss-Seidel sweeps of local membrane minima (embedding._smooth) from a topology-only start
+    (equilateral rest shapes) toward the creature's own rest shapes: every sweep lowers the
+    energy and no triangle folds (the step is capped exactly at det = 0)."""
+    V, T = _creature("quadruped_small")
+    V, T, _ = check_closed_genus0(V, T)
+    P, _ = embedding.embed(T, len(V), None)
+    ar = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1) / 2
+    B, Ar = embedding._level_rest(V, T, ar)
+    assert np.allclose(Ar, ar * 4 * np.pi / ar.sum())
+    A = embedding._adjacency(len(V), T)
+    energies = [_energy(P, T, B, Ar)]
+    for _ in range(3):
+        P = embedding._smooth(P, T, B, Ar, A, np.arange(len(V)), (1.0, 0.1), sweeps=1)
+        _assert_embedding(P, T)
+        energies.append(_energy(P, T, B, Ar))
+    assert all(b < a for a, b in zip(energies, energies[1:])), energies
+    assert energies[-1] < 0.7 * energies[0], energies
+
+
+def test_level_masses_keep_the_whole_area_on_every_level():
+    V, T = _creature("octopus_small")
+    V, T, _ = check_closed_genus0(V, T)
+    levels, _ = embedding.simplify(T, len(V), V=V)
+    ar = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1) / 2
+    masses = embedding._level_masses(T, levels, ar)
+    assert len(masses) == len(levels) and np.array_equal(masses[0], ar)
+    for (_, _, Tk), mk in zip(levels, masses):
+        assert mk.shape == (len(Tk),) and (mk > 0).all() and abs(mk.sum() / ar.sum() - 1) < 1e-9
+    # a coarse triangle stands for far more than its own 3D area where limbs were collapsed
+    Tc, mc = levels[-1][2], masses[-1]
+    own = np.linalg.norm(np.cross(V[Tc[:, 1]] - V[Tc[:, 0]], V[Tc[:, 2]] - V[Tc[:, 0]]), axis=1) / 2
+    assert own.sum() < 0.5 * mc.sum()
+
+
+@pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
+def test_start_is_near_the_rest_shape(name):
+    """The fold-free start is close to the relaxed map: its membrane energy is within 2x of the
+    relaxation's end (the previous start, with topology-only collapses and area-only smoothing,
+    was 5x on quadruped_small: 349 against 68)."""
+    V, T = _creature(name)
+    m = core.map_surface(V, T)
+    rel = m.report["relax"]
+    assert m.report["path"] == "hierarchical" and m.report["flipped"] == 0
+    assert rel["energy_start"] <= 2 * rel["energy"], rel
 
 
 def test_paper_path_is_kept_when_the_chart_is_fold_free():
