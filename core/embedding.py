@@ -31,6 +31,8 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
 
 The result goes to the flip-free membrane relaxation on the sphere (membrane.newton_sphere).
 """
+import time
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -452,12 +454,11 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1
     Gauss-Seidel sweeps of local energy minima; levels of at least `min_relax` triangles, `grow`
     times the last relaxed level and at most `relax_share` of the input's triangles also get up
     to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
-    (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 77
-    (55), 25k octopus 709 -> 217 (121), 2.4k hand 23 -> 11 (5.4). Relaxing levels up to 40% of
-    the triangles lowered it further (71, 184) but cost more than the relaxation it saved; four
-    sweeps instead of two lowered the octopus's 347 -> 299 for 0.2 s. `time_budget` (seconds,
-    None: no limit) bounds the whole-level steps; the local moves cost a few passes per level."""
-    import time
+    (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 84
+    (55), 25k octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Two sweeps instead of four:
+    99 and 279. Whole-level steps up to 40% of the triangles: 79 and 194, but the start then cost
+    1.1 instead of 0.8 s and 4.1 instead of 1.5 s. `time_budget` (seconds, None: no limit)
+    bounds the whole-level steps; the local moves cost a few passes per level."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed, V)
@@ -483,8 +484,11 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1
         B, Ar = _level_rest(V, Tk, masses[-1 - i])
         P = _insert(P, Tk, B, Ar, v, u, material)
         alive[v] = True
-        if sweeps:
-            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sweeps)
+        # half the sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
+        # stage 10.2 -> 8.0 s, start energy 171 -> 181)
+        sw = sweeps if len(Tk) < 0.3 * len(T) else sweeps // 2
+        if sw:
+            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
                 and (left is None or left > 0)):
