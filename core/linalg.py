@@ -3,7 +3,7 @@
 `spd_solver` factorises a symmetric positive definite matrix once and returns a solve function.
 It uses cholespy (sparse Cholesky, measured 4-5x faster per solve than SuperLU on a 50k-vertex
 mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise.
-`ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
+`pcg` is plain preconditioned CG. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
 each Newton step costs one bincount instead of a COO -> CSR conversion and index sort.
 """
 import numpy as np
@@ -34,6 +34,28 @@ def spd_solver(A, backend=None):
         return solve
     # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
+
+
+def pcg(A, b, M, rtol, maxiter):
+    """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
+    dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few
+    thousand vertices). Stops when |r| < rtol |b| or after maxiter iterations; returns x."""
+    x = np.zeros_like(b)
+    tol = rtol * np.linalg.norm(b)
+    r = b.copy()
+    p = rho_prev = None
+    for _ in range(maxiter):
+        if np.linalg.norm(r) < tol:
+            break
+        z = M(r)
+        rho = float(r @ z)
+        p = z if p is None else z + (rho / rho_prev) * p
+        q = A @ p
+        alpha = rho / float(p @ q)
+        x += alpha * p
+        r -= alpha * q
+        rho_prev = rho
+    return x
 
 
 class ElementAssembly:

@@ -21,10 +21,9 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from .mesh import unique_edges
-from .linalg import ElementAssembly, spd_solver
+from .linalg import ElementAssembly, pcg, spd_solver
 
 
 def rest_shapes(V, T, scale=1.0):
@@ -179,10 +178,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
     G = _grad_op(B)
     dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(-1, 6)   # (x0,y0,x1,y1,x2,y2)
     assemble = ElementAssembly(T, k, 2, keep=free)
-    M = None
-    if precond is not None:
-        M = spla.LinearOperator((fdof.size,) * 2, dtype=float,
-                                matvec=lambda v: precond(v.reshape(-1, 2)).ravel())
+    M = (lambda v: precond(v.reshape(-1, 2)).ravel()) if precond is not None else (lambda v: v)
     energies = []
     e, gF, H = _plane_terms(X, T, B, A, C10, C01, True)
     it = 0
@@ -194,11 +190,11 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, preco
         Hx = (q * (vals * A[:, None])[:, :, None]).transpose(0, 2, 1) @ q
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
         K = assemble(Hx)
-        step, _ = spla.cg(K, -grad, M=M, rtol=5e-2, maxiter=30)
+        step = pcg(K, -grad, M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = float(grad @ step)
         if dec >= 0:  # CG stopped early on a poor direction: fall back to preconditioned gradient
-            step = -(M.matvec(grad) if M is not None else grad)
+            step = -M(grad)
             D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
             dec = float(grad @ step)
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
@@ -420,12 +416,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             v = v.reshape(n, 2)
             y = precond(Q0 * v[:, :1] + Q1 * v[:, 1:])
             return np.stack([np.einsum("ij,ij->i", Q0, y), np.einsum("ij,ij->i", Q1, y)], axis=1).ravel()
-        M = spla.LinearOperator((2 * n, 2 * n), dtype=float, matvec=lifted)
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
-        d, _ = spla.cg(Kmat, -gt, M=M, rtol=5e-2, maxiter=cg_steps)
+        d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps)
         dec = float(gt @ d)
         if dec >= 0:
-            d = -M.matvec(gt); dec = float(gt @ d)
+            d = -lifted(gt); dec = float(gt @ d)
         d = d.reshape(n, 2)
         # a step may move a vertex 8 rest edges: 2 (as before) cost the bunny 20% more energy at 30 steps
         found = _sphere_line_search(P, Q0 * d[:, :1] + Q1 * d[:, 1:], 8.0 * h, e, dec, terms,

@@ -50,3 +50,15 @@ def test_surface_map_without_cholespy(monkeypatch):
     r = m.report
     assert r["flipped"] == 0 and r["degenerate"] == 0 and abs(r["coverage"] - 1) < 1e-9
     assert r["area_distortion_p95"] <= r["paper_map"]["area_distortion_p95"]
+
+
+def test_pcg_matches_a_direct_solve():
+    # a mesh-Laplacian-like SPD system, preconditioned by its diagonal: pcg reaches the tolerance
+    n = 200
+    A = sp.diags([-np.ones(n - 1), 2.05 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tocsr()
+    b = np.random.default_rng(1).normal(size=n)
+    x = linalg.pcg(A, b, lambda r: r / 2.05, rtol=1e-10, maxiter=1000)
+    assert np.linalg.norm(A @ x - b) <= 1e-9 * np.linalg.norm(b)
+    # and a truncated run is still a descent direction for 0.5 x'Ax - b'x
+    x5 = linalg.pcg(A, b, lambda r: r / 2.05, rtol=1e-10, maxiter=5)
+    assert 0.5 * x5 @ (A @ x5) - b @ x5 < 0
