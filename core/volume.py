@@ -346,10 +346,11 @@ class Sphere:
         t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
         return nrm, np.stack([t1, np.cross(nrm, t1)], axis=2)
 
-    def max_step(self, D, cap=0.05):
+    def max_step(self, D, cap=0.15):
         """Largest step <= 1 along D that moves no sliding vertex by more than cap * R in its
         tangent plane: a trust region, since a long tangent step could carry a vertex across
-        the sphere (measured: cones untangling to J ~ -1e4, the triangulation turned over)."""
+        the sphere (measured: cones untangling to J ~ -1e4, the triangulation turned over).
+        0.15: the octopus unfolds in 11 rounds (0.05: 25 rounds, 3x the time)."""
         m = float(np.linalg.norm(D[self.idx], axis=1).max()) if self.idx.size else 0.0
         return min(1.0, cap * self.R / m) if m > 0 else 1.0
 
