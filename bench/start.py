@@ -6,7 +6,8 @@
 
 Each row runs in its own subprocess with a timeout (run it on a quiet machine: the times are
 wall-clock). Columns: which path made the map
-(report['path']: 'paper' = the paper's chart, 'hierarchical' = core.embedding), how many chart
+(report['path']: 'paper' = the paper's chart, 'paper+repair' = it with its few folds
+repaired locally, 'hierarchical' = core.embedding), how many chart
 triangles were folded or crushed, the stage times report['seconds'], the result's flips and
 p95 |log area ratio|, and the issue's time rule: the "floor" is one sparse LU factorisation plus
 one solve of the mesh's own graph Laplacian (SuperLU, COLAMD), and the rule is
