@@ -412,10 +412,18 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ)
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
-        def lifted(v, Q0=Q0, Q1=Q1):
-            v = v.reshape(n, 2)
-            y = precond(Q0 * v[:, :1] + Q1 * v[:, 1:])
-            return np.stack([np.einsum("ij,ij->i", Q0, y), np.einsum("ij,ij->i", Q1, y)], axis=1).ravel()
+        q = [np.ascontiguousarray(Q[:, k, c]) for k in range(3) for c in range(2)]   # q[2 xyz + comp]
+
+        def lifted(v, q=q):     # Q' L^-1 Q v, written per component (2x faster than einsums on views)
+            a, b = v[0::2], v[1::2]
+            u = np.empty((n, 3))
+            for k in range(3):
+                u[:, k] = q[2 * k] * a + q[2 * k + 1] * b
+            y = precond(u)
+            out = np.empty((n, 2))
+            out[:, 0] = q[0] * y[:, 0] + q[2] * y[:, 1] + q[4] * y[:, 2]
+            out[:, 1] = q[1] * y[:, 0] + q[3] * y[:, 1] + q[5] * y[:, 2]
+            return out.ravel()
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
         d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps)
         dec = float(gt @ d)
