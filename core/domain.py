@@ -3,11 +3,15 @@ path-planning application, Fig. 4).
 
 Pipeline: surface map (Sec. 2) -> fTetWild tets (cached by input and options: fTetWild is not
 deterministic) -> transfer the surface map onto the tet boundary (nearest point on the input
-surface, barycentric sphere position, renormalized) with a flip check/repair on the sphere ->
-truss FE interior (the paper) -> if any tet inverted, one repair (repair_interior: untangling,
-local refinement where it stalls, a flip-free barrier polish; core.volume) within the time
-budget -> point queries, and straight-line paths in the ball mapped back into the domain, raw
-(piecewise linear) and smoothed (a spline checked to stay inside).
+surface, barycentric sphere position, renormalized); where a crushed surface map folds the
+transferred triangles (thin limbs), unfold them by untangling the cones (centre, triangle) on
+the sphere (unfold_sphere) -> truss FE interior (the paper) -> if any tet is inverted or flatter
+than MIN_VOLUME_RATIO, one repair (repair_interior; core.volume): Garanzha untangling, local to
+the bad tets, with the boundary vertices near them sliding on the sphere where it stalls, then
+a flip-free barrier polish with sliding near the flattest tets, all within the time budget ->
+point queries, and straight-line paths in the ball mapped back into the domain, raw (piecewise
+linear) and smoothed (a spline checked to stay inside). The ball's boundary then departs from
+the transferred surface map where it slid: report['boundary_slide'] says how far.
 """
 import time
 import warnings
