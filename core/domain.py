@@ -514,7 +514,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         info["polish_iterations"] = 0
         for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
             if sphere is not None:
-                slid |= _near(tets, _ratios(X, Y, tets) < 10 * min_ratio, 2) & boundary
+                slid |= _near(tets, _ratios(X, Y, tets) < min_ratio, 2) & boundary
             E, sph, Yw = energy(slid, _near(tets, _ratios(X, Y, tets) < POLISH_BELOW, LOCAL_RINGS))
             Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, deadline=deadline)
             Y = Yw[:X.shape[0]]
