@@ -379,3 +379,38 @@ def test_creature_interior_valid():
     # queries work through the repaired interior
     P = _interior_points(dm, 200)
     assert np.abs(dm.from_ball(dm.to_ball(P)) - P).max() <= 1e-9 * np.ptp(dm.tet_vertices, axis=0).max()
+
+
+def test_unfold_sphere_repairs_folds_locally():
+    # the boundary of a tet mesh of the ball, on the sphere, with a few vertices pushed across
+    # their neighbours (folded triangles, as a crushed surface map leaves after the transfer):
+    # the unfolding must end with no flipped triangle, every vertex exactly on the sphere, and
+    # vertices far from the folds untouched
+    from core.domain import unfold_sphere, _sphere_flips
+    V, T = D.icosphere(3)
+    X, tets, _ = core.tetrahedra.tetrahedralize(V, T, edge_length=0.15, simplify=False,
+                                               epsilon=3e-3, cache_dir=TET_CACHE)
+    bF = boundary_faces(tets)
+    b = np.zeros(len(X), bool); b[bF.ravel()] = True
+    c, R = np.zeros(3), 1.0
+    S = np.zeros_like(X); S[b] = X[b] / np.linalg.norm(X[b], axis=1, keepdims=True)
+    assert not _sphere_flips(S, bF, c).any()
+    rng = np.random.default_rng(1)
+    bad = rng.choice(np.flatnonzero(b), 6, replace=False)
+    for v in bad:                      # across the farthest neighbour: its fan folds
+        nb = np.unique(bF[(bF == v).any(axis=1)]); nb = nb[nb != v]
+        far = nb[np.argmax(np.linalg.norm(S[nb] - S[v], axis=1))]
+        p = S[v] + 1.6 * (S[far] - S[v])
+        S[v] = p / np.linalg.norm(p)
+    n_flip = int(_sphere_flips(S, bF, c).sum())
+    assert n_flip > 0
+    S2, moved, info = unfold_sphere(S.copy(), bF, X, c, R, b)
+    assert info["flipped"] == n_flip and info["flipped_after"] == 0
+    assert not _sphere_flips(S2, bF, c).any()
+    assert np.allclose(np.linalg.norm(S2[b], axis=1), 1.0, atol=1e-12)
+    assert 0 < moved < b.sum()
+    d = np.linalg.norm(S2 - S, axis=1)
+    far = b.copy()
+    for v in bad:
+        far &= np.linalg.norm(S - S[v], axis=1) > 0.8
+    assert far.any() and d[far].max() == 0.0
