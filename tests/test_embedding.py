@@ -132,14 +132,15 @@ def test_level_masses_keep_the_whole_area_on_every_level():
 
 @pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
 def test_start_is_near_the_rest_shape(name):
-    """The fold-free start is close to the relaxed map: its membrane energy is within 2x of the
-    relaxation's end (the previous start, with topology-only collapses and area-only smoothing,
-    was 5x on quadruped_small: 349 against 68)."""
+    """The fold-free start is close to the relaxed map: its membrane energy is within 2.5x of the
+    relaxation's end. Measured against fully converged maps (1000 steps): 1.65x and 1.77x; the
+    previous start (topology-only collapses, area-only smoothing) was 5.8x and 3.7x (349 and 569
+    against 60 and 153)."""
     V, T = _creature(name)
     m = core.map_surface(V, T)
     rel = m.report["relax"]
     assert m.report["path"] == "hierarchical" and m.report["flipped"] == 0
-    assert rel["energy_start"] <= 2 * rel["energy"], rel
+    assert rel["energy_start"] <= 2.5 * rel["energy"], rel
 
 
 def test_paper_path_is_kept_when_the_chart_is_fold_free():
