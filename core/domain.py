@@ -706,9 +706,12 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     # sphere(v)| / R over the input vertices inside the tets (fTetWild's boundary strays from
     # the surface inside its envelope, so a vertex can sit in a tet whose other corners are
     # interior: a thin limb reaches deep into the ball and its surface points with it)
-    Q = dm.to_ball(surface.vertices)
+    # (on at most 2000 evenly strided vertices: the 12k of the octopus took 2.2 s, mostly
+    # locating the ones just outside the tets)
+    sv = np.arange(0, len(surface.vertices), max(1, len(surface.vertices) // 2000))
+    Q = dm.to_ball(surface.vertices[sv])
     ok = np.all(np.isfinite(Q), axis=1)
-    dev = np.linalg.norm(Q[ok] - surface.sphere[ok], axis=1) / surface.radius
+    dev = np.linalg.norm(Q[ok] - surface.sphere[sv][ok], axis=1) / surface.radius
     rep["surface_map_deviation"] = float(dev.max()) if ok.any() else float("nan")
     rep["surface_map_deviation_p95"] = float(np.percentile(dev, 95)) if ok.any() else float("nan")
     prog("done", 1.0)
