@@ -315,11 +315,14 @@ def _corner_rows(Tk, B, Ar, centre_ok):
     keep = np.flatnonzero(centre_ok[c])
     keep = keep[np.argsort(c[keep], kind="stable")]
     t, j = keep % m, keep // m
-    G = np.stack([-(B[:, 0] + B[:, 1]), B[:, 0], B[:, 1]], axis=1)   # (m, corner, 2)
-    g, ga, gb = G[t, j], G[t, (j + 1) % 3], G[t, (j + 2) % 3]
-    dot = lambda x, y: (x * y).sum(axis=1)
-    return (c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t],
-            np.stack([dot(g, g), dot(g, ga), dot(g, gb), dot(ga, ga), dot(gb, gb), dot(ga, gb)], axis=1))
+    G = [-(B[:, 0] + B[:, 1]), B[:, 0], B[:, 1]]            # g of each corner, (m, 2) each
+    dot = lambda x, y: x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
+    sq = [dot(g, g) for g in G]
+    pr = [dot(G[1], G[2]), dot(G[2], G[0]), dot(G[0], G[1])]  # pr[i]: the two corners other than i
+    # per corner j: |g|^2, g.g_a, g.g_b, |g_a|^2, |g_b|^2, g_a.g_b with a = j+1, b = j+2
+    tab = np.stack([np.stack([sq[i], pr[(i + 2) % 3], pr[(i + 1) % 3], sq[(i + 1) % 3],
+                              sq[(i + 2) % 3], pr[i]], axis=1) for i in range(3)])   # (3, m, 6)
+    return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], tab[j, t]
 
 
 def _membrane_move(P, rows, material, iters):
@@ -341,34 +344,40 @@ def _membrane_move(P, rows, material, iters):
     N = _cross(pa, pb) / (2 * A)[:, None]                   # dJ/dp
     gg = gp[:, 0]
     Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
-    RR = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5]    # |R|^2 (unit p_a, p_b)
+    RRg = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5] + gg    # |R|^2 + |g|^2 (unit p_a, p_b)
+    RN = np.stack([Rg, N], axis=1)                           # (r, 2, 3)
 
-    def energy(x):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
-        s = RR + 2 * dot(x, Rg) + gg
-        J = dot(x, N)
+    def energy(x, RN, RRg, A, start):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+        xr = np.einsum("rij,rj->ri", RN, x)
+        s = RRg + 2 * xr[:, 0]
+        J = xr[:, 1]
         Js = np.where(J > 0, J, 1.0)
-        W = C10 * (s + Js ** -2 - 3) + C01 * (Js * Js + s * Js ** -2 - 3)
-        return seg(np.where(J > 0, A * W, np.inf)), s, J
+        Jm2 = 1.0 / (Js * Js)
+        W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
+        return np.add.reduceat(np.where(J > 0, A * W, np.inf), start), s, J
 
     p = P[verts].copy()
-    e, s, J = energy(p[k])
+    e, s, J = energy(p[k], RN, RRg, A, start)
     for _ in range(iters):
         ok = np.isfinite(e)
+        pk = p[k]
         Js = np.where(ok[k], J, 1.0)
-        Jm2 = Js ** -2
+        Jm2 = 1.0 / (Js * Js)
         Jm3 = Jm2 / Js
         Ws = C10 + C01 * Jm2
         WJ = -2 * C10 * Jm3 + C01 * (2 * Js - 2 * s * Jm3)
-        WJJ = 6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)
-        WJJ = np.where(Js < 1, WJJ / 3, WJJ)     # as newton_sphere: lets a crushed J double per step
-        grad = seg(A[:, None] * (2 * Ws[:, None] * (Rg + gg[:, None] * p[k]) + WJ[:, None] * N))
+        WJJ = (6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)) * np.where(Js < 1, 1 / 3, 1.0)
+        # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
         e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
         q2 = _cross(p, q1)
         n1, n2 = dot(N, q1[k]), dot(N, q2[k])
+        AWs2 = 2 * A * Ws
+        gvec = AWs2[:, None] * (Rg + gg[:, None] * pk) + (A * WJ)[:, None] * N
         aw = A * WJJ
-        iso = seg(2 * A * Ws * gg)
-        h11, h22, h12 = iso + seg(aw * n1 * n1), iso + seg(aw * n2 * n2), seg(aw * n1 * n2)
+        sums = seg(np.column_stack([gvec, AWs2 * gg, aw * n1 * n1, aw * n2 * n2, aw * n1 * n2]))
+        grad, iso = sums[:, :3], sums[:, 3]
+        h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
         g1, g2 = dot(grad, q1), dot(grad, q2)
         det2 = h11 * h22 - h12 * h12
         good = ok & (det2 > 1e-300)
@@ -382,18 +391,31 @@ def _membrane_move(P, rows, material, iters):
             tt = np.where(rate < 0, -J / rate, np.inf)
         tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
         todo = good & (dec < 0)
+        sub = None     # after the first trial only the rows of vertices still to place
         for _ls in range(6):
             if not todo.any():
                 break
-            pn = p + tau[:, None] * step
+            if sub is None:
+                vi, ri, st, args = np.arange(verts.size), np.arange(c.size), start, (RN, RRg, A, start)
+            else:
+                vi = np.flatnonzero(todo)
+                rmask = todo[k]
+                ri = np.flatnonzero(rmask)
+                kk = k[ri]
+                st = np.r_[0, np.flatnonzero(kk[1:] != kk[:-1]) + 1]
+                args = (RN[ri], RRg[ri], A[ri], st)
+            pn = p[vi] + tau[vi, None] * step[vi]
             pn /= np.linalg.norm(pn, axis=1, keepdims=True)
-            en, sn, Jn = energy(pn[k])
-            acc = todo & (en <= e + 1e-4 * tau * dec)
-            p[acc], e[acc] = pn[acc], en[acc]
-            r = acc[k]
-            s[r], J[r] = sn[r], Jn[r]
-            todo &= ~acc
+            kv = np.repeat(np.arange(vi.size), np.diff(np.r_[st, ri.size]))
+            en, sn, Jn = energy(pn[kv], *args)
+            acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
+            av = vi[acc]
+            p[av], e[av] = pn[acc], en[acc]
+            r = acc[kv]
+            s[ri[r]], J[ri[r]] = sn[r], Jn[r]
+            todo[av] = False
             tau *= 0.5
+            sub = True
     P[verts] = p
     return P
 
@@ -419,10 +441,11 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1):
     return P
 
 
-def _insert(P, Tk, B, Ar, v, u, material, iters=4):
+def _insert(P, Tk, B, Ar, v, u, material, iters=2):
     """Place the vertices v (independent, rings already placed): off u into the kernel, to the
     kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
-    stars' membrane energy."""
+    stars' membrane energy (2 iterations each: 4 gave the same start energy, 84 / 227 / 445 on the
+    quadruped / octopus / 168k spider, for 10-25% more time)."""
     n = P.shape[0]
     mark = np.zeros(n, dtype=bool); mark[v] = True
     c, a, b, w = _stars(Tk, Ar, mark)
