@@ -458,7 +458,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
     info = {"method": "untangle the truss map (Garanzha et al. 2021), the boundary sliding on "
                       "the sphere where it stalls (else local refinement), barrier Newton polish"
                       + (" with the boundary sliding near the flattest tets" if sphere else ""),
-            "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0,
+            "passes": 0, "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0,
             "slid_vertices": 0, "untangled": True}
     slid = np.zeros(X.shape[0], bool)
     eps, ring, rings = None, 1, LOCAL_RINGS
@@ -484,8 +484,15 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         # (the noisy sphere: 1.3 s per Newton step over all its 59k tets)
         free = _near(tets, tt.signed_volumes(Y, tets) <= 0, rings)
         E, sph, Yw = energy(slid, free)
-        Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph,
-                         n_tets=len(tets))
+        try:
+            Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph,
+                             n_tets=len(tets))
+        except TimeBudgetExceeded as e:
+            raise TimeBudgetExceeded(
+                f"{e} in pass {info['passes'] + 1} of the repair ({info['rounds']} rounds, "
+                f"{info['newton_steps']} Newton steps before it; {int(slid.sum())} boundary "
+                "vertices sliding)") from None
+        info["passes"] += 1
         Y = Yw[:X.shape[0]]
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
         info["untangled"] = u["untangled"]
