@@ -163,12 +163,17 @@ def _max_step_2d(X, D, T):
     return float(t.min()) if t.size else np.inf
 
 
-def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-3, precond=None,
+def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, precond=None,
                 progress=None):
     """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
     e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
     preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
     x and y alike), which is far cheaper than a direct solve of the 2k x 2k Hessian.
+    Stops when a step lowers the energy by less than `tol` (relative) or after `iters` steps. 1%
+    (not 0.1%): newton_sphere then minimises the same membrane energy on the sphere, so a tighter
+    chart only moves work from one solver to the other (measured: fandisk 11 -> 5 plane steps and
+    10 -> 8 sphere steps, 0.75 -> 0.57 s; the relaxed maps of hand, spot, fandisk, the noisy
+    sphere and the coarse paper domains keep their mean angle and area p95 to the 2nd decimal).
     Returns (X, iterations, energies)."""
     C10, C01 = material
     k = X.shape[0]
