@@ -325,7 +325,7 @@ def _corner_rows(Tk, B, Ar, centre_ok):
     return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], tab[j, t]
 
 
-def _membrane_move(P, rows, material, iters):
+def _membrane_move(P, rows, material, iters, gain=None):
     """Move each vertex c (an independent set: no triangle holds two of them) toward the minimum of
     the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
     (the same Hessian terms as newton_sphere, per vertex in closed form). J = det[p, a, b] / (2 A)
@@ -358,6 +358,7 @@ def _membrane_move(P, rows, material, iters):
 
     p = P[verts].copy()
     e, s, J = energy(p[k], RN, RRg, A, start)
+    e0 = e.copy()
     for _ in range(iters):
         ok = np.isfinite(e)
         pk = p[k]
@@ -417,14 +418,18 @@ def _membrane_move(P, rows, material, iters):
             tau *= 0.5
             sub = True
     P[verts] = p
+    if gain is not None:
+        gain[verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
     return P
 
 
-def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1):
+def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
     """Nonlinear Gauss-Seidel on the membrane energy: sweeps over independent sets of `verts`,
     each vertex to the energy minimum of its star (exactly flip-free, see _membrane_move). It
     removes the local (high-frequency) excess of an insertion; the global share of area between
-    parts is left to the membrane steps on whole levels (embed)."""
+    parts is left to the membrane steps on whole levels (embed). With `tol`, a sweep after the
+    first moves only the vertices whose star energy fell by more than the fraction `tol` in the
+    sweep before (the others are near their local minimum)."""
     n = P.shape[0]
     classes = _colour_classes(A, verts)
     colour = np.full(n, -1)
@@ -434,10 +439,35 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1):
     o = np.argsort(colour[rows[0]], kind="stable")     # by colour, then (stable) by vertex
     rows = tuple(r[o] for r in rows)
     cuts = np.searchsorted(colour[rows[0]], np.arange(len(classes) + 1))
-    for _ in range(sweeps):
-        for j in range(len(classes)):
-            sl = slice(cuts[j], cuts[j + 1])
-            P = _membrane_move(P, tuple(r[sl] for r in rows), material, iters)
+    first = np.zeros(n, dtype=np.int64)
+    count = np.bincount(rows[0], minlength=n)
+    c = rows[0]
+    head = np.r_[True, c[1:] != c[:-1]]
+    first[c[head]] = np.flatnonzero(head)
+    active = np.ones(n, dtype=bool)
+    gain = np.zeros(n) if tol is not None else None
+    for sweep in range(sweeps):
+        for j, cls in enumerate(classes):
+            sub = cls[active[cls]]
+            if sub.size == cls.size:
+                r = tuple(x[cuts[j]:cuts[j + 1]] for x in rows)
+            elif sub.size:
+                cnt = count[sub]
+                off = np.cumsum(cnt) - cnt
+                idx = np.arange(cnt.sum()) + np.repeat(first[sub] - off, cnt)
+                r = tuple(x[idx] for x in rows)
+            else:
+                continue
+            P = _membrane_move(P, r, material, iters, gain)
+        if tol is None or sweep == sweeps - 1:
+            continue
+        moved = gain > tol
+        # only the vertices that still gained: adding their neighbours kept 95% of them active
+        # (octopus, 25k triangles: half the vertices gain > 1% in a fine level's first sweep)
+        active = moved
+        gain[:] = 0.0
+        if not active[verts].any():
+            break
     return P
 
 
@@ -468,20 +498,25 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
     return P, info["steps"]
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1, relax_steps=60,
-          min_relax=64, time_budget=None, progress=None, seed=0):
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
+          relax_share=0.1, relax_steps=60, min_relax=64, time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
     Every level is undone with its own membrane energy (_level_rest): insertion, then `sweeps`
-    Gauss-Seidel sweeps of local energy minima; levels of at least `min_relax` triangles, `grow`
+    Gauss-Seidel sweeps of local energy minima (after the first, only on the vertices whose star
+    energy still fell by more than `smooth_tol`; `fine_sweeps` above 30% of the triangles);
+    levels of at least `min_relax` triangles, `grow`
     times the last relaxed level and at most `relax_share` of the input's triangles also get up
     to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
     (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 84
     (55), 25k octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Two sweeps instead of four:
     99 and 279. Whole-level steps up to 40% of the triangles: 79 and 194, but the start then cost
     1.1 instead of 0.8 s and 4.1 instead of 1.5 s. `time_budget` (seconds, None: no limit)
-    bounds the whole-level steps; the local moves cost a few passes per level."""
+    bounds the whole-level steps; the local moves cost a few passes per level. Sweeps 4 / 2
+    (fine) on every vertex -> 5 / 3 on the vertices still gaining > 1%: start energy octopus
+    227 -> 231, 99k octopus 183 -> 185, 42k spider 507 -> 486, quadruped 84 -> 91; CPU time of
+    the start 1.56 -> 1.24 s, 5.6 -> 4.8 s, 1.79 -> 1.62 s, 0.66 -> 0.63 s."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed, V)
@@ -507,11 +542,12 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=4, grow=4.0, relax_share=0.1
         B, Ar = _level_rest(V, Tk, masses[-1 - i])
         P = _insert(P, Tk, B, Ar, v, u, material)
         alive[v] = True
-        # half the sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
+        # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181)
-        sw = sweeps if len(Tk) < 0.3 * len(T) else sweeps // 2
+        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
         if sw:
-            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw)
+            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw,
+                        tol=smooth_tol)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
                 and (left is None or left > 0)):

@@ -113,6 +113,16 @@ def test_local_membrane_moves_lower_the_energy_and_never_fold():
         energies.append(_energy(P, T, B, Ar))
     assert all(b < a for a, b in zip(energies, energies[1:])), energies
     assert energies[-1] < 0.7 * energies[0], energies
+    # the active-set sweeps (only vertices whose star energy still fell by > 1%) keep both
+    Q = embedding._smooth(P, T, B, Ar, A, np.arange(len(V)), (1.0, 0.1), sweeps=3, tol=1e-2)
+    _assert_embedding(Q, T)
+    assert _energy(Q, T, B, Ar) < energies[-1]
+    # and a vertex's star energy never rises: the per-vertex gain of one colour class is >= 0
+    cls = embedding._colour_classes(A, np.arange(len(V)))[0]
+    mark = np.zeros(len(V), dtype=bool); mark[cls] = True
+    gain = np.full(len(V), -1.0)
+    embedding._membrane_move(Q.copy(), embedding._corner_rows(T, B, Ar, mark), (1.0, 0.1), 1, gain)
+    assert (gain[cls] >= 0).all() and (gain[~mark] == -1).all() and (gain[cls] > 0).any()
 
 
 def test_level_masses_keep_the_whole_area_on_every_level():
