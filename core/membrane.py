@@ -312,6 +312,7 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
         c = _det_along(P, D, T, cross)
         risky = np.abs(c[1]) * t + np.abs(c[2]) * t * t + np.abs(c[3]) * t ** 3 >= c[0]
         cubic = c[:, risky]
+    first = True
     while t >= 1e-14:
         if cubic is not None and cubic.shape[1] and \
                 (cubic[0] + t * (cubic[1] + t * (cubic[2] + t * cubic[3])) <= 0).any():
@@ -319,10 +320,14 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
             continue
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-        en = terms(Pn, False)[0]          # the gradient only at the accepted point
+        # the first trial that passes the fold check is nearly always accepted (bunny: 24 of 24
+        # steps), so it gets the gradient at once; later trials get it only once accepted
+        en, gn, Jn = terms(Pn, first)
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
-            en, gn, Jn = terms(Pn)
+            if gn is None:
+                en, gn, Jn = terms(Pn)
             return Pn, en, gn, Jn
+        first = False
         t *= 0.5
     return None
 
@@ -413,7 +418,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
         # then one 2x2 frame product per pair (4x fewer than per triangle corner pair)
         kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
-        QQ = np.stack([np.einsum("ij,ij->i", Q[br, :, i], Q[bc, :, j]) for i in (0, 1) for j in (0, 1)], axis=1)
+        QQ = np.einsum("kai,kaj->kij", Q[br], Q[bc]).reshape(-1, 4)
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ)
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
