@@ -72,12 +72,12 @@ def _frame(V, south, north, path):
     return np.stack([x, np.cross(z, x), z])
 
 
-def _chart(V, T, south, north, cap_layers, material, prog):
-    """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError."""
+def _chart(V, T, south, north, cap_layers, material, prog, graph):
+    """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError.
+    graph = (edge-length adjacency, edges) of the mesh, shared by every pole pair."""
     n = V.shape[0]
-    A_len, edges = dis.adjacency(n, T, V)
-    A_hop = A_len.copy(); A_hop.data[:] = 1
-    dS, dN = dis.bfs_distance(A_hop, south), dis.bfs_distance(A_hop, north)
+    A_len, edges = graph
+    dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
     rings = {}
     for side, d in (("S", dS), ("N", dN)):
@@ -178,7 +178,7 @@ def _chart(V, T, south, north, cap_layers, material, prog):
                 layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg)
 
 
-def _pole_pairs(V, T, axis, poles):
+def _pole_pairs(V, T, axis, poles, A):
     if poles is not None:
         try:
             s, nn = (int(p) for p in poles)
@@ -196,7 +196,6 @@ def _pole_pairs(V, T, axis, poles):
     pairs = [(int(o[i]), int(o[-1 - j])) for i in range(k) for j in range(k)]
     if axis is None:
         # fall back to the ends of a graph diameter: the caps then have the most room
-        A, _ = dis.adjacency(len(V), T)
         d = dis.bfs_distance(A, pairs[0][0])
         far = int(np.argmax(d))
         d2 = dis.bfs_distance(A, far)
@@ -204,7 +203,7 @@ def _pole_pairs(V, T, axis, poles):
     return pairs
 
 
-def _paper_chart(V, T, pairs, cap_layers, material, prog, secs):
+def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
     milliseconds and moves on to the next pair; a crushed chart stops (another pair crushes the
     same protrusions). Returns (chart or None, reasons, crushed triangle count)."""
@@ -213,7 +212,7 @@ def _paper_chart(V, T, pairs, cap_layers, material, prog, secs):
     chart, crushed = None, 0
     for s, nn in pairs:
         try:
-            chart = _chart(V, T, s, nn, cap_layers, material, prog)
+            chart = _chart(V, T, s, nn, cap_layers, material, prog, graph)
             break
         except ChartCrushed as e:
             why.append(str(e))
@@ -287,10 +286,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
-    pairs = _pole_pairs(V, T, axis, poles)
+    graph = dis.adjacency(len(V), T, V)     # (edge-length adjacency, edges): built once
+    pairs = _pole_pairs(V, T, axis, poles, graph[0])
     secs["check"] = time.perf_counter() - tic
 
-    chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs)
+    chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph)
     tic = time.perf_counter()
     start = _sphere_start(V, T, chart, pairs, material, prog)
     P = start["P"]
@@ -320,7 +320,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         P, nearest = _south_down(P, south, frame)
         north = north if poles is not None else nearest
     sphere = center + radius * P
-    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame)
+    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
+                                                                graph[1])
     rep = dict(info)
     q = quality.sphere_quality(V_in, T, sphere, center, radius)
     rep.update(q)
@@ -414,7 +415,7 @@ def _repair(out, T, chart):
     out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
 
 
-def _parts_and_atlas(P, T, chart, start, south, north, frame):
+def _parts_and_atlas(P, T, chart, start, south, north, frame, edges):
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
     (repaired or not) made the map; otherwise the dissection's parts (or the poles' stars) and a lat-long atlas of
     the sphere itself with its poles at S and N and its seam on mesh edges (atlas.sphere_atlas)."""
@@ -423,7 +424,6 @@ def _parts_and_atlas(P, T, chart, start, south, north, frame):
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
         return chart["labels"], chart["path"], phi, theta, uv, {}
     labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
-    _, edges = dis.adjacency(len(P), T)
     path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dis.path_sides)
     return labels, path, phi, theta, uv, info
 
