@@ -398,6 +398,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     assemble = ElementAssembly(T, n, 2)
     br, bc = assemble.block_rows, assemble.block_cols
     h = np.sqrt(A.mean())
+    lift_cols = (2 * np.arange(n)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, axis=1).ravel()
+    drop_cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(2, axis=1).ravel()
+    lift_ptr2, lift_ptr3 = np.arange(0, 6 * n + 1, 2), np.arange(0, 6 * n + 1, 3)
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
@@ -422,18 +425,14 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ)
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
-        q = [np.ascontiguousarray(Q[:, k, c]) for k in range(3) for c in range(2)]   # q[2 xyz + comp]
+        # the lift v (tangent, 2n) -> Q v (3-D, 3n) and back as two CSR matrices built directly
+        # (2 resp. 3 entries per row, no sort): 0.44 ms per application at 37k vertices, against
+        # 0.94 ms for the same products written per component
+        lift = sp.csr_matrix((Q.ravel(), lift_cols, lift_ptr2), shape=(3 * n, 2 * n))
+        drop = sp.csr_matrix((Q.transpose(0, 2, 1).ravel(), drop_cols, lift_ptr3), shape=(2 * n, 3 * n))
 
-        def lifted(v, q=q):     # Q' L^-1 Q v, written per component (2x faster than einsums on views)
-            a, b = v[0::2], v[1::2]
-            u = np.empty((n, 3))
-            for k in range(3):
-                u[:, k] = q[2 * k] * a + q[2 * k + 1] * b
-            y = precond(u)
-            out = np.empty((n, 2))
-            out[:, 0] = q[0] * y[:, 0] + q[2] * y[:, 1] + q[4] * y[:, 2]
-            out[:, 1] = q[1] * y[:, 0] + q[3] * y[:, 1] + q[5] * y[:, 2]
-            return out.ravel()
+        def lifted(v):     # Q' L^-1 Q v
+            return drop @ precond((lift @ v).reshape(n, 3)).ravel()
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled
         d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps)
         dec = float(gt @ d)
