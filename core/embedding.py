@@ -244,18 +244,40 @@ def _centre(P, c, a, b, w, iters=3):
 
 
 def _colour_classes(A, verts, seed=0):
-    """Partition `verts` into independent sets of the graph A (Luby rounds, random priorities)."""
+    """Partition `verts` into independent sets of the graph A: greedy colouring in parallel
+    rounds (Jones & Plassmann 1993): each round, the uncoloured vertices whose random priority
+    beats every uncoloured neighbour take the smallest colour no neighbour has (a bit mask per
+    vertex). Fewer, larger sets than one set per Luby round (25k-triangle octopus: 7 instead of
+    15, the last of those with 17, 5 and 1 vertices), so fewer passes of the local moves."""
     n = A.shape[0]
     rng = np.random.default_rng(seed)
     left = np.zeros(n, dtype=bool); left[verts] = True
     prio = rng.random(n)
-    out = []
-    while left.any():
+    used = np.zeros(n, dtype=np.uint64)
+    colour = np.full(n, -1, dtype=np.int64)
+    deg = np.diff(A.indptr)
+    for rnd in range(n + 1):
+        if not left.any():
+            break
         p = np.where(left, prio, np.inf)
-        win = left & (p < _row_min(A, p))
-        out.append(np.flatnonzero(win))
-        left &= ~win
-    return out
+        w = np.flatnonzero(left & (p < _row_min(A, p)))
+        free = ~used[w]
+        low = free & (~free + np.uint64(1))               # lowest clear bit of `used`
+        c = np.where(free > 0, np.log2(np.maximum(low, 1).astype(np.float64)).astype(np.int64),
+                     64 + rnd)       # 64 neighbour colours taken: a colour of this round alone
+        colour[w] = c
+        left[w] = False
+        cnt = deg[w]
+        off = np.cumsum(cnt) - cnt
+        nb = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[w] - off, cnt)]
+        bits = np.where(c < 64, np.left_shift(np.uint64(1), np.minimum(c, 63).astype(np.uint64)),
+                        np.uint64(0))
+        np.bitwise_or.at(used, nb, np.repeat(bits, cnt))
+    cols = colour[verts]
+    o = np.argsort(cols, kind="stable")
+    cols, vs = cols[o], np.asarray(verts)[o]
+    cut = np.flatnonzero(np.r_[True, cols[1:] != cols[:-1], True])
+    return [np.sort(vs[a:b]) for a, b in zip(cut[:-1], cut[1:])]
 
 
 _TET = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)

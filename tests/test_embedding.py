@@ -125,6 +125,23 @@ def test_local_membrane_moves_lower_the_energy_and_never_fold():
     assert (gain[cls] >= 0).all() and (gain[~mark] == -1).all() and (gain[cls] > 0).any()
 
 
+def test_colour_classes_are_independent_sets_covering_the_vertices():
+    """The local moves are flip-free only if no triangle holds two moving vertices."""
+    V, T = _creature("octopus_small")
+    V, T, _ = check_closed_genus0(V, T)
+    A = embedding._adjacency(len(V), T)
+    some = np.arange(0, len(V), 3)
+    for verts in (np.arange(len(V)), some):
+        classes = embedding._colour_classes(A, verts)
+        together = np.concatenate(classes)
+        assert np.array_equal(np.sort(together), verts)
+        for cls in classes:
+            x = np.zeros(len(V)); x[cls] = 1
+            assert (A @ x)[cls].max() == 0, "two vertices of one class are neighbours"
+    # greedy colours: far fewer sets than the largest degree + 1 allows
+    assert len(embedding._colour_classes(A, np.arange(len(V)))) <= 9
+
+
 def test_level_masses_keep_the_whole_area_on_every_level():
     V, T = _creature("octopus_small")
     V, T, _ = check_closed_genus0(V, T)
