@@ -10,8 +10,8 @@ barrier energy instead:
 as J -> 0+, so a descent method that never crosses J = 0 can never invert a tet). The rest shape
 is the input tet mesh scaled to the ball's volume, so J ~ 1 is reachable.
 
-Minimization: projected Newton (per-tet Hessians, PSD-projected with batched 9x9 eigh on the F
-side, then pulled back to 12x12), sparse solve on the free DOFs, flip-free backtracking line
+Minimization: projected Newton (per-tet Hessians, PSD-projected in closed form from the
+analytic eigensystem of the isotropic energy, BarrierEnergy._hessian), sparse solve on the free DOFs, flip-free backtracking line
 search (halve until every det > 0) plus Armijo when the boundary is fixed. The boundary is loaded
 incrementally: each Newton step also moves the boundary towards its sphere position; the line
 search step is the increment, so an increment that would invert something is halved, and every
@@ -125,34 +125,57 @@ class BarrierEnergy:
         g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
-        t = F.shape[0]
-        vf = F.transpose(0, 2, 1).reshape(t, 9)    # column-major vec: index 3*j + a
-        vg = G.transpose(0, 2, 1).reshape(t, 9)
-        H = (fJJ[:, None, None] * vg[:, :, None] * vg[:, None, :]
-             + (2.0 * fIJ)[:, None, None] * (vf[:, :, None] * vg[:, None, :] + vg[:, :, None] * vf[:, None, :]))
-        H[:, np.arange(9), np.arange(9)] += 2.0 * fI[:, None]
-        X0, X1, X2 = _cross_mat(f0), _cross_mat(f1), _cross_mat(f2)
-        HJ = np.zeros((t, 9, 9))
-        HJ[:, 0:3, 3:6] = -X2; HJ[:, 0:3, 6:9] = X1
-        HJ[:, 3:6, 0:3] = X2;  HJ[:, 3:6, 6:9] = -X0
-        HJ[:, 6:9, 0:3] = -X1; HJ[:, 6:9, 3:6] = X0
-        H += fJ[:, None, None] * HJ
-        # an element at the edge of floating range (untangling with tiny eps) must not poison
-        # the whole system: drop its Hessian, the line search still sees its energy
-        bad = ~np.isfinite(H).all(axis=(1, 2))
-        if bad.any():
-            H[bad] = 0.0
-        w, Q = np.linalg.eigh(H)
-        w = np.maximum(w, 0.0) if project else w   # projected Newton: drop negative curvature per element
-        H = (Q * w[:, None, :]) @ Q.transpose(0, 2, 1)
-        # H12[(v,a),(w,c)] = sum_jl M[v,j] H9[(j,a),(l,c)] M[w,l]: two small batched matmuls
-        T1 = (self.M @ H.reshape(t, 3, 27)).reshape(t, 12, 3, 3)          # (v,a), l, c
-        T2 = T1.transpose(0, 1, 3, 2) @ self.M.transpose(0, 2, 1)[:, None]  # (v,a), c, w
-        del T1, Q, w
-        H12 = T2.transpose(0, 1, 3, 2).reshape(t, 12, 12)
-        del T2, H, HJ
+        H12 = self._hessian(F, fI, fJ, fIJ, fJJ, project)
         H12 *= self.vol[:, None, None]
         return g, H12
+
+    def _hessian(self, F, fI, fJ, fIJ, fJJ, project):
+        """Per-tet 12x12 Hessian of psi(F) = f(|F|^2, J) (f linear in |F|^2), PSD-projected in
+        closed form: with the rotation-variant SVD F = U diag(s) V^T the 9x9 Hessian in F is
+        block diagonal in the basis u_i v_j^T (Smith, Goes, Kim, "Analytic eigensystems for
+        isotropic distortion energies", 2019): for i != j the twist and flip modes
+        (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k (k the third index);
+        the scaling modes u_i v_i^T span a 3x3 block. So one batched 3x3 SVD and one 3x3 eigh
+        replace a batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair)."""
+        t = F.shape[0]
+        U, s, Vt = np.linalg.svd(F)
+        # rotations: move a reflection into the last singular value (it may be negative)
+        fu = det3(U) < 0; fv = det3(Vt) < 0
+        U[fu, :, 2] *= -1.0; s[fu, 2] *= -1.0
+        Vt[fv, 2, :] *= -1.0; s[fv, 2] *= -1.0
+        gs = np.stack([s[:, 1] * s[:, 2], s[:, 0] * s[:, 2], s[:, 0] * s[:, 1]], axis=1)  # cof(diag s)
+        K = (fJJ[:, None, None] * gs[:, :, None] * gs[:, None, :]
+             + (2.0 * fIJ)[:, None, None] * (s[:, :, None] * gs[:, None, :] + gs[:, :, None] * s[:, None, :]))
+        K[:, [0, 0, 1, 1, 2, 2], [1, 2, 0, 2, 0, 1]] += fJ[:, None] * s[:, [2, 1, 2, 0, 1, 0]]
+        K[:, [0, 1, 2], [0, 1, 2]] += 2.0 * fI[:, None]
+        # an element at the edge of floating range (untangling with tiny eps) must not poison
+        # the whole system: drop its Hessian, the line search still sees its energy
+        bad = ~(np.isfinite(K).all(axis=(1, 2)) & np.isfinite(fI) & np.isfinite(fJ))
+        if bad.any():
+            K[bad] = 0.0
+        wk, Qk = np.linalg.eigh(K)
+        # (i, j, k): the pairs and the third index
+        pi, pj, pk = np.array([1, 0, 0]), np.array([2, 2, 1]), np.array([0, 1, 2])
+        two = 2.0 * fI[:, None]
+        lt = two + fJ[:, None] * s[:, pk]       # twists
+        lf = two - fJ[:, None] * s[:, pk]       # flips
+        lam = np.concatenate([wk, lt, lf], axis=1)                         # (t,9)
+        lam[bad] = 0.0
+        if project:
+            lam = np.maximum(lam, 0.0)   # projected Newton: drop negative curvature per element
+        # dF = u v^T moves vertex x_w by u (M v)[w]: the 12-vector of mode u_i v_j^T is
+        # (M v_j) (x) u_i; Wb[t, i, j] = that, flattened (w, a) like the dofs
+        Mvt = Vt @ self.M.transpose(0, 2, 1)                               # (t,j,w): (M v_j)[w]
+        Ut = U.transpose(0, 2, 1)                                          # (t,i,a): u_i[a]
+        Wb = (Ut[:, :, None, None, :] * Mvt[:, None, :, :, None]).reshape(t, 3, 3, 12)
+        a, b = Wb[:, pi, pj], Wb[:, pj, pi]
+        r2 = np.sqrt(0.5)
+        modes = np.concatenate([Qk.transpose(0, 2, 1) @ Wb[:, [0, 1, 2], [0, 1, 2]],  # scaling
+                                r2 * (a - b), r2 * (a + b)], axis=1)       # (t,9,12)
+        if project:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, measured faster
+            modes *= np.sqrt(lam)[:, :, None]
+            return modes.transpose(0, 2, 1) @ modes
+        return (modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
 
     def assemble_free(self, H12):
         data = np.bincount(self.inv, weights=H12.reshape(-1)[self.keep], minlength=self.nnz)

@@ -414,3 +414,43 @@ def test_unfold_sphere_repairs_folds_locally():
     for v in bad:
         far &= np.linalg.norm(S - S[v], axis=1) > 0.8
     assert far.any() and d[far].max() == 0.0
+
+
+@pytest.mark.parametrize("eps", [None, 1e-3])
+def test_barrier_hessian_closed_form_matches_numeric_projection(eps):
+    """The closed-form PSD projection of the barrier's per-tet Hessian equals the projection of
+    a finite-difference Hessian by numeric eigendecomposition (one tet, rest = unit corner, so
+    the 9 coordinates of vertices 1..3 are F's columns), for stretched, near-flat and, with the
+    untangling's eps, inverted tets."""
+    from core.volume import BarrierEnergy
+    rng = np.random.default_rng(3)
+    X = np.vstack([np.zeros(3), np.eye(3)])
+    tet = np.array([[0, 1, 2, 3]])
+    free = np.array([False, True, True, True])
+    Fs = [np.eye(3), np.diag([3.0, 0.5, 0.2]), np.diag([1.0, 1.0, 1e-2]),
+          *(np.eye(3) + 0.6 * rng.standard_normal((3, 3)) for _ in range(6))]
+    if eps is not None:
+        Fs.append(np.diag([1.0, 1.0, -0.3]))
+    checked = 0
+    for F in Fs:
+        if eps is None and np.linalg.det(F) <= 0:
+            continue
+        E = BarrierEnergy(X, tet, free)
+        E.eps = eps
+        Y = np.vstack([np.zeros(3), F.T])            # vertex j+1 = column j of F
+        g, H = E.grad_hess(Y, project=False)
+        _, Hp = E.grad_hess(Y, project=True)
+        h = 1e-6
+        Hfd = np.zeros((9, 9))
+        for k in range(9):
+            d = np.zeros((4, 3)); d[1 + k // 3, k % 3] = h
+            Hfd[:, k] = (E.grad_hess(Y + d, hessian=False)[0] - E.grad_hess(Y - d, hessian=False)[0])[3:] / (2 * h)
+        Hfd = 0.5 * (Hfd + Hfd.T)
+        scale = np.abs(Hfd).max()
+        assert np.abs(H[0, 3:, 3:] - Hfd).max() < 1e-3 * scale     # FD: ~1e-4 near J = 0
+        w, Q = np.linalg.eigh(Hfd)
+        ref = (Q * np.maximum(w, 0.0)) @ Q.T
+        assert np.abs(Hp[0, 3:, 3:] - ref).max() < 1e-3 * scale
+        assert np.linalg.eigvalsh(Hp[0]).min() > -1e-9 * scale
+        checked += 1
+    assert checked >= 8
