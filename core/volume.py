@@ -54,6 +54,7 @@ class BarrierEnergy:
         # dF/dx: F[:, j] = sum_v x_v M[v, j]
         self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
         self.Bm = Bm
+        self.Mt = np.ascontiguousarray(self.M.transpose(0, 2, 1))
         self.kappa = kappa
         n = free.shape[0]
         self.n = n
@@ -81,13 +82,13 @@ class BarrierEnergy:
         self.nnz = ukey.size
 
     def F(self, Y):
-        return np.einsum("tij,tjk->tik", _ds(Y, self.tets), self.Bm)
+        return _ds(Y, self.tets) @ self.Bm
 
     def energy(self, Y):
         F = self.F(Y)
         J = det3(F)
         if self.eps is not None:
-            J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
+            J = chi(J, self.eps)
         if not np.all(J > 0):
             return np.inf
         I2 = np.einsum("tij,tij->t", F, F)
@@ -102,7 +103,7 @@ class BarrierEnergy:
         F = self.F(Y)
         J = Jraw = det3(F)
         if self.eps is not None:
-            J = 0.5 * (J + np.sqrt(self.eps ** 2 + J ** 2))
+            J = chi(J, self.eps)
         I2 = np.einsum("tij,tij->t", F, F)
         k = self.kappa
         fI = J ** (-2.0 / 3.0)
@@ -113,14 +114,14 @@ class BarrierEnergy:
             # f(I2, chi(J)), chi = (J + sqrt(eps^2 + J^2)) / 2 > 0 even for inverted tets
             J0 = Jraw
             sq = np.sqrt(self.eps ** 2 + J0 ** 2)
-            c1 = 0.5 * (1.0 + J0 / sq); c2 = 0.5 * self.eps ** 2 / sq ** 3
+            c1 = J / sq; c2 = 0.5 * self.eps ** 2 / sq ** 3           # chi', chi''
             fJJ = fJJ * c1 * c1 + fJ * c2
             fJ = fJ * c1
             fIJ = fIJ * c1
         f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
         G = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # cof(F)
         P = 2.0 * fI[:, None, None] * F + fJ[:, None, None] * G
-        g12 = self.vol[:, None, None] * np.einsum("tvj,taj->tva", self.M, P)      # (t,4,3)
+        g12 = self.vol[:, None, None] * (self.M @ P.transpose(0, 2, 1))          # (t,4,3)
         g12[~np.isfinite(g12)] = 0.0
         g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
@@ -165,17 +166,18 @@ class BarrierEnergy:
             lam = np.maximum(lam, 0.0)   # projected Newton: drop negative curvature per element
         # dF = u v^T moves vertex x_w by u (M v)[w]: the 12-vector of mode u_i v_j^T is
         # (M v_j) (x) u_i; Wb[t, i, j] = that, flattened (w, a) like the dofs
-        Mvt = Vt @ self.M.transpose(0, 2, 1)                               # (t,j,w): (M v_j)[w]
+        Mvt = Vt @ self.Mt                               # (t,j,w): (M v_j)[w]
         Ut = U.transpose(0, 2, 1)                                          # (t,i,a): u_i[a]
         Wb = (Ut[:, :, None, None, :] * Mvt[:, None, :, :, None]).reshape(t, 3, 3, 12)
         a, b = Wb[:, pi, pj], Wb[:, pj, pi]
         r2 = np.sqrt(0.5)
-        modes = np.concatenate([Qk.transpose(0, 2, 1) @ Wb[:, [0, 1, 2], [0, 1, 2]],  # scaling
+        # (numpy's stacked matmul is ~4x faster on C-contiguous operands: the copies pay)
+        modes = np.concatenate([np.ascontiguousarray(Qk.transpose(0, 2, 1)) @ Wb[:, [0, 1, 2], [0, 1, 2]],
                                 r2 * (a - b), r2 * (a + b)], axis=1)       # (t,9,12)
         if project:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, measured faster
             modes *= np.sqrt(lam)[:, :, None]
-            return modes.transpose(0, 2, 1) @ modes
-        return (modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
+            return np.ascontiguousarray(modes.transpose(0, 2, 1)) @ modes
+        return np.ascontiguousarray(modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
 
     def assemble_free(self, H12):
         data = np.bincount(self.inv, weights=H12.reshape(-1)[self.keep], minlength=self.nnz)
@@ -186,6 +188,14 @@ class BarrierEnergy:
         dl = d[self.dof]                                             # (t,12)
         y = np.einsum("tij,tj->ti", H12, dl)
         return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
+
+
+def chi(J, eps):
+    """Garanzha's regularized J, (J + sqrt(eps^2 + J^2)) / 2, written eps^2 / (2 (sqrt - J)) for
+    J < 0: the sum cancels there (J = -10, eps = 1e-4: a relative error of 1e-5 in chi, 1e-4 in
+    the Hessian)."""
+    sq = np.sqrt(eps * eps + J * J)
+    return np.where(J >= 0, 0.5 * (J + sq), 0.5 * eps * eps / (sq - np.minimum(J, 0.0)))
 
 
 def inv3(M):
