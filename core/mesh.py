@@ -164,7 +164,8 @@ def check_closed_genus0(vertices, triangles):
     # Weld only where it closes cracks: coincident vertices on boundary edges (an unwelded export,
     # a triangle soup). Vertices the connectivity already keeps apart stay apart, e.g. a closed
     # surface that touches itself at a point (welding would make that point non-manifold).
-    e0, _, c0, _ = edge_table(T)
+    table = edge_table(T)
+    e0, c0 = table[0], table[2]
     on_boundary = np.zeros(V.shape[0], dtype=bool)
     on_boundary[e0[c0 == 1].ravel()] = True
     V, T, nw, vmap = weld_coincident(V, T, on_boundary)
@@ -178,7 +179,8 @@ def check_closed_genus0(vertices, triangles):
     _, cnt = unique_rows(st, return_counts=True)
     if (cnt > 1).any():
         raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
-    edges, tri_edge, counts, he = edge_table(T)
+    # nothing welded (the usual closed input): T is unchanged, so is its edge table
+    edges, tri_edge, counts, he = table if nw == 0 else edge_table(T)
     nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
     if nb:
         loops = _boundary_loops(edges, counts)

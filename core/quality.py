@@ -40,8 +40,15 @@ def _areas(P, T):
     return 0.5 * np.linalg.norm(np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]]), axis=1)
 
 
-def sphere_quality(V, T, P, center, radius):
-    """Report dict for the sphere image P of mesh (V, T)."""
+def rest_measures(V, T):
+    """(corner angles, areas) of the input triangles: the reference of sphere_quality, computed
+    once when several maps of the same mesh are scored (map_surface scores the paper's and the
+    relaxed map)."""
+    return _angles(V, T), _areas(V, T)
+
+
+def sphere_quality(V, T, P, center, radius, rest=None):
+    """Report dict for the sphere image P of mesh (V, T); rest = rest_measures(V, T) if known."""
     # a chord plane through the centre (det ~ 0) is as bad as a flip: its solid angle is undefined
     o = chord_orientation(P, T, center) / radius ** 3
     area = _areas(P, T)
@@ -50,10 +57,10 @@ def sphere_quality(V, T, P, center, radius):
     degenerate = int(deg.sum())
     flipped = int(((o <= 1e-12) & ~deg).sum())
     cov = float(solid_angles(P, T, center).sum() / (4 * np.pi))
-    a0, a1 = _angles(V, T), _angles(P, T)
-    ok = _areas(V, T) > 0
+    a0, A0 = rest_measures(V, T) if rest is None else rest
+    a1 = _angles(P, T)
+    ok = A0 > 0
     dang = np.degrees(np.abs(a1 - a0))[ok]
-    A0 = _areas(V, T)
     with np.errstate(divide="ignore", invalid="ignore"):
         lr = np.abs(np.log((area / area.sum()) / (A0 / A0.sum())))[ok]
     lr = lr[np.isfinite(lr)]

@@ -323,12 +323,13 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
                                                                 graph[1])
     rep = dict(info)
-    q = quality.sphere_quality(V_in, T, sphere, center, radius)
+    rest = quality.rest_measures(V_in, T)
+    q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
     rep.update(q)
     # 'paper' (the paper's chart), 'paper+repair' (it, with the vertices of its few folds moved into
     # their 1-ring kernels) or 'hierarchical' (core.embedding)
     rep["path"] = start["route"]
-    rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q)
+    rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest)
     rep["relaxed"] = bool(relax)
     rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
@@ -428,10 +429,10 @@ def _parts_and_atlas(P, T, chart, start, south, north, frame, edges):
     return labels, path, phi, theta, uv, info
 
 
-def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q):
+def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
     """report['paper_map']: what the paper's chart gave, honestly (quality keys None if no chart)."""
     if start["paper_P"] is not None:
-        rep = quality.sphere_quality(V_in, T, center + radius * start["paper_P"], center, radius)
+        rep = quality.sphere_quality(V_in, T, center + radius * start["paper_P"], center, radius, rest)
     else:
         rep = dict.fromkeys(q)
     ok = start["route"] == "paper"
