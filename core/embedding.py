@@ -270,9 +270,10 @@ def _colour_classes(A, verts, seed=0):
         cnt = deg[w]
         off = np.cumsum(cnt) - cnt
         nb = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[w] - off, cnt)]
-        bits = np.where(c < 64, np.left_shift(np.uint64(1), np.minimum(c, 63).astype(np.uint64)),
-                        np.uint64(0))
-        np.bitwise_or.at(used, nb, np.repeat(bits, cnt))
+        cn = np.repeat(c, cnt)
+        for cc in np.unique(c[c < 64]):     # a few colours; duplicates write the same value
+            x = nb[cn == cc]
+            used[x] = used[x] | np.uint64(1 << int(cc))
     cols = colour[verts]
     o = np.argsort(cols, kind="stable")
     cols, vs = cols[o], np.asarray(verts)[o]
