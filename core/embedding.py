@@ -47,6 +47,11 @@ def _cross(a, b):
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
+def _take(X, i):
+    """X[i] along the first axis (np.take: 5x faster than fancy indexing on (r, 3) arrays)."""
+    return np.take(X, i, axis=0)
+
+
 def _adjacency(n, T):
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -361,9 +366,13 @@ def _membrane_move(P, rows, material, iters, gain=None):
     start = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
     verts = c[start]
     k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
-    seg = lambda x: np.add.reduceat(x, start, axis=0)
+    # row gathers by np.take and per-vertex sums by a sparse product: ~5x and ~4x faster here
+    # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26)
+    S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.r_[start, c.size]),
+                      shape=(start.size, c.size))
+    seg = lambda x: S @ x
     dot = lambda x, y: np.einsum("ij,ij->i", x, y)
-    pa, pb = P[a], P[b]
+    pa, pb = _take(P, a), _take(P, b)
     N = _cross(pa, pb) / (2 * A)[:, None]                   # dJ/dp
     gg = gp[:, 0]
     Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
@@ -380,11 +389,11 @@ def _membrane_move(P, rows, material, iters, gain=None):
         return np.add.reduceat(np.where(J > 0, A * W, np.inf), start), s, J
 
     p = P[verts].copy()
-    e, s, J = energy(p[k], RN, RRg, A, start)
+    e, s, J = energy(_take(p, k), RN, RRg, A, start)
     e0 = e.copy()
     for _ in range(iters):
         ok = np.isfinite(e)
-        pk = p[k]
+        pk = _take(p, k)
         Js = np.where(ok[k], J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         Jm3 = Jm2 / Js
@@ -395,11 +404,12 @@ def _membrane_move(P, rows, material, iters, gain=None):
         e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
         q2 = _cross(p, q1)
-        n1, n2 = dot(N, q1[k]), dot(N, q2[k])
+        n1, n2 = dot(N, _take(q1, k)), dot(N, _take(q2, k))
         AWs2 = 2 * A * Ws
         gvec = AWs2[:, None] * (Rg + gg[:, None] * pk) + (A * WJ)[:, None] * N
         aw = A * WJJ
-        sums = seg(np.column_stack([gvec, AWs2 * gg, aw * n1 * n1, aw * n2 * n2, aw * n1 * n2]))
+        sums = seg(np.stack([gvec[:, 0], gvec[:, 1], gvec[:, 2], AWs2 * gg, aw * n1 * n1,
+                             aw * n2 * n2, aw * n1 * n2]).T)
         grad, iso = sums[:, :3], sums[:, 3]
         h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
         g1, g2 = dot(grad, q1), dot(grad, q2)
@@ -410,7 +420,7 @@ def _membrane_move(P, rows, material, iters, gain=None):
         x2 = np.where(good, -(-h12 * g1 + h11 * g2) / det2, 0.0)
         dec = g1 * x1 + g2 * x2
         step = x1[:, None] * q1 + x2[:, None] * q2
-        rate = dot(step[k], N)
+        rate = dot(_take(step, k), N)
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = np.where(rate < 0, -J / rate, np.inf)
         tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
@@ -427,11 +437,11 @@ def _membrane_move(P, rows, material, iters, gain=None):
                 ri = np.flatnonzero(rmask)
                 kk = k[ri]
                 st = np.r_[0, np.flatnonzero(kk[1:] != kk[:-1]) + 1]
-                args = (RN[ri], RRg[ri], A[ri], st)
+                args = (_take(RN, ri), RRg[ri], A[ri], st)
             pn = p[vi] + tau[vi, None] * step[vi]
             pn /= np.linalg.norm(pn, axis=1, keepdims=True)
             kv = np.repeat(np.arange(vi.size), np.diff(np.r_[st, ri.size]))
-            en, sn, Jn = energy(pn[kv], *args)
+            en, sn, Jn = energy(_take(pn, kv), *args)
             acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
             av = vi[acc]
             p[av], e[av] = pn[acc], en[acc]
@@ -478,7 +488,7 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
                 cnt = count[sub]
                 off = np.cumsum(cnt) - cnt
                 idx = np.arange(cnt.sum()) + np.repeat(first[sub] - off, cnt)
-                r = tuple(x[idx] for x in rows)
+                r = tuple(_take(x, idx) for x in rows)
             else:
                 continue
             P = _membrane_move(P, r, material, iters, gain)
