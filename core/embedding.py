@@ -178,8 +178,8 @@ def _wedge_start(P, c, a, b, N, v, u, slot):
     d = np.zeros((v.size, 3))
     np.add.at(d, k[on_u], Nn[on_u])
     d -= pu * np.einsum("ij,ij->i", d, pu)[:, None]
-    base = np.where(on_u, 0.0, np.einsum("ij,ij->i", pu[k], N))
-    rate = np.einsum("ij,ij->i", d[k], N)
+    base = np.where(on_u, 0.0, np.einsum("ij,ij->i", _take(pu, k), N))
+    rate = np.einsum("ij,ij->i", _take(d, k), N)
     with np.errstate(divide="ignore", invalid="ignore"):
         tt = np.where(rate < 0, -base / rate, np.inf)
     tt = np.where(on_u & ~(rate > 0), 0.0, tt)       # a wedge that does not open: no step
@@ -214,18 +214,18 @@ def _centre(P, c, a, b, w, iters=3):
     verts = c[start]
     k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
     seg = lambda x: np.add.reduceat(x, start, axis=0)
-    N = _cross(P[a], P[b])
+    N = _cross(_take(P, a), _take(P, b))
     w = w / np.maximum(seg(w)[k], 1e-300)
     p = P[verts].copy()
     for _ in range(iters):
-        d = np.einsum("ij,ij->i", p[k], N)
+        d = np.einsum("ij,ij->i", _take(p, k), N)
         if (d <= 0).any():      # never: every accepted step keeps d > 0
             break
         e = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         q1 = _cross(p, e); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
         q2 = _cross(p, q1)
-        n1 = np.einsum("ij,ij->i", N, q1[k]) / d     # gradient of log d_i in the tangent plane
-        n2 = np.einsum("ij,ij->i", N, q2[k]) / d
+        n1 = np.einsum("ij,ij->i", N, _take(q1, k)) / d     # gradient of log d_i in the tangent plane
+        n2 = np.einsum("ij,ij->i", N, _take(q2, k)) / d
         g1, g2 = seg(-w * n1), seg(-w * n2)
         h11, h12, h22 = seg(w * n1 * n1), seg(w * n1 * n2), seg(w * n2 * n2)
         det2 = h11 * h22 - h12 * h12
@@ -235,14 +235,14 @@ def _centre(P, c, a, b, w, iters=3):
         x2 = np.where(ok, -(-h12 * g1 + h11 * g2) / det2, -g2)
         lam = np.sqrt(np.maximum(-(g1 * x1 + g2 * x2), 0.0))      # Newton decrement
         step = x1[:, None] * q1 + x2[:, None] * q2
-        rate = np.einsum("ij,ij->i", step[k], N)
+        rate = np.einsum("ij,ij->i", _take(step, k), N)
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = np.where(rate < 0, -d / rate, np.inf)
         tmax = np.minimum.reduceat(tt, start)
         tau = np.minimum(1.0 / (1.0 + lam), 0.5 * tmax)
         p = p + tau[:, None] * step
         p /= np.linalg.norm(p, axis=1, keepdims=True)
-    d = np.einsum("ij,ij->i", p[k], N)
+    d = np.einsum("ij,ij->i", _take(p, k), N)
     good = np.logical_and.reduceat(d > 0, start)
     P[verts[good]] = p[good]
     return P
@@ -350,7 +350,7 @@ def _corner_rows(Tk, B, Ar, centre_ok):
     # per corner j: |g|^2, g.g_a, g.g_b, |g_a|^2, |g_b|^2, g_a.g_b with a = j+1, b = j+2
     tab = np.stack([np.stack([sq[i], pr[(i + 2) % 3], pr[(i + 1) % 3], sq[(i + 1) % 3],
                               sq[(i + 2) % 3], pr[i]], axis=1) for i in range(3)])   # (3, m, 6)
-    return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], tab[j, t]
+    return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], _take(tab.reshape(3 * m, 6), j * m + t)
 
 
 def _membrane_move(P, rows, material, iters, gain=None):
@@ -470,7 +470,7 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
         colour[cls] = j
     rows = _corner_rows(Tk, B, Ar, colour >= 0)
     o = np.argsort(colour[rows[0]], kind="stable")     # by colour, then (stable) by vertex
-    rows = tuple(r[o] for r in rows)
+    rows = tuple(_take(r, o) for r in rows)
     cuts = np.searchsorted(colour[rows[0]], np.arange(len(classes) + 1))
     first = np.zeros(n, dtype=np.int64)
     count = np.bincount(rows[0], minlength=n)
@@ -513,7 +513,7 @@ def _insert(P, Tk, B, Ar, v, u, material, iters=2):
     mark = np.zeros(n, dtype=bool); mark[v] = True
     c, a, b, w = _stars(Tk, Ar, mark)
     slot = np.full(n, -1); slot[v] = np.arange(v.size)
-    P[v] = _wedge_start(P, c, a, b, _cross(P[a], P[b]), v, u, slot)
+    P[v] = _wedge_start(P, c, a, b, _cross(_take(P, a), _take(P, b)), v, u, slot)
     P = _centre(P, c, a, b, w, iters)
     return _membrane_move(P, _corner_rows(Tk, B, Ar, mark), material, iters)
 
