@@ -36,16 +36,19 @@ def spd_solver(A, backend=None):
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
 
 
-def pcg(A, b, M, rtol, maxiter):
+def pcg(A, b, M, rtol, maxiter, miniter=0):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
     dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few
-    thousand vertices). Stops when |r| < rtol |b| or after maxiter iterations; returns x."""
+    thousand vertices). Stops when |r| < rtol |b| (but not before miniter iterations) or after
+    maxiter iterations; returns x."""
     x = np.zeros_like(b)
-    tol = rtol * np.linalg.norm(b)
+    nb = np.linalg.norm(b)
+    tol = rtol * nb
     r = b.copy()
     p = rho_prev = None
-    for _ in range(maxiter):
-        if np.linalg.norm(r) < tol:
+    for it in range(maxiter):
+        nr = np.linalg.norm(r)
+        if (it >= miniter and nr < tol) or nr <= 1e-14 * nb:   # the latter: solved exactly (tiny systems)
             break
         z = M(r)
         rho = float(r @ z)
