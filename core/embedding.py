@@ -496,7 +496,8 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
             continue
         moved = gain > tol
         # only the vertices that still gained: adding their neighbours kept 95% of them active
-        # (octopus, 25k triangles: half the vertices gain > 1% in a fine level's first sweep)
+        # (octopus, 25k triangles: half the vertices gain > 1% in a fine level's first sweep;
+        # gains are spread, not concentrated where the excess is)
         active = moved
         gain[:] = 0.0
         if not active[verts].any():
@@ -531,7 +532,7 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
     return P, info["steps"]
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
           relax_share=0.1, relax_steps=60, min_relax=64, time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
@@ -539,17 +540,18 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     Every level is undone with its own membrane energy (_level_rest): insertion, then `sweeps`
     Gauss-Seidel sweeps of local energy minima (after the first, only on the vertices whose star
     energy still fell by more than `smooth_tol`; `fine_sweeps` above 30% of the triangles);
-    levels of at least `min_relax` triangles, `grow`
-    times the last relaxed level and at most `relax_share` of the input's triangles also get up
-    to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
+    levels of at least `min_relax` triangles, `grow` times the last relaxed level and at most
+    `relax_share` of the input's triangles also get up to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
     (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 84
     (55), 25k octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Two sweeps instead of four:
     99 and 279. Whole-level steps up to 40% of the triangles: 79 and 194, but the start then cost
     1.1 instead of 0.8 s and 4.1 instead of 1.5 s. `time_budget` (seconds, None: no limit)
     bounds the whole-level steps; the local moves cost a few passes per level. Sweeps 4 / 2
-    (fine) on every vertex -> 5 / 3 on the vertices still gaining > 1%: start energy octopus
-    227 -> 231, 99k octopus 183 -> 185, 42k spider 507 -> 486, quadruped 84 -> 91; CPU time of
-    the start 1.56 -> 1.24 s, 5.6 -> 4.8 s, 1.79 -> 1.62 s, 0.66 -> 0.63 s."""
+    (fine) on every vertex -> 5 / 3 on the vertices still gaining > 0.3% (with greedy colour
+    classes and np.take gathers), same process, best of 2-3, loaded machine: start energy
+    quadruped 84 -> 88, octopus 227 -> 231, 42k spider 507 -> 476, 99k octopus 182 -> 183; CPU
+    0.66 -> 0.68 s, 1.54 -> 1.17 s, 1.95 -> 1.57 s, 5.8 -> 5.1 s (a 1% threshold: energies 92,
+    233, 486, 187 for 0.61, 1.17, 1.50, 4.9 s)."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed, V)
