@@ -132,18 +132,14 @@ class BarrierEnergy:
 
     def _hessian(self, F, fI, fJ, fIJ, fJJ, project):
         """Per-tet 12x12 Hessian of psi(F) = f(|F|^2, J) (f linear in |F|^2), PSD-projected in
-        closed form: with the rotation-variant SVD F = U diag(s) V^T the 9x9 Hessian in F is
-        block diagonal in the basis u_i v_j^T (Smith, Goes, Kim, "Analytic eigensystems for
-        isotropic distortion energies", 2019): for i != j the twist and flip modes
+        closed form: with the rotation-variant SVD F = U diag(s) V^T (rotation_svd) the 9x9
+        Hessian in F is block diagonal in the basis u_i v_j^T (Smith, Goes, Kim, "Analytic
+        eigensystems for isotropic distortion energies", 2019): for i != j the twist and flip modes
         (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k (k the third index);
-        the scaling modes u_i v_i^T span a 3x3 block. So one batched 3x3 SVD and one 3x3 eigh
-        replace a batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair)."""
+        the scaling modes u_i v_i^T span a 3x3 block. So a 3x3 SVD and a 3x3 eigh replace a
+        batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair)."""
         t = F.shape[0]
-        U, s, Vt = np.linalg.svd(F)
-        # rotations: move a reflection into the last singular value (it may be negative)
-        fu = det3(U) < 0; fv = det3(Vt) < 0
-        U[fu, :, 2] *= -1.0; s[fu, 2] *= -1.0
-        Vt[fv, 2, :] *= -1.0; s[fv, 2] *= -1.0
+        U, s, Vt = rotation_svd(F)
         gs = np.stack([s[:, 1] * s[:, 2], s[:, 0] * s[:, 2], s[:, 0] * s[:, 1]], axis=1)  # cof(diag s)
         K = (fJJ[:, None, None] * gs[:, :, None] * gs[:, None, :]
              + (2.0 * fIJ)[:, None, None] * (s[:, :, None] * gs[:, None, :] + gs[:, :, None] * s[:, None, :]))
@@ -188,6 +184,34 @@ class BarrierEnergy:
         dl = d[self.dof]                                             # (t,12)
         y = np.einsum("tij,tj->ti", H12, dl)
         return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
+
+
+def rotation_svd(F):
+    """Batched F = U diag(s) V^T with U, V rotations (a reflection goes into s[:, 2], which may
+    be negative). V from the eigenvectors of F^T F, u_i = F v_i / s_i for the two largest, u_3 =
+    u_1 x u_2: measured 1.5x faster than LAPACK's batched SVD; tets with s_2 < 1e-6 s_1 (two
+    directions crushed, where F v_2 is rounding noise) go to LAPACK."""
+    w, V = np.linalg.eigh(np.ascontiguousarray(F.transpose(0, 2, 1)) @ F)
+    V = np.ascontiguousarray(V[:, :, ::-1])
+    V[det3(V) < 0, :, 2] *= -1.0
+    FV = F @ V
+    a, b = FV[:, :, 0], FV[:, :, 1]
+    s1 = np.linalg.norm(a, axis=1)
+    u1 = a / s1[:, None]
+    b = b - np.einsum("ij,ij->i", u1, b)[:, None] * u1
+    s2 = np.linalg.norm(b, axis=1)
+    u2 = b / s2[:, None]
+    u3 = np.cross(u1, u2)
+    U = np.stack([u1, u2, u3], axis=2)
+    s = np.stack([s1, s2, np.einsum("ij,ij->i", u3, FV[:, :, 2])], axis=1)
+    weak = ~(s2 > 1e-6 * s1)
+    if weak.any():
+        Uw, sw, Vtw = np.linalg.svd(F[weak])
+        fu, fv = det3(Uw) < 0, det3(Vtw) < 0
+        Uw[fu, :, 2] *= -1.0; sw[fu, 2] *= -1.0
+        Vtw[fv, 2, :] *= -1.0; sw[fv, 2] *= -1.0
+        U[weak], s[weak], V[weak] = Uw, sw, Vtw.transpose(0, 2, 1)
+    return U, s, V.transpose(0, 2, 1)
 
 
 def chi(J, eps):

@@ -454,3 +454,21 @@ def test_barrier_hessian_closed_form_matches_numeric_projection(eps):
         assert np.linalg.eigvalsh(Hp[0]).min() > -1e-9 * scale
         checked += 1
     assert checked >= 8
+
+
+def test_rotation_svd_reconstructs_with_rotations():
+    """F = U diag(s) V^T with U, V rotations and |s| the singular values, also for repeated,
+    crushed (one or two directions), and inverted F."""
+    from core.volume import rotation_svd, det3
+    rng = np.random.default_rng(0)
+    F = np.eye(3) + 0.5 * rng.standard_normal((200, 3, 3))
+    F[:10] = np.eye(3)
+    F[10:20] = np.diag([1.0, 1.0, 1e-7]) @ F[10:20]
+    F[20:30] = np.diag([1.0, 1e-8, 1e-9]) @ F[20:30]
+    F[30:40] = np.diag([1.0, 1.0, -1.0]) @ F[30:40]
+    U, s, Vt = rotation_svd(F)
+    assert np.abs(U @ (s[:, :, None] * Vt) - F).max() < 1e-12
+    assert np.abs(U.transpose(0, 2, 1) @ U - np.eye(3)).max() < 1e-12
+    assert np.abs(Vt @ Vt.transpose(0, 2, 1) - np.eye(3)).max() < 1e-12
+    assert det3(U).min() > 0 and det3(Vt).min() > 0
+    assert np.abs(np.abs(s) - np.linalg.svd(F, compute_uv=False)).max() < 1e-12
