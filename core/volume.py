@@ -26,6 +26,7 @@ import scipy.sparse.linalg as spla
 from .tetrahedra import signed_volumes
 
 KAPPA = 1.0
+HESSIAN_BLOCK = 4096
 
 
 def _ds(Y, tets):
@@ -126,18 +127,26 @@ class BarrierEnergy:
         g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
-        H12 = self._hessian(F, fI, fJ, fIJ, fJJ, project)
+        # in blocks: its (b,9,12) temporaries stay in cache (measured on 58k tets: 0.28 s per
+        # call in one piece, against ~0.02 s per 10k tets)
+        t = F.shape[0]
+        H12 = np.empty((t, 12, 12))
+        for i in range(0, t, HESSIAN_BLOCK):
+            b = slice(i, i + HESSIAN_BLOCK)
+            H12[b] = self._hessian(F[b], fI[b], fJ[b], fIJ[b], fJJ[b], self.Mt[b], project)
         H12 *= self.vol[:, None, None]
         return g, H12
 
-    def _hessian(self, F, fI, fJ, fIJ, fJJ, project):
+    @staticmethod
+    def _hessian(F, fI, fJ, fIJ, fJJ, Mt, project):
         """Per-tet 12x12 Hessian of psi(F) = f(|F|^2, J) (f linear in |F|^2), PSD-projected in
         closed form: with the rotation-variant SVD F = U diag(s) V^T (rotation_svd) the 9x9
         Hessian in F is block diagonal in the basis u_i v_j^T (Smith, Goes, Kim, "Analytic
         eigensystems for isotropic distortion energies", 2019): for i != j the twist and flip modes
         (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k (k the third index);
         the scaling modes u_i v_i^T span a 3x3 block. So a 3x3 SVD and a 3x3 eigh replace a
-        batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair)."""
+        batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair). Mt: the tets'
+        dF/dx, (t,3,4)."""
         t = F.shape[0]
         U, s, Vt = rotation_svd(F)
         gs = np.stack([s[:, 1] * s[:, 2], s[:, 0] * s[:, 2], s[:, 0] * s[:, 1]], axis=1)  # cof(diag s)
@@ -162,7 +171,7 @@ class BarrierEnergy:
             lam = np.maximum(lam, 0.0)   # projected Newton: drop negative curvature per element
         # dF = u v^T moves vertex x_w by u (M v)[w]: the 12-vector of mode u_i v_j^T is
         # (M v_j) (x) u_i; Wb[t, i, j] = that, flattened (w, a) like the dofs
-        Mvt = Vt @ self.Mt                               # (t,j,w): (M v_j)[w]
+        Mvt = Vt @ Mt                               # (t,j,w): (M v_j)[w]
         Ut = U.transpose(0, 2, 1)                                          # (t,i,a): u_i[a]
         Wb = (Ut[:, :, None, None, :] * Mvt[:, None, :, :, None]).reshape(t, 3, 3, 12)
         a, b = Wb[:, pi, pj], Wb[:, pj, pi]
@@ -320,6 +329,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     info = {"untangled": False, "stalled": False, "rounds": 0}
     for rnd in range(max_rounds):
         a = 1.0
+        e0 = E.energy(Y)            # eps changed: once per round, then the accepted step's
         for _ in range(inner):
             if deadline is not None and time.perf_counter() > deadline:
                 E.eps = None
@@ -328,7 +338,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                     f"after {rnd} untangling rounds ({newton} Newton steps)")
             D, gd = newton_direction(E, Y, sphere)
             newton += 1
-            a, e0 = 1.0 if sphere is None else sphere.max_step(D), E.energy(Y)
+            a = 1.0 if sphere is None else sphere.max_step(D)
             while a > 1e-10:
                 Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
                 if sphere is None or sphere.keeps_orientation(Y, Yn):
@@ -340,7 +350,9 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                 break
             Y = Yn
             # leave as soon as nothing is inverted; stop inner work that no longer pays
-            if det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0):
+            done = det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0)
+            e0 = en
+            if done:
                 break
         J = det3(E.F(Y))
         ninv = int((J <= 0).sum())
