@@ -358,7 +358,7 @@ ISOMETRIC = 1e-3
 
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, cg_steps=30, history=None, cg_min=10):
+                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -434,10 +434,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         def lifted(v):     # Q' L^-1 Q v
             return drop @ precond((lift @ v).reshape(n, 3)).ravel()
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled.
-        # At least cg_min (10): a gradient dominated by a few nearly crushed triangles meets the 5%
+        # At least cg_min (5): a gradient dominated by a few nearly crushed triangles meets the 5%
         # residual after 2-3 iterations with a step that repairs only them; its tiny predicted
-        # decrease then passes for convergence (Skin quadruped: stopped at 18 steps, 43 deg mean
-        # angle distortion, where 10 iterations give ~60 steps and 31 deg)
+        # decrease then passes for convergence (Skin quadruped: stopped at 18 steps with energy 74
+        # and 43 deg mean angle distortion; with 5: 55 steps, energy 56, ~31 deg). 10 did as well
+        # there but changed the bunny's first steps (43 relaxation steps instead of 31)
         d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps, miniter=cg_min)
         dec = float(gt @ d)
         if dec >= 0:
