@@ -91,6 +91,8 @@ def case_map(shape, options=None, repeat=1):
            "boundary_vertices": r["boundary_vertices"],
            "unfold": r["seconds"].get("boundary_transfer", 0.0),
            "refinements": r.get("hyperelastic", {}).get("refinements", 0),
+           "newton_steps": r.get("hyperelastic", {}).get("newton_steps", 0),
+           "polish_steps": r.get("hyperelastic", {}).get("polish_iterations", 0),
            "rss_mb": _rss_mb()}
     if repeat > 1:
         a, b = runs[0][1], runs[1][1]
@@ -219,6 +221,9 @@ def main():
         if "error" not in r:
             print(f"  {r['shape']}: {r['triangles']} triangles, truss min volume ratio "
                   f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
+                  f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
+                  f"steps, {r['repair'] / max(r['newton_steps'] + r['polish_steps'], 1):.3f} s "
+                  "per step; "
                   f"boundary transfer + unfolding {r['unfold']:.1f} s "
                   f"({r['flipped_transfer']} boundary triangles folded by the transfer); "
                   f"{r['slid']} of {r['boundary_vertices']} boundary vertices slid; the ball's "

@@ -29,6 +29,9 @@ INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 MIN_VOLUME_RATIO = 1e-3     # issue 10: no tet flatter than this share of its rest volume
 LOCAL_RINGS = 3      # the repair moves the vertices this many tet-rings around the bad tets
 POLISH_BELOW = 0.05  # the polish works around the tets flatter than this volume ratio
+POLISH_TOL = 1e-3    # with no tet below MIN_VOLUME_RATIO, polish until the energy falls by less
+                    # than this share per step (maze7: 1e-6 took 10 steps, the last 7 left the
+                    # min and p5 volume ratio unchanged)
 STALL = 10         # unfolding: its trust region lets the fold count rise for a while first
 
 
@@ -523,7 +526,10 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
             if sphere is not None:
                 slid |= _near(tets, _ratios(X, Y, tets) < min_ratio, 2) & boundary
             E, sph, Yw = energy(slid, _near(tets, _ratios(X, Y, tets) < POLISH_BELOW, LOCAL_RINGS))
-            Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, deadline=deadline)
+            # the loose stop only once the worst tet is fine: the energy of a few flat tets
+            # falls slowly while their ratio still climbs (a creature: 9.5e-4 with it)
+            tol = POLISH_TOL if _ratios(X, Y, tets).min() >= min_ratio else 1e-6
+            Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
             Y = Yw[:X.shape[0]]
             info["polish_iterations"] += steps
             if _ratios(X, Y, tets).min() >= min_ratio or (
