@@ -444,6 +444,64 @@ def _ratios(X, Y, tets):
     return (v1 / v0) / (v1.sum() / v0.sum())
 
 
+KERNEL_MAX = 50     # kernel moves for at most this many tets left inverted
+
+
+def kernel_moves(Y, tets, movable, max_tets=KERNEL_MAX, rounds=6):
+    """Move each movable vertex of the few tets left inverted to the Chebyshev centre of the
+    kernel of its star, when that is non-empty: the point farthest from the planes of the
+    faces opposite it, by a linear program, so every tet at it becomes positive (Freitag and
+    Plassmann, "Local optimization-based untangling algorithms for 3D meshes", 2001). The
+    untangling leaves a few tets where its regularized minimum sits at J ~ -1.6 eps, at the
+    eps floor (measured: the noisy sphere's last inverted tet, cleared; an octopus's 2 -> 1).
+    A move only changes the tets at that vertex and makes them all positive, so the inverted
+    count never rises; vertices are taken one at a time (each LP sees the moves before it),
+    odd rounds also centring the vertices around them. Returns Y and the vertices moved."""
+    from scipy.optimize import linprog
+    bad = tt.signed_volumes(Y, tets) <= 0
+    if not bad.any() or bad.sum() > max_tets:
+        return Y, 0
+    Y = Y.copy()
+    moved = 0
+    for r in range(rounds):
+        bad = tt.signed_volumes(Y, tets) <= 0
+        if not bad.any():
+            break
+        # odd rounds: also centre the vertices around them, which opens their kernels
+        cand = _near(tets, bad, r % 2)
+        for v in np.flatnonzero(cand & movable):
+            moved += _centre_in_kernel(Y, tets, v, linprog)
+    return Y, moved
+
+
+def _centre_in_kernel(Y, tets, v, linprog):
+    """kernel_moves for one vertex, in place; 1 if it moved. It moves only when the centre's
+    margin is more than twice the star's current one (a move must pay)."""
+    st = tets[(tets == v).any(axis=1)]
+    slot = st == v
+    # the signed volume of each star tet is affine in v's position p: h + g . p
+    Q = np.repeat(Y[st][None], 4, axis=0)                                # (4,s,4,3)
+    for k in range(4):
+        Q[k][slot] = 0.0 if k == 0 else np.eye(3)[k - 1]
+    vols = tt.signed_volumes(Q.reshape(-1, 3), np.arange(4 * st.size).reshape(-1, 4)).reshape(4, -1)
+    h, g = vols[0], (vols[1:] - vols[0]).T                               # (s,), (s,3)
+    nrm = np.linalg.norm(g, axis=1)
+    d = (h + g @ Y[v]) / nrm        # signed distance of v to each opposite face's plane
+    # maximise the margin m over p = Y[v] + L q (L: the star's size; in these units the
+    # distances are far above the LP's tolerances): ghat . q + d / L >= m
+    L = float(np.linalg.norm(Y[st.ravel()] - Y[v], axis=1).max())
+    res = linprog(np.array([0.0, 0.0, 0.0, -1.0]),
+                  A_ub=np.hstack([-g / nrm[:, None], np.ones((len(st), 1))]), b_ub=d / L,
+                  bounds=[(None, None)] * 3 + [(None, 1.0)], method="highs")
+    if res.status != 0 or res.x[3] <= 0 or res.x[3] * L <= 2.0 * max(d.min(), 0.0):
+        return 0
+    p = Y[v] + L * res.x[:3]
+    if (h + g @ p).min() <= 0:          # checked, not trusted to the LP's tolerances
+        return 0
+    Y[v] = p
+    return 1
+
+
 def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
                     refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
     """One repair of an interior map with inverted (or near-flat) tets.
@@ -451,7 +509,8 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
     Untangle (core.volume.untangle) with the boundary where Y has it. With sphere=(c, R,
     boundary faces), the boundary is on that sphere: where the untangle stalls, the boundary
     vertices near the tets still inverted slide on the sphere (volume.Sphere, no boundary
-    triangle may flip) and it goes on; without, it refines around them (refine_around). Then a
+    triangle may flip) and it goes on; without, it refines around them (refine_around). After
+    each pass that leaves a few inverted, kernel_moves re-centres their free vertices. Then a
     flip-free barrier polish (volume.polish) while any tet's volume ratio is below min_ratio,
     sliding the boundary vertices near the flattest tets when on a sphere: with the boundary
     fixed at a crushed surface map a tet under a triangle of 1e-9 of its area share cannot
@@ -500,7 +559,12 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
         info["untangled"] = u["untangled"]
         eps = u["eps"]
-        if u["untangled"]:
+        if not u["untangled"]:
+            Y, nk = kernel_moves(Y, tets, ~boundary)
+            info["kernel_moves"] = info.get("kernel_moves", 0) + nk
+            if nk and count_inverted(Y, tets) == 0 and not flipped().any():
+                info["untangled"] = True
+        if info["untangled"]:
             break
         rings *= 2
         if sphere is not None:

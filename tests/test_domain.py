@@ -472,3 +472,27 @@ def test_rotation_svd_reconstructs_with_rotations():
     assert np.abs(Vt @ Vt.transpose(0, 2, 1) - np.eye(3)).max() < 1e-12
     assert det3(U).min() > 0 and det3(Vt).min() > 0
     assert np.abs(np.abs(s) - np.linalg.svd(F, compute_uv=False)).max() < 1e-12
+
+
+def test_kernel_moves_centre_a_vertex_in_its_star():
+    """A free vertex pushed out of its star (inverting tets around it) goes back inside its
+    star's kernel, found by linear programming: 0 inverted after, only free vertices move, a
+    vertex with an empty kernel stays."""
+    from core.domain import kernel_moves
+    X, tets = grid_tets(3, 3, 3)
+    b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
+    free = np.flatnonzero(~b)
+    Y = X.copy()
+    Y[free[0]] += [0.4, 0.05, 0.0]                 # across its neighbours' faces
+    n0 = count_inverted(Y, tets)
+    assert n0 > 0
+    Y2, moved = kernel_moves(Y, tets, ~b)
+    assert moved >= 1 and count_inverted(Y2, tets) == 0
+    assert np.array_equal(Y2[b], Y[b])
+    # a boundary vertex pushed inside is not movable: nothing is made worse
+    Y3 = X.copy()
+    v = np.flatnonzero(b & (np.abs(X - 0.5).max(axis=1) < 0.5 + 1e-9) & (X[:, 2] == 0.0))[0]
+    Y3[v, 2] = 0.6
+    n3 = count_inverted(Y3, tets)
+    Y4, _ = kernel_moves(Y3, tets, ~b)
+    assert 0 < count_inverted(Y4, tets) <= n3 and np.array_equal(Y4[b], Y3[b])
