@@ -336,19 +336,11 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                 raise TimeBudgetExceeded(
                     f"{int((det3(E.F(Y)) <= 0).sum())} of {n_tets or len(E.tets)} tets still inverted "
                     f"after {rnd} untangling rounds ({newton} Newton steps)")
-            D, gd = newton_direction(E, Y, sphere)
             newton += 1
-            a = 1.0 if sphere is None else sphere.max_step(D)
-            while a > 1e-10:
-                Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
-                if sphere is None or sphere.keeps_orientation(Y, Yn):
-                    en = E.energy(Yn)
-                    if en <= e0 + 1e-4 * a * gd:
-                        break
-                a *= 0.5
-            else:
+            step = _newton_step(E, Y, e0, sphere, 1e-10)
+            if step is None:
                 break
-            Y = Yn
+            Y, en = step
             # leave as soon as nothing is inverted; stop inner work that no longer pays
             done = det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0)
             e0 = en
@@ -484,6 +476,22 @@ def newton_direction(E, Y, sphere=None):
     return d.reshape(n, 3), float(np.dot(gr, dr))
 
 
+def _newton_step(E, Y, e0, sphere, min_step):
+    """One flip-free Newton step from Y (energy e0): the direction of newton_direction, Armijo
+    backtracking from the largest step the sphere allows; a trial that inverts a tet has infinite
+    energy, one that flips a boundary triangle on the sphere is skipped. (Y, energy) or None."""
+    D, gd = newton_direction(E, Y, sphere)
+    a = 1.0 if sphere is None else sphere.max_step(D)
+    while a > min_step:
+        Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
+        if sphere is None or sphere.keeps_orientation(Y, Yn):
+            en = E.energy(Yn)
+            if en <= e0 + 1e-4 * a * gd:
+                return Yn, en
+        a *= 0.5
+    return None
+
+
 def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
     """Flip-free barrier Newton from a valid Y (every tet positive), boundary fixed or sliding:
     the step is cut to keep every tet positive (and, sliding, every boundary triangle's
@@ -494,18 +502,10 @@ def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
     for _ in range(iters):
         if deadline is not None and time.perf_counter() > deadline:
             break
-        D, gd = newton_direction(E, Y, sphere)
-        a = 1.0 if sphere is None else sphere.max_step(D)
-        while a > 1e-12:
-            Yn = Y + a * D if sphere is None else sphere.move(Y, D, a)
-            if sphere is None or sphere.keeps_orientation(Y, Yn):
-                en = E.energy(Yn)             # inf when a tet inverts
-                if en <= e0 + 1e-4 * a * gd:
-                    break
-            a *= 0.5
-        else:
+        step = _newton_step(E, Y, e0, sphere, 1e-12)
+        if step is None:
             break
-        Y = Yn
+        Y, en = step
         steps += 1
         dec = (e0 - en) / max(abs(e0), 1e-300)
         e0 = en
