@@ -34,13 +34,6 @@ def _ds(Y, tets):
     return np.stack([Y[tets[:, i]] - y0 for i in (1, 2, 3)], axis=2)  # (t,3,3) columns
 
 
-def _cross_mat(v):
-    z = np.zeros(v.shape[0])
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
-                     np.stack([v[:, 2], z, -v[:, 0]], 1),
-                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
-
-
 class BarrierEnergy:
     def __init__(self, X_rest, tets, free, kappa=KAPPA, Dm=None, weight=None):
         """Dm: per-tet rest edge matrices (t,3,3), instead of the edges of X_rest's tets;

@@ -99,3 +99,26 @@ def flipped_on_sphere(S, T, center=None):
     a, b, d = S[T[:, 0]], S[T[:, 1]], S[T[:, 2]]
     nrm = np.cross(b - a, d - a)
     return int((np.einsum("ij,ij->i", nrm, (a + b + d) / 3 - c) <= 0).sum())
+
+
+class Recorder:
+    """Records calls (a stand-in for the window manager / workspace a window would give)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        return lambda *a, **k: self.calls.append((name, a))
+
+
+def modal_harness(cls, task, methods, **attrs):
+    """A modal operator of class `cls` driving `task` without a window: a stand-in `self` with the
+    class's `methods` bound to it, reports collected, and a context of Recorders. (cls, op, ctx)."""
+    import types
+    op = types.SimpleNamespace(_task=task, _timer=None, reports=[], **attrs)
+    op.report = lambda kind, msg: op.reports.append((set(kind), msg))
+    for name in methods:
+        setattr(op, name, types.MethodType(getattr(cls, name), op))
+    op._cancelled = cls._cancelled
+    ctx = types.SimpleNamespace(window_manager=Recorder(), workspace=Recorder(), screen=None)
+    return cls, op, ctx

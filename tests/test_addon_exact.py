@@ -238,26 +238,8 @@ def test_exact_morph_validates_on_real_pairs(pair):
     same_surface(H.key_coords(new, f"DM Morph:{b.name}"), TX, coords(b), tris(b), 1e-6 * diag(coords(b)))
 
 
-class _Rec:
-    """Records calls (a stand-in for the window manager / workspace a window would give)."""
-
-    def __init__(self):
-        self.calls = []
-
-    def __getattr__(self, name):
-        return lambda *a, **k: self.calls.append((name, a))
-
-
 def _harness(task):
-    import types
-    cls = bpy.types.DMAP_OT_morph_exact
-    op = types.SimpleNamespace(_task=task, _timer=None, reports=[])
-    op.report = lambda kind, msg: op.reports.append((set(kind), msg))
-    for name in ("_done", "_cleanup", "_on_step", "_finish"):
-        setattr(op, name, types.MethodType(getattr(cls, name), op))
-    op._cancelled = cls._cancelled
-    ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
-    return cls, op, ctx
+    return H.modal_harness(bpy.types.DMAP_OT_morph_exact, task, ("_done", "_cleanup", "_on_step", "_finish"))
 
 
 def test_modal_exact_morph_in_a_worker_without_window():

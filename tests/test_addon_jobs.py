@@ -159,27 +159,11 @@ def test_map_task_cancel_and_changed_mesh_leave_object_untouched():
     assert H.mesh_state(tor) == before
 
 
-class _Rec:
-    """Records calls (a stand-in for the window manager / workspace a window would give)."""
-
-    def __init__(self):
-        self.calls = []
-
-    def __getattr__(self, name):
-        return lambda *a, **k: self.calls.append((name, a))
-
-
 def _modal_harness(task):
-    import types
     import bpy
-    cls = bpy.types.DMAP_OT_map_domain
-    op = types.SimpleNamespace(_task=task, _timer=None, carry="NONE", carry_collection="", reports=[])
-    op.report = lambda kind, msg: op.reports.append((set(kind), msg))
-    for name in ("_after_write", "_cleanup", "_on_step", "_redraw", "_finish"):
-        setattr(op, name, types.MethodType(getattr(cls, name), op))
-    op._cancelled = cls._cancelled
-    ctx = types.SimpleNamespace(window_manager=_Rec(), workspace=_Rec(), screen=None)
-    return cls, op, ctx
+    return H.modal_harness(bpy.types.DMAP_OT_map_domain, task,
+                           ("_after_write", "_cleanup", "_on_step", "_redraw", "_finish"),
+                           carry="NONE", carry_collection="")
 
 
 def test_modal_operator_loop_without_window():
