@@ -7,6 +7,7 @@ that every tet keeps at least one free vertex (a tet whose four corners all lie 
 is fixed by the boundary condition and could be inverted with nothing left to repair it).
 """
 import hashlib
+import importlib.metadata
 import os
 
 import numpy as np
@@ -58,7 +59,7 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
     opts = dict(edge_length_fac=float(edge_length), stop_energy=float(stop_energy),
                 num_opt_iter=int(num_opt_iter), coarsen=bool(coarsen), simplify=bool(simplify),
                 num_threads=int(num_threads), epsilon=float(epsilon), optimize=bool(optimize))
-    h = hashlib.sha1(V.tobytes() + T.tobytes() + repr(sorted(opts.items())).encode()).hexdigest()
+    h = cache_key(V, T, opts)
     if h in _MEMO:
         X, tets = _MEMO[h]
         return X.copy(), tets.copy(), True
@@ -93,6 +94,21 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
         except OSError:
             pass                                       # a cache that cannot be written is no error
     return X.copy(), tets.copy(), False
+
+
+def cache_key(V, T, opts):
+    """Hex key of one fTetWild run: input arrays, options and the fTetWild version (another
+    release gives other tets for the same input; a cache filled by the old one must not pass
+    for the new one's result)."""
+    key = repr((V.shape, T.shape, _tetwild_version(), sorted(opts.items()))).encode()
+    return hashlib.sha1(V.tobytes() + T.tobytes() + key).hexdigest()
+
+
+def _tetwild_version():
+    try:
+        return importlib.metadata.version("pytetwild")
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
 
 
 def _remember(h, X, tets):

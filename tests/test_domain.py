@@ -333,6 +333,19 @@ def test_same_input_same_interior(tmp_path):
     assert not e.report["tets_from_cache"]
 
 
+def test_tet_cache_key_names_input_options_and_ftetwild_version(monkeypatch):
+    # a cache written by another fTetWild release (or for other options) must not be read back
+    from core import tetrahedra
+    V, T = D.domain("maze7")
+    opts = dict(edge_length_fac=0.15, num_threads=1)
+    k = tetrahedra.cache_key(V, T, opts)
+    assert k == tetrahedra.cache_key(V.copy(), T.copy(), dict(opts))
+    assert k != tetrahedra.cache_key(V, T, dict(opts, edge_length_fac=0.16))
+    assert k != tetrahedra.cache_key(V[:, [1, 0, 2]], T, opts)
+    monkeypatch.setattr(tetrahedra, "_tetwild_version", lambda: "0.0-other")
+    assert k != tetrahedra.cache_key(V, T, opts)
+
+
 def test_noisy_sphere_within_budget_or_clear_error():
     # an ico-sphere with 60 % radial noise: spiky, far from star-shaped locally. It must end
     # with a valid map inside its time budget, or stop with an error that names the budget
