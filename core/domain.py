@@ -502,6 +502,32 @@ def _centre_in_kernel(Y, tets, v, linprog):
     return 1
 
 
+def rescaled_untangle(X, tets, boundary, Y, *, deadline=None, rings=(1, 2, 3)):
+    """Untangle the few tets left inverted once more, with the rest shapes of their neighbourhood
+    (`rings` tet-rings, boundary fixed) scaled to the volume that neighbourhood has now in Y
+    instead of the whole ball's. Under a crushed stretch of the surface map the tets around
+    are ~1e-3 of their share, so with the global scale J ~ 1e-3 there and the eps floor of the
+    untangle is of the same order: it stalls at J ~ -eps (measured: 3 of ~10 coarse maze7
+    draws ended with one tet at J ~ -1e-9 that kernel moves, a lower eps, sliding and
+    refinement did not clear; rescaled, the 1-ring solve clears it in 30 ms). A result is
+    kept only when fewer tets are inverted. Returns Y and the number of solves kept."""
+    kept = 0
+    for r in rings:
+        bad = tt.signed_volumes(Y, tets) <= 0
+        if not bad.any() or bad.sum() > KERNEL_MAX:
+            break
+        free = _near(tets, bad, r) & ~boundary
+        sub = tets[free[tets].any(axis=1)]
+        have, rest = tt.signed_volumes(Y, sub).sum(), tt.signed_volumes(X, sub).sum()
+        if not free.any() or have <= 0:
+            continue
+        E = volume.BarrierEnergy(X * np.cbrt(have / rest), sub, free)
+        Yn, _ = untangle(E, Y, deadline=deadline)
+        if count_inverted(Yn, tets) < bad.sum():
+            Y, kept = Yn, kept + 1
+    return Y, kept
+
+
 def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
                     refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
     """One repair of an interior map with inverted (or near-flat) tets.
@@ -583,6 +609,9 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
         info["refinements"] += 1; info["new_vertices"] += nnew
         slid = np.concatenate([slid, np.zeros(nnew, bool)])
+    if not info["untangled"]:        # the last resort, once: a few tets at the eps floor
+        Y, info["rescaled_untangles"] = rescaled_untangle(X, tets, boundary, Y, deadline=deadline)
+        info["untangled"] = bool(count_inverted(Y, tets) == 0 and not flipped().any())
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
         info["polish_iterations"] = 0

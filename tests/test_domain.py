@@ -509,3 +509,19 @@ def test_kernel_moves_centre_a_vertex_in_its_star():
     n3 = count_inverted(Y3, tets)
     Y4, _ = kernel_moves(Y3, tets, ~b)
     assert 0 < count_inverted(Y4, tets) <= n3 and np.array_equal(Y4[b], Y3[b])
+
+
+def test_rescaled_untangle_clears_a_tet_at_the_eps_floor():
+    """A real coarse maze7 draw whose repair ended with one tet at J ~ -1e-9 (its neighbourhood
+    crushed to ~1e-3 of its volume share): kernel moves cannot clear it; the untangle with the
+    neighbourhood's own rest scale does, moving no boundary vertex and inverting nothing else."""
+    from core.domain import kernel_moves, rescaled_untangle
+    d = np.load(os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "eps_floor_tet.npz"))
+    X, tets, Y = d["X"], d["tets"].astype(np.int64), d["Y"]
+    b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
+    assert count_inverted(Y, tets) == 1
+    Yk, _ = kernel_moves(Y, tets, ~b)
+    assert count_inverted(Yk, tets) == 1
+    Yr, kept = rescaled_untangle(X, tets, b, Y)
+    assert kept >= 1 and count_inverted(Yr, tets) == 0
+    assert np.array_equal(Yr[b], Y[b])
