@@ -2,6 +2,9 @@
 
 "Creatures" are Blender's Skin modifier on branching skeletons (legs, horns, fingers, tentacles),
 smoothed by a Subdivision Surface modifier and triangulated; plus a thin coil and a noisy sphere.
+Also real meshes at sizes the shared set lacks (issue 8 asks for real meshes of 20k-60k
+triangles): the Stanford bunny scan decimated by Blender's Decimate modifier to ~30k triangles,
+and the fandisk CAD model with every triangle split in four (~52k, the same surface).
 Long thin limbs are what crush the paper's Tutte-started chart (the issue measured area ratios of
 1e-14..1e-19 there).
 
@@ -138,6 +141,46 @@ def creature(name, subdiv=1, seed=0):
     return split_pinched(V, T)
 
 
+def decimated(V, T, ratio):
+    """Blender's Decimate modifier (edge collapse) on a mesh, triangulated. Returns (V, T)."""
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    me = bpy.data.meshes.new("real")
+    me.from_pydata(V.tolist(), [], T.tolist())
+    ob = bpy.data.objects.new("real", me)
+    bpy.context.scene.collection.objects.link(ob)
+    dec = ob.modifiers.new("decimate", "DECIMATE")
+    dec.decimate_type, dec.ratio, dec.use_collapse_triangulate = "COLLAPSE", float(ratio), True
+    ev = ob.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh()
+    Vd = np.array([v.co[:] for v in ev.vertices])
+    Td = np.array([p.vertices[:] for p in ev.polygons], dtype=np.int64)
+    return Vd, Td
+
+
+def split_in_four(V, T):
+    """Every triangle split in four at its edge midpoints (the same surface, 4x the triangles)."""
+    e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1)
+    u, inv = np.unique(e, axis=0, return_inverse=True)
+    mid = len(V) + inv.reshape(3, -1).T                      # midpoints of (01, 12, 20)
+    Vn = np.vstack([V, 0.5 * (V[u[:, 0]] + V[u[:, 1]])])
+    a, b, c = T.T
+    m01, m12, m20 = mid.T
+    Tn = np.concatenate([np.stack(x, 1) for x in
+                         ((a, m01, m20), (m01, b, m12), (m20, m12, c), (m01, m12, m20))])
+    return Vn, Tn
+
+
+def real_variants():
+    """(file name, V, T) of the real meshes at bench sizes (see the module docstring)."""
+    sys.path.insert(0, ROOT)
+    from core.io import read_mesh
+    good = os.path.join(ROOT, "tests", "data", "meshes", "good")
+    V, T = read_mesh(os.path.join(good, "bunny.off"))
+    yield ("bunny_30k", *decimated(V, T, 0.4))
+    V, T = read_mesh(os.path.join(good, "fandisk.off"))
+    yield ("fandisk_52k", *split_in_four(V, T))
+
+
 def split_pinched(V, T):
     """A vertex where separate sheets of triangles touch (the Skin hull of crossing limbs) becomes
     one vertex per sheet, all at the same position: a closed manifold that touches itself at a
@@ -231,6 +274,9 @@ def main():
     save(os.path.join(out, "coil.npz"), V, T); print("coil", len(V), len(T))
     V, T = noisy_sphere()
     save(os.path.join(out, "noisy_sphere.npz"), V, T); print("noisy_sphere", len(V), len(T))
+    for fname, V, T in real_variants():
+        save(os.path.join(ROOT, "bench", "out", "real", fname + ".npz"), V, T)
+        print(fname, len(V), len(T))
 
 
 if __name__ == "__main__":

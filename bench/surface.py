@@ -17,8 +17,9 @@ timeout). In that subprocess, on the same mesh:
             weights, diagonal shifted by 1e-3 so it is non-singular), best of 3, in the same
             subprocess; issue 8 asks for total <= 30 x floor + 1 s (FLASH costs about 2 floors).
 Rows: ico-spheres, the paper's domains (coarse and ~100k-triangle fine versions), the shared real
-meshes in tests/data/meshes/good, and the creatures/coil/noisy sphere of bench/creatures.py (read
-from bench/out/creatures/*.npz; generated first if missing, which needs bpy).
+meshes in tests/data/meshes/good, the creatures/coil/noisy sphere of bench/creatures.py and its real
+meshes at 20k-60k triangles (read from bench/out/creatures/ and bench/out/real/; generated first if
+missing, which needs bpy).
 Peers are judged by our own core.quality.sphere_quality on the mesh that map_surface actually
 mapped (SurfaceMap.vertices / .triangles: welded and consistently outward wound), so all three are
 measured on identical triangles with identical metric code.
@@ -43,6 +44,7 @@ import numpy as np  # noqa: E402
 OUT = os.path.join(ROOT, "bench", "out", "surface.md")
 MESH_DIR = os.path.join(ROOT, "tests", "data", "meshes", "good")
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
+REAL_DIR = os.path.join(ROOT, "bench", "out", "real")      # real meshes at 20k-60k triangles
 STAGES = ["check", "dissection+shell", "sphere", "relax", "atlas+report", "total"]
 QUICK_MAX = 15000          # --quick keeps rows with at most this many triangles
 ROW_TIMEOUT = 900          # seconds per row subprocess
@@ -81,17 +83,20 @@ def rows():
 
 
 def _creatures():
-    """bench/creatures.py's meshes (Skin-modifier creatures, a coil, a noisy sphere)."""
+    """bench/creatures.py's meshes (Skin-modifier creatures, a coil, a noisy sphere, and the real
+    meshes at 20k-60k triangles: bunny decimated, fandisk split)."""
     gen = os.path.join(ROOT, "bench", "creatures.py")
-    found = sorted(glob.glob(os.path.join(CREATURE_DIR, "*.npz")))
-    if not found and os.path.exists(gen):
-        print("[bench] generating bench/out/creatures with bench/creatures.py ...", file=sys.stderr, flush=True)
+    found = lambda: (sorted(glob.glob(os.path.join(CREATURE_DIR, "*.npz")))
+                     + sorted(glob.glob(os.path.join(REAL_DIR, "*.npz"))))
+    if not (glob.glob(os.path.join(CREATURE_DIR, "*.npz")) and glob.glob(os.path.join(REAL_DIR, "*.npz"))) \
+            and os.path.exists(gen):
+        print("[bench] generating bench/out/creatures and bench/out/real with bench/creatures.py ...",
+              file=sys.stderr, flush=True)
         r = subprocess.run([sys.executable, gen], capture_output=True, text=True, cwd=ROOT, timeout=600)
         if r.returncode != 0:
             print(f"[bench] bench/creatures.py failed: {(r.stderr.strip().splitlines() or [''])[-1]}",
                   file=sys.stderr, flush=True)
-        found = sorted(glob.glob(os.path.join(CREATURE_DIR, "*.npz")))
-    return found
+    return found()
 
 
 def load(kind, arg):
