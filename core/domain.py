@@ -528,6 +528,67 @@ def rescaled_untangle(X, tets, boundary, Y, *, deadline=None, rings=(1, 2, 3)):
     return Y, kept
 
 
+def _edge_link(tets, a, b):
+    """Ring of tets around the edge (a, b) and its link as a closed vertex cycle (None when the
+    edge is on the boundary: its link is a path)."""
+    ring = np.flatnonzero((tets == a).any(axis=1) & (tets == b).any(axis=1))
+    pairs = [[int(v) for v in tets[i] if v != a and v != b] for i in ring]
+    cyc, left = list(pairs[0]), pairs[1:]
+    while left:
+        nxt = [p for p in left if cyc[-1] in p]
+        if not nxt:
+            return ring, None
+        left.remove(nxt[0])
+        cyc.append(nxt[0][1] if nxt[0][0] == cyc[-1] else nxt[0][0])
+    return ring, (cyc[:-1] if cyc[-1] == cyc[0] else None)
+
+
+def remove_edges(X, tets, Y, max_tets=KERNEL_MAX, max_ring=7):
+    """Edge removal (Shewchuk, "Two discrete optimization algorithms for the topological
+    improvement of tetrahedral meshes", 2002) at the few tets left inverted: an interior edge
+    (a, b) of an inverted tet is replaced by a fan triangulation of its link polygon, each
+    triangle coned to a and to b, when every new tet is positive in the rest mesh X and in Y
+    and the new tets fill the old ones' volume in X. The faces on the cluster's outside, and so
+    the boundary, are unchanged. For a tet flattened between fixed neighbours no vertex move
+    can help (measured: a coarse maze7 draw whose last inverted tet sits in a ring of 4 tets
+    all at J ~ 1e-8 around one edge; a 4-4 flip made all positive). Returns tets, flips."""
+    flips = 0
+    for _ in range(max_tets):
+        bad = np.flatnonzero(tt.signed_volumes(Y, tets) <= 0)
+        if bad.size == 0 or bad.size > max_tets:
+            break
+        best = None
+        for t in bad:
+            for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+                a, b = int(tets[t, a]), int(tets[t, b])
+                ring, cyc = _edge_link(tets, a, b)
+                if cyc is None or len(cyc) > max_ring:
+                    continue
+                k = len(cyc)
+                near = tets[np.isin(tets, cyc).any(axis=1)]
+                for j in range(k):
+                    diag = [cyc[(j + i) % k] for i in range(2, k - 1)]
+                    # a diagonal that is already an edge would make a tet twice
+                    if any(((near == cyc[j]).any(axis=1) & (near == d).any(axis=1)).any() for d in diag):
+                        continue
+                    tri = np.array([(cyc[j], cyc[(j + i) % k], cyc[(j + i + 1) % k]) for i in range(1, k - 1)])
+                    new = np.concatenate([np.c_[np.full(len(tri), a), tri], np.c_[np.full(len(tri), b), tri]])
+                    vx = tt.signed_volumes(X, new)
+                    new[vx < 0] = new[vx < 0][:, [1, 0, 2, 3]]
+                    vx, vy = tt.signed_volumes(X, new), tt.signed_volumes(Y, new)
+                    v_old = tt.signed_volumes(X, tets[ring]).sum()
+                    if vx.min() <= 1e-9 * v_old or vy.min() <= 0 or abs(vx.sum() - v_old) > 1e-9 * v_old:
+                        continue
+                    if best is None or vy.min() > best[0]:
+                        best = (vy.min(), ring, new)
+        if best is None:
+            break
+        keep = np.ones(len(tets), bool); keep[best[1]] = False
+        tets = np.concatenate([tets[keep], best[2]])
+        flips += 1
+    return tets, flips
+
+
 def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
                     refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
     """One repair of an interior map with inverted (or near-flat) tets.
@@ -611,6 +672,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         slid = np.concatenate([slid, np.zeros(nnew, bool)])
     if not info["untangled"]:        # the last resort, once: a few tets at the eps floor
         Y, info["rescaled_untangles"] = rescaled_untangle(X, tets, boundary, Y, deadline=deadline)
+        tets, info["edge_removals"] = remove_edges(X, tets, Y)
         info["untangled"] = bool(count_inverted(Y, tets) == 0 and not flipped().any())
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:

@@ -525,3 +525,23 @@ def test_rescaled_untangle_clears_a_tet_at_the_eps_floor():
     Yr, kept = rescaled_untangle(X, tets, b, Y)
     assert kept >= 1 and count_inverted(Yr, tets) == 0
     assert np.array_equal(Yr[b], Y[b])
+
+
+def test_edge_removal_flips_a_ring_that_no_vertex_move_fixes():
+    """An octahedron cut into 4 tets around its axis a-b: with a and b moved sideways past the
+    equator's square (and every vertex fixed) the ring inverts; the 4-4 flip to the other
+    diagonal of the square is positive in the rest mesh and in the map, keeps the boundary
+    faces and fills the same volume."""
+    from core.domain import remove_edges
+    X = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], float)
+    tets = np.array([[0, 1, 2 + i, 2 + (i + 1) % 4] for i in range(4)])
+    neg = signed_volumes(X, tets) < 0
+    tets[neg] = tets[neg][:, [1, 0, 2, 3]]
+    Y = X.copy(); Y[[0, 1], 0] = 1.5
+    assert count_inverted(Y, tets) > 0
+    t2, flips = remove_edges(X, tets, Y)
+    assert flips == 1 and count_inverted(Y, t2) == 0 and count_inverted(X, t2) == 0
+    assert not ((t2 == 0).any(axis=1) & (t2 == 1).any(axis=1)).any()       # the axis is gone
+    key = lambda F: sorted(map(tuple, np.sort(F, axis=1)))
+    assert key(boundary_faces(t2)) == key(boundary_faces(tets))
+    assert np.isclose(signed_volumes(X, t2).sum(), signed_volumes(X, tets).sum())
