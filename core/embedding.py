@@ -253,35 +253,53 @@ def _colour_classes(A, verts, seed=0):
     rounds (Jones & Plassmann 1993): each round, the uncoloured vertices whose random priority
     beats every uncoloured neighbour take the smallest colour no neighbour has (a bit mask per
     vertex). Fewer, larger sets than one set per Luby round (25k-triangle octopus: 7 instead of
-    15, the last of those with 17, 5 and 1 vertices), so fewer passes of the local moves."""
+    15, the last of those with 17, 5 and 1 vertices), so fewer passes of the local moves. Each
+    round works on the graph of the still uncoloured vertices, which shrinks geometrically
+    (99k-triangle octopus: 0.39 -> 0.1 s over its 30 levels)."""
     n = A.shape[0]
     rng = np.random.default_rng(seed)
-    left = np.zeros(n, dtype=bool); left[verts] = True
-    prio = rng.random(n)
-    used = np.zeros(n, dtype=np.uint64)
+    prio_all = rng.random(n)
+    verts = np.asarray(verts)
     colour = np.full(n, -1, dtype=np.int64)
-    deg = np.diff(A.indptr)
+    # the induced subgraph on the uncoloured vertices: ids (global), its CSR pattern
+    ids = np.unique(verts)
+    sub = A[ids][:, ids].tocsr()
+    ptr, ind = sub.indptr, sub.indices
+    prio = prio_all[ids]
+    used = np.zeros(ids.size, dtype=np.uint64)
     for rnd in range(n + 1):
-        if not left.any():
+        if ids.size == 0:
             break
-        p = np.where(left, prio, np.inf)
-        w = np.flatnonzero(left & (p < _row_min(A, p)))
+        m = ids.size
+        deg = np.diff(ptr)
+        nbmin = np.full(m, np.inf)
+        nz = deg > 0
+        if nz.any():
+            nbmin[nz] = np.minimum.reduceat(prio[ind], ptr[:-1][nz])
+        win = prio < nbmin
+        w = np.flatnonzero(win)
         free = ~used[w]
         low = free & (~free + np.uint64(1))               # lowest clear bit of `used`
         c = np.where(free > 0, np.log2(np.maximum(low, 1).astype(np.float64)).astype(np.int64),
                      64 + rnd)       # 64 neighbour colours taken: a colour of this round alone
-        colour[w] = c
-        left[w] = False
-        cnt = deg[w]
-        off = np.cumsum(cnt) - cnt
-        nb = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[w] - off, cnt)]
-        cn = np.repeat(c, cnt)
-        for cc in np.unique(c[c < 64]):     # a few colours; duplicates write the same value
-            x = nb[cn == cc]
-            used[x] = used[x] | np.uint64(1 << int(cc))
+        colour[ids[w]] = c
+        row = np.repeat(np.arange(m), deg)
+        cw = np.full(m, -1, dtype=np.int64); cw[w] = c
+        cn = cw[ind]              # the colour each edge's head took this round (-1: none)
+        hit = (cn >= 0) & (cn < 64)
+        bits = np.zeros(m, dtype=np.uint64)
+        np.bitwise_or.at(bits, row[hit], np.left_shift(np.uint64(1), cn[hit].astype(np.uint64)))
+        used |= bits
+        # drop the coloured vertices: keep the rows and columns of the others
+        keep = ~win
+        new = np.cumsum(keep) - 1
+        ek = keep[row] & keep[ind]
+        ind = new[ind[ek]]
+        ptr = np.r_[0, np.cumsum(np.bincount(new[row[ek]], minlength=int(keep.sum())))]
+        ids, prio, used = ids[keep], prio[keep], used[keep]
     cols = colour[verts]
     o = np.argsort(cols, kind="stable")
-    cols, vs = cols[o], np.asarray(verts)[o]
+    cols, vs = cols[o], verts[o]
     cut = np.flatnonzero(np.r_[True, cols[1:] != cols[:-1], True])
     return [np.sort(vs[a:b]) for a, b in zip(cut[:-1], cut[1:])]
 
@@ -377,19 +395,17 @@ def _membrane_move(P, rows, material, iters, gain=None):
     gg = gp[:, 0]
     Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
     RRg = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5] + gg    # |R|^2 + |g|^2 (unit p_a, p_b)
-    RN = np.stack([Rg, N], axis=1)                           # (r, 2, 3)
 
-    def energy(x, RN, RRg, A, start):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
-        xr = np.einsum("rij,rj->ri", RN, x)
-        s = RRg + 2 * xr[:, 0]
-        J = xr[:, 1]
+    def energy(x, Rg, N, RRg, A, start):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+        s = RRg + 2 * dot(Rg, x)
+        J = dot(N, x)
         Js = np.where(J > 0, J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
         return np.add.reduceat(np.where(J > 0, A * W, np.inf), start), s, J
 
     p = P[verts].copy()
-    e, s, J = energy(_take(p, k), RN, RRg, A, start)
+    e, s, J = energy(_take(p, k), Rg, N, RRg, A, start)
     e0 = e.copy()
     for _ in range(iters):
         ok = np.isfinite(e)
@@ -408,8 +424,10 @@ def _membrane_move(P, rows, material, iters, gain=None):
         AWs2 = 2 * A * Ws
         gvec = AWs2[:, None] * (Rg + gg[:, None] * pk) + (A * WJ)[:, None] * N
         aw = A * WJJ
-        sums = seg(np.stack([gvec[:, 0], gvec[:, 1], gvec[:, 2], AWs2 * gg, aw * n1 * n1,
-                             aw * n2 * n2, aw * n1 * n2]).T)
+        cols = np.empty((c.size, 7))     # row-major: the sparse product reads it 3x faster
+        cols[:, :3] = gvec
+        cols[:, 3], cols[:, 4], cols[:, 5], cols[:, 6] = AWs2 * gg, aw * n1 * n1, aw * n2 * n2, aw * n1 * n2
+        sums = seg(cols)
         grad, iso = sums[:, :3], sums[:, 3]
         h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
         g1, g2 = dot(grad, q1), dot(grad, q2)
@@ -430,14 +448,14 @@ def _membrane_move(P, rows, material, iters, gain=None):
             if not todo.any():
                 break
             if sub is None:
-                vi, ri, st, args = np.arange(verts.size), np.arange(c.size), start, (RN, RRg, A, start)
+                vi, ri, st, args = np.arange(verts.size), np.arange(c.size), start, (Rg, N, RRg, A, start)
             else:
                 vi = np.flatnonzero(todo)
                 rmask = todo[k]
                 ri = np.flatnonzero(rmask)
                 kk = k[ri]
                 st = np.r_[0, np.flatnonzero(kk[1:] != kk[:-1]) + 1]
-                args = (_take(RN, ri), RRg[ri], A[ri], st)
+                args = (_take(Rg, ri), _take(N, ri), RRg[ri], A[ri], st)
             pn = p[vi] + tau[vi, None] * step[vi]
             pn /= np.linalg.norm(pn, axis=1, keepdims=True)
             kv = np.repeat(np.arange(vi.size), np.diff(np.r_[st, ri.size]))
@@ -533,7 +551,8 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
 
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
-          relax_share=0.1, relax_steps=60, min_relax=64, time_budget=None, progress=None, seed=0):
+          relax_share=0.1, relax_steps=60, min_relax=64, time_budget=None, progress=None, seed=0,
+          fine_share=0.3, last_sweeps=None, smooth_iters=1, sweep_relaxed=True):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -579,10 +598,17 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         alive[v] = True
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181)
-        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
+        sw = sweeps if len(Tk) < fine_share * len(T) else fine_sweeps
+        if last_sweeps is not None and i == len(levels) - 1:
+            sw = last_sweeps
+        left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
+        will = (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
+                and (left is None or left > 0))
+        if will and not sweep_relaxed:
+            sw = 0
         if sw:
             P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw,
-                        tol=smooth_tol)
+                        iters=smooth_iters, tol=smooth_tol)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
                 and (left is None or left > 0)):
