@@ -551,8 +551,8 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
 
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
-          relax_share=0.1, relax_steps=60, min_relax=64, time_budget=None, progress=None, seed=0,
-          fine_share=0.3, last_sweeps=None, smooth_iters=1, sweep_relaxed=True):
+          relax_share=0.1, relax_floor=400, relax_steps=60, min_relax=200, min_sweep=200,
+          time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -591,29 +591,32 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         raise EmbeddingError("the coarsest mesh is not a tetrahedron")
     alive = np.zeros(n, dtype=bool); alive[vs] = True
     work = np.cumsum([len(Tk) for _, _, Tk in reversed(levels)], dtype=np.float64)
-    last, relaxed, steps = len(T4), [], 0
+    # the levels that get whole-level membrane steps, chosen from the finest allowed one down,
+    # each at most 1/grow of the one above (chosen bottom-up, which level came last depended on
+    # the level sizes: the 12.4k quadruped's largest relaxed level had 352 triangles of the 1240
+    # allowed; now 932: start energy 87.6 -> 84.1)
+    sizes = [len(Tk) for _, _, Tk in reversed(levels)]
+    chosen, cap = set(), max(relax_share * len(T), relax_floor)
+    for j in range(len(sizes) - 1, -1, -1):
+        if min_relax <= sizes[j] <= cap:
+            chosen.add(j)
+            cap = sizes[j] / grow
+    relaxed, steps = [], 0
     for i, (v, u, Tk) in enumerate(reversed(levels)):
         B, Ar = _level_rest(V, Tk, masses[-1 - i])
         P = _insert(P, Tk, B, Ar, v, u, material)
         alive[v] = True
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
-        # stage 10.2 -> 8.0 s, start energy 171 -> 181)
-        sw = sweeps if len(Tk) < fine_share * len(T) else fine_sweeps
-        if last_sweeps is not None and i == len(levels) - 1:
-            sw = last_sweeps
-        left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
-        will = (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
-                and (left is None or left > 0))
-        if will and not sweep_relaxed:
-            sw = 0
-        if sw:
+        # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
+        # a sweep is a few dozen tiny calls and the next whole-level relaxation (or the final
+        # one) does the job for less (cube: 21 -> 4 ms)
+        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
+        if sw and len(Tk) >= min_sweep:
             P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw,
-                        iters=smooth_iters, tol=smooth_tol)
+                        tol=smooth_tol)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
-        if (max(min_relax, grow * last) <= len(Tk) <= relax_share * len(T)
-                and (left is None or left > 0)):
+        if i in chosen and (left is None or left > 0):
             P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left)
-            last = len(Tk)
             relaxed.append(len(Tk)); steps += k
         if progress:
             progress(min(1.0, 0.1 + 0.9 * work[i] / work[-1]))
