@@ -3,6 +3,8 @@
     .venv/bin/python bench/start.py            # creatures (bench/creatures.py), coil, noisy sphere,
                                                # the shared real meshes
     .venv/bin/python bench/start.py --quick    # rows up to 15k triangles
+    .venv/bin/python bench/start.py --start-only [--only octopus_fine oblong]
+                                               # core.embedding.embed alone, see start_only()
 
 Each row runs in its own subprocess with a timeout (run it on a quiet machine: the times are
 wall-clock). Columns: which path made the map
@@ -72,12 +74,73 @@ def run_one(path):
             "floor": floor}
 
 
+def start_only(path, repeats):
+    """The fold-free start alone, on the mesh map_surface would map (checked, normalised as it
+    does): embed's wall and CPU seconds (best of `repeats`), its relaxation energy at hand-off
+    (membrane._sphere_terms with the mesh's rest shapes scaled to the unit sphere, as the
+    relaxation sees it), then the relaxation from it as map_surface runs it (newton_sphere with
+    its defaults): steps, seconds, why it stopped, energy and p95 |log area ratio|."""
+    from core import embedding, membrane, quality
+    from core.mesh import check_closed_genus0
+    V, T = load(path)
+    V, T, _ = check_closed_genus0(V, T)
+    V = (V - V.mean(axis=0)) / float(np.linalg.norm(np.ptp(V, axis=0)))
+    wall = cpu = np.inf
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        P, info = embedding.embed(T, len(V), V)
+        wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
+    area = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area.sum()))
+    e0 = membrane._sphere_terms(P, T, B, Ar, 1.0, 0.1, grad=False)[0]
+    t = time.perf_counter()
+    Q, ri, _ = membrane.newton_sphere(P, T, B, Ar, (1.0, 0.1))
+    relax = time.perf_counter() - t
+    q = quality.sphere_quality(V, T, Q, np.zeros(3), 1.0, quality.rest_measures(V, T))
+    return {"mesh": os.path.basename(path), "triangles": int(len(T)), "start": wall, "start_cpu": cpu,
+            "levels": info["levels"], "relaxed_levels": info["relaxed_levels"], "folded": info["folded"],
+            "energy": e0, "relax": relax, "relax_steps": ri["steps"], "stopped": ri["stopped"],
+            "energy_relaxed": ri["energy"], "p95": q["area_distortion_p95"],
+            "floor": laplacian_floor(V, T)}
+
+
+def main_start_only(a, env):
+    hdr = ("| mesh | F | start s | start CPU s | levels | relaxed levels (triangles) | folded | "
+           "energy at hand-off | relax s | relax steps | stopped | energy relaxed | p95 area | floor s |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    print(lines[0]); print(lines[1])
+    for p in rows(False):
+        if a.only and not any(k in os.path.basename(p) for k in a.only):
+            continue
+        out = subprocess.run([sys.executable, __file__, "--one-start", p], capture_output=True, text=True,
+                             timeout=TIMEOUT, env=env, cwd=ROOT)
+        try:
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            line = (f"| {r['mesh']} | {r['triangles']} | {r['start']:.3f} | {r['start_cpu']:.3f} | {r['levels']} | "
+                    f"{r['relaxed_levels']} | {r['folded']} | {r['energy']:.2f} | {r['relax']:.2f} | "
+                    f"{r['relax_steps']} | {r['stopped']} | {r['energy_relaxed']:.2f} | {r['p95']:.3f} | "
+                    f"{r['floor']:.3f} |")
+        except Exception:
+            line = f"| {os.path.basename(p)} | | error: {out.stderr.strip()[-160:]} |" + " |" * (hdr.count("|") - 4)
+        lines.append(line)
+        print(line, flush=True)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, "start_only.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", nargs="*", help="rows whose file name contains one of these")
+    ap.add_argument("--start-only", action="store_true", help="time core.embedding.embed alone")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--one-start", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.one_start:
+        print(json.dumps(start_only(a.one_start, a.repeats)))
+        return
     if a.one:
         try:
             print(json.dumps(run_one(a.one)))
@@ -85,6 +148,8 @@ def main():
             print(json.dumps({"mesh": os.path.basename(a.one), "error": f"{type(e).__name__}: {e}"[:200]}))
         return
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if a.start_only:
+        return main_start_only(a, env)
     hdr = ("| mesh | F | path | chart folded/crushed | check | dissection+shell | sphere | relax | total "
            "| floor (LU+solve) | total / (30 floor + 1 s) | flips | degenerate | coverage | p95 area | "
            "mean angle | relax it | levels | uv flipped |")
