@@ -551,26 +551,32 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
 
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
-          relax_share=0.1, relax_floor=400, relax_steps=60, min_relax=200, min_sweep=200,
+          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=200, min_sweep=200,
           time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
     Every level is undone with its own membrane energy (_level_rest): insertion, then `sweeps`
     Gauss-Seidel sweeps of local energy minima (after the first, only on the vertices whose star
-    energy still fell by more than `smooth_tol`; `fine_sweeps` above 30% of the triangles);
-    levels of at least `min_relax` triangles, `grow` times the last relaxed level and at most
-    `relax_share` of the input's triangles also get up to `relax_steps` membrane steps (newton_sphere) on the whole level. Measured start energy
-    (converged map in brackets), before -> after this scheme: 12.4k-triangle quadruped 330 -> 84
-    (55), 25k octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Two sweeps instead of four:
-    99 and 279. Whole-level steps up to 40% of the triangles: 79 and 194, but the start then cost
-    1.1 instead of 0.8 s and 4.1 instead of 1.5 s. `time_budget` (seconds, None: no limit)
-    bounds the whole-level steps; the local moves cost a few passes per level. Sweeps 4 / 2
-    (fine) on every vertex -> 5 / 3 on the vertices still gaining > 0.3% (with greedy colour
-    classes and np.take gathers), same process, best of 2-3, loaded machine: start energy
-    quadruped 84 -> 88, octopus 227 -> 231, 42k spider 507 -> 476, 99k octopus 182 -> 183; CPU
-    0.66 -> 0.68 s, 1.54 -> 1.17 s, 1.95 -> 1.57 s, 5.8 -> 5.1 s (a 1% threshold: energies 92,
-    233, 486, 187 for 0.61, 1.17, 1.50, 4.9 s)."""
+    energy still fell by more than `smooth_tol`; `fine_sweeps` above 30% of the triangles; none
+    below `min_sweep` triangles). Some levels also get up to `relax_steps` membrane steps
+    (newton_sphere) on the whole level: the largest with at most max(relax_share of the input's
+    triangles, relax_floor) and at most relax_max triangles, then going coarser, each at most
+    1/grow of the last, down to `min_relax` triangles. Measured start energy (converged map in
+    brackets), before -> after the whole-level steps: 12.4k-triangle quadruped 330 -> 84 (55), 25k
+    octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Whole-level steps up to 40% of the
+    triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
+    `time_budget` (seconds, None: no limit) bounds the whole-level steps; the local moves cost a
+    few passes per level.
+    Measured (loaded machine, CPU s, bench/start.py --start-only) when the relaxed levels came
+    to be chosen from the finest down and levels below 200 triangles lost their sweeps: start
+    energy / CPU, before -> after: oblong (840 triangles) 23.0 / 0.22 -> 21.7 / 0.14, cube 56 /
+    0.019 -> 95 / 0.007 (the final relaxation ends at 53.4 from both), hand 5.97 / 0.29 -> 5.80 /
+    0.22, quadruped 87.6 / 0.67 -> 83.1 / 0.53, octopus 227 / 1.32 -> 228 / 1.03, 99k octopus
+    183 / 5.9 -> 181 / 5.3. Fewer sweeps on the fine levels cost more in the relaxation than they
+    save (25k octopus without them: start 0.76 instead of 1.46 s, but energy 158 instead of 144
+    after 40 relaxation steps of ~85 ms): the local moves are the cheapest energy per second
+    here."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed, V)
@@ -594,9 +600,10 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     # the levels that get whole-level membrane steps, chosen from the finest allowed one down,
     # each at most 1/grow of the one above (chosen bottom-up, which level came last depended on
     # the level sizes: the 12.4k quadruped's largest relaxed level had 352 triangles of the 1240
-    # allowed; now 932: start energy 87.6 -> 84.1)
+    # allowed; now 932: start energy 87.6 -> 83.1). At most relax_max triangles: a step there
+    # costs ~30 ms, and the 168k spider's 12.4k-triangle level cost 2.8 s for energy 442 -> 439
     sizes = [len(Tk) for _, _, Tk in reversed(levels)]
-    chosen, cap = set(), max(relax_share * len(T), relax_floor)
+    chosen, cap = set(), min(max(relax_share * len(T), relax_floor), relax_max)
     for j in range(len(sizes) - 1, -1, -1):
         if min_relax <= sizes[j] <= cap:
             chosen.add(j)
