@@ -99,13 +99,18 @@ class ElementAssembly:
         b = self.b
         return self.from_blocks(H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b))
 
-    def from_blocks(self, blocks, extra=None):
+    def from_blocks(self, blocks, extra=None, out=None):
         """The same from per-triangle blocks laid out (triangle, row corner, column corner) x
-        (r, c) as a (9m, b*b) array, plus `extra` (nblocks, b*b) added per vertex pair."""
+        (r, c) as a (9m, b*b) array, plus `extra` (nblocks, b*b) added per vertex pair. `out`, a
+        matrix this method returned before, is refilled in place (the CSR constructor's format
+        checks cost a third of the assembly at 99k triangles)."""
         b = self.b
         summed = self.S @ blocks
         if extra is not None:
             summed += extra
+        if out is not None:
+            out.data[self.perm] = summed.ravel()
+            return out
         data = np.empty(self.nblocks * b * b)
         data[self.perm] = summed.ravel()
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))

@@ -397,10 +397,22 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
     assemble = ElementAssembly(T, n, 2)
     br, bc = assemble.block_rows, assemble.block_cols
+    # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
+    up = np.flatnonzero(br <= bc)
+    up_t = np.searchsorted(br.astype(np.int64) * n + bc, bc[up].astype(np.int64) * n + br[up])
+    QQ = np.empty((br.size, 4))
+    Hb = np.empty((m, 3, 3, 2, 2))
+    Kmat = None
     h = np.sqrt(A.mean())
     lift_cols = (2 * np.arange(n)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, axis=1).ravel()
     drop_cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(2, axis=1).ravel()
     lift_ptr2, lift_ptr3 = np.arange(0, 6 * n + 1, 2), np.arange(0, 6 * n + 1, 3)
+    # the lift v (tangent, 2n) -> Q v (3-D, 3n) and back as two CSR matrices with a fixed
+    # pattern (2 resp. 3 entries per row), refilled with the frames at every step: 0.44 ms per
+    # application at 37k vertices, against 0.94 ms for the same products written per component
+    lift = sp.csr_matrix((np.zeros(6 * n), lift_cols, lift_ptr2), shape=(3 * n, 2 * n))
+    drop = sp.csr_matrix((np.zeros(6 * n), drop_cols, lift_ptr3), shape=(2 * n, 3 * n))
+    up_r, up_c = br[up], bc[up]
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
@@ -417,19 +429,22 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             qJ[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
             qJ[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
         qJ *= (np.sqrt(A * WJJ) / (2 * A))[:, None, None]
-        Hb = qJ[:, :, None, :, None] * qJ[:, None, :, None, :]   # (m, a, b, i, j)
+        for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
+            for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
+                np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
         # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
-        # then one 2x2 frame product per pair (4x fewer than per triangle corner pair)
+        # then one 2x2 frame product per pair (4x fewer than per triangle corner pair), for the
+        # pairs i <= j only and mirrored: the same numbers in half the time (all pairs: 1/5 of a
+        # step at 99k triangles)
         kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
-        QQ = np.einsum("kai,kaj->kij", Q[br], Q[bc]).reshape(-1, 4)
-        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ)
+        qq = np.einsum("kai,kaj->kij", Q[up_r], Q[up_c])
+        QQ[up] = qq.reshape(-1, 4)
+        QQ[up_t] = qq.transpose(0, 2, 1).reshape(-1, 4)
+        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ, out=Kmat)
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
-        # the lift v (tangent, 2n) -> Q v (3-D, 3n) and back as two CSR matrices built directly
-        # (2 resp. 3 entries per row, no sort): 0.44 ms per application at 37k vertices, against
-        # 0.94 ms for the same products written per component
-        lift = sp.csr_matrix((Q.ravel(), lift_cols, lift_ptr2), shape=(3 * n, 2 * n))
-        drop = sp.csr_matrix((Q.transpose(0, 2, 1).ravel(), drop_cols, lift_ptr3), shape=(2 * n, 3 * n))
+        lift.data[:] = Q.ravel()
+        drop.data[:] = Q.transpose(0, 2, 1).ravel()
 
         def lifted(v):     # Q' L^-1 Q v
             return drop @ precond((lift @ v).reshape(n, 3)).ravel()
