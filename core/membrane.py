@@ -81,15 +81,18 @@ def _grad_op(B):
     return G
 
 
-def _plane_terms(X, T, B, A, C10, C01, want_hess):
+def _plane_terms(X, T, B, A, C10, C01, want_hess, metric=None):
     """(energy, dW/dF (m,4), projected Hessian) of the plane energy at X; without `want_hess` the
     third item is a function that computes the Hessian later (the line search needs it only at
-    the accepted point, and then without evaluating the energy again)."""
+    the accepted point, and then without evaluating the energy again). metric (m,4): per triangle
+    the factors (a, a, b, b) of F -> diag(a, b) F, the target's metric in plane coordinates."""
     e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
     # F = [e1 e2] B column by column (3x faster than a batched (m,2,2) matmul); f = vec F row-major
     c0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
     c1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
     f = np.stack([c0[:, 0], c1[:, 0], c0[:, 1], c1[:, 1]], axis=1)
+    if metric is not None:
+        f = f * metric
     J = f[:, 0] * f[:, 3] - f[:, 1] * f[:, 2]
     if (J <= 0).any():
         return np.inf, None, None
@@ -97,12 +100,14 @@ def _plane_terms(X, T, B, A, C10, C01, want_hess):
     W, Ws, WJ, WsJ, WJJ = _dW(s, J, C10, C01)
     g = np.stack([f[:, 3], -f[:, 2], -f[:, 1], f[:, 0]], axis=1)
     gF = (2 * Ws)[:, None] * f + WJ[:, None] * g
+    if metric is not None:      # chain rule through the diagonal scaling: dW/df = M dW/df'
+        gF = gF * metric
     energy = float((A * W).sum())
     # as on the sphere (newton_sphere): with the barrier's exact curvature a Newton step grows a
     # crushed triangle's J by only 4/3 and the energy of a Tutte start halves per step (measured on
     # every mesh); a third of it doubles J. Measured at the 15-step cap: maze fine 2281 -> 6.1,
     # bunny 22008 -> 333, and the relaxation on the sphere then takes 10 steps instead of 19 (maze fine)
-    hess = lambda: _projected_hessian(f, s, J, Ws, WJ, WsJ, np.where(J < 1, WJJ / 3, WJJ))
+    hess = lambda: _projected_hessian(f, s, J, Ws, WJ, WsJ, np.where(J < 1, WJJ / 3, WJJ), metric)
     return energy, gF, (hess() if want_hess else hess)
 
 
@@ -111,10 +116,11 @@ _EP = np.array([[1, 0, 0, 1], [0, 1, -1, 0]]) * _S2   # conformal directions: H_
 _EM = np.array([[1, 0, 0, -1], [0, 1, 1, 0]]) * _S2   # anti-conformal: H_J = -1
 
 
-def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ):
+def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
     """Eigen-vectors and PSD-clamped eigen-values of d2W/dF2, in closed form (cf. Smith et al.
     2019): H = 2 Ws I + 2 WsJ (f g' + g f') + WJJ g g' + WJ H_J with g = cof F = f+ - f-, so it acts
-    on span{f+, f-} as a 2x2 block and as a scalar on the rest. Returns (vecs (m,4,4), vals (m,4))."""
+    on span{f+, f-} as a 2x2 block and as a scalar on the rest. Returns (vecs (m,4,4), vals (m,4));
+    with `metric` the vectors are pulled back through the scaling (H = M V' diag(vals) V M)."""
     cp, cm = f @ _EP.T, f @ _EM.T                      # coordinates of f in E+ and E-
     a = np.linalg.norm(cp, axis=1)
     b = np.linalg.norm(cm, axis=1)
@@ -137,6 +143,8 @@ def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ):
     w2 = -sn[:, None] * up + c[:, None] * um
     vals = np.stack([l1, l2, 2 * Ws + WJ, 2 * Ws - WJ], axis=1)
     vecs = np.stack([w1, w2, vp, vm], axis=1)          # (m, 4 modes, 4)
+    if metric is not None:
+        vecs = vecs * metric[:, None, :]
     return vecs, np.maximum(vals, 1e-8 * np.abs(vals).max(axis=1, keepdims=True))
 
 
@@ -164,7 +172,7 @@ def _max_step_2d(X, D, T):
 
 
 def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, precond=None,
-                progress=None):
+                progress=None, metric=None, done=0.0):
     """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
     e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
     preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
@@ -174,7 +182,13 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, preco
     chart only moves work from one solver to the other (measured: fandisk 11 -> 5 plane steps and
     10 -> 8 sphere steps, 0.75 -> 0.57 s; the relaxed maps of hand, spot, fandisk, the noisy
     sphere and the coarse paper domains keep their mean angle and area p95 to the 2nd decimal).
-    Returns (X, iterations, energies)."""
+    Also stops once the energy is below `done` (near an isometry: what is left is the
+    relaxation's, which also moves the caps and the path).
+
+    `metric(X)` (m,4) measures the strain in the metric the chart is drawn for (map_surface: the
+    sphere's, pulled back through eq. (1)) instead of the plane's: F -> diag(a, b) F per triangle.
+    It is evaluated at the current point and held during a step (lagged), so each line search
+    compares energies of one function. Returns (X, iterations, energies)."""
     C10, C01 = material
     k = X.shape[0]
     fdof = np.flatnonzero(np.repeat(free, 2))
@@ -185,7 +199,8 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, preco
     assemble = ElementAssembly(T, k, 2, keep=free)
     M = (lambda v: precond(v.reshape(-1, 2)).ravel()) if precond is not None else (lambda v: v)
     energies = []
-    e, gF, H = _plane_terms(X, T, B, A, C10, C01, True)
+    Mt = metric(X) if metric is not None else None
+    e, gF, H = _plane_terms(X, T, B, A, C10, C01, True, Mt)
     it = 0
     for it in range(1, iters + 1):
         # matmul, not einsum: the 3-operand einsum was 1/4 of the bunny's shell time
@@ -205,45 +220,98 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, preco
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
         while True:   # the projected Hessian only at the accepted point
             Xn = X + t * D
-            en, gFn, hess = _plane_terms(Xn, T, B, A, C10, C01, False)
+            en, gFn, hess = _plane_terms(Xn, T, B, A, C10, C01, False, Mt)
             if en <= e + 1e-4 * t * dec or t < 1e-12:
                 break
             t *= 0.5
         if not np.isfinite(en) or en > e:
             break
-        Hn = hess()
         rel = (e - en) / max(abs(e), 1e-30)
+        if metric is not None:   # the metric at the new point, held during the next step
+            Mt = metric(Xn)
+            en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True, Mt)
+        else:
+            Hn = hess()
         X, e, gF, H = Xn, en, gFn, Hn
         energies.append(e)
         if progress:
             progress(it / iters)
-        if rel < tol:
+        if rel < tol or e < done:
             break
     return X, it, energies
+
+
+def _edge_weights(T, X3):
+    e = unique_edges(T)
+    if X3 is None:
+        return e, np.ones(len(e))
+    w = 1.0 / np.maximum(np.linalg.norm(X3[e[:, 0]] - X3[e[:, 1]], axis=1), 1e-300)
+    return e, w / w.mean()
+
+
+def _embed(k, e, w, fixed, X):
+    """Solve the weighted Laplacian for the free vertices of X (fixed rows kept); returns the
+    factorised free-vertex solve."""
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
+    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
+    fr = np.flatnonzero(~isfix)
+    if fr.size == 0:
+        return None
+    solve = spd_solver(L[fr][:, fr])
+    rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
+    X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
+    return solve
 
 
 def tutte(k, T, fixed, fixed_pos, X3=None):
     """Floater/Tutte embedding: every free vertex is a positive combination of its neighbours
     (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
-    (Floater 2003). Returns (X, solve) where solve applies the factorised free-vertex Laplacian
-    inverse (reused as the Newton preconditioner)."""
-    e = unique_edges(T)
-    if X3 is not None:
-        w = 1.0 / np.maximum(np.linalg.norm(X3[e[:, 0]] - X3[e[:, 1]], axis=1), 1e-300)
-        w = w / w.mean()
-    else:
-        w = np.ones(len(e))
-    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
-    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
-    isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
-    fr = np.flatnonzero(~isfix)
+    (Floater 2003), for any positive weights. Returns (X, solve) where solve applies the
+    factorised free-vertex Laplacian inverse (reused as the Newton preconditioner)."""
+    e, w = _edge_weights(T, X3)
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
-    solve = None
-    if fr.size:
-        solve = spd_solver(L[fr][:, fr])
-        rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
-        X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
-    return X, solve
+    return X, _embed(k, e, w, fixed, X)
+
+
+def tutte_reweighted(X, T, fixed, X3):
+    """The Tutte embedding X (of `tutte`) after one stretch-minimising reweighting (Yoshizawa,
+    Belyaev & Seidel 2004), or X itself when it is not crowded (no vertex's area stretch above
+    REWEIGHT_ABOVE). Each vertex's area stretch sigma (sqrt of rest area share / embedded area
+    share, rest-area-weighted over its triangles) divides the weights, w_ij / (sigma_i sigma_j):
+    that is their w_ij / sigma_j with a symmetric (Cholesky-able) matrix, still positive, so the
+    embedding stays bijective. A crowded protrusion pulls less on its neighbours and opens up.
+    Measured (the membrane's energy after its first Newton step, plane metric): hand 1921 -> 3.8,
+    spot 76 -> 1.6, bunny 4e7 -> 22, maze fine 1.9e6 -> 9. The first factorisation stays the
+    Newton preconditioner: it did better than the reweighted one (hand: 8 steps against 5 to the
+    same energy). Costs one more factorisation."""
+    k = X.shape[0]
+    sig = _area_stretch(X, T, X3, k)
+    if sig.max() <= REWEIGHT_ABOVE:
+        return X
+    e, w = _edge_weights(T, X3)
+    X = X.copy()
+    _embed(k, e, w / (sig[e[:, 0]] * sig[e[:, 1]]), fixed, X)
+    return X
+
+
+STRETCH_CLIP = 1e3   # sigma in [1/clip, clip]: weights change by at most 1e6, the matrix stays usable
+# reweight only a crowded start (some vertex with an area stretch above 16): measured max sigma
+# 8 to 81 on hand, spot, maze and fandisk, below 3.2 on the ico-spheres, star, revolution, blobby
+# and the noisy sphere, where the second factorisation would be pure cost (ico-sphere 100k: 0.3 s)
+REWEIGHT_ABOVE = 4.0
+
+
+def _area_stretch(X, T, X3, k):
+    """Per vertex sqrt(rest area share / embedded area share), rest-area-weighted over its triangles."""
+    e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
+    a2 = np.abs(0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))
+    a3 = 0.5 * np.linalg.norm(np.cross(X3[T[:, 1]] - X3[T[:, 0]], X3[T[:, 2]] - X3[T[:, 0]]), axis=1)
+    r = (a3 / max(a3.sum(), 1e-300)) / np.maximum(a2 / max(a2.sum(), 1e-300), 1e-300)
+    num = np.bincount(T.ravel(), np.repeat(a3 * np.minimum(r, STRETCH_CLIP ** 2), 3), minlength=k)
+    den = np.bincount(T.ravel(), np.repeat(a3, 3), minlength=k)
+    sig = np.sqrt(num / np.maximum(den, 1e-300))
+    return np.clip(np.where(den > 0, sig, 1.0), 1 / STRETCH_CLIP, STRETCH_CLIP)
 
 
 # -------------------------------------------------------------------- sphere (relaxation)

@@ -20,6 +20,10 @@ PART_NAMES = ("south cap", "north cap", "path peel", "shell")
 
 
 CRUSHED = 1e-8    # Tutte-start area share / rest area share below this counts as crushed
+# mean membrane energy density (on the sphere's metric) at which the chart stops: strain of a few
+# percent, which the relaxation removes in a few steps (ico-sphere 10k: the chart took 11 steps
+# down to 0.0033 and the relaxation 6 more; stopped at 0.006 after 5 steps, it leaves the same 6)
+NEAR_ISOMETRIC = 1e-2
 
 
 class ChartCrushed(DissectionError):
@@ -168,9 +172,24 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     if crushed:
         raise ChartCrushed(f"the Tutte start crushes {crushed} triangles below {CRUSHED:g} of their "
                            "area share", crushed)
+    X = membrane.tutte_reweighted(X, Tl, np.flatnonzero(fixed), V[orig])
     prog("shell: membrane", 0.0)
+    # The membrane measures strain as it will be on the sphere: eq. (1) takes plane (x, y) to
+    # theta = 2 pi x / W, phi = phS + (phN - phS) y / H, so the sphere (radius R, 4 pi R^2 = the
+    # surface's area) has the metric diag(a, b), a = 2 pi R sin(phi) / W, b = R (phN - phS) / H,
+    # in plane coordinates, taken at each triangle's mean latitude. In the plane's own metric the
+    # membrane's minimum is not the sphere's (the band keeps its width W up to the caps, where the
+    # sphere's circles shrink), and the relaxation then had to undo it (maze fine: its first steps
+    # from 250 down to 11; with the sphere's metric it starts at 7.4, paper area p95 0.87 -> 0.44).
+    R = np.sqrt(float(_surface_area(V, T).sum()) / (4 * np.pi))
+    b_y = R * (phN - phS) / H
+
+    def sphere_metric(X):
+        a = (2 * np.pi * R / W) * np.sin(phS + X[Tl, 1].mean(axis=1) * ((phN - phS) / H))
+        return np.stack([a, a, np.full_like(a, b_y), np.full_like(a, b_y)], axis=1)
     X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
-                                       progress=lambda f: prog("shell: membrane", f))
+                                       progress=lambda f: prog("shell: membrane", f),
+                                       metric=sphere_metric, done=NEAR_ISOMETRIC * float(Ar.sum()))
     free = ~fixed
     theta[orig[free]] = 2 * np.pi * X[free, 0] / W
     phi[orig[free]] = phS + X[free, 1] / H * (phN - phS)

@@ -139,6 +139,49 @@ def test_paper_chart_membrane_decompresses_the_tutte_start():
     assert m.report["path"] == "paper"
     assert m.report["paper_map"]["area_distortion_p95"] < 1.0
 
+def _bump_disc(n=21, height=8.0):
+    """A square grid disc whose middle rises as a tall, narrow column: most of its rest area sits
+    in a few grid cells, which a Tutte embedding onto the square crowds."""
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    z = height * np.exp(-((u - 0.5) ** 2 + (v - 0.5) ** 2) / 0.005)
+    X3 = np.stack([u.ravel(), v.ravel(), z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    T = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    rim = np.flatnonzero((u.ravel() % 1 == 0) | (v.ravel() % 1 == 0))
+    return X3, T, rim
+
+
+def test_reweighted_tutte_start_opens_a_crowded_column_and_stays_bijective():
+    from core import membrane
+    X3, T, rim = _bump_disc()
+    X, _ = membrane.tutte(len(X3), T, rim, X3[rim, :2], X3)
+    X2 = membrane.tutte_reweighted(X, T, rim, X3)
+    rest = _areas(X3, T)
+    worst = []
+    for Y in (X, X2):
+        e1, e2 = Y[T[:, 1]] - Y[T[:, 0]], Y[T[:, 2]] - Y[T[:, 0]]
+        a = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        assert (a > 0).all()                          # bijective onto the square
+        assert np.array_equal(Y[rim], X3[rim, :2])    # the boundary stays where it was put
+        worst.append(((a / a.sum()) / (rest / rest.sum())).min())
+    # measured: the most crowded triangle's area share 0.011 -> 0.065 of its rest share
+    assert worst[1] > 3 * worst[0]
+
+
+def test_paper_chart_of_a_sphere_is_nearly_isometric():
+    # the membrane measures strain in the sphere's metric (eq. 1 pulled back to the plane), so the
+    # chart of a round mesh is close to an isometry before any relaxation (measured on this
+    # ico-sphere: area p95 0.26 -> 0.17, mean angle distortion 4.7 -> 3.6 degrees)
+    from demo_scenes.domains import icosphere_with_faces
+    V, T = icosphere_with_faces(1000, exact=True)
+    m = core.map_surface(V, T, relax=False)
+    assert_valid_map(m, V)
+    assert m.report["path"] == "paper"
+    assert m.report["paper_map"]["area_distortion_p95"] < 0.2
+    assert m.report["paper_map"]["angle_distortion_mean_deg"] < 4.2
+
+
 BAD_EXPECT = {
     "double_torus_genus2.off": ["genus 2", "genus 0"],
     "torus_quad_genus1.off": ["genus 1"],
