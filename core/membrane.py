@@ -420,20 +420,31 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
+# `reweight` starts once three steps in a row lower the energy by less than this share each: while
+# it falls faster (a crushed start decompressing) the stiffness changes by orders of magnitude
+# per step and a stiffness-weighted preconditioner is stale at once (bunny chart: 26 -> 43 steps
+# to energy 15.3 when started at step 1). Measured to a fixed energy against the graph Laplacian:
+# coil 28 -> 12 steps, octopus 46 -> 37..43, quadruped 28 -> 27..29
+REWEIGHT_PHASE = 0.05
+
 # mean energy density below which the sphere map is within ~1% strain of an isometry (a round
 # input): nothing is left to relax (ico-sphere 100k: p95 |log area| 0.009 after 3 steps, not 8)
 ISOMETRIC = 1e-3
 
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5):
+                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
     dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG,
     preconditioned by the factorised graph Laplacian of the start (1/edge-length weights) applied
     to the step lifted to 3-D (Q' L^-1 Q): the tangent frames of neighbouring vertices differ,
-    so applying L^-1 to the frame coordinates directly (as before) mixed the frames. Steps are
+    so applying L^-1 to the frame coordinates directly (as before) mixed the frames. With
+    `reweight` = k > 0 the preconditioner is replaced, once the energy falls by less than 5% a
+    step three steps in a row (REWEIGHT_PHASE) and then every k steps, by the factorised scalar
+    stiffness of the current Hessian: the Dirichlet part exactly, the barrier part averaged over
+    the two tangent directions (one factorisation each, the cost of the set-up). Steps are
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
     Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
@@ -442,7 +453,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     are used (None: 30 times the set-up, i.e. the Laplacian's factorisation, plus 3 s: the bunny's
     chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
     max_steps. Returns (P, info,
-    J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget). `history`
+    J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
+    (the step whose preconditioner was the first reweighted one, or None)). `history`
     (a list) collects (seconds, energy) per step."""
     C10, C01 = material
     t0 = time.perf_counter()
@@ -481,6 +493,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     lift = sp.csr_matrix((np.zeros(6 * n), lift_cols, lift_ptr2), shape=(3 * n, 2 * n))
     drop = sp.csr_matrix((np.zeros(6 * n), drop_cols, lift_ptr3), shape=(2 * n, 3 * n))
     up_r, up_c = br[up], bc[up]
+    # the scalar stiffness matrix for `reweight`: one entry per vertex pair, the pattern of the blocks
+    ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
+    ls_ind = bc.astype(np.int32)
+    reweight_at, e_prev, slow = None, np.inf, 0
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
@@ -509,6 +525,15 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         QQ[up] = qq.reshape(-1, 4)
         QQ[up_t] = qq.transpose(0, 2, 1).reshape(-1, 4)
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ, out=Kmat)
+        slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
+        if reweight and reweight_at is None and slow >= 3:
+            reweight_at = it
+        e_prev = e
+        if reweight_at is not None and (it - reweight_at) % reweight == 0:
+            sc = (2 * A * Ws)[:, None, None] * K3 + 0.5 * np.einsum("mai,mbi->mab", qJ, qJ)
+            Ls = sp.csr_matrix((assemble.S @ sc.ravel(), ls_ind, ls_ptr), shape=(n, n))
+            dl = Ls.diagonal()
+            precond = spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
         lift.data[:] = Q.ravel()
@@ -552,5 +577,6 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         if used > time_budget:
             stopped = "time budget"
             break
-    info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0)
+    info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,
+                reweighted_from=reweight_at)
     return P, info, J

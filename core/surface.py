@@ -322,8 +322,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         tic = time.perf_counter()
         prog("relaxing on the sphere", 0.0)
         # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
-        # made its interior map solvable), so it stops on the energy, within a time budget.
+        # made its interior map solvable), so it stops on the energy, within a time budget. The
+        # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE)
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
+                                                  reweight=10,
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 

@@ -42,6 +42,20 @@ def test_element_assembly_matches_coo():
     assert abs(got - ref[kd][:, kd]).max() < 1e-12
 
 
+def test_element_assembly_refills_in_place():
+    # newton_sphere refills one matrix per step (from_blocks(out=...)): the refilled matrix must
+    # equal a freshly assembled one, with nothing left over from the previous values
+    V, T = icosphere_with_faces(500)
+    n, m = len(V), len(T)
+    rng = np.random.default_rng(2)
+    asm = linalg.ElementAssembly(T, n, 2)
+    first = asm.from_blocks(rng.normal(size=(9 * m, 4)))
+    blocks, extra = rng.normal(size=(9 * m, 4)), rng.normal(size=(asm.nblocks, 4))
+    fresh = asm.from_blocks(blocks, extra)
+    again = asm.from_blocks(blocks, extra, out=first)
+    assert again is first and abs(again - fresh).max() == 0
+
+
 def test_surface_map_without_cholespy(monkeypatch):
     # the extension bundles cholespy, but the core must work on scipy alone
     monkeypatch.setattr(linalg, "BACKEND", "superlu")
