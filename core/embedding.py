@@ -263,8 +263,15 @@ def _colour_classes(A, verts, seed=0):
     colour = np.full(n, -1, dtype=np.int64)
     # the induced subgraph on the uncoloured vertices: ids (global), its CSR pattern
     ids = np.unique(verts)
-    sub = A[ids][:, ids].tocsr()
-    ptr, ind = sub.indptr, sub.indices
+    cnt = np.diff(A.indptr)[ids]
+    off = np.cumsum(cnt) - cnt
+    ind = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[ids] - off, cnt)]
+    new = np.full(n, -1); new[ids] = np.arange(ids.size)
+    ind = new[ind]
+    inside = ind >= 0
+    row = np.repeat(np.arange(ids.size), cnt)[inside]
+    ind = ind[inside]
+    ptr = np.r_[0, np.cumsum(np.bincount(row, minlength=ids.size))]
     prio = prio_all[ids]
     used = np.zeros(ids.size, dtype=np.uint64)
     for rnd in range(n + 1):
@@ -396,20 +403,21 @@ def _membrane_move(P, rows, material, iters, gain=None):
     Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
     RRg = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5] + gg    # |R|^2 + |g|^2 (unit p_a, p_b)
 
-    def energy(x, Rg, N, RRg, A, start):      # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
-        s = RRg + 2 * dot(Rg, x)
-        J = dot(N, x)
+    def energy(s, J, A, start):      # per vertex: the star's energy from the rows' |F|^2 and J
         Js = np.where(J > 0, J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
-        return np.add.reduceat(np.where(J > 0, A * W, np.inf), start), s, J
+        return np.add.reduceat(np.where(J > 0, A * W, np.inf), start)
 
     p = P[verts].copy()
-    e, s, J = energy(_take(p, k), Rg, N, RRg, A, start)
+    pk = _take(p, k)
+    s, J = RRg + 2 * dot(Rg, pk), dot(N, pk)           # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+    e = energy(s, J, A, start)
     e0 = e.copy()
-    for _ in range(iters):
+    for it in range(iters):
         ok = np.isfinite(e)
-        pk = _take(p, k)
+        if it:
+            pk = _take(p, k)
         Js = np.where(ok[k], J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         Jm3 = Jm2 / Js
@@ -438,36 +446,44 @@ def _membrane_move(P, rows, material, iters, gain=None):
         x2 = np.where(good, -(-h12 * g1 + h11 * g2) / det2, 0.0)
         dec = g1 * x1 + g2 * x2
         step = x1[:, None] * q1 + x2[:, None] * q2
-        rate = dot(_take(step, k), N)
+        # the trial x = (p + t d) / sqrt(1 + t^2 |d|^2) (d tangent): J and |F|^2 along it in
+        # closed form from per-row scalars, so a trial costs no gathers of 3-vectors
+        stepk = _take(step, k)
+        rate, rgs = dot(stepk, N), dot(stepk, Rg)
+        dd = x1 * x1 + x2 * x2
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = np.where(rate < 0, -J / rate, np.inf)
         tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
         todo = good & (dec < 0)
-        sub = None     # after the first trial only the rows of vertices still to place
+        took = np.zeros(verts.size)
         for _ls in range(6):
             if not todo.any():
                 break
-            if sub is None:
-                vi, ri, st, args = np.arange(verts.size), np.arange(c.size), start, (Rg, N, RRg, A, start)
-            else:
+            if _ls == 0:
+                vi, ri, kk, st = np.arange(verts.size), slice(None), k, start
+            else:     # only the rows of the vertices still to place
                 vi = np.flatnonzero(todo)
-                rmask = todo[k]
-                ri = np.flatnonzero(rmask)
+                ri = np.flatnonzero(todo[k])
                 kk = k[ri]
                 st = np.r_[0, np.flatnonzero(kk[1:] != kk[:-1]) + 1]
-                args = (_take(Rg, ri), _take(N, ri), RRg[ri], A[ri], st)
-            pn = p[vi] + tau[vi, None] * step[vi]
-            pn /= np.linalg.norm(pn, axis=1, keepdims=True)
-            kv = np.repeat(np.arange(vi.size), np.diff(np.r_[st, ri.size]))
-            en, sn, Jn = energy(_take(pn, kv), *args)
+            tk = tau[kk]
+            nr = 1.0 / np.sqrt(1.0 + tk * tk * dd[kk])
+            Jn = (J[ri] + tk * rate[ri]) * nr
+            sn = RRg[ri] + (s[ri] - RRg[ri] + 2 * tk * rgs[ri]) * nr
+            en = energy(sn, Jn, A[ri], st)
             acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
             av = vi[acc]
-            p[av], e[av] = pn[acc], en[acc]
-            r = acc[kv]
-            s[ri[r]], J[ri[r]] = sn[r], Jn[r]
+            e[av], took[av] = en[acc], tau[av]
+            mark = np.zeros(verts.size, dtype=bool); mark[av] = True
+            r = mark[kk]
+            if _ls == 0:
+                s[r], J[r] = sn[r], Jn[r]
+            else:
+                s[ri[r]], J[ri[r]] = sn[r], Jn[r]
             todo[av] = False
             tau *= 0.5
-            sub = True
+        mv = took > 0
+        p[mv] = (p[mv] + took[mv, None] * step[mv]) / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None]
     P[verts] = p
     if gain is not None:
         gain[verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
