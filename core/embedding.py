@@ -567,7 +567,7 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
 
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
-          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=200, min_sweep=200,
+          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=64, min_sweep=64,
           time_budget=None, progress=None, seed=0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
@@ -584,15 +584,17 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
     `time_budget` (seconds, None: no limit) bounds the whole-level steps; the local moves cost a
     few passes per level.
-    Measured (loaded machine, CPU s, bench/start.py --start-only) when the relaxed levels came
-    to be chosen from the finest down and levels below 200 triangles lost their sweeps: start
-    energy / CPU, before -> after: oblong (840 triangles) 23.0 / 0.22 -> 21.7 / 0.14, cube 56 /
-    0.019 -> 95 / 0.007 (the final relaxation ends at 53.4 from both), hand 5.97 / 0.29 -> 5.80 /
-    0.22, quadruped 87.6 / 0.67 -> 83.1 / 0.53, octopus 227 / 1.32 -> 228 / 1.03, 99k octopus
-    183 / 5.9 -> 181 / 5.3. Fewer sweeps on the fine levels cost more in the relaxation than they
-    save (25k octopus without them: start 0.76 instead of 1.46 s, but energy 158 instead of 144
-    after 40 relaxation steps of ~85 ms): the local moves are the cheapest energy per second
-    here."""
+    Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
+    from the finest down, no sweeps below 64 triangles and the vectorised line search, start
+    energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
+    53.4 from both), hand 5.97 / 0.31 -> 5.79 / 0.21, 3.1k quadruped 102 / 0.42 -> 98 / 0.29,
+    12.4k quadruped 87.6 / 0.62 -> 83.5 / 0.71 (noisy), coil 2779 / 1.09 -> 2783 / 0.99, 99k
+    octopus 183 / 5.5 -> 183 / 5.1 (alternating runs), 168k spider 442 / 6.6 -> 439 / 6.6. With
+    no sweeps or whole-level steps below 200 triangles the coil's 370-triangle level started at
+    energy 22800 and its start ended at 3290: the small levels matter on a helix. Fewer sweeps
+    on the fine levels cost more in the relaxation than they save (25k octopus without them:
+    start 0.76 instead of 1.46 s, but energy 158 instead of 144 after 40 relaxation steps of
+    ~85 ms): the local moves are the cheapest energy per second here."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     levels, T4 = simplify(T, n, seed, V)
@@ -632,7 +634,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
         # a sweep is a few dozen tiny calls and the next whole-level relaxation (or the final
-        # one) does the job for less (cube: 21 -> 4 ms)
+        # one) does the job for less (cube: 22 -> 4 ms)
         sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
         if sw and len(Tk) >= min_sweep:
             P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw,
