@@ -171,17 +171,19 @@ def _max_step_2d(X, D, T):
     return float(t.min()) if t.size else np.inf
 
 
-def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=1e-2, precond=None,
+def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, precond=None,
                 progress=None, metric=None, done=0.0):
     """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
     e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
     preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
     x and y alike), which is far cheaper than a direct solve of the 2k x 2k Hessian.
-    Stops when a step lowers the energy by less than `tol` (relative) or after `iters` steps. 1%
+    Stops when a step lowers the energy by less than `tol` (relative) or after `iters` steps. 2%
     (not 0.1%): newton_sphere then minimises the same membrane energy on the sphere, so a tighter
-    chart only moves work from one solver to the other (measured: fandisk 11 -> 5 plane steps and
-    10 -> 8 sphere steps, 0.75 -> 0.57 s; the relaxed maps of hand, spot, fandisk, the noisy
-    sphere and the coarse paper domains keep their mean angle and area p95 to the 2nd decimal).
+    chart only moves work from one solver to the other (measured in the plane's metric: fandisk
+    11 -> 5 plane steps and 10 -> 8 sphere steps, 0.75 -> 0.57 s; in the sphere's metric, 1% ->
+    2%: maze fine 8 -> 5 plane steps, 7.2 -> 5.8 s CPU in all, hand 0.146 -> 0.127 s, spot, star,
+    blobby and the ico-sphere 10k within noise, fandisk +5%, bunny +9% (its relaxation took 17
+    steps instead of 14); the relaxed maps keep their mean angle and area p95 to the 2nd decimal).
     Also stops once the energy is below `done` (near an isometry: what is left is the
     relaxation's, which also moves the caps and the path).
 
