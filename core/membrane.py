@@ -422,18 +422,6 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
-# area distortion (95th percentile of |log area ratio|, core.quality) the relaxation aims at: while
-# it is above this and still falling, an energy stall does not count as convergence
-AREA_P95 = 1.5
-
-
-def _area_p95(P, T, A_share):
-    """95th percentile of |log(chord area share / rest area share)|, as quality.sphere_quality."""
-    e1, e2 = P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]]
-    a = np.linalg.norm(np.cross(e1, e2), axis=1)
-    return float(np.percentile(np.abs(np.log(a / a.sum() / A_share)), 95))
-
-
 # `reweight` starts once three steps in a row lower the energy by less than this share each: while
 # it falls faster (a crushed start decompressing) the stiffness changes by orders of magnitude
 # per step and a stiffness-weighted preconditioner is stale at once (bunny chart: 26 -> 43 steps
@@ -462,16 +450,13 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
     Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
-    less than `tol` (relative) on average over the last three steps, unless the area
-    distortion is above AREA_P95 and falls fast enough to reach it within the budget; when the
-    map is nearly an isometry (mean energy density below ISOMETRIC; W = 0 only at an isometry);
-    when `time_budget` seconds
+    less than `tol` (relative) on average over the last three steps; when the map is nearly an
+    isometry (mean energy density below ISOMETRIC; W = 0 only at an isometry); when `time_budget` seconds
     are used (None: 30 times the set-up, i.e. the Laplacian's factorisation, plus 3 s: the bunny's
     chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
     max_steps. Returns (P, info,
     J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
-    (the step whose preconditioner was the first reweighted one, or None), area_p95 (at the end)).
-    `history`
+    (the step whose preconditioner was the first reweighted one, or None)). `history`
     (a list) collects (seconds, energy) per step."""
     C10, C01 = material
     t0 = time.perf_counter()
@@ -514,7 +499,6 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
     ls_ind = bc.astype(np.int32)
     reweight_at, e_prev, slow = None, np.inf, 0
-    A_share, area_p95 = A / A.sum(), []
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
@@ -586,17 +570,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             history.append((used, e))
         if progress:
             progress(min(1.0, max(it / max_steps, used / time_budget)))
-        # the quality half of the criterion: an energy that stalls while the area distortion is
-        # above AREA_P95 and falls fast enough to reach it within the time budget (at its rate
-        # over the last ten steps) is a plateau, not convergence (octopus_fine: "converged" at 23
-        # steps with p95 1.56 and energy 153; 34 steps gave 1.39 and 128). The coil's 4.0,
-        # falling 0.004 a step, is not reachable and stops as before
-        area_p95.append(_area_p95(P, T, A_share))
-        reach = False
-        if len(area_p95) > 10 and area_p95[-1] > AREA_P95:
-            rate = (area_p95[-11] - area_p95[-1]) / 10
-            reach = rate > 0 and (area_p95[-1] - AREA_P95) / rate <= (time_budget - used) * it / used
-        if len(recent) == 3 and sum(recent) / 3 < tol and not reach:
+        if len(recent) == 3 and sum(recent) / 3 < tol:
             stopped = "converged"
             break
         if e < ISOMETRIC * A.sum():
@@ -606,5 +580,5 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             stopped = "time budget"
             break
     info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,
-                reweighted_from=reweight_at, area_p95=area_p95[-1] if area_p95 else None)
+                reweighted_from=reweight_at)
     return P, info, J

@@ -371,14 +371,3 @@ def test_repair_folds_moves_only_what_folds_and_fails_cleanly():
     assert set(moved.tolist()) <= set(np.unique(T[folded]).tolist())
     # a fold among fixed vertices only cannot be repaired: None, for the caller's fallback
     assert atlas.repair_folds(Q, T, np.unique(T[folded]), 1e-11) is None
-
-
-def test_relaxation_measures_the_reported_area_distortion():
-    # the relaxation's quality criterion (membrane.AREA_P95) must judge the number the report
-    # gives, not a proxy of it
-    with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
-        V, T = z["vertices"], z["triangles"]
-    m = core.map_surface(V, T)
-    rel = m.report["relax"]
-    assert rel["steps"] > 0 and rel["area_p95"] is not None
-    assert abs(rel["area_p95"] - m.report["area_distortion_p95"]) < 1e-6
