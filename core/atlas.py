@@ -156,36 +156,38 @@ def pole_lat_long(P, south, north, frame):
     return phi, np.mod(theta, TWO_PI)
 
 
-def ascending_path(n, edges, phi, Q, south, north):
-    """Seam S -> N along mesh edges: steepest ascent of phi (per vertex, the neighbour with the
-    largest phi gain per chord length on Q), else the shortest path on edges that gain phi, else
-    the shortest path; never the edge S-N itself (the cut would not be a disc). Then chords are
-    short-cut, so no mesh edge joins two non-consecutive seam vertices (they would lie on one
-    side of the atlas rectangle). Returns vertex indices S..N."""
+def ascending_path(n, edges, phi, theta, south, north):
+    """Seam S -> N along mesh edges: the shortest path, among edges that gain phi, in the metric
+    of the atlas rectangle itself, d = sqrt(dphi^2 + dtheta^2) with dtheta wrapped (an edge at a
+    pole counts dphi only: the pole has every longitude). That metric charges a turn in longitude
+    as much near a pole as at the equator, where a shortest path on the sphere (or a steepest
+    ascent) turns freely; a seam that winds by dtheta over a small dphi shears every triangle
+    beside it by dtheta (measured: 2.4 rad between phi 2.89 and 3.11 on a crushed octopus tip,
+    UV triangles 0.62 of the atlas wide). Else the shortest such path on all edges; never the
+    edge S-N itself (the cut would not be a disc). Then chords are short-cut, so no mesh edge
+    joins two non-consecutive seam vertices (they would lie on one side of the atlas rectangle).
+    Returns vertex indices S..N."""
     keep = ~(((edges[:, 0] == south) & (edges[:, 1] == north)) | ((edges[:, 0] == north) & (edges[:, 1] == south)))
     edges = edges[keep]
     a, b = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
-    length = np.linalg.norm(Q[a] - Q[b], axis=1)
-    score = (phi[b] - phi[a]) / np.maximum(length, 1e-300)
-    o = np.lexsort((-score, a))
-    first = o[np.r_[True, a[o][1:] != a[o][:-1]]]
-    best = np.full(n, -1); best[a[first]] = np.where(score[first] > 0, b[first], -1)
-    path = [int(south)]
-    while path[-1] != north and best[path[-1]] >= 0 and len(path) <= n:
-        path.append(int(best[path[-1]]))
-    if path[-1] != north:
-        for up in (True, False):
-            sel = phi[b] > phi[a] if up else np.ones(a.size, dtype=bool)
-            G = sp.csr_matrix((length[sel] + 1e-300, (a[sel], b[sel])), shape=(n, n))
-            d, pred = dijkstra(G, directed=True, indices=south, return_predecessors=True)
-            if np.isfinite(d[north]):
-                path = [int(north)]
-                while path[-1] != south:
-                    path.append(int(pred[path[-1]]))
-                path = path[::-1]
-                break
-        else:
-            raise ValueError("the mesh graph does not connect the poles")
+    dth = _wrap(theta[b] - theta[a])
+    dth[np.isin(a, [south, north]) | np.isin(b, [south, north])] = 0.0
+    Q = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), -np.cos(phi)], axis=1)
+    # + a hundredth of the chord on the sphere: among seams of equal atlas length (any two-edge
+    # seam S-x-N measures pi) the one nearest a great circle
+    length = np.hypot(phi[b] - phi[a], dth) + 0.01 * np.linalg.norm(Q[b] - Q[a], axis=1)
+    for up in (True, False):
+        sel = phi[b] > phi[a] if up else np.ones(a.size, dtype=bool)
+        G = sp.csr_matrix((length[sel] + 1e-300, (a[sel], b[sel])), shape=(n, n))
+        d, pred = dijkstra(G, directed=True, indices=south, return_predecessors=True)
+        if np.isfinite(d[north]):
+            path = [int(north)]
+            while path[-1] != south:
+                path.append(int(pred[path[-1]]))
+            path = path[::-1]
+            break
+    else:
+        raise ValueError("the mesh graph does not connect the poles")
     path = np.array(path, dtype=np.int64)
     pos = np.full(n, -1); pos[path] = np.arange(path.size)
     on = (pos[a] >= 0) & (pos[b] > pos[a])
@@ -278,7 +280,7 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     n = len(P)
     phi, theta = pole_lat_long(P, south, north, frame)
     Q = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), -np.cos(phi)], axis=1)
-    path = ascending_path(n, edges, phi, Q, south, north)
+    path = ascending_path(n, edges, phi, theta, south, north)
     side = side_fn(T, path)
     inner = path[1:-1]
     nin = inner.size
@@ -340,8 +342,12 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     phi_v[[south, north]] = 0.0, np.pi
     theta_v[[south, north]] = 0.0
     moved = np.linalg.norm(d, axis=1) if free.size else np.zeros(1)
+    off = np.zeros(nv); off[free] = np.linalg.norm(d, axis=1)
+    # triangles whose corners the repair left within 1e-3 of X0 (a texel of a 1k texture): lat-long
+    lat_long_share = float((off[Ta].max(axis=1) < 1e-3).mean())
     # how far the repair moved vertices off the lat-long layout X0 (atlas units)
     info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone, lat_long_folded=folded,
+                lat_long_share=lat_long_share,
                 repair_move_p50=float(np.median(moved)), repair_move_p95=float(np.percentile(moved, 95)),
                 repair_move_max=float(moved.max()))
     return path, phi_v, np.mod(theta_v, TWO_PI), uv, info
