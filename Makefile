@@ -28,6 +28,7 @@ bench: venv
 	$(VPY) bench/surface.py
 	$(VPY) bench/domain.py
 	$(VPY) bench/overlay.py
+	$(VPY) bench/atlas.py
 
 extension: venv
 	$(VPY) addon/build_extension.py
