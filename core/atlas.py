@@ -14,9 +14,11 @@ a Floater repair where lat-long would fold (README, method step 8).
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 TWO_PI = 2 * np.pi
+SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097     # rad of latitude; samples of the seam's longitude curve
 
 
 def path_phi(V, path):
@@ -292,7 +294,14 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     vp = phi[inner]
     monotone = bool(np.all(np.diff(np.r_[0.0, vp, np.pi]) > 0))
     if monotone:
-        lift -= np.interp(phi[orig], vp, lift[inner])
+        # shear by the seam's longitude smoothed over SHEAR_SIGMA of latitude: the seam zigzags on
+        # mesh edges, and the raw curve passes every zigzag to all vertices at that latitude
+        # round the sphere (measured on the coil: UV triangles 0.22 wider than their own lat-long
+        # span, 0.09 smoothed; 5096 -> 4966 folded lat-long triangles). The seam itself is fixed
+        # on the rectangle's sides below, so the layout stays fold-free (Floater) either way.
+        grid = np.linspace(0.0, np.pi, SHEAR_GRID)
+        shear = gaussian_filter1d(np.interp(grid, vp, lift[inner]), SHEAR_SIGMA / (grid[1] - grid[0]), mode="nearest")
+        lift -= np.interp(phi[orig], grid, shear)
     else:   # the seam's latitude on the rectangle's sides by arc length instead
         lift -= lift[inner[0]]
         cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(Q[path], axis=0), axis=1))]
