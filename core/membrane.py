@@ -433,9 +433,14 @@ REWEIGHT_PHASE = 0.05
 # input): nothing is left to relax (ico-sphere 100k: p95 |log area| 0.009 after 3 steps, not 8)
 ISOMETRIC = 1e-3
 
+# `reweight` starts only if the last step lowered the energy by at least this many times tol:
+# closer to the stop, the one to two steps' cost of a factorisation cannot pay back
+REWEIGHT_WORTH = 3.0
+
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0):
+                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
+                  window=3):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -444,18 +449,19 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     to the step lifted to 3-D (Q' L^-1 Q): the tangent frames of neighbouring vertices differ,
     so applying L^-1 to the frame coordinates directly (as before) mixed the frames. With
     `reweight` = k > 0 the preconditioner is replaced, once the energy falls by less than 5% a
-    step three steps in a row (REWEIGHT_PHASE) and then every k steps, by the factorised scalar
+    step three steps in a row (REWEIGHT_PHASE) while the last step still fell by REWEIGHT_WORTH x
+    tol or more, and then every k steps, by the factorised scalar
     stiffness of the current Hessian: the Dirichlet part exactly, the barrier part averaged over
     the two tangent directions (one factorisation each, the cost of the set-up). Steps are
     flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
 
-    Stops when the steps lower the energy, and the quadratic model predicts them to lower it, by
-    less than `tol` (relative) on average over the last three steps; when the map is nearly an
-    isometry (mean energy density below ISOMETRIC; W = 0 only at an isometry); when `time_budget` seconds
-    are used (None: 30 times the set-up, i.e. the Laplacian's factorisation, plus 3 s: the bunny's
-    chart needs ~30 steps for p95 |log area| ~1, a crushed fold-free start ~100); or after
-    max_steps. Returns (P, info,
-    J) with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
+    Stops when the steps lower the energy, and the quadratic model predicted them to lower it, by
+    less than `tol` (relative) on average over the last `window` steps (map_surface: 1 from the
+    paper's chart); when the map is nearly an isometry (mean energy density below ISOMETRIC;
+    W = 0 only at an isometry); when `time_budget` seconds are used (None: 30 times the set-up,
+    i.e. the Laplacian's factorisation, plus 3 s: the bunny's chart needs ~30 steps for p95
+    |log area| ~1, a crushed fold-free start ~100); or after max_steps. Returns (P, info, J)
+    with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
     (the step whose preconditioner was the first reweighted one, or None)). `history`
     (a list) collects (seconds, energy) per step."""
     C10, C01 = material
@@ -528,7 +534,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         QQ[up_t] = qq.transpose(0, 2, 1).reshape(-1, 4)
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ, out=Kmat)
         slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
-        if reweight and reweight_at is None and slow >= 3:
+        # a factorisation costs one to two steps: not worth starting when the last step already
+        # came within REWEIGHT_WORTH x tol of the stop (ico-sphere 10k, revolution: reweighted at
+        # the step that then converged)
+        worth = bool(recent) and recent[-1] >= REWEIGHT_WORTH * tol
+        if reweight and reweight_at is None and slow >= 3 and worth:
             reweight_at = it
         e_prev = e
         if reweight_at is not None and (it - reweight_at) % reweight == 0:
@@ -562,15 +572,19 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             break
         Pn, en, gn, Jn = found
         # converged = small actual and small predicted decrease: a line search that cuts a big
-        # predicted step short (crushed triangles) is a stall, not convergence
-        recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-3:]
+        # predicted step short (crushed triangles) is a stall, not convergence. The predicted
+        # decrease (half the Newton decrement) is the model's estimate of what is left to gain, so
+        # one step with both below tol is convergence: map_surface's relaxation uses window=1 (the
+        # default window of three ran two steps past it, changing area p95 and mean angle in the
+        # 3rd-4th digit on hand, spot, fandisk, maze)
+        recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-max(window, 1):]
         P, e, g, J = Pn, en, gn, Jn
         used = time.perf_counter() - t0
         if history is not None:
             history.append((used, e))
         if progress:
             progress(min(1.0, max(it / max_steps, used / time_budget)))
-        if len(recent) == 3 and sum(recent) / 3 < tol:
+        if len(recent) == max(window, 1) and sum(recent) / len(recent) < tol:
             stopped = "converged"
             break
         if e < ISOMETRIC * A.sum():

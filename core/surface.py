@@ -323,9 +323,14 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         prog("relaxing on the sphere", 0.0)
         # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
         # made its interior map solvable), so it stops on the energy, within a time budget. The
-        # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE)
+        # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE). From the
+        # paper's chart (near its minimum) one step below tol is convergence (window=1: maze fine
+        # 9 -> 7 steps, mean angle 10.725 -> 10.733 deg); from the crushed hierarchical start a
+        # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
+        # so there the decrease is averaged over three steps
+        window = 3 if start["route"] == "hierarchical" else 1
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
-                                                  reweight=10,
+                                                  reweight=10, window=window,
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
