@@ -318,6 +318,16 @@ def _area_stretch(X, T, X3, k):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
+def _cross(a, b):
+    """Row-wise cross product of two (k,3) arrays: np.cross's axis handling cost 1.5x (2.4k
+    rows) to 3.8x (13k rows) the time of these six products, and the relaxation takes ~10 per step."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a[:, 1] * b[:, 2], a[:, 2] * b[:, 1], out=out[:, 0])
+    np.subtract(a[:, 2] * b[:, 0], a[:, 0] * b[:, 2], out=out[:, 1])
+    np.subtract(a[:, 0] * b[:, 1], a[:, 1] * b[:, 0], out=out[:, 2])
+    return out
+
+
 def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
     """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P. With `grad`,
     `keep` (a dict) receives s and the corners' cross products for the Hessian (newton_sphere)."""
@@ -327,7 +337,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
     f0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
     f1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
     s = (f0 * f0).sum(axis=1) + (f1 * f1).sum(axis=1)
-    c12 = np.cross(p1, p2)
+    c12 = _cross(p1, p2)
     det = np.einsum("ij,ij->i", p0, c12)
     J = det / (2 * A)
     if (J <= 0).any():
@@ -336,7 +346,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
     energy = float((A * W).sum())
     if not grad:
         return energy, None, J
-    c20, c01 = np.cross(p2, p0), np.cross(p0, p1)
+    c20, c01 = _cross(p2, p0), _cross(p0, p1)
     # ds/d[e1 e2] = 2 F B^T
     d1 = 2 * (f0 * B[:, 0, 0, None] + f1 * B[:, 0, 1, None])
     d2 = 2 * (f0 * B[:, 1, 0, None] + f1 * B[:, 1, 1, None])
@@ -365,9 +375,9 @@ def _det_along(P, D, T, c):
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
     d0, d1, d2 = D[T[:, 0]], D[T[:, 1]], D[T[:, 2]]
     dot = lambda u, v: np.einsum("ij,ij->i", u, v)
-    x12 = np.cross(d1, d2)
+    x12 = _cross(d1, d2)
     return np.stack([dot(p0, c[0]), dot(d0, c[0]) + dot(d1, c[1]) + dot(d2, c[2]),
-                     dot(p0, x12) + dot(p1, np.cross(d2, d0)) + dot(p2, np.cross(d0, d1)), dot(d0, x12)])
+                     dot(p0, x12) + dot(p1, _cross(d2, d0)) + dot(p2, _cross(d0, d1)), dot(d0, x12)])
 
 
 def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
@@ -417,8 +427,8 @@ def sphere_preconditioner(n, T, P):
 def _tangent_basis(P):
     """Two orthonormal tangent vectors per point of the unit sphere (n,3,2)."""
     a = np.where(np.abs(P[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-    u = np.cross(P, a); u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(P, u)
+    u = _cross(P, a); u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = _cross(P, u)
     return np.stack([u, v], axis=2)
 
 
@@ -514,7 +524,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
         WJJ = np.where(J < 1, WJJ / 3, WJJ)
         Q = _tangent_basis(P)                               # (n,3,2)
-        Q0, Q1 = Q[:, :, 0], Q[:, :, 1]
+        Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
         # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
         qJ = np.empty((m, 3, 2))
         for a, c in enumerate(keep["c"]):
@@ -529,9 +539,14 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         # pairs i <= j only and mirrored: the same numbers in half the time (all pairs: 1/5 of a
         # step at 99k triangles)
         kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
-        qq = np.einsum("kai,kaj->kij", Q[up_r], Q[up_c])
-        QQ[up] = qq.reshape(-1, 4)
-        QQ[up_t] = qq.transpose(0, 2, 1).reshape(-1, 4)
+        # (as four row-wise dot products of the gathered frame vectors: one batched 2x3 by 3x2
+        # einsum took 2.9x as long at 13k triangles, 13% of a step)
+        Qr, Qc = (Q0[up_r], Q1[up_r]), (Q0[up_c], Q1[up_c])
+        for i in range(2):
+            for j in range(2):
+                qq = np.einsum("ka,ka->k", Qr[i], Qc[j])
+                QQ[up, 2 * i + j] = qq
+                QQ[up_t, 2 * j + i] = qq
         Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ, out=Kmat)
         slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
         # a factorisation costs one to two steps: not worth starting when the last step already
