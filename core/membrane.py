@@ -492,7 +492,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         time_budget = 30.0 * (time.perf_counter() - t0) + 3.0
     info["time_budget"] = time_budget
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
-    K3 = np.einsum("ai,mab,bj->mij", Dm, B @ B.transpose(0, 2, 1), Dm)   # (m,3,3)
+    K3 = Dm.T @ (B @ B.transpose(0, 2, 1)) @ Dm                 # (m,3,3); einsum: 2.6x the time
     assemble = ElementAssembly(T, n, 2)
     br, bc = assemble.block_rows, assemble.block_cols
     # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
