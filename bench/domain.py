@@ -10,6 +10,8 @@
    the same tets).
 4. A twisted grid of ~105k tets (no fTetWild): the repair at 100k tets.
 5. A path through the maze: raw vs smooth curvature and the Fig. 4(d) plot (matplotlib).
+6. Fresh fTetWild draws of maze7 at coarse densities (tet_edge_length 0.15 and 0.16, ~5k tets),
+   where the repair is tightest: how many end valid (0 inverted), and what the last resorts did.
 
 Each case runs in its own subprocess (ru_maxrss is that case's peak).
 
@@ -123,6 +125,29 @@ def case_ftw_repeat(shape, num_threads):
             "tets": [int(len(k1)), int(len(k2))], "identical": same}
 
 
+def case_draws(shape, edges, n):
+    """n fresh fTetWild draws (no tet cache) per tet_edge_length in edges, one surface map."""
+    import warnings
+    import core
+    from core import tetrahedra
+    V, T = load_shape(shape)
+    surface = core.map_surface(V, T)
+    out = []
+    for e in edges:
+        for _ in range(n):
+            tetrahedra._MEMO.clear()
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")        # an invalid draw warns; it is counted here
+                r = core.map_domain(V, T, surface=surface, tet_edge_length=e).report
+            h = r.get("hyperelastic", {})
+            out.append({"edge": e, "tets": r["tets"], "valid": bool(r["valid"]),
+                        "inverted": r["inverted_final"], "min_vr": r["min_volume_ratio"],
+                        "seconds": time.perf_counter() - t0,
+                        "rescaled": h.get("rescaled_untangles", 0), "flips": h.get("edge_removals", 0)})
+    return {"shape": shape, "draws": out}
+
+
 def _twisted_grid(n, degrees=150.0):
     import numpy as np
     from core.tetrahedra import grid_tets, boundary_faces
@@ -210,7 +235,7 @@ def main():
         c = json.loads(a.case)
         kind = c.pop("kind")
         res = {"map": case_map, "grid": case_grid, "path": case_path,
-               "ftw_repeat": case_ftw_repeat}[kind](**c)
+               "ftw_repeat": case_ftw_repeat, "draws": case_draws}[kind](**c)
         print(json.dumps(res))
         return
     print("Inside mapping benchmark (issue 10), default options of map_domain "
@@ -256,6 +281,20 @@ def main():
                       f"tets {r['tets'][0]} / {r['tets'][1]}, identical: {r['identical']}")
         print("  map_domain keeps fTetWild's tets by input and options (memory, tet_cache_dir), "
               "so a second map of the same input is identical by construction (tests check it)")
+        d = _run({"kind": "draws", "shape": "maze7", "edges": [0.15, 0.16], "n": 6})
+        print("\nFresh fTetWild draws of maze7 at coarse densities (no tet cache, one surface map):")
+        if "error" in d:
+            print("  ERROR", d["error"])
+        else:
+            ds = d["draws"]
+            for e in sorted({x["edge"] for x in ds}):
+                x = [y for y in ds if y["edge"] == e]
+                print(f"  tet_edge_length {e}: {sum(y['valid'] for y in x)} of {len(x)} valid, "
+                      f"{min(y['tets'] for y in x)}-{max(y['tets'] for y in x)} tets, "
+                      f"{min(y['seconds'] for y in x):.1f}-{max(y['seconds'] for y in x):.1f} s, "
+                      f"min volume ratio {min(y['min_vr'] for y in x):.2g}; last resorts used: "
+                      f"{sum(y['rescaled'] > 0 for y in x)} rescaled untangles, "
+                      f"{sum(y['flips'] > 0 for y in x)} edge removals")
         g = _run({"kind": "grid", "n": 26})
         print("\nRepair without fTetWild (twisted grid, the truss inverts its core):")
         if "error" in g:
