@@ -69,11 +69,17 @@ def chart_areas(uv):
 
 # ---- local repair of a chart that folds in a few places (the paper route's cheap fallback)
 
-def _kernel_centre(N):
-    """argmax over unit p of min_i N_i . p for unit ring normals N (k,3), and that value: > 0
-    exactly when the 1-ring's kernel on the sphere is non-empty. Exact: at the optimum at most
-    three constraints are active, so it is a normal, the bisector of two, or the point equidistant
-    from three; every candidate is evaluated at once."""
+def _kernel_centre(A, B, p0):
+    """The point p of the unit sphere that maximises min_i N_i . p, N_i = unit(A_i x B_i) for the
+    star's triangles (p, A_i, B_i), and that value (> 0 exactly when p is in the 1-ring's kernel).
+    Exact: at the optimum at most three constraints are active, so it is a normal, the bisector of
+    two, or the point equidistant from three; every candidate is evaluated at once. Only
+    candidates that keep the star's summed solid angle of the current position p0 qualify: in an
+    inverted patch the ring can wind twice round part of its kernel, and a move there would leave
+    every triangle positive but the sphere covered twice (measured on the oblong: coverage 2, two
+    branch points). Returns (None, -inf) when no candidate qualifies."""
+    N = np.cross(A, B)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
     k = len(N)
     i, j = np.triu_indices(k, 1)
     cands = [N, N[i] + N[j]]
@@ -86,47 +92,138 @@ def _kernel_centre(N):
     C = np.concatenate(cands)
     C /= np.maximum(np.linalg.norm(C, axis=1, keepdims=True), 1e-300)
     val = (C @ N.T).min(axis=1)
+    # the star's signed solid angle, the same for every p up to multiples of 4 pi (the stars are
+    # 2-chains with the ring as boundary): a candidate that changes it changes the coverage
+    val[np.abs(_star_solid_angle(C, A, B) - _star_solid_angle(p0[None], A, B)) > TWO_PI] = -np.inf
     best = int(np.argmax(val))
-    return C[best], float(val[best])
+    return (C[best], float(val[best])) if np.isfinite(val[best]) else (None, -np.inf)
 
 
-def repair_folds(P, T, fixed, valid_det, rounds=2, max_moves=64):
-    """Move the vertices of the few chord triangles of a chart that fold on the sphere (det <=
-    valid_det) into the kernel of their 1-ring, one vertex after the other (Gauss-Seidel), to the
-    point of the kernel farthest from its bounding great circles. A move only changes the moved
-    vertex's star and leaves every triangle of that star facing outward when the kernel is not
-    empty, so it never creates a fold elsewhere. A second round also moves the neighbours of what
-    still folds. `fixed` vertices (the path, the poles) never move. Returns the repaired copy of P,
-    or None when folds remain after `rounds` or more than `max_moves` moves would be needed (then
-    the caller takes the fold-free start of core.embedding); a bounded number of small solves."""
+def repair_folds(P, T, fixed, valid_det, rings=2, sweeps=1, max_patch=16, max_moves=32):
+    """Untangle the few chord triangles of a chart that fold on the sphere (det <= valid_det) by
+    local kernel moves: Gauss-Seidel sweeps that move each vertex near a fold into the kernel of
+    its 1-ring, to the point farthest from the kernel's bounding great circles. A move only changes
+    the moved vertex's star and never makes its worst triangle worse, so it creates no fold
+    elsewhere. An inverted patch (several adjacent folds, as on the oblong) usually needs its
+    neighbours to move as well, so the patch that may move grows by one ring after `sweeps` sweeps,
+    up to `rings` rings; in each sweep only the patch vertices within one ring of a fold move.
+    `fixed` vertices (the path, the poles) never move. Returns the repaired copy of P, or None
+    when the folds touch more than `max_patch` vertices, when more than `max_moves` moves would be
+    needed or folds remain after the last sweep (then the caller takes the fold-free start of
+    core.embedding): a bounded number of small solves, no retry."""
     P = P.copy()
     n, m = len(P), len(T)
     star = sp.csr_matrix((np.ones(3 * m), (T.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
     keep = np.ones(n, dtype=bool); keep[fixed] = False
 
-    def det(t):
-        return np.einsum("ij,ij->i", P[T[t, 0]], np.cross(P[T[t, 1]], P[T[t, 2]]))
+    def folded():
+        det = np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
+        return np.flatnonzero(det <= valid_det)
 
-    bad = np.flatnonzero(det(np.arange(m)) <= valid_det)
-    movers = np.unique(T[bad])
+    def ring(vs):
+        near = np.zeros(n, dtype=bool)
+        near[T[np.unique(star[vs].indices)].ravel()] = True
+        return near
+
+    bad = folded()
+    patch = np.unique(T[bad])
+    patch = patch[keep[patch]]
+    if patch.size == 0 or patch.size > max_patch:
+        return None
     moves = 0
-    for _ in range(rounds):
-        movers = movers[keep[movers]]
-        moves += movers.size
-        if movers.size == 0 or moves > max_moves:
-            return None
-        for v in movers:
-            t = star.indices[star.indptr[v]:star.indptr[v + 1]]
-            c = np.argmax(T[t] == v, axis=1)
-            N = np.cross(P[T[t, (c + 1) % 3]], P[T[t, (c + 2) % 3]])
-            N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
-            p, val = _kernel_centre(N)
-            if val > (N @ P[v]).min():       # never worse than where it is
-                P[v] = p
-        bad = np.flatnonzero(det(np.arange(m)) <= valid_det)
+    for _ in range(rings):
+        for _ in range(sweeps):
+            movers = patch[ring(np.unique(T[bad]))[patch]]
+            moves += movers.size
+            if moves > max_moves:
+                return None
+            for v in movers:
+                t = star.indices[star.indptr[v]:star.indptr[v + 1]]
+                c = np.argmax(T[t] == v, axis=1)
+                A, B = P[T[t, (c + 1) % 3]], P[T[t, (c + 2) % 3]]
+                p, val = _kernel_centre(A, B, P[v])
+                N = np.cross(A, B)
+                now = (N @ P[v] / np.maximum(np.linalg.norm(N, axis=1), 1e-300)).min()
+                if p is not None and val > now:       # never worse than where it is
+                    P[v] = p
+            bad = folded()
+            if bad.size == 0:
+                # positive triangles covering the sphere once: an embedding (no branch points)
+                return P if abs(_coverage(P, T) - 1) < 1e-6 else None
+        patch = np.flatnonzero(ring(patch) & keep)
+    return None
+
+
+def _solid_angles(a, b, c):
+    """Signed solid angles of unit-vector triangles (Van Oosterom & Strackee 1983), any shape."""
+    num = np.einsum("...j,...j->...", a, np.cross(b, c))
+    den = (1 + np.einsum("...j,...j->...", a, b) + np.einsum("...j,...j->...", b, c)
+           + np.einsum("...j,...j->...", c, a))
+    return 2 * np.arctan2(num, den)
+
+
+def _star_solid_angle(C, A, B):
+    """Summed solid angle of the stars (C_m, A_i, B_i) over i, per candidate centre C_m."""
+    Cb = np.broadcast_to(C[:, None], (len(C), len(A), 3))
+    return _solid_angles(Cb, np.broadcast_to(A, Cb.shape), np.broadcast_to(B, Cb.shape)).sum(axis=1)
+
+
+def _coverage(P, T):
+    """Summed signed solid angle / 4 pi of a unit sphere image."""
+    return float(_solid_angles(P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]).sum() / (2 * TWO_PI))
+
+
+def untangle_gnomonic(P, T, fixed, valid_det, passes=8):
+    """Untangle the inverted patches of a sphere image one at a time by a Floater map in the
+    gnomonic chart of the patch's hemisphere. The gnomonic projection takes great circles to
+    straight lines, so a chord triangle in that hemisphere faces outward exactly when its image is
+    positive. Free are the vertices whose star lies within 60 degrees of the patch's centre (within
+    ~87 if the patch itself reaches further; never the `fixed` path); the others stay. Mean value
+    weights (Floater 2003, unsigned angles) of the chart layout X0, solved as a correction to X0,
+    reproduce X0 wherever its 1-rings are positive fans, so only the neighbourhood of the folds
+    moves (measured on the oblong: median move 0.001 of the radius); the patch's outer ring is not
+    convex, so fold-freeness is checked in the chart, not assumed. Kernel moves (repair_folds)
+    cannot untangle such a patch: its ring winds twice round their kernels. At most `passes` small
+    sparse solves; returns the untangled copy of P (fold-free, covering the sphere once) or None."""
+    n, m = len(P), len(T)
+    P = P.copy()
+    keep = np.ones(n, dtype=bool); keep[fixed] = False
+
+    def folded():
+        det = np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
+        return np.flatnonzero(det <= valid_det)
+
+    for _ in range(passes):
+        bad = folded()
         if bad.size == 0:
-            return P
-        movers = np.unique(T[np.unique(star[np.unique(T[bad])].indices)])
+            return P if abs(_coverage(P, T) - 1) < 1e-6 else None
+        # the first patch: folded triangles joined through shared vertices
+        Eb = np.concatenate([T[bad][:, [0, 1]], T[bad][:, [1, 2]]])
+        _, comp = connected_components(sp.csr_matrix((np.ones(len(Eb)), (Eb[:, 0], Eb[:, 1])), shape=(n, n)),
+                                       directed=False)
+        vb = np.unique(T[bad])
+        F = vb[comp[vb] == comp[vb[0]]]
+        ctr = P[F].sum(axis=0); ctr /= np.linalg.norm(ctr)
+        z = P @ ctr
+        inside = z > (0.5 if z[F].min() > 0.7 else 0.05)
+        tin = inside[T].all(axis=1)
+        near_out = np.zeros(n, dtype=bool); near_out[T[~tin].ravel()] = True
+        free = np.flatnonzero(inside & keep & ~near_out)
+        if free.size == 0:
+            return None
+        e1 = np.cross(ctr, np.eye(3)[np.argmin(np.abs(ctr))]); e1 /= np.linalg.norm(e1)
+        e2 = np.cross(ctr, e1)
+        X0 = np.zeros((n, 2))
+        X0[inside] = np.stack([P[inside] @ e1, P[inside] @ e2], axis=1) / z[inside, None]
+        Wf = _mean_value_weights(T[tin], X0, n)[free]
+        deg = np.asarray(Wf.sum(axis=1)).ravel()
+        A = sp.csr_matrix((deg, (np.arange(free.size), free)), shape=(free.size, n)) - Wf
+        X = X0.copy()
+        X[free] += spla.splu(sp.csc_matrix(A[:, free]), permc_spec="COLAMD").solve(-(A @ X0))
+        if (chart_areas(X[T[tin]]) <= 0).any():
+            return None
+        Q = ctr + X[free, :1] * e1 + X[free, 1:] * e2
+        P[free] = Q / np.linalg.norm(Q, axis=1, keepdims=True)
     return None
 
 
@@ -246,7 +343,7 @@ def _pole_fan(T, pole, p1, side):
     return order, np.array(links, dtype=np.int64)
 
 
-def _mean_value_weights(Ta, X):
+def _mean_value_weights(Ta, X, n=None):
     """Mean value weights (Floater 2003) of every vertex's neighbours, from layout X, with unsigned
     angles: positive everywhere, and they reproduce X wherever its 1-ring is a positive fan."""
     W_rows, W_cols, W_vals = [], [], []
@@ -259,7 +356,7 @@ def _mean_value_weights(Ta, X):
         tiny = 1e-300
         W_rows += [i, i]; W_cols += [j, k]
         W_vals += [t / np.maximum(l1, tiny), t / np.maximum(l2, tiny)]
-    n = int(Ta.max()) + 1
+    n = int(Ta.max()) + 1 if n is None else n
     W = sp.csr_matrix((np.concatenate(W_vals), (np.concatenate(W_rows), np.concatenate(W_cols))), shape=(n, n))
     return W
 

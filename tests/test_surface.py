@@ -371,3 +371,41 @@ def test_repair_folds_moves_only_what_folds_and_fails_cleanly():
     assert set(moved.tolist()) <= set(np.unique(T[folded]).tolist())
     # a fold among fixed vertices only cannot be repaired: None, for the caller's fallback
     assert atlas.repair_folds(Q, T, np.unique(T[folded]), 1e-11) is None
+
+
+def test_inverted_patch_is_untangled_locally():
+    # measured: the paper's chart of oblong.off folds 10 chord triangles in an inverted patch of
+    # long chart triangles; kernel moves cannot untangle it (the patch's rings wind twice round
+    # their kernels, coverage 2), the gnomonic Floater map of the patch does, keeping the paper route
+    V, T = read_mesh(MESHES / "good" / "oblong.off")
+    for relax in (False, True):
+        m = core.map_surface(V, T, relax=relax)
+        assert_valid_map(m, V)
+        rep = m.report
+        assert rep["path"] == "paper+repair" and rep["uv_flipped"] == 0
+        pm = rep["paper_map"]
+        assert pm["folded_or_crushed"] >= 5 and pm["flipped"] > 0 and "repaired locally" in pm["failure"]
+        assert 0 < pm["repaired_vertices"] < len(m.vertices)
+
+
+def test_untangle_gnomonic_repairs_a_mirrored_cap_and_keeps_the_rest():
+    from core import atlas, quality
+    V, T = domains.icosphere_with_faces(1000, exact=True)
+    P = V / np.linalg.norm(V, axis=1, keepdims=True)
+    # mirror a cap of radius 0.35 rad about a great circle through its centre: every triangle
+    # inside is inverted, the ones on its rim are tangled
+    c = P[0]
+    cap = P @ c > np.cos(0.35)
+    e1 = np.cross(c, np.eye(3)[np.argmin(np.abs(c))]); e1 /= np.linalg.norm(e1)
+    Q = P.copy()
+    Q[cap] -= 2 * np.outer(Q[cap] @ e1, e1)
+    folded = quality.chord_orientation(Q, T) <= 1e-11
+    assert folded.sum() > 20
+    far = np.flatnonzero(P @ c < 0.4)
+    R = atlas.untangle_gnomonic(Q, T, far[:1], 1e-11)
+    assert R is not None and (quality.chord_orientation(R, T) > 1e-11).all()
+    assert np.allclose(np.linalg.norm(R, axis=1), 1)
+    assert abs(quality.solid_angles(R, T).sum() / (4 * np.pi) - 1) < 1e-9
+    assert np.array_equal(R[far], Q[far])     # beyond the patch's hemisphere nothing moves
+    # every fixed vertex that would have to move: None, for the caller's fallback
+    assert atlas.untangle_gnomonic(Q, T, np.flatnonzero(cap), 1e-11) is None
