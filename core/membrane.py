@@ -328,9 +328,19 @@ def _cross(a, b):
     return out
 
 
-def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
-    """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P. With `grad`,
-    `keep` (a dict) receives s and the corners' cross products for the Hessian (newton_sphere)."""
+def _area_dW(Jc, kappa):
+    """The relaxation's area term kappa (log Jc)^2 per unit rest area, Jc = chord area ratio:
+    (W, dW/dJc, a positive curvature in Jc for the rank-1 Hessian part). Its exact curvature
+    2 kappa (1 - log Jc) / Jc^2 is negative past Jc = e; there its Gauss-Newton part 2 kappa / Jc^2
+    is kept."""
+    L = np.log(Jc)
+    return kappa * L * L, 2 * kappa * L / Jc, 2 * kappa * np.maximum(1 - L, 1) / (Jc * Jc)
+
+
+def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kappa=0.0):
+    """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P (with
+    kappa > 0 plus the area term, _area_dW). With `grad`, `keep` (a dict) receives s and the
+    corners' cross products for the Hessian (newton_sphere)."""
     p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
     e1, e2 = p1 - p0, p2 - p0
     # F = [e1 e2] B column by column (a batched (m,3,2)@(m,2,2) matmul was 3x slower)
@@ -343,6 +353,16 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
     if (J <= 0).any():
         return np.inf, None, J
     W, Ws, WJ, _, _ = _dW(s, J, C10, C01)
+    if kappa:
+        # the area term on the chord area |e1 x e2|, not on J: det[p0,p1,p2] is the chord area
+        # times the chord plane's distance from the centre, so a sliver along a great circle
+        # has J ~ 0 (the barrier pushes it to grow) while its chord triangle stands wide (coil:
+        # J / chord ratio 0.05 at the 5th percentile)
+        cn = _cross(e1, e2)
+        ca = np.sqrt((cn * cn).sum(axis=1))
+        Jc = ca / (2 * A)
+        Wa, WaJ, _ = _area_dW(Jc, kappa)
+        W = W + Wa
     energy = float((A * W).sum())
     if not grad:
         return energy, None, J
@@ -357,6 +377,14 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None):
     g0 = -gs * (d1 + d2) + gj * c12
     if keep is not None:
         keep.update(s=s, c=(c12, c20, c01))
+    if kappa:
+        nrm = cn / ca[:, None]
+        h1, h2 = _cross(e2, nrm), _cross(nrm, e1)      # d|e1 x e2| / d p1, d p2
+        gc = (-(h1 + h2), h1, h2)
+        ga = (0.5 * WaJ)[:, None]
+        g0, g1, g2 = g0 + ga * gc[0], g1 + ga * gc[1], g2 + ga * gc[2]
+        if keep is not None:
+            keep.update(Jc=Jc, gc=gc)
     n = P.shape[0]
     if scatter is None:
         scatter = _scatter(n, T)
@@ -450,7 +478,7 @@ REWEIGHT_WORTH = 3.0
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3):
+                  window=3, area=0.0):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -480,7 +508,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
     keep = {}    # s and the cross products at the current point, for the Hessian
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep)
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep, area)
     e, g, J = terms(P)
     info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
                 time_budget=time_budget)
@@ -531,9 +559,17 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             qJ[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
             qJ[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
         qJ *= (np.sqrt(A * WJJ) / (2 * A))[:, None, None]
+        if area:     # the area term's part A WcJJ dJc dJc', a second rank-1 term per triangle
+            qC = np.empty((m, 3, 2))
+            for a, c in enumerate(keep["gc"]):
+                qC[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
+                qC[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
+            qC *= (np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))[:, None, None]
         for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
             for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
+                if area:
+                    Hb[:, :, :, i, j] += qC[:, :, None, i] * qC[:, None, :, j]
         # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
         # then one 2x2 frame product per pair (4x fewer than per triangle corner pair), for the
         # pairs i <= j only and mirrored: the same numbers in half the time (all pairs: 1/5 of a
@@ -558,6 +594,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         e_prev = e
         if reweight_at is not None and (it - reweight_at) % reweight == 0:
             sc = (2 * A * Ws)[:, None, None] * K3 + 0.5 * np.einsum("mai,mbi->mab", qJ, qJ)
+            if area:
+                sc += 0.5 * np.einsum("mai,mbi->mab", qC, qC)
             Ls = sp.csr_matrix((assemble.S @ sc.ravel(), ls_ind, ls_ptr), shape=(n, n))
             dl = Ls.diagonal()
             precond = spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))

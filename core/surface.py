@@ -284,8 +284,17 @@ def _pole_labels(T, south, north):
     return labels
 
 
+# weight kappa / C10 of the relaxation's area term kappa (log chord area ratio)^2 on the
+# hierarchical route (membrane._area_dW; past the paper). Measured (area p95 / mean angle, loaded
+# machine): spider 2.03 / 54.3 deg at 0, 1.53 / 54.4 at 32, 1.28 / 54.9 at 64, 1.07 / 55.8 at 128;
+# quadruped 1.23 -> 0.37, octopus 1.43 -> 0.52 at 64 (angle +2.5 / +3.3 deg); relaxation time
+# 1.0x-1.75x. Off on the paper route: its rows already have p95 <= 0.72, and the term raised
+# their mean angle by 2-4 deg (kappa 32: maze 11.9 -> 14.9, fandisk 12.8 -> 15.1, past 15)
+RELAX_AREA = 64.0
+
+
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
-                material=(1.0, 0.1), relax=True, relax_time=None, progress=None):
+                material=(1.0, 0.1), relax=True, relax_time=None, relax_area=None, progress=None):
     """Map a closed genus-0 triangle mesh onto a sphere without folds.
 
     material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
@@ -294,6 +303,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     relax_time: seconds the relaxation on the sphere may take (None: scaled by the time of one
     factorisation of the mesh Laplacian, see membrane.newton_sphere); it stops earlier once the
     energy stops decreasing. report['relax'] says why it stopped.
+    relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
+    relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
+    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), 0 on the paper route;
+    0 turns it off.
     """
     t_start = time.perf_counter()
     secs = {}
@@ -301,7 +314,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     tic = time.perf_counter()
     prog("checking mesh", 0.0)
     V_in, T, info = check_closed_genus0(vertices, triangles)
-    material, cap_layers = _check_options(area_ratio, material, relax_time, cap_layers)
+    material, cap_layers = _check_options(area_ratio, material, relax_time, cap_layers, relax_area)
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
@@ -329,8 +342,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
         # so there the decrease is averaged over three steps
         window = 3 if start["route"] == "hierarchical" else 1
+        kappa = (RELAX_AREA if start["route"] == "hierarchical" else 0.0) if relax_area is None \
+            else float(relax_area)
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
                                                   reweight=10, window=window,
+                                                  area=kappa * material[0],
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 
@@ -378,7 +394,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       frame=frame, report=rep, vertex_map=vertex_map)
 
 
-def _check_options(area_ratio, material, relax_time, cap_layers):
+def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None):
     if not (np.isfinite(area_ratio) and area_ratio > 0):
         raise MeshError(f"area_ratio must be a positive number, got {area_ratio!r}")
     try:
@@ -387,6 +403,13 @@ def _check_options(area_ratio, material, relax_time, cap_layers):
         raise MeshError(f"material must be a pair (C10, C01), got {material!r}") from None
     if not (C10 > 0 and C01 >= 0):
         raise MeshError(f"material constants need C10 > 0 and C01 >= 0, got {material!r}")
+    if relax_area is not None:
+        try:
+            ok = np.isfinite(float(relax_area)) and float(relax_area) >= 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise MeshError(f"relax_area must be a number >= 0, got {relax_area!r}")
     if relax_time is not None and not (np.isfinite(relax_time) and relax_time > 0):
         raise MeshError(f"relax_time must be a positive number of seconds, got {relax_time!r}")
     cap_layers = int(cap_layers)

@@ -90,6 +90,42 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
     assert rep["atlas"]["seam_phi_monotone"] and rep["atlas"]["seam_edges"] == len(m.path) - 1
 
 
+def test_area_term_keeps_area_on_thin_limbs():
+    """The relaxation's area term (map_surface relax_area, on by default on the hierarchical route):
+    the quadruped's limbs and neck shrink on the sphere under the paper's membrane alone (measured
+    p95 |log area ratio| 1.34 with relax_area=0, 0.48 with the default), and the map stays
+    fold-free with it. Mesh orientation and coverage are recomputed (assert_valid_map)."""
+    V, T = _creature("quadruped_small")
+    m = core.map_surface(V, T)
+    assert m.report["path"] == "hierarchical"
+    assert_valid_map(m, V)
+    assert m.report["area_distortion_p95"] < 0.8, m.report["area_distortion_p95"]
+    old = core.map_surface(V, T, relax_area=0)
+    assert old.report["area_distortion_p95"] > 1.0, old.report["area_distortion_p95"]
+    with pytest.raises(core.MeshError, match="relax_area"):
+        core.map_surface(V, T, relax_area=-1)
+
+
+def test_area_term_gradient_matches_the_energy():
+    """The chord-area term's gradient (membrane._sphere_terms with kappa) against central
+    differences of its energy, on a crushed fold-free start (a creature's sphere embedding)."""
+    from core import membrane
+    V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
+    P, _ = embedding.embed(T, len(V), V)
+    B, A, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / _areas(V, T).sum()))
+    D = np.random.default_rng(0).normal(size=P.shape) * 1e-7
+    e, g, _ = membrane._sphere_terms(P, T, B, A, 1.0, 0.1, kappa=64.0)
+    ep = membrane._sphere_terms(P + D, T, B, A, 1.0, 0.1, grad=False, kappa=64.0)[0]
+    em = membrane._sphere_terms(P - D, T, B, A, 1.0, 0.1, grad=False, kappa=64.0)[0]
+    e0 = membrane._sphere_terms(P, T, B, A, 1.0, 0.1, grad=False)[0]
+    assert e > e0                                   # the term adds energy away from area balance
+    assert np.isclose((ep - em) / 2, (g * D).sum(), rtol=1e-5)
+
+
+def _areas(V, T):
+    return 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+
+
 def _energy(P, T, B, Ar):
     from core import membrane
     return membrane._sphere_terms(P, T, B, Ar, 1.0, 0.1, grad=False)[0]
