@@ -198,9 +198,10 @@ def test_start_is_near_the_rest_shape(name):
     """The fold-free start is close to the relaxed map: its membrane energy is within 2.5x of the
     relaxation's end. Measured against fully converged maps (1000 steps): 1.65x and 1.77x; the
     previous start (topology-only collapses, area-only smoothing) was 5.8x and 3.7x (349 and 569
-    against 60 and 153)."""
+    against 60 and 153). The paper's membrane alone (relax_area=0): the default area term adds
+    energy the start was never built to lower."""
     V, T = _creature(name)
-    m = core.map_surface(V, T)
+    m = core.map_surface(V, T, relax_area=0)
     rel = m.report["relax"]
     assert m.report["path"] == "hierarchical" and m.report["flipped"] == 0
     assert rel["energy_start"] <= 2.5 * rel["energy"], rel
