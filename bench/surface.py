@@ -375,7 +375,8 @@ def footnote(quick):
         f"time <= {T_FLASH_RATIO:.0f}× FLASH (aim 3×); relaxed area p95 <= {T_AREA_P95} and "
         f"mean |Δangle| <= {T_ANGLE_MEAN:.0f}°. Only the returned map is judged: *paper* shows the "
         "paper's chart (it may fold; then *route* says what made the map: paper+repair = the "
-        "chart with the vertices of its few folds moved into their 1-ring kernels, hierarchical "
+        "chart with its few folds repaired locally (vertices moved into their 1-ring kernels, or an "
+        "inverted patch untangled by a Floater map in its gnomonic chart), hierarchical "
         "= the fold-free start of core.embedding). *relax steps (stop)*: steps of the relaxation on the sphere and why it "
         "stopped (converged: energy decrease per step below its tolerance; time budget).",
     ]

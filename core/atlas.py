@@ -173,7 +173,7 @@ def _coverage(P, T):
     return float(_solid_angles(P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]).sum() / (2 * TWO_PI))
 
 
-def untangle_gnomonic(P, T, fixed, valid_det, passes=8):
+def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
     """Untangle the inverted patches of a sphere image one at a time by a Floater map in the
     gnomonic chart of the patch's hemisphere. The gnomonic projection takes great circles to
     straight lines, so a chord triangle in that hemisphere faces outward exactly when its image is
@@ -205,7 +205,7 @@ def untangle_gnomonic(P, T, fixed, valid_det, passes=8):
         F = vb[comp[vb] == comp[vb[0]]]
         ctr = P[F].sum(axis=0); ctr /= np.linalg.norm(ctr)
         z = P @ ctr
-        inside = z > (0.5 if z[F].min() > 0.7 else 0.05)
+        inside = z > (cap if z[F].min() > cap + 0.2 else 0.05)
         tin = inside[T].all(axis=1)
         near_out = np.zeros(n, dtype=bool); near_out[T[~tin].ravel()] = True
         free = np.flatnonzero(inside & keep & ~near_out)

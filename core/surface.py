@@ -361,8 +361,6 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     if start["route"] == "hierarchical":
         P, nearest = _south_down(P, south, frame)
         north = north if poles is not None else nearest
-    elif start["sphere_atlas"]:     # a repaired chart: its poles stay, S back at latitude 0
-        P, _ = _south_down(P, south, frame)
     sphere = center + radius * P
     labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
                                                                 graph[1])
@@ -424,8 +422,7 @@ def _sphere_start(V, T, chart, pairs, material, prog):
     1-rings (atlas.repair_folds, milliseconds) when that leaves the sphere and the lat-long atlas
     fold-free; else (many folds, crushed, or no chart) the fold-free start of core.embedding,
     once: no untangling per pole pair, no subdivided retries."""
-    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0,
-               sphere_atlas=False)
+    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
         out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
         out.update(phi=chart["phi"], theta=chart["theta"])
@@ -450,13 +447,11 @@ def _sphere_start(V, T, chart, pairs, material, prog):
 
 def _repair(out, T, chart):
     """Try the local repair of a folded chart; on success set out's P, phi, theta and route.
-    First a Floater map of each folded patch in its gnomonic chart (atlas.untangle_gnomonic,
-    milliseconds: oblong 10 folds in an inverted patch, 7 ms instead of 0.18 s for the fold-free
-    start; hand and fandisk 1-2 folds), then, if that fails, kernel moves (atlas.repair_folds).
-    From either the relaxation reaches the same quality as from the fold-free start (oblong: a
-    little better). If the chart's own lat-long atlas of the moved vertices folds, the atlas is
-    made from the sphere image instead, as on the hierarchical route (atlas.sphere_atlas,
-    fold-free by Floater's theorem): out['sphere_atlas'] = True."""
+    First kernel moves (atlas.repair_folds: hand and fandisk, 1-2 folds, 2-3 ms instead of 0.2-0.5
+    s for the fold-free start); a patch they cannot untangle (more than 16 vertices, or still
+    folded) gets a Floater map in its gnomonic chart (atlas.untangle_gnomonic: the oblong's 10
+    folds in an inverted patch, 7 ms instead of 0.18 s). From either the relaxation reaches the same quality as from the fold-free start (oblong: a
+    little better). The repair is kept only if the chart's lat-long atlas stays fold-free too."""
     path = chart["path"]
     P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
     if P is None:
@@ -470,16 +465,17 @@ def _repair(out, T, chart):
     phi[moved] = np.arccos(np.clip(-local[:, 2], -1.0, 1.0))
     theta[moved] = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
     uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
-    out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size),
-               sphere_atlas=bool((atlas.chart_areas(uv) <= 0).any()))
+    if (atlas.chart_areas(uv) <= 0).any():     # the atlas must stay fold-free too
+        return
+    out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
 
 
 def _parts_and_atlas(P, T, chart, start, south, north, frame, edges):
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
-    (repaired or not) made the map and that atlas is fold-free; otherwise the dissection's parts
-    (or the poles' stars) and a lat-long atlas of the sphere itself with its poles at S and N and
-    its seam on mesh edges (atlas.sphere_atlas)."""
-    if start["route"] != "hierarchical" and not start["sphere_atlas"]:
+    (repaired or not) made the map; otherwise the dissection's parts (or the poles' stars) and a
+    lat-long atlas of the sphere itself with its poles at S and N and its seam on mesh edges
+    (atlas.sphere_atlas)."""
+    if start["route"] != "hierarchical":
         phi, theta = start["phi"], start["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
         return chart["labels"], chart["path"], phi, theta, uv, {}
