@@ -451,7 +451,8 @@ def _repair(out, T, chart):
     s for the fold-free start); a patch they cannot untangle (more than 16 vertices, or still
     folded) gets a Floater map in its gnomonic chart (atlas.untangle_gnomonic: the oblong's 10
     folds in an inverted patch, 7 ms instead of 0.18 s). From either the relaxation reaches the same quality as from the fold-free start (oblong: a
-    little better). The repair is kept only if the chart's lat-long atlas stays fold-free too."""
+    little better). The atlas is the lat-long of the repaired sphere if that is fold-free, else
+    the paper's chart itself; the repair is kept only if one of them is fold-free."""
     path = chart["path"]
     P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
     if P is None:
@@ -465,8 +466,14 @@ def _repair(out, T, chart):
     phi[moved] = np.arccos(np.clip(-local[:, 2], -1.0, 1.0))
     theta[moved] = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
     uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
-    if (atlas.chart_areas(uv) <= 0).any():     # the atlas must stay fold-free too
-        return
+    if (atlas.chart_areas(uv) <= 0).any():
+        # lat-long of the moved vertices folds the atlas (long chart triangles: measured on
+        # jittered oblongs, 1-8 UV triangles): the atlas stays the paper's chart, as it does for
+        # every vertex once the relaxation has moved them; it must be fold-free itself
+        phi, theta = chart["phi"], chart["theta"]
+        uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
+        if (atlas.chart_areas(uv) <= 0).any():
+            return
     out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
 
 

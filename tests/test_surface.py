@@ -409,3 +409,15 @@ def test_untangle_gnomonic_repairs_a_mirrored_cap_and_keeps_the_rest():
     assert np.array_equal(R[far], Q[far])     # beyond the patch's hemisphere nothing moves
     # every fixed vertex that would have to move: None, for the caller's fallback
     assert atlas.untangle_gnomonic(Q, T, np.flatnonzero(cap), 1e-11) is None
+
+
+@pytest.mark.parametrize("name, seed", [("oblong", 3), ("hand", 1)])
+def test_repaired_chart_keeps_a_fold_free_atlas(name, seed):
+    # measured: jittered by 0.2% of their size, the repaired sphere's own lat-long folds 5 (oblong)
+    # and 1-3 (hand) UV triangles; the atlas then stays the paper's fold-free chart instead of the
+    # map taking the fold-free start
+    V, T = read_mesh(MESHES / "good" / f"{name}.off")
+    V = V + np.random.default_rng(seed).normal(scale=2e-3 * np.ptp(V, axis=0).max(), size=V.shape)
+    m = core.map_surface(V, T, relax=False)
+    assert_valid_map(m, V)
+    assert m.report["path"] == "paper+repair" and m.report["paper_map"]["folded_or_crushed"] > 0
