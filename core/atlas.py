@@ -104,9 +104,12 @@ def repair_folds(P, T, fixed, valid_det, rings=2, sweeps=1, max_patch=16, max_mo
     local kernel moves: Gauss-Seidel sweeps that move each vertex near a fold into the kernel of
     its 1-ring, to the point farthest from the kernel's bounding great circles. A move only changes
     the moved vertex's star and never makes its worst triangle worse, so it creates no fold
-    elsewhere. An inverted patch (several adjacent folds, as on the oblong) usually needs its
-    neighbours to move as well, so the patch that may move grows by one ring after `sweeps` sweeps,
-    up to `rings` rings; in each sweep only the patch vertices within one ring of a fold move.
+    elsewhere, and keeps the star's summed solid angle, so the sphere stays covered once
+    (_kernel_centre). Neighbours may have to move as well, so the patch that may move grows by one
+    ring after `sweeps` sweeps, up to `rings` rings; in each sweep only the patch vertices within
+    one ring of a fold move. Meant for a few isolated folds (hand, fandisk); an inverted patch is
+    untangle_gnomonic's (on the oblong these moves reach no fold-free state within 8 rings of 12
+    sweeps once they must keep the coverage; without that check they cover the sphere twice).
     `fixed` vertices (the path, the poles) never move. Returns the repaired copy of P, or None
     when the folds touch more than `max_patch` vertices, when more than `max_moves` moves would be
     needed or folds remain after the last sweep (then the caller takes the fold-free start of
@@ -177,8 +180,8 @@ def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
     """Untangle the inverted patches of a sphere image one at a time by a Floater map in the
     gnomonic chart of the patch's hemisphere. The gnomonic projection takes great circles to
     straight lines, so a chord triangle in that hemisphere faces outward exactly when its image is
-    positive. Free are the vertices whose star lies within 60 degrees of the patch's centre (within
-    ~87 if the patch itself reaches further; never the `fixed` path); the others stay. Mean value
+    positive. Free are the vertices whose star lies within arccos(cap) of the patch's centre (60
+    degrees; ~87 if the patch itself reaches further; never the `fixed` path); the others stay. Mean value
     weights (Floater 2003, unsigned angles) of the chart layout X0, solved as a correction to X0,
     reproduce X0 wherever its 1-rings are positive fans, so only the neighbourhood of the folds
     moves (measured on the oblong: median move 0.001 of the radius); the patch's outer ring is not
