@@ -335,18 +335,23 @@ def test_cone_with_fan_base(axis):
     assert_valid_map(m, V)
 
 
-def test_chart_with_a_few_folds_is_repaired_locally():
-    # measured: the paper's chart of hand.off folds one chord triangle on the sphere; moving its 3
-    # vertices into their 1-ring kernels keeps the paper route, fold-free on sphere and atlas
-    V, T = read_mesh(MESHES / "good" / "hand.off")
+@pytest.mark.parametrize("name, min_folded, max_moved", [("hand.off", 1, 10), ("oblong.off", 5, None)])
+def test_chart_with_a_few_folds_is_repaired_locally(name, min_folded, max_moved):
+    # measured: the paper's chart of hand.off folds a chord triangle or two on the sphere; moving
+    # their vertices into their 1-ring kernels keeps the paper route. The oblong's chart folds 10
+    # in an inverted patch of long chart triangles, which kernel moves cannot untangle (the
+    # patch's rings wind twice round their kernels, coverage 2); the gnomonic Floater map of the
+    # patch does. Both keep the paper route, fold-free on the sphere and in the atlas.
+    V, T = read_mesh(MESHES / "good" / name)
     for relax in (False, True):
         m = core.map_surface(V, T, relax=relax)
         assert_valid_map(m, V)
         rep = m.report
-        assert rep["path"] == "paper+repair"
+        assert rep["path"] == "paper+repair" and rep["uv_flipped"] == 0
         pm = rep["paper_map"]    # honest: the paper's own chart folded
-        assert pm["folded_or_crushed"] > 0 and pm["flipped"] > 0 and "repaired locally" in pm["failure"]
-        assert 0 < pm["repaired_vertices"] <= 10
+        assert pm["folded_or_crushed"] >= min_folded and pm["flipped"] > 0
+        assert "repaired locally" in pm["failure"]
+        assert 0 < pm["repaired_vertices"] <= (max_moved or len(m.vertices) - 1)
 
 
 def test_repair_folds_moves_only_what_folds_and_fails_cleanly():
@@ -371,21 +376,6 @@ def test_repair_folds_moves_only_what_folds_and_fails_cleanly():
     assert set(moved.tolist()) <= set(np.unique(T[folded]).tolist())
     # a fold among fixed vertices only cannot be repaired: None, for the caller's fallback
     assert atlas.repair_folds(Q, T, np.unique(T[folded]), 1e-11) is None
-
-
-def test_inverted_patch_is_untangled_locally():
-    # measured: the paper's chart of oblong.off folds 10 chord triangles in an inverted patch of
-    # long chart triangles; kernel moves cannot untangle it (the patch's rings wind twice round
-    # their kernels, coverage 2), the gnomonic Floater map of the patch does, keeping the paper route
-    V, T = read_mesh(MESHES / "good" / "oblong.off")
-    for relax in (False, True):
-        m = core.map_surface(V, T, relax=relax)
-        assert_valid_map(m, V)
-        rep = m.report
-        assert rep["path"] == "paper+repair" and rep["uv_flipped"] == 0
-        pm = rep["paper_map"]
-        assert pm["folded_or_crushed"] >= 5 and pm["flipped"] > 0 and "repaired locally" in pm["failure"]
-        assert 0 < pm["repaired_vertices"] < len(m.vertices)
 
 
 def test_untangle_gnomonic_repairs_a_mirrored_cap_and_keeps_the_rest():
