@@ -36,15 +36,11 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from .linalg import cross as _cross
+
 
 class EmbeddingError(RuntimeError):
     """The mesh could not be simplified to a tetrahedron (not a closed genus-0 triangulation)."""
-
-
-def _cross(a, b):
-    """Row-wise cross product (np.cross costs ~50 us of axis handling per call on small arrays)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 def _take(X, i):

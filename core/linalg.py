@@ -3,7 +3,7 @@
 `spd_solver` factorises a symmetric positive definite matrix once and returns a solve function.
 It uses cholespy (sparse Cholesky, measured 4-5x faster per solve than SuperLU on a 50k-vertex
 mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise.
-`pcg` is plain preconditioned CG. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
+`pcg` is plain preconditioned CG; `cross` a row-wise cross product. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
 each Newton step costs one bincount instead of a COO -> CSR conversion and index sort.
 """
 import numpy as np
@@ -34,6 +34,18 @@ def spd_solver(A, backend=None):
         return solve
     # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
+
+
+def cross(a, b):
+    """Cross product over the last axis of (..., 3) arrays: np.cross's axis handling cost 1.5x
+    (2.4k rows) to 3.8x (13k rows) the time of these six products, and the relaxation takes ~10
+    per step. Fixed summation order, so the same inputs give bit-identical results everywhere
+    (core.overlay's predicates rely on that)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a[..., 1] * b[..., 2], a[..., 2] * b[..., 1], out=out[..., 0])
+    np.subtract(a[..., 2] * b[..., 0], a[..., 0] * b[..., 2], out=out[..., 1])
+    np.subtract(a[..., 0] * b[..., 1], a[..., 1] * b[..., 0], out=out[..., 2])
+    return out
 
 
 def pcg(A, b, M, rtol, maxiter, miniter=0):

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .mesh import unique_edges
-from .linalg import ElementAssembly, pcg, spd_solver
+from .linalg import ElementAssembly, cross as _cross, pcg, spd_solver
 
 
 def rest_shapes(V, T, scale=1.0):
@@ -318,16 +318,6 @@ def _area_stretch(X, T, X3, k):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
-def _cross(a, b):
-    """Row-wise cross product of two (k,3) arrays: np.cross's axis handling cost 1.5x (2.4k
-    rows) to 3.8x (13k rows) the time of these six products, and the relaxation takes ~10 per step."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    np.subtract(a[:, 1] * b[:, 2], a[:, 2] * b[:, 1], out=out[:, 0])
-    np.subtract(a[:, 2] * b[:, 0], a[:, 0] * b[:, 2], out=out[:, 1])
-    np.subtract(a[:, 0] * b[:, 1], a[:, 1] * b[:, 0], out=out[:, 2])
-    return out
-
-
 def _area_dW(Jc, kappa):
     """The relaxation's area term kappa (log Jc)^2 per unit rest area, Jc = chord area ratio:
     (W, dW/dJc, a positive curvature in Jc for the rank-1 Hessian part). Its exact curvature
@@ -460,6 +450,17 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
+def _in_frames(Q0, Q1, T, corner_vecs, scale):
+    """(m, 3, 2): each triangle corner's 3-vector (corner_vecs[a] (m,3)) in its vertex's tangent
+    frame (Q0, Q1), times scale (m,): the factor q of a rank-1 Hessian part q q'."""
+    q = np.empty((T.shape[0], 3, 2))
+    for a, c in enumerate(corner_vecs):
+        q[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
+        q[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
+    q *= scale[:, None, None]
+    return q
+
+
 # `reweight` starts once three steps in a row lower the energy by less than this share each: while
 # it falls faster (a crushed start decompressing) the stiffness changes by orders of magnitude
 # per step and a stiffness-weighted preconditioner is stale at once (bunny chart: 26 -> 43 steps
@@ -554,17 +555,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         Q = _tangent_basis(P)                               # (n,3,2)
         Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
         # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
-        qJ = np.empty((m, 3, 2))
-        for a, c in enumerate(keep["c"]):
-            qJ[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
-            qJ[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
-        qJ *= (np.sqrt(A * WJJ) / (2 * A))[:, None, None]
+        qJ = _in_frames(Q0, Q1, T, keep["c"], np.sqrt(A * WJJ) / (2 * A))
         if area:     # the area term's part A WcJJ dJc dJc', a second rank-1 term per triangle
-            qC = np.empty((m, 3, 2))
-            for a, c in enumerate(keep["gc"]):
-                qC[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
-                qC[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
-            qC *= (np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))[:, None, None]
+            qC = _in_frames(Q0, Q1, T, keep["gc"], np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))
         for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
             for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .linalg import cross as _cross
 from .mesh import MeshError, edge_table, unique_edges
 from .morph import _axis_angle, _directions, _unit, alignment
 from .quality import solid_angles
@@ -71,12 +72,6 @@ class Overlay:
     edges_b: np.ndarray         # (eb,2) B's edges
     rotation: np.ndarray        # (3,3) A directions -> B directions (alignment and perturbation)
     report: dict = field(default_factory=dict)
-
-
-def _cross(a, b):
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def _dot(a, b):
