@@ -17,6 +17,8 @@ import scipy.sparse.linalg as spla
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .quality import chord_orientation, solid_angles, unit_solid_angles
+
 TWO_PI = 2 * np.pi
 SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097     # rad of latitude; samples of the seam's longitude curve
 
@@ -119,16 +121,12 @@ def repair_folds(P, T, fixed, valid_det, rings=2, sweeps=1, max_patch=16, max_mo
     star = sp.csr_matrix((np.ones(3 * m), (T.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
     keep = np.ones(n, dtype=bool); keep[fixed] = False
 
-    def folded():
-        det = np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
-        return np.flatnonzero(det <= valid_det)
-
     def ring(vs):
         near = np.zeros(n, dtype=bool)
         near[T[np.unique(star[vs].indices)].ravel()] = True
         return near
 
-    bad = folded()
+    bad = np.flatnonzero(chord_orientation(P, T) <= valid_det)
     patch = np.unique(T[bad])
     patch = patch[keep[patch]]
     if patch.size == 0 or patch.size > max_patch:
@@ -149,7 +147,7 @@ def repair_folds(P, T, fixed, valid_det, rings=2, sweeps=1, max_patch=16, max_mo
                 now = (N @ P[v] / np.maximum(np.linalg.norm(N, axis=1), 1e-300)).min()
                 if p is not None and val > now:       # never worse than where it is
                     P[v] = p
-            bad = folded()
+            bad = np.flatnonzero(chord_orientation(P, T) <= valid_det)
             if bad.size == 0:
                 # positive triangles covering the sphere once: an embedding (no branch points)
                 return P if abs(_coverage(P, T) - 1) < 1e-6 else None
@@ -157,23 +155,15 @@ def repair_folds(P, T, fixed, valid_det, rings=2, sweeps=1, max_patch=16, max_mo
     return None
 
 
-def _solid_angles(a, b, c):
-    """Signed solid angles of unit-vector triangles (Van Oosterom & Strackee 1983), any shape."""
-    num = np.einsum("...j,...j->...", a, np.cross(b, c))
-    den = (1 + np.einsum("...j,...j->...", a, b) + np.einsum("...j,...j->...", b, c)
-           + np.einsum("...j,...j->...", c, a))
-    return 2 * np.arctan2(num, den)
-
-
 def _star_solid_angle(C, A, B):
     """Summed solid angle of the stars (C_m, A_i, B_i) over i, per candidate centre C_m."""
     Cb = np.broadcast_to(C[:, None], (len(C), len(A), 3))
-    return _solid_angles(Cb, np.broadcast_to(A, Cb.shape), np.broadcast_to(B, Cb.shape)).sum(axis=1)
+    return unit_solid_angles(Cb, np.broadcast_to(A, Cb.shape), np.broadcast_to(B, Cb.shape)).sum(axis=1)
 
 
 def _coverage(P, T):
     """Summed signed solid angle / 4 pi of a unit sphere image."""
-    return float(_solid_angles(P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]).sum() / (2 * TWO_PI))
+    return float(solid_angles(P, T).sum() / (2 * TWO_PI))
 
 
 def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
@@ -192,12 +182,8 @@ def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
     P = P.copy()
     keep = np.ones(n, dtype=bool); keep[fixed] = False
 
-    def folded():
-        det = np.einsum("ij,ij->i", P[T[:, 0]], np.cross(P[T[:, 1]], P[T[:, 2]]))
-        return np.flatnonzero(det <= valid_det)
-
     for _ in range(passes):
-        bad = folded()
+        bad = np.flatnonzero(chord_orientation(P, T) <= valid_det)
         if bad.size == 0:
             return P if abs(_coverage(P, T) - 1) < 1e-6 else None
         # the first patch: folded triangles joined through shared vertices

@@ -21,8 +21,14 @@ def solid_angles(P, T, center=None):
     a = a / np.linalg.norm(a, axis=1, keepdims=True)
     b = b / np.linalg.norm(b, axis=1, keepdims=True)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    num = np.einsum("ij,ij->i", a, np.cross(b, d))
-    den = 1 + np.einsum("ij,ij->i", a, b) + np.einsum("ij,ij->i", b, d) + np.einsum("ij,ij->i", d, a)
+    return unit_solid_angles(a, b, d)
+
+
+def unit_solid_angles(a, b, c):
+    """Signed solid angles of the triangles of unit vectors (a, b, c), arrays of any shape (..., 3)."""
+    num = np.einsum("...j,...j->...", a, np.cross(b, c))
+    den = (1 + np.einsum("...j,...j->...", a, b) + np.einsum("...j,...j->...", b, c)
+           + np.einsum("...j,...j->...", c, a))
     return 2 * np.arctan2(num, den)
 
 

@@ -368,8 +368,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rest = quality.rest_measures(V_in, T)
     q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
     rep.update(q)
-    # 'paper' (the paper's chart), 'paper+repair' (it, with the vertices of its few folds moved into
-    # their 1-ring kernels) or 'hierarchical' (core.embedding)
+    # 'paper' (the paper's chart), 'paper+repair' (it, with its few folds repaired locally: _repair)
+    # or 'hierarchical' (core.embedding)
     rep["path"] = start["route"]
     rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest)
     rep["relaxed"] = bool(relax)
@@ -450,8 +450,8 @@ def _repair(out, T, chart):
     First kernel moves (atlas.repair_folds: hand and fandisk, 1-2 folds, 2-3 ms instead of 0.2-0.5
     s for the fold-free start); a patch they cannot untangle (more than 16 vertices, or still
     folded) gets a Floater map in its gnomonic chart (atlas.untangle_gnomonic: the oblong's 10
-    folds in an inverted patch, 7 ms instead of 0.18 s). From either the relaxation reaches the same quality as from the fold-free start (oblong: a
-    little better). The atlas is the lat-long of the repaired sphere if that is fold-free, else
+    folds in an inverted patch, 7 ms instead of 0.18 s). From either the relaxation reaches the
+    same quality as from the fold-free start (oblong: a little better). The atlas is the lat-long of the repaired sphere if that is fold-free, else
     the paper's chart itself; the repair is kept only if one of them is fold-free."""
     path = chart["path"]
     P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
