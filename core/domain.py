@@ -20,6 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import tetrahedra as tt
+from .quality import chord_orientation
 from .queries import SurfaceLocator, TetLocator, winding_number
 from .truss import truss_map
 from . import volume
@@ -230,8 +231,7 @@ def count_inverted(Y, tets):
 
 
 def _sphere_flips(S, F, c):
-    a, b, d = S[F[:, 0]] - c, S[F[:, 1]] - c, S[F[:, 2]] - c
-    return np.einsum("ij,ij->i", a, np.cross(b, d)) <= 0
+    return chord_orientation(S, F, c) <= 0
 
 
 def _boundary_adjacency(F, n):
@@ -406,8 +406,7 @@ def transfer_boundary(surface, X, bverts):
 
 
 def volume_ratio_stats(X, Y, tets):
-    v0 = tt.signed_volumes(X, tets); v1 = tt.signed_volumes(Y, tets)
-    r = (v1 / v0) / (v1.sum() / v0.sum())   # normalized: 1 = uniform scaling everywhere
+    r = _ratios(X, Y, tets)
     return float(r.min()), float(np.percentile(r, 5))
 
 
@@ -417,11 +416,8 @@ def refine_around(X, tets, boundary, Y, ring=1):
     among the tets within `ring` tet-neighbourhoods of the inverted ones at its midpoint, in the
     rest mesh and in the current ball configuration alike (the halves add up to the whole, so
     the split itself inverts nothing new). Returns X, tets, boundary, Y, new vertex count."""
-    bad = tt.signed_volumes(Y, tets) <= 0
     n = X.shape[0]
-    region = np.zeros(n, bool); region[tets[bad].ravel()] = True
-    for _ in range(ring):
-        region[tets[region[tets].any(axis=1)].ravel()] = True
+    region = _near(tets, tt.signed_volumes(Y, tets) <= 0, ring, n)
     E = tt.edges_of(tets[region[tets].any(axis=1)])
     E = E[region[E[:, 0]] & region[E[:, 1]] & ~(boundary[E[:, 0]] & boundary[E[:, 1]])]
     tets, ends = tt.split_edges(tets, n, E)
@@ -431,15 +427,17 @@ def refine_around(X, tets, boundary, Y, ring=1):
     return X, tets, boundary, Y, int(len(ends))
 
 
-def _near(tets, bad, rings):
-    """Vertices of the tets `bad` and of `rings` vertex-rings of tets around them."""
-    v = np.zeros(tets.max() + 1, bool); v[tets[bad].ravel()] = True
+def _near(tets, bad, rings, n=None):
+    """Vertices (mask of n, default: those the tets use) of the tets `bad` and of `rings`
+    vertex-rings of tets around them."""
+    v = np.zeros(tets.max() + 1 if n is None else n, bool); v[tets[bad].ravel()] = True
     for _ in range(rings):
         v[tets[v[tets].any(axis=1)].ravel()] = True
     return v
 
 
 def _ratios(X, Y, tets):
+    """Volume ratio per tet, normalised: 1 = uniform scaling everywhere."""
     v0 = tt.signed_volumes(X, tets); v1 = tt.signed_volumes(Y, tets)
     return (v1 / v0) / (v1.sum() / v0.sum())
 
@@ -677,18 +675,19 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
         info["polish_iterations"] = 0
+        r = _ratios(X, Y, tets)
         for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
             if sphere is not None:
-                slid |= _near(tets, _ratios(X, Y, tets) < min_ratio, 2) & boundary
-            E, sph, Yw = energy(slid, _near(tets, _ratios(X, Y, tets) < POLISH_BELOW, LOCAL_RINGS))
+                slid |= _near(tets, r < min_ratio, 2) & boundary
+            E, sph, Yw = energy(slid, _near(tets, r < POLISH_BELOW, LOCAL_RINGS))
             # the loose stop only once the worst tet is fine: the energy of a few flat tets
             # falls slowly while their ratio still climbs (a creature: 9.5e-4 with it)
-            tol = POLISH_TOL if _ratios(X, Y, tets).min() >= min_ratio else 1e-6
+            tol = POLISH_TOL if r.min() >= min_ratio else 1e-6
             Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
             Y = Yw[:X.shape[0]]
             info["polish_iterations"] += steps
-            if _ratios(X, Y, tets).min() >= min_ratio or (
-                    deadline is not None and time.perf_counter() > deadline):
+            r = _ratios(X, Y, tets)
+            if r.min() >= min_ratio or (deadline is not None and time.perf_counter() > deadline):
                 break
     info["slid_vertices"] = int(slid.sum())
     info["seconds"] = time.perf_counter() - t0
