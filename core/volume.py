@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .quality import chord_orientation
 from .tetrahedra import signed_volumes
 
 KAPPA = 1.0
@@ -382,8 +383,7 @@ class Sphere:
         self.faces = None if faces is None else np.asarray(faces)
 
     def orientation(self, Y):
-        a, b, d = (Y[self.faces[:, i]] - self.c for i in range(3))
-        return np.einsum("ij,ij->i", a, np.cross(b, d))
+        return chord_orientation(Y, self.faces, self.c)
 
     def keeps_orientation(self, Y0, Y1):
         if self.faces is None:
