@@ -9,11 +9,14 @@ mesh this prints the membrane energy (core.membrane, the relaxation's energy) an
   * a hand-made "meridian" map: the tube's axis on a meridian from pole to pole with z linear
     in arc length (exactly area-preserving along the tube), its cross-sections on latitudes;
   * the relaxation (membrane.newton_sphere, as map_surface runs it) started from that map.
-Measured on main c88d931 (2 cores, loaded): map_surface energy 2383, p95 3.91 (52 steps,
-"converged": the energy still falls, ~0.2% a step; 500 steps reach only 2346 and 3.89); meridian
-map energy 2150, p95 0.09; relaxed from it energy 1309, p95 1.96 in 15 steps. So the relaxation
-stops in a far worse basin than one that exists (the start decides it), and even the better
-minimum trades area for stretch (p95 ~2 > 1.5) with this energy (C01/C10 = 0.1).
+Measured on main c88d931 (before the hierarchical route's area term; 2 cores, loaded): map_surface
+energy 2383, p95 3.91 (52 steps, "converged": the energy still falls, ~0.2% a step; 500 steps
+reach only 2346 and 3.89); meridian map energy 2150, p95 0.09; relaxed from it energy 1309, p95
+1.96 in 15 steps. With the area term (map_surface's default on this route, not in the energy
+column, which is the paper's membrane alone): map_surface 2696, p95 3.64, 19 steps (a float64
+coil; the bench's float32 copy gives 3.28). So the relaxation stops in a far worse basin than one
+that exists (the start decides it), and even the better minimum trades area for stretch
+(p95 ~2 > 1.5) with the membrane energy alone (C01/C10 = 0.1).
 """
 import os
 import sys
