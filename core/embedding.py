@@ -549,14 +549,15 @@ def _insert(P, Tk, B, Ar, v, u, material, iters=2):
     return _membrane_move(P, _corner_rows(Tk, B, Ar, mark), material, iters)
 
 
-def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
-    """Membrane steps (membrane.newton_sphere) on one whole level: move area between parts (the
-    low frequencies the local moves cannot) while the level is small. Returns (P, steps)."""
+def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0):
+    """Membrane steps (membrane.newton_sphere, with its area term of weight `area`) on one whole
+    level: move area between parts (the low frequencies the local moves cannot) while the level
+    is small. Returns (P, steps)."""
     from . import membrane
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
     Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=1e-3,
-                                        time_budget=time_budget)
+                                        time_budget=time_budget, area=area)
     if (_det(Q, Tl) > 0).all():
         P[idx] = Q
     return P, info["steps"]
@@ -564,7 +565,7 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget):
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
           relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=64, min_sweep=64,
-          time_budget=None, progress=None, seed=0):
+          time_budget=None, progress=None, seed=0, kappa=0.0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -578,8 +579,9 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     brackets), before -> after the whole-level steps: 12.4k-triangle quadruped 330 -> 84 (55), 25k
     octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Whole-level steps up to 40% of the
     triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
-    `time_budget` (seconds, None: no limit) bounds the whole-level steps; the local moves cost a
-    few passes per level.
+    `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
+    membrane alone). `time_budget` (seconds, None: no limit) bounds the whole-level steps; the
+    local moves cost a few passes per level.
     Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
     from the finest down, no sweeps below 64 triangles and the vectorised line search, start
     energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
@@ -637,7 +639,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
                         tol=smooth_tol)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if i in chosen and (left is None or left > 0):
-            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left)
+            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left, kappa)
             relaxed.append(len(Tk)); steps += k
         if progress:
             progress(min(1.0, 0.1 + 0.9 * work[i] / work[-1]))
