@@ -289,8 +289,16 @@ def _pole_labels(T, south, north):
 # machine): spider 2.03 / 54.3 deg at 0, 1.53 / 54.4 at 32, 1.28 / 54.9 at 64, 1.07 / 55.8 at 128;
 # quadruped 1.23 -> 0.37, octopus 1.43 -> 0.52 at 64 (angle +2.5 / +3.3 deg); relaxation time
 # 1.0x-1.75x. Off on the paper route: its rows already have p95 <= 0.72, and the term raised
-# their mean angle by 2-4 deg (kappa 32: maze 11.9 -> 14.9, fandisk 12.8 -> 15.1, past 15)
+# their mean angle by 2-4 deg (kappa 32: maze 11.9 -> 14.9, fandisk 12.8 -> 15.1, past 15).
+# The same term is in the start's whole-level steps (embedding.embed's kappa): the coarse levels
+# decide how area is shared between the parts. Measured (loaded machine, relaxation unchanged):
+# start energy / start area p95 / final area p95, without -> with: spider_fine 1092 / 2.06 / 1.64
+# -> 957 / 1.66 / 1.29 (22 steps each), octopus 717 / 1.80 / 0.58 -> 562 / 1.39 / 0.53 (both to the
+# time budget), quadruped 277 / 1.54 / 0.37 -> 227 / 1.11 / 0.38, hand creature 437 / 1.38 / 0.22
+# -> 358 / 1.14 / 0.21, coil 5425 / 4.35 / 3.28 -> 5423 / 4.08 / 3.23; start time within noise
 RELAX_AREA = 64.0
+RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
+HIER_WINDOW = 3         # steps over which the hierarchical route's stop averages the decrease
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -324,7 +332,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
 
     chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph)
     tic = time.perf_counter()
-    start = _sphere_start(V, T, chart, pairs, material, prog)
+    # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
+    kappa = RELAX_AREA if relax_area is None else float(relax_area)
+    start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0])
     P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
 
@@ -341,11 +351,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         # 9 -> 7 steps, mean angle 10.725 -> 10.733 deg); from the crushed hierarchical start a
         # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
         # so there the decrease is averaged over three steps
-        window = 3 if start["route"] == "hierarchical" else 1
-        kappa = (RELAX_AREA if start["route"] == "hierarchical" else 0.0) if relax_area is None \
-            else float(relax_area)
+        window = HIER_WINDOW if start["route"] == "hierarchical" else 1
+        if start["route"] != "hierarchical" and relax_area is None:
+            kappa = 0.0
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
-                                                  reweight=10, window=window,
+                                                  reweight=RELAX_REWEIGHT, window=window,
                                                   area=kappa * material[0],
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
@@ -416,12 +426,13 @@ def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None
     return (C10, C01), cap_layers
 
 
-def _sphere_start(V, T, chart, pairs, material, prog):
+def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
     det > VALID_DET; if a few fold, the chart with those vertices moved into the kernels of their
     1-rings (atlas.repair_folds, milliseconds) when that leaves the sphere and the lat-long atlas
     fold-free; else (many folds, crushed, or no chart) the fold-free start of core.embedding,
-    once: no untangling per pole pair, no subdivided retries."""
+    once: no untangling per pole pair, no subdivided retries. `area`: the weight of the area term
+    in its whole-level membrane steps (embedding.embed's kappa)."""
     out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
         out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
@@ -439,7 +450,7 @@ def _sphere_start(V, T, chart, pairs, material, prog):
     if out["P"] is None:
         out["route"] = "hierarchical"
         prog("fold-free start", 0.0)
-        P, out["embedding"] = embedding.embed(T, len(V), V, material,
+        P, out["embedding"] = embedding.embed(T, len(V), V, material, kappa=area,
                                               progress=lambda f: prog("fold-free start", f))
         out["P"] = _face_like_object(P, V)
     return out
