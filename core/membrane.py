@@ -318,6 +318,12 @@ def _area_stretch(X, T, X3, k):
 
 # -------------------------------------------------------------------- sphere (relaxation)
 
+def _corners(X, T):
+    """X at the corners of the triangles T as one (3, m, ...) array: one take on T's transpose
+    (0.11 ms at 25k triangles, against 0.97 ms for the three fancy indexings X[T[:, i]])."""
+    return X.take(np.ascontiguousarray(T.T), axis=0)
+
+
 def _area_dW(Jc, kappa):
     """The relaxation's area term kappa (log Jc)^2 per unit rest area, Jc = chord area ratio:
     (W, dW/dJc, a positive curvature in Jc for the rank-1 Hessian part). Its exact curvature
@@ -331,7 +337,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P (with
     kappa > 0 plus the area term, _area_dW). With `grad`, `keep` (a dict) receives s and the
     corners' cross products for the Hessian (newton_sphere)."""
-    p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+    p0, p1, p2 = _corners(P, T)
     e1, e2 = p1 - p0, p2 - p0
     # F = [e1 e2] B column by column (a batched (m,3,2)@(m,2,2) matmul was 3x slower)
     f0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
@@ -390,8 +396,8 @@ def _scatter(n, T):
 def _det_along(P, D, T, c):
     """Coefficients (4, m) of the cubic det[p0 + t d0, p1 + t d1, p2 + t d2] in t (the normalising
     retraction does not change its sign); c = the corners' cross products at P (p1xp2, p2xp0, p0xp1)."""
-    p0, p1, p2 = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
-    d0, d1, d2 = D[T[:, 0]], D[T[:, 1]], D[T[:, 2]]
+    p0, p1, p2 = _corners(P, T)
+    d0, d1, d2 = _corners(D, T)
     dot = lambda u, v: np.einsum("ij,ij->i", u, v)
     x12 = _cross(d1, d2)
     return np.stack([dot(p0, c[0]), dot(d0, c[0]) + dot(d1, c[1]) + dot(d2, c[2]),
@@ -450,13 +456,14 @@ def _tangent_basis(P):
     return np.stack([u, v], axis=2)
 
 
-def _in_frames(Q0, Q1, T, corner_vecs, scale):
+def _in_frames(Qt, corner_vecs, scale):
     """(m, 3, 2): each triangle corner's 3-vector (corner_vecs[a] (m,3)) in its vertex's tangent
-    frame (Q0, Q1), times scale (m,): the factor q of a rank-1 Hessian part q q'."""
-    q = np.empty((T.shape[0], 3, 2))
+    frame (Qt = the frame vectors at the corners, (_corners(Q0, T), _corners(Q1, T))), times
+    scale (m,): the factor q of a rank-1 Hessian part q q'."""
+    q = np.empty((scale.shape[0], 3, 2))
     for a, c in enumerate(corner_vecs):
-        q[:, a, 0] = np.einsum("ij,ij->i", Q0[T[:, a]], c)
-        q[:, a, 1] = np.einsum("ij,ij->i", Q1[T[:, a]], c)
+        q[:, a, 0] = np.einsum("ij,ij->i", Qt[0][a], c)
+        q[:, a, 1] = np.einsum("ij,ij->i", Qt[1][a], c)
     q *= scale[:, None, None]
     return q
 
@@ -555,9 +562,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         Q = _tangent_basis(P)                               # (n,3,2)
         Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
         # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
-        qJ = _in_frames(Q0, Q1, T, keep["c"], np.sqrt(A * WJJ) / (2 * A))
+        Qt = (_corners(Q0, T), _corners(Q1, T))
+        qJ = _in_frames(Qt, keep["c"], np.sqrt(A * WJJ) / (2 * A))
         if area:     # the area term's part A WcJJ dJc dJc', a second rank-1 term per triangle
-            qC = _in_frames(Q0, Q1, T, keep["gc"], np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))
+            qC = _in_frames(Qt, keep["gc"], np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))
         for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
             for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
@@ -570,7 +578,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
         # (as four row-wise dot products of the gathered frame vectors: one batched 2x3 by 3x2
         # einsum took 2.9x as long at 13k triangles, 13% of a step)
-        Qr, Qc = (Q0[up_r], Q1[up_r]), (Q0[up_c], Q1[up_c])
+        Qr = (Q0.take(up_r, axis=0), Q1.take(up_r, axis=0))
+        Qc = (Q0.take(up_c, axis=0), Q1.take(up_c, axis=0))
         for i in range(2):
             for j in range(2):
                 qq = np.einsum("ka,ka->k", Qr[i], Qc[j])
