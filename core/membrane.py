@@ -468,6 +468,12 @@ def _in_frames(Qt, corner_vecs, scale):
     return q
 
 
+def _gram(q):
+    """(m, 3, 3): sum over the frame component i of q[:, a, i] q[:, b, i] (the same numbers as
+    einsum("mai,mbi->mab"), in half its time)."""
+    return q[:, :, None, 0] * q[:, None, :, 0] + q[:, :, None, 1] * q[:, None, :, 1]
+
+
 # `reweight` starts once three steps in a row lower the energy by less than this share each: while
 # it falls faster (a crushed start decompressing) the stiffness changes by orders of magnitude
 # per step and a stiffness-weighted preconditioner is stale at once (bunny chart: 26 -> 43 steps
@@ -534,8 +540,15 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
     up = np.flatnonzero(br <= bc)
     up_t = np.searchsorted(br.astype(np.int64) * n + bc, bc[up].astype(np.int64) * n + br[up])
-    QQ = np.empty((br.size, 4))
+    # the products for the pairs i <= j (rows :nu) and their transposes (rows nu:), gathered
+    # into block order by one take (the two scattered column writes per product took 3x as long)
+    nu = up.size
+    UU = np.empty((2 * nu, 4))
+    src = np.empty(br.size, dtype=np.int64)
+    src[up] = np.arange(nu)
+    src[up_t] = nu + np.arange(nu)
     Hb = np.empty((m, 3, 3, 2, 2))
+    tmp = np.empty((m, 3, 3))
     Kmat = None
     h = np.sqrt(A.mean())
     lift_cols = (2 * np.arange(n)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, axis=1).ravel()
@@ -570,7 +583,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
                 if area:
-                    Hb[:, :, :, i, j] += qC[:, :, None, i] * qC[:, None, :, j]
+                    np.multiply(qC[:, :, None, i], qC[:, None, :, j], out=tmp)
+                    Hb[:, :, :, i, j] += tmp
         # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
         # then one 2x2 frame product per pair (4x fewer than per triangle corner pair), for the
         # pairs i <= j only and mirrored: the same numbers in half the time (all pairs: 1/5 of a
@@ -583,9 +597,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         for i in range(2):
             for j in range(2):
                 qq = np.einsum("ka,ka->k", Qr[i], Qc[j])
-                QQ[up, 2 * i + j] = qq
-                QQ[up_t, 2 * j + i] = qq
-        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), kd[:, None] * QQ, out=Kmat)
+                UU[:nu, 2 * i + j] = qq
+                UU[nu:, 2 * j + i] = qq
+        QQ = UU.take(src, axis=0)
+        QQ *= kd[:, None]
+        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), QQ, out=Kmat)
         slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
         # a factorisation costs one to two steps: not worth starting when the last step already
         # came within REWEIGHT_WORTH x tol of the stop (ico-sphere 10k, revolution: reweighted at
@@ -595,9 +611,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             reweight_at = it
         e_prev = e
         if reweight_at is not None and (it - reweight_at) % reweight == 0:
-            sc = (2 * A * Ws)[:, None, None] * K3 + 0.5 * np.einsum("mai,mbi->mab", qJ, qJ)
+            sc = (2 * A * Ws)[:, None, None] * K3 + 0.5 * _gram(qJ)
             if area:
-                sc += 0.5 * np.einsum("mai,mbi->mab", qC, qC)
+                sc += 0.5 * _gram(qC)
             Ls = sp.csr_matrix((assemble.S @ sc.ravel(), ls_ind, ls_ptr), shape=(n, n))
             dl = Ls.diagonal()
             precond = spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
