@@ -1,22 +1,37 @@
-"""Why the coil's area p95 stays near 4 (issue 8): the relaxation's basin, not the energy's optimum.
+"""Where the coil's area error sits and which level of the hierarchy decides it (issue 8).
 
     .venv/bin/python bench/coil_basin.py
 
-The coil of bench/creatures.py is a tube of aspect ~75 (6 turns, tube radius 0.08). On the same
-mesh this prints the membrane energy (core.membrane, the relaxation's energy) and the area p95
-(core.quality) of three maps:
-  * map_surface's result (the fold-free start of core.embedding, then the relaxation);
-  * a hand-made "meridian" map: the tube's axis on a meridian from pole to pole with z linear
-    in arc length (exactly area-preserving along the tube), its cross-sections on latitudes;
-  * the relaxation (membrane.newton_sphere, as map_surface runs it) started from that map.
-Measured on main c88d931 (before the hierarchical route's area term; 2 cores, loaded): map_surface
-energy 2383, p95 3.91 (52 steps, "converged": the energy still falls, ~0.2% a step; 500 steps
-reach only 2346 and 3.89); meridian map energy 2150, p95 0.09; relaxed from it energy 1309, p95
-1.96 in 15 steps. With the area term (map_surface's default on this route, not in the energy
-column, which is the paper's membrane alone): map_surface 2696, p95 3.64, 19 steps (a float64
-coil; the bench's float32 copy gives 3.28). So the relaxation stops in a far worse basin than one
-that exists (the start decides it), and even the better minimum trades area for stretch
-(p95 ~2 > 1.5) with the membrane energy alone (C01/C10 = 0.1).
+The coil of bench/creatures.py is a tube of aspect ~75 (6 turns, tube radius 0.08, 16 vertices
+around, 600 rings). This prints, on the same mesh:
+  * the area p95 (core.quality) of the fold-free start (map_surface(relax=False)) and of
+    map_surface's result (start + relaxation);
+  * per level of core.embedding's hierarchy: the level's area p95 against its own target areas
+    (the fine area each coarse triangle stands for) as that level ends, and how many vertices of
+    a tube ring the level keeps (its cross-section);
+  * where on the tube the error is: mean log area ratio over the first, middle and last sixth of
+    the rings, and the sphere's share held by the 1% largest triangles (by area ratio);
+  * the membrane energy (the paper's, without the area term) and area p95 of a hand-made
+    "meridian" map (the tube's axis on a meridian, z linear in arc length, exactly
+    area-preserving along the tube) and of the relaxation (with map_surface's area term) from it.
+Measured on main a9a630e (loaded machine; this float64 coil, the bench's float32 copy gives
+4.08 / 3.23 in 42 steps): start 4.09, relaxed 3.27; the meridian map relaxes to 0.83 in 6 steps
+at membrane energy 1683 against 2628, so the relaxation sits in a far worse basin than one that
+exists. Where: the tube's ends are compressed
+(mean log ratio -3 to -4 over the first and last 60 rings), and the middle is a chevron pattern:
+the rings bend at three ridge lines along the tube and 1% of the triangles (|log ratio| > 3) hold
+44% of the sphere. When: on the coarse levels. embedding.simplify collapses into the nearest
+neighbour, shortest first; a ring's edges (0.031) are shorter than the tube's (0.063), so the
+rings go first: up to 1602 triangles every level keeps one vertex per ring, a zig-zag strip. Its
+levels end at p95 1.3 (88 triangles) to 2.1 (1602, the last with whole-level steps), then every
+finer level adds crushed insertions: 3.1 at 2130, 4.3 at 14736. Tried: the area term
+in the levels' whole-level steps 3.28 -> 3.23 (now on main); 15 or 40 local sweeps per level 3.50
+/ 3.17; whole-level steps on every level (9 s start) 3.29; the final relaxation for 120 steps
+2.89. Simplifying the same connectivity laid out as a straight tube with rings 0.005 apart (so
+the tube is shortened first and the rings are kept): start 1.07, relaxed 0.92 in 11 steps,
+energy 1924. A general rule with that effect is a quadric-error collapse order (Garland & Heckbert
+1997): a ring collapse moves a vertex off the tube's tangent planes, a collapse along the tube
+barely does (branch area-qem, 9a05dc3: coil 1.33, 57 steps; spider 1.28 -> 0.63).
 """
 import os
 import sys
@@ -27,7 +42,7 @@ sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 
 import core  # noqa: E402
-from core import membrane, quality  # noqa: E402
+from core import embedding, membrane, quality, surface  # noqa: E402
 from bench.creatures import coil  # noqa: E402
 
 N_AROUND, N_ALONG = 16, 600     # bench/creatures.coil's defaults: its vertex layout
@@ -46,6 +61,56 @@ def meridian_map(n):
     return np.stack([r * np.cos(th), r * np.sin(th), z], axis=1)
 
 
+def _log_ratios(P, T, ref):
+    """log((sphere area share) / (ref area share)) per triangle, chord areas."""
+    def area(X):
+        return 0.5 * np.linalg.norm(np.cross(X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]), axis=1)
+    a = area(P)
+    r = ref if ref.ndim == 1 else area(ref)
+    return np.log((a / a.sum()) / (r / r.sum()))
+
+
+def levels_report(Vw, Tw):
+    """Per level of the hierarchy: its area p95 against its own target areas as it ends, and the
+    vertices it keeps per tube ring. The positions of a level are recorded when the next level's
+    insertion begins (embedding._insert is wrapped for this diagnostic only)."""
+    Vn = (Vw - Vw.mean(axis=0)) / float(np.linalg.norm(np.ptp(Vw, axis=0)))
+    seen = []
+    insert = embedding._insert
+
+    def recording(P, Tk, B, Ar, *args, **kw):
+        seen.append((P.copy(), Tk, Ar))
+        return insert(P, Tk, B, Ar, *args, **kw)
+    embedding._insert = recording
+    try:
+        P, _ = embedding.embed(Tw, len(Vn), Vn, (1.0, 0.1), kappa=surface.RELAX_AREA)
+    finally:
+        embedding._insert = insert
+    seen.append((P, Tw, None))
+    print("| level triangles | area p95 vs its targets | vertices per occupied ring (median) | rings occupied |")
+    print("|--:|--:|--:|--:|")
+    for (_, Tk, Ar), (P_end, _, _) in zip(seen[:-1], seen[1:]):
+        if len(Tk) < 64:
+            continue
+        idx = np.unique(Tk)
+        ring = idx[idx < N_ALONG * N_AROUND] // N_AROUND
+        occ = np.bincount(ring, minlength=N_ALONG)
+        p95 = np.percentile(np.abs(_log_ratios(P_end, Tk, Ar)), 95)
+        print(f"| {len(Tk)} | {p95:.2f} | {np.median(occ[occ > 0]):.0f} | {(occ > 0).sum()} |")
+
+
+def where(P, Tw, Vw):
+    """Mean log area ratio over the first, middle and last sixth of the rings; the sphere's share
+    of the 1% triangles with the largest ratio."""
+    lr = _log_ratios(P, Tw, Vw)
+    ring = np.minimum(Tw.min(axis=1) // N_AROUND, N_ALONG - 1)
+    six = ring * 6 // N_ALONG
+    a = 0.5 * np.linalg.norm(np.cross(P[Tw[:, 1]] - P[Tw[:, 0]], P[Tw[:, 2]] - P[Tw[:, 0]]), axis=1)
+    top = np.argsort(-lr)[:max(1, len(lr) // 100)]
+    return (f"mean log ratio by sixth of the tube {' '.join(f'{lr[six == k].mean():+.1f}' for k in range(6))}, "
+            f"the top 1% triangles hold {a[top].sum() / a.sum():.0%} of the sphere")
+
+
 def main():
     V, T = coil()
     tic = time.perf_counter()
@@ -56,6 +121,8 @@ def main():
     Vn = (Vw - Vw.mean(axis=0)) / float(np.linalg.norm(np.ptp(Vw, axis=0)))
     area = 0.5 * np.linalg.norm(np.cross(Vn[Tw[:, 1]] - Vn[Tw[:, 0]], Vn[Tw[:, 2]] - Vn[Tw[:, 0]]), axis=1)
     B, A, _ = membrane.rest_shapes(Vn, Tw, np.sqrt(4 * np.pi / area.sum()))
+    s = core.map_surface(V, T, relax=False)
+    kappa = surface.RELAX_AREA
 
     def row(name, P, extra=""):
         e = membrane._sphere_terms(P, Tw, B, A, 1.0, 0.1, grad=False)[0]
@@ -65,14 +132,21 @@ def main():
 
     print("| map | energy | area p95 | mean angle° | flipped | note |")
     print("|---|--:|--:|--:|--:|---|")
-    row("map_surface", (m.sphere - m.center) / m.radius,
-        f"{secs:.1f} s, relax {m.report['relax']['steps']} steps ({m.report['relax']['stopped']})")
+    row("fold-free start (map_surface, relax=False)", (s.sphere - s.center) / s.radius,
+        f"{s.report['seconds']['sphere']:.1f} s")
+    P = (m.sphere - m.center) / m.radius
+    row("map_surface", P, f"{secs:.1f} s, relax {m.report['relax']['steps']} steps ({m.report['relax']['stopped']})")
     P0 = meridian_map(len(Vw))
     row("meridian (hand-made)", P0)
     tic = time.perf_counter()
-    P1, info, _ = membrane.newton_sphere(P0, Tw, B, A, (1.0, 0.1), reweight=10)
-    row("relaxed from the meridian map", P1,
+    P1, info, _ = membrane.newton_sphere(P0, Tw, B, A, (1.0, 0.1), reweight=10, area=kappa)
+    row("relaxed from the meridian map (area term as map_surface)", P1,
         f"{time.perf_counter() - tic:.1f} s, {info['steps']} steps ({info['stopped']})")
+    print()
+    print("start:      ", where((s.sphere - s.center) / s.radius, Tw, Vw))
+    print("map_surface:", where(P, Tw, Vw))
+    print()
+    levels_report(Vw, Tw)
 
 
 if __name__ == "__main__":

@@ -298,7 +298,14 @@ def _pole_labels(T, south, north):
 # -> 358 / 1.14 / 0.21, coil 5425 / 4.35 / 3.28 -> 5423 / 4.08 / 3.23; start time within noise
 RELAX_AREA = 64.0
 RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
-HIER_WINDOW = 3         # steps over which the hierarchical route's stop averages the decrease
+# steps over which the hierarchical route's stop averages the decrease. spider_fine's old stop
+# ('converged' at 22 steps, area p95 1.64) was a stale preconditioner's plateau: steps 19-22 fell
+# by ~1e-3 each, the refresh at 23-24 by 1e-2 and 2e-2. A window of one refresh period (10) runs
+# past it, but costs +6 steps on the quadruped and the hand creature and runs the coil to its
+# budget, for area p95 0.37 -> 0.36, 0.22 -> 0.21, 3.28 -> 3.10 (loaded machine). With the area
+# term in the start's levels spider_fine keeps falling by 0.4-1% a step (p95 1.31 at 20 steps,
+# 1.18 at 40) and stops on its time budget, not on the window: so the window stays 3
+HIER_WINDOW = 3
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
