@@ -48,6 +48,12 @@ def _take(X, i):
     return np.take(X, i, axis=0)
 
 
+def _run_starts(c):
+    """Where the runs of equal values of the non-empty sorted c start (np.r_ costs ~15 us a call,
+    a tenth of a small colour class's local move)."""
+    return np.flatnonzero(np.concatenate(([True], c[1:] != c[:-1])))
+
+
 def _adjacency(n, T):
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -66,16 +72,19 @@ def _row_min(A, values, empty=np.inf):
 
 def _edge_counts_ok(T, n):
     """Per triangle: True if each of its edges is used by exactly two triangles, once each way."""
-    he = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    key_d = he[:, 0] * n + he[:, 1]
-    key_u = np.minimum(he[:, 0], he[:, 1]) * n + np.maximum(he[:, 0], he[:, 1])
-    _, inv_d, cnt_d = np.unique(key_d, return_inverse=True, return_counts=True)
-    _, inv_u, cnt_u = np.unique(key_u, return_inverse=True, return_counts=True)
-    ok = (cnt_d[inv_d] == 1) & (cnt_u[inv_u] == 2)
+    a, b = T.T.ravel(), T[:, [1, 2, 0]].T.ravel()          # half-edges a -> b
+    key = np.minimum(a, b) * n + np.maximum(a, b)
+    o = np.argsort(key)
+    ks = key[o]
+    run = np.cumsum(np.r_[True, ks[1:] != ks[:-1]]) - 1
+    # two half-edges per edge, one each way (one sort instead of a unique per direction)
+    ok_run = (np.bincount(run) == 2) & (np.bincount(run, (a < b)[o]) == 1)
+    ok = np.empty(key.size, dtype=bool)
+    ok[o] = ok_run[run]
     return ok.reshape(3, -1).all(axis=0)
 
 
-def simplify(T, n, seed=0, V=None, rounds=6):
+def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
     With the 3D vertices V, each vertex goes into its nearest valid neighbour, and short
@@ -85,7 +94,7 @@ def simplify(T, n, seed=0, V=None, rounds=6):
     quadruped, 320 this way), so the coarse levels steered toward another map: start energy
     118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k) from fine to
     coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
-    remaining tetrahedron."""
+    remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k)."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
@@ -97,7 +106,11 @@ def simplify(T, n, seed=0, V=None, rounds=6):
         # link condition per half-edge (v, u): exactly two common neighbours
         common = (A @ A).multiply(A).tocsr()
         Ac = A.tocoo()
-        cnt = np.asarray(common[Ac.row, Ac.col]).ravel()
+        common.sort_indices()
+        if common.nnz == A.nnz and A.has_sorted_indices:   # a subset of A's pattern, as large
+            cnt = common.data        # in A's order
+        else:
+            cnt = np.asarray(common[Ac.row, Ac.col]).ravel()
         ok_he = cnt == 2
         v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
         collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
@@ -154,6 +167,8 @@ def simplify(T, n, seed=0, V=None, rounds=6):
         if not act.any():
             raise EmbeddingError(f"no independent collapse left with {int(alive.sum())} vertices")
         levels.append((vv[act], uu[act], T))
+        if adjacency is not None:
+            adjacency.append(A)
         alive[vv[act]] = False
         T = T2
     return levels, T
@@ -206,9 +221,9 @@ def _centre(P, c, a, b, w, iters=3):
     straight step, so the step is capped exactly before any det reaches 0. Rows sorted by c."""
     if c.size == 0:
         return P
-    start = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
+    start = _run_starts(c)
     verts = c[start]
-    k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
+    k = np.repeat(np.arange(start.size), np.diff(np.append(start, c.size)))
     seg = lambda x: np.add.reduceat(x, start, axis=0)
     N = _cross(_take(P, a), _take(P, b))
     w = w / np.maximum(seg(w)[k], 1e-300)
@@ -384,12 +399,12 @@ def _membrane_move(P, rows, material, iters, gain=None):
     if c.size == 0:
         return P
     C10, C01 = material
-    start = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
+    start = _run_starts(c)
     verts = c[start]
-    k = np.repeat(np.arange(start.size), np.diff(np.r_[start, c.size]))
+    k = np.repeat(np.arange(start.size), np.diff(np.append(start, c.size)))
     # row gathers by np.take and per-vertex sums by a sparse product: ~5x and ~4x faster here
     # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26)
-    S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.r_[start, c.size]),
+    S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.append(start, c.size)),
                       shape=(start.size, c.size))
     seg = lambda x: S @ x
     dot = lambda x, y: np.einsum("ij,ij->i", x, y)
@@ -461,7 +476,7 @@ def _membrane_move(P, rows, material, iters, gain=None):
                 vi = np.flatnonzero(todo)
                 ri = np.flatnonzero(todo[k])
                 kk = k[ri]
-                st = np.r_[0, np.flatnonzero(kk[1:] != kk[:-1]) + 1]
+                st = _run_starts(kk)
             tk = tau[kk]
             nr = 1.0 / np.sqrt(1.0 + tk * tk * dd[kk])
             Jn = (J[ri] + tk * rate[ri]) * nr
@@ -595,7 +610,8 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     ~85 ms): the local moves are the cheapest energy per second here."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
-    levels, T4 = simplify(T, n, seed, V)
+    adjacency = []          # each level's, for its sweeps (built once, by the simplification)
+    levels, T4 = simplify(T, n, seed, V, adjacency=adjacency)
     if progress:
         progress(0.1)    # simplification costs about a tenth of the whole (measured at 12k-99k)
     if V is None:
@@ -635,7 +651,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         # one) does the job for less (cube: 22 -> 4 ms)
         sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
         if sw and len(Tk) >= min_sweep:
-            P = _smooth(P, Tk, B, Ar, _adjacency(n, Tk), np.flatnonzero(alive), material, sw,
+            P = _smooth(P, Tk, B, Ar, adjacency[-1 - i], np.flatnonzero(alive), material, sw,
                         tol=smooth_tol)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if i in chosen and (left is None or left > 0):
