@@ -31,7 +31,7 @@ in the levels' whole-level steps 3.28 -> 3.23 (now on main); 15 or 40 local swee
 the tube is shortened first and the rings are kept): start 1.07, relaxed 0.92 in 11 steps,
 energy 1924. A general rule with that effect is a quadric-error collapse order (Garland & Heckbert
 1997): a ring collapse moves a vertex off the tube's tangent planes, a collapse along the tube
-barely does (branch area-qem, 7ea521c, not on main: coil 1.33, 57 steps; spider 1.28 -> 0.63).
+barely does (branch area-qem, not on main: coil 1.33, 57 steps; spider 1.28 -> 0.63).
 """
 import os
 import sys
