@@ -448,8 +448,32 @@ def sphere_preconditioner(n, T, P):
     return spd_solver(L)
 
 
+# candidate axes for _smooth_frames: 7 points of a Fibonacci spiral on the upper half sphere,
+# generic on purpose (a symmetric mesh, e.g. a cube's corners, can put vertices on every axis and
+# diagonal of the coordinate frame)
+_FRAME_AXES = np.array([[0.2839, 0.2391, 0.9286], [-0.6181, 0.0257, 0.7857], [0.5428, -0.5405, 0.6429],
+                        [-0.0397, 0.8651, 0.5], [-0.5987, -0.717, 0.3571], [0.9681, 0.13, 0.2143],
+                        [-0.8186, 0.5699, 0.0714]])
+_FRAME_AXES /= np.linalg.norm(_FRAME_AXES, axis=1, keepdims=True)
+
+
+def _smooth_frames(P):
+    """Orthonormal tangent frames (n,3,2) that turn smoothly from point to point: u along a x p,
+    v = p x u. They wind once around +-a, so a is the one of _FRAME_AXES farthest from every
+    point; None when each passes within 1e-3 of a point (then _tangent_basis)."""
+    near = np.abs(P @ _FRAME_AXES.T).max(axis=0)         # per axis: |cos| of the nearest point
+    k = int(np.argmin(near))
+    if near[k] > 1 - 5e-7:
+        return None
+    u = _cross(np.broadcast_to(_FRAME_AXES[k], P.shape), P)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = _cross(P, u)
+    return np.stack([u, v], axis=2)
+
+
 def _tangent_basis(P):
-    """Two orthonormal tangent vectors per point of the unit sphere (n,3,2)."""
+    """Two orthonormal tangent vectors per point of the unit sphere (n,3,2); the reference axis
+    switches where |x| = 0.9, so neighbouring frames can differ by a quarter turn."""
     a = np.where(np.abs(P[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
     u = _cross(P, a); u /= np.linalg.norm(u, axis=1, keepdims=True)
     v = _cross(P, u)
@@ -498,8 +522,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
     dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG,
     preconditioned by the factorised graph Laplacian of the start (1/edge-length weights) applied
-    to the step lifted to 3-D (Q' L^-1 Q): the tangent frames of neighbouring vertices differ,
-    so applying L^-1 to the frame coordinates directly (as before) mixed the frames. With
+    to both frame coordinates of the step: the tangent frames turn smoothly between neighbours
+    (_smooth_frames), so L^-1 does not mix them (with frames that jump between neighbours it
+    must act on the step lifted to 3-D, Q' L^-1 Q: three right-hand sides instead of two and two
+    more products, measured 8-15% more time per relaxation step). With
     `reweight` = k > 0 the preconditioner is replaced, once the energy falls by less than 5% a
     step three steps in a row (REWEIGHT_PHASE) while the last step still fell by REWEIGHT_WORTH x
     tol or more, and then every k steps, by the factorised scalar
@@ -572,7 +598,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
         # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
         WJJ = np.where(J < 1, WJJ / 3, WJJ)
-        Q = _tangent_basis(P)                               # (n,3,2)
+        Q = _smooth_frames(P)                               # (n,3,2)
+        smooth = Q is not None
+        if not smooth:
+            Q = _tangent_basis(P)
         Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
         # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
         Qt = (_corners(Q0, T), _corners(Q1, T))
@@ -619,10 +648,13 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             precond = spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
         gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
 
-        lift.data[:] = Q.ravel()
-        drop.data[:] = Q.transpose(0, 2, 1).ravel()
+        if not smooth:
+            lift.data[:] = Q.ravel()
+            drop.data[:] = Q.transpose(0, 2, 1).ravel()
 
-        def lifted(v):     # Q' L^-1 Q v
+        def lifted(v):     # L^-1 per frame coordinate, or Q' L^-1 Q v for frames that jump
+            if smooth:
+                return precond(v.reshape(n, 2)).ravel()
             return drop @ precond((lift @ v).reshape(n, 3)).ravel()
         # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled.
         # At least cg_min (5): a gradient dominated by a few nearly crushed triangles meets the 5%
