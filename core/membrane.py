@@ -523,9 +523,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG,
     preconditioned by the factorised graph Laplacian of the start (1/edge-length weights) applied
     to both frame coordinates of the step: the tangent frames turn smoothly between neighbours
-    (_smooth_frames), so L^-1 does not mix them (with frames that jump between neighbours it
-    must act on the step lifted to 3-D, Q' L^-1 Q: three right-hand sides instead of two and two
-    more products, measured 8-15% more time per relaxation step). With
+    (_smooth_frames), so L^-1 does not mix them. Frames that jump between neighbours need the step
+    lifted to 3-D, Q' L^-1 Q: three right-hand sides instead of two and two more products, 5-16%
+    more time per relaxation step on the creatures and the bunny, for the same number of CG
+    iterations to a given residual (octopus, oblong; bunny 8 instead of 13 to 5% late on). With
     `reweight` = k > 0 the preconditioner is replaced, once the energy falls by less than 5% a
     step three steps in a row (REWEIGHT_PHASE) while the last step still fell by REWEIGHT_WORTH x
     tol or more, and then every k steps, by the factorised scalar

@@ -1,0 +1,66 @@
+"""core.membrane's relaxation on the sphere (newton_sphere): its tangent frames, and both of its
+preconditioner paths (smoothly turning frames, and the 3-D lift where no such frames exist)."""
+import numpy as np
+
+from core import membrane
+from demo_scenes.domains import icosphere_with_faces
+from core.mesh import unique_edges
+
+
+def _frame_turn(Q, e):
+    """Per edge (i, j): how far the 2x2 frame product Q_i' Q_j is from the identity."""
+    M = np.einsum("kai,kaj->kij", Q[e[:, 0]], Q[e[:, 1]])
+    return np.linalg.norm(M - np.eye(2), axis=(1, 2))
+
+
+def test_smooth_frames_are_tangent_orthonormal_and_turn_little_between_neighbours():
+    V, T = icosphere_with_faces(5000)
+    P = V / np.linalg.norm(V, axis=1, keepdims=True)
+    Q = membrane._smooth_frames(P)
+    assert Q is not None
+    u, v = Q[:, :, 0], Q[:, :, 1]
+    for a, b in ((u, u), (v, v)):
+        assert np.allclose((a * b).sum(1), 1, atol=1e-12)
+    for a, b in ((u, v), (u, P), (v, P)):
+        assert np.abs((a * b).sum(1)).max() < 1e-12
+    e = unique_edges(T)
+    # frame products far from the identity (a turn of about 60 degrees or more between neighbours)
+    # mix the step's coordinates in the preconditioner: with the smooth frames only next to the two
+    # winding points +-a, with the switching frames (_tangent_basis) on a whole ring of edges
+    # (measured 24 and 124 of 7680 edges)
+    jumps = lambda Q: int((_frame_turn(Q, e) > 1.0).sum())
+    assert jumps(Q) <= 40
+    assert jumps(membrane._tangent_basis(P)) >= 3 * jumps(Q)
+
+
+def test_smooth_frames_decline_points_on_every_axis():
+    P = np.concatenate([membrane._FRAME_AXES, -membrane._FRAME_AXES])
+    assert membrane._smooth_frames(P) is None
+
+
+def _relax_ellipsoid():
+    V, T = icosphere_with_faces(1000)
+    P = V / np.linalg.norm(V, axis=1, keepdims=True)
+    E = P * np.array([2.5, 1.0, 0.6])
+    A3 = 0.5 * np.linalg.norm(np.cross(E[T[:, 1]] - E[T[:, 0]], E[T[:, 2]] - E[T[:, 0]]), axis=1)
+    B, A, _ = membrane.rest_shapes(E, T, np.sqrt(4 * np.pi / A3.sum()))
+    hist = []
+    Q, info, J = membrane.newton_sphere(P, T, B, A, max_steps=25, tol=1e-6, time_budget=60,
+                                        reweight=10, area=64.0, history=hist)
+    assert (J > 0).all()
+    det = np.einsum("ij,ij->i", Q[T[:, 0]], np.cross(Q[T[:, 1]], Q[T[:, 2]]))
+    assert (det > 0).all(), f"{int((det <= 0).sum())} triangles folded"
+    es = [e for _, e in hist]
+    assert all(b <= a for a, b in zip(es, es[1:]))
+    assert info["energy"] < 0.8 * info["energy_start"], info
+    return info["energy"]
+
+
+def test_relaxation_is_fold_free_and_lowers_the_energy_on_either_path(monkeypatch):
+    """A sphere map of an ellipsoid (rest shapes of the stretched mesh, start = the round sphere):
+    every accepted step keeps all triangles outward and lowers the energy, with the smooth
+    frames and with the 3-D lift (no smooth frames), and both reach about the same energy."""
+    e_smooth = _relax_ellipsoid()
+    monkeypatch.setattr(membrane, "_smooth_frames", lambda P: None)
+    e_lift = _relax_ellipsoid()
+    assert abs(e_smooth - e_lift) < 0.05 * e_lift, (e_smooth, e_lift)
