@@ -5,6 +5,9 @@
     .venv/bin/python bench/start.py --quick    # rows up to 15k triangles
     .venv/bin/python bench/start.py --start-only [--only octopus_fine oblong]
                                                # core.embedding.embed alone, see start_only()
+    .venv/bin/python bench/start.py --to-energy [--ref bench/out/start_energy.json] [--only ...]
+                                               # start + relaxation to a reference energy, on the
+                                               # CPU clock, see to_energy()
 
 Each row runs in its own subprocess with a timeout (run it on a quiet machine: the times are
 wall-clock). Columns: which path made the map
@@ -74,27 +77,52 @@ def run_one(path):
             "floor": floor}
 
 
-def start_only(path, repeats):
-    """The fold-free start alone, on the mesh map_surface would map (checked, normalised as it
-    does): embed's wall and CPU seconds (best of `repeats`), its relaxation energy at hand-off
-    (membrane._sphere_terms with the mesh's rest shapes scaled to the unit sphere, as the
-    relaxation sees it), then the relaxation from it as map_surface runs it (newton_sphere with
-    its defaults): steps, seconds, why it stopped, energy and p95 |log area ratio|."""
-    from core import embedding, membrane, quality
+MATERIAL = (1.0, 0.1)       # map_surface's default
+
+
+def _unit_mesh(path):
+    """The mesh map_surface would map (checked, normalised as it does) and its rest shapes scaled
+    to the unit sphere, as the relaxation sees them."""
+    from core import membrane
     from core.mesh import check_closed_genus0
     V, T = load(path)
     V, T, _ = check_closed_genus0(V, T)
     V = (V - V.mean(axis=0)) / float(np.linalg.norm(np.ptp(V, axis=0)))
+    area = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area.sum()))
+    return V, T, B, Ar
+
+
+def _relax_options(**over):
+    """newton_sphere's options as map_surface uses them on the hierarchical route."""
+    from core import surface
+    opts = dict(reweight=surface.RELAX_REWEIGHT, window=surface.HIER_WINDOW,
+                area=surface.RELAX_AREA * MATERIAL[0])
+    opts.update(over)
+    return opts
+
+
+def _embed_kappa():
+    from core import surface
+    return surface.RELAX_AREA * MATERIAL[0]
+
+
+def start_only(path, repeats):
+    """The fold-free start alone, on the mesh map_surface would map: embed's wall and CPU seconds
+    (best of `repeats`, with map_surface's area weight), its relaxation energy at hand-off
+    (membrane._sphere_terms, with the area term), then the relaxation from it as map_surface
+    runs it: steps, seconds, why it stopped, energy and p95 |log area ratio|."""
+    from core import embedding, membrane, quality
+    V, T, B, Ar = _unit_mesh(path)
     wall = cpu = np.inf
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
-        P, info = embedding.embed(T, len(V), V)
+        P, info = embedding.embed(T, len(V), V, MATERIAL, kappa=_embed_kappa())
         wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
-    area = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
-    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area.sum()))
-    e0 = membrane._sphere_terms(P, T, B, Ar, 1.0, 0.1, grad=False)[0]
+    opts = _relax_options()
+    e0 = membrane._sphere_terms(P, T, B, Ar, *MATERIAL, grad=False, kappa=opts["area"])[0]
     t = time.perf_counter()
-    Q, ri, _ = membrane.newton_sphere(P, T, B, Ar, (1.0, 0.1))
+    Q, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, **opts)
     relax = time.perf_counter() - t
     q = quality.sphere_quality(V, T, Q, np.zeros(3), 1.0, quality.rest_measures(V, T))
     return {"mesh": os.path.basename(path), "triangles": int(len(T)), "start": wall, "start_cpu": cpu,
@@ -102,6 +130,89 @@ def start_only(path, repeats):
             "energy": e0, "relax": relax, "relax_steps": ri["steps"], "stopped": ri["stopped"],
             "energy_relaxed": ri["energy"], "p95": q["area_distortion_p95"],
             "floor": laplacian_floor(V, T)}
+
+
+class _Reached(Exception):
+    pass
+
+
+def to_energy(path, ref=None, budget=120.0):
+    """Start + relaxation to a reference energy, on the CPU clock (process time: on a loaded
+    machine wall time and map_surface's wall-clock budget vary by 30%+). The relaxation's own
+    stop is no fair judge of a start: from starts 1e-9 apart it stopped 'converged' after 28 and
+    after 68 steps at energies 297 and 227 (25k octopus), so two runs of one start differ as
+    much as two starts. Without a reference energy (`ref` None) the row runs the relaxation as
+    map_surface does, and its final energy becomes the reference. Then, from the same start, the
+    relaxation without its convergence stop runs until its energy is at most the reference
+    (+1e-4 relative, or `budget` CPU seconds): steps and CPU seconds to get there, start
+    included, are the figures to compare between two versions of the start."""
+    from core import embedding, membrane
+    V, T, B, Ar = _unit_mesh(path)
+    c = time.process_time()
+    P, info = embedding.embed(T, len(V), V, MATERIAL, kappa=_embed_kappa())
+    start_cpu = time.process_time() - c
+    out = {"mesh": os.path.basename(path), "triangles": int(len(T)), "start_cpu": start_cpu,
+           "relaxed_levels": info["relaxed_levels"], "folded": info["folded"]}
+    if ref is None:
+        _, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, **_relax_options())
+        ref = ri["energy"]
+        out.update(ref_steps=ri["steps"], ref_stopped=ri["stopped"])
+    out["ref"] = ref
+    hist, c = [], time.process_time()
+    cpu = []
+
+    def step(_):
+        cpu.append(time.process_time() - c)
+        if hist[-1][1] <= ref * (1 + 1e-4):
+            raise _Reached
+    try:
+        membrane.newton_sphere(P, T, B, Ar, MATERIAL, **_relax_options(
+            tol=0.0, time_budget=1e9, max_steps=10 ** 6, history=hist, progress=step))
+        reached = False
+    except _Reached:
+        reached = True
+    reached = reached or (bool(hist) and hist[-1][1] <= ref * (1 + 1e-4))
+    out.update(reached=reached, steps=len(hist), energy=hist[-1][1] if hist else None,
+               relax_cpu=cpu[-1] if cpu else 0.0, total_cpu=start_cpu + (cpu[-1] if cpu else 0.0))
+    return out
+
+
+def main_to_energy(a, env):
+    refs = {}
+    if a.ref:
+        with open(a.ref) as fh:
+            refs = {r["mesh"]: r["ref"] for r in json.load(fh)}
+    hdr = ("| mesh | F | start CPU s | relaxed levels | reference energy | steps to it | relax CPU s | "
+           "start + relax CPU s |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    print(lines[0]); print(lines[1])
+    rows_out = []
+    for p in rows(False):
+        name = os.path.basename(p)
+        if not p.endswith(".npz") or (a.only and not any(k in name for k in a.only)):
+            continue
+        if a.ref and name not in refs:
+            continue
+        arg = ["--ref-energy", repr(refs[name])] if a.ref else []
+        out = subprocess.run([sys.executable, __file__, "--one-energy", p] + arg, capture_output=True,
+                             text=True, timeout=TIMEOUT, env=env, cwd=ROOT)
+        try:
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            rows_out.append(r)
+            line = (f"| {r['mesh']} | {r['triangles']} | {r['start_cpu']:.2f} | {r['relaxed_levels']} | "
+                    f"{r['ref']:.3f}{'' if a.ref else ' (' + r['ref_stopped'] + ')'} | "
+                    f"{r['steps'] if r['reached'] else 'not reached: ' + format(r['energy'], '.3f')} | "
+                    f"{r['relax_cpu']:.2f} | {r['total_cpu']:.2f} |")
+        except Exception:
+            line = f"| {name} | | error: {out.stderr.strip()[-160:]} |" + " |" * (hdr.count("|") - 4)
+        lines.append(line)
+        print(line, flush=True)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, "start_energy.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    if not a.ref:
+        with open(os.path.join(OUT, "start_energy.json"), "w") as fh:
+            json.dump(rows_out, fh, indent=1)
 
 
 def main_start_only(a, env):
@@ -137,9 +248,17 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--one-start", help=argparse.SUPPRESS)
+    ap.add_argument("--to-energy", action="store_true",
+                    help="start + relaxation to a reference energy on the CPU clock")
+    ap.add_argument("--ref", help="reference energies (a start_energy.json of an earlier --to-energy)")
+    ap.add_argument("--one-energy", help=argparse.SUPPRESS)
+    ap.add_argument("--ref-energy", type=float, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.one_start:
         print(json.dumps(start_only(a.one_start, a.repeats)))
+        return
+    if a.one_energy:
+        print(json.dumps(to_energy(a.one_energy, a.ref_energy)))
         return
     if a.one:
         try:
@@ -150,6 +269,8 @@ def main():
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     if a.start_only:
         return main_start_only(a, env)
+    if a.to_energy:
+        return main_to_energy(a, env)
     hdr = ("| mesh | F | path | chart folded/crushed | check | dissection+shell | sphere | relax | total "
            "| floor (LU+solve) | total / (30 floor + 1 s) | flips | degenerate | coverage | p95 area | "
            "mean angle | relax it | levels | uv flipped |")
