@@ -84,15 +84,56 @@ def _edge_counts_ok(T, n):
     return ok.reshape(3, -1).all(axis=0)
 
 
+_QI, _QJ = np.triu_indices(4)          # the 10 entries of a symmetric 4x4 quadric
+
+
+def _quadrics(V, T, n):
+    """Per vertex the quadric sum_t area_t p_t p_t' of the planes p_t = [normal, -normal.x0] of
+    its triangles (Garland & Heckbert 1997), as its 10 upper entries (n, 10)."""
+    nrm = _cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    a2 = np.linalg.norm(nrm, axis=1)
+    unit = nrm / np.maximum(a2, 1e-300)[:, None]
+    p = np.concatenate([unit, -np.einsum("ij,ij->i", unit, V[T[:, 0]])[:, None]], axis=1)
+    K = (0.5 * a2)[:, None] * p[:, _QI] * p[:, _QJ]
+    idx = T.T.ravel()
+    return np.stack([np.bincount(idx, np.tile(K[:, c], 3), minlength=n) for c in range(10)], axis=1)
+
+
+def _monomials(V):
+    """Per vertex x = [V, 1]: the products x_i x_j (i <= j, doubled off the diagonal), so that
+    x' Q x is a row-wise dot product with the 10 upper entries of Q."""
+    X = np.concatenate([V, np.ones((len(V), 1))], axis=1)
+    return X[:, _QI] * X[:, _QJ] * np.where(_QI == _QJ, 1.0, 2.0)
+
+
+_DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
+
+
+def _collapse_cost(Q, M, V, v, u):
+    """Per half-edge v -> u: the area-weighted RMS distance of u from the planes v and u stand
+    for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before)."""
+    Qs = Q[v] + Q[u]
+    err = np.einsum("ij,ij->i", Qs, M[u])
+    area = np.maximum(Qs[:, _DIAG3].sum(axis=1), 1e-300)
+    return np.sqrt(np.maximum(err, 0) / area) + 1e-3 * np.linalg.norm(V[v] - V[u], axis=1)
+
+
 def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
-    With the 3D vertices V, each vertex goes into its nearest valid neighbour, and short
-    collapses go first among vertices of equal degree: the coarse levels then stay close to the
-    surface. Collapsing into the lowest-degree neighbour instead (topology only) made coarse
-    triangles that fold in the converged map (793 of 9350 one level up on a 12.4k-triangle
-    quadruped, 320 this way), so the coarse levels steered toward another map: start energy
-    118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k) from fine to
+    With the 3D vertices V, each vertex goes into the valid neighbour of least quadric error
+    (Garland & Heckbert 1997: the area-weighted RMS distance of the neighbour from the planes of
+    the triangles the two vertices stand for; ties by edge length), and cheap collapses go first
+    among vertices of equal degree: the coarse levels then keep the surface's shape. The nearest
+    neighbour instead (the shortest edge) decimates a thin tube around before along (coil: 1
+    vertex per ring left at 1584 triangles), the coarse levels are a zig-zag strip, and their
+    embedding is a far worse basin (measured with the relaxation's area term in the levels,
+    final area p95 / relaxation steps, nearest -> quadric: coil 3.23 / 42 -> 1.23 / 43,
+    quadruped 0.38 / 45 -> 0.32 / 14, hand creature 0.21 / 59 -> 0.21 / 17, octopus 0.53 / 51
+    (time budget) -> 0.40 / 13). Collapsing into the lowest-degree neighbour instead (topology
+    only) made coarse triangles that fold in the converged map (793 of 9350 one level up on a
+    12.4k-triangle quadruped, 320 this way), so the coarse levels steered toward another map:
+    start energy 118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k) from fine to
     coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
     remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k)."""
     rng = np.random.default_rng(seed)
@@ -100,6 +141,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
     levels = []
     alive = np.zeros(n, dtype=bool); alive[np.unique(T)] = True
     jitter = rng.random(n)
+    Q = None if V is None else _quadrics(V, T, n)
+    M = None if V is None else _monomials(V)
     while alive.sum() > 4:
         A = _adjacency(n, T)
         deg = np.asarray(A.sum(axis=1)).ravel()
@@ -121,10 +164,10 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
         # levels on a 25k-triangle octopus, 3 rounds with shortest-first priorities: 48)
         if V is None:
             prio = np.where(collapsible, deg + jitter, np.inf)
-        else:   # degree first (keeps the levels' valences even), then the shortest collapse
-            he_len = np.linalg.norm(V[v_he] - V[u_he], axis=1)
-            short = np.full(n, np.inf); np.minimum.at(short, v_he, he_len)
-            rel = np.minimum(short / max(np.median(he_len), 1e-300), 3.0)
+        else:   # degree first (keeps the levels' valences even), then the cheapest collapse
+            cost = _collapse_cost(Q, M, V, v_he, u_he)
+            short = np.full(n, np.inf); np.minimum.at(short, v_he, cost)
+            rel = np.minimum(short / max(np.median(cost), 1e-300), 3.0)
             prio = np.where(collapsible, deg + rel + 1e-3 * jitter, np.inf)
         chosen = np.zeros(n, dtype=bool)
         blocked = ~collapsible
@@ -139,10 +182,10 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
         if chosen.sum() > room:
             keep = np.flatnonzero(chosen)[np.argsort(prio[chosen], kind="stable")[:room]]
             chosen[:] = False; chosen[keep] = True
-        # target u: the nearest valid neighbour (without V: the one of lowest degree)
+        # target u: the cheapest valid neighbour (without V: the one of lowest degree)
         sel = chosen[v_he]
         vv, uu = v_he[sel], u_he[sel]
-        o = np.lexsort((deg[uu] + jitter[uu] if V is None else he_len[sel], vv))
+        o = np.lexsort((deg[uu] + jitter[uu] if V is None else cost[sel], vv))
         vv, uu = vv[o], uu[o]
         first = np.r_[True, vv[1:] != vv[:-1]]
         vv, uu = vv[first], uu[first]
@@ -170,6 +213,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
         if adjacency is not None:
             adjacency.append(A)
         alive[vv[act]] = False
+        if Q is not None:      # u now stands for v's triangles too
+            np.add.at(Q, uu[act], Q[vv[act]])
         T = T2
     return levels, T
 
