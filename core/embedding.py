@@ -66,7 +66,7 @@ def _row_min(A, values, empty=np.inf):
     out = np.full(A.shape[0], empty)
     nz = np.diff(A.indptr) > 0
     if nz.any():
-        out[nz] = np.minimum.reduceat(values[A.indices], A.indptr[:-1][nz])
+        out[nz] = np.minimum.reduceat(np.take(values, A.indices), A.indptr[:-1][nz])
     return out
 
 
@@ -112,10 +112,10 @@ _DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
 def _collapse_cost(Q, M, V, v, u):
     """Per half-edge v -> u: the area-weighted RMS distance of u from the planes v and u stand
     for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before)."""
-    Qs = Q[v] + Q[u]
-    err = np.einsum("ij,ij->i", Qs, M[u])
+    Qs = _take(Q, v) + _take(Q, u)
+    err = np.einsum("ij,ij->i", Qs, _take(M, u))
     area = np.maximum(Qs[:, _DIAG3].sum(axis=1), 1e-300)
-    return np.sqrt(np.maximum(err, 0) / area) + 1e-3 * np.linalg.norm(V[v] - V[u], axis=1)
+    return np.sqrt(np.maximum(err, 0) / area) + 1e-3 * np.linalg.norm(_take(V, v) - _take(V, u), axis=1)
 
 
 def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
@@ -166,7 +166,10 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
             prio = np.where(collapsible, deg + jitter, np.inf)
         else:   # degree first (keeps the levels' valences even), then the cheapest collapse
             cost = _collapse_cost(Q, M, V, v_he, u_he)
-            short = np.full(n, np.inf); np.minimum.at(short, v_he, cost)
+            short = np.full(n, np.inf)     # v_he is sorted (A's row order): runs, not ufunc.at
+            if v_he.size:
+                st = _run_starts(v_he)
+                short[v_he[st]] = np.minimum.reduceat(cost, st)
             rel = np.minimum(short / max(np.median(cost), 1e-300), 3.0)
             prio = np.where(collapsible, deg + rel + 1e-3 * jitter, np.inf)
         chosen = np.zeros(n, dtype=bool)
