@@ -655,7 +655,15 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     energy 22800 and its start ended at 3290: the small levels matter on a helix. Fewer sweeps
     on the fine levels cost more in the relaxation than they save (25k octopus without them:
     start 0.76 instead of 1.46 s, but energy 158 instead of 144 after 40 relaxation steps of
-    ~85 ms): the local moves are the cheapest energy per second here."""
+    ~85 ms): the local moves are the cheapest energy per second here.
+    With the quadric collapses, CPU seconds of start + relaxation (map_surface's) until the energy
+    of these defaults' final map (bench/start.py --to-energy, loaded machine), hand creature /
+    quadruped / octopus / coil: these defaults 0.67 / 1.03 / 1.91 / 3.29; 1 sweep below 30% of the
+    triangles 0.62 / 0.98 / 1.88 / 3.62, none 0.61 / 1.28 / 2.34 / 4.28; relax_share 0.05 0.88 /
+    1.01 / 2.02 / 3.43, 0.2 0.71 / 1.09 / 1.97 / 3.99; grow 8 0.61 / 1.12 / 2.09 / 3.64; the
+    relaxation's area term in the local moves too 11.3 (not reached) / 1.48 / 3.06 / 4.91; 99k
+    octopus with the large level's steps capped at 30: 9.17 instead of 9.24. A cheaper start is
+    paid back in relaxation steps."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     adjacency = []          # each level's, for its sweeps (built once, by the simplification)
