@@ -11,7 +11,8 @@ with the core of `git archive REV`, on the same inputs, so only the relaxation d
 CPU seconds (time.process_time, also for the time budget and `history`): the machine may be
 shared. Per row: steps and stop, final energy, CPU seconds, p95 |log area ratio| and mean angle
 distortion against the rest shapes, folded triangles; the CPU seconds each needs to reach the
-reference's final energy; the energy at 25/50/75/100% of the reference's CPU seconds (the energy
+reference's final energy (a run that stops above it is rerun past its stop, for up to twice the
+reference's CPU seconds); the energy at 25/50/75/100% of the reference's CPU seconds (the energy
 against CPU curve). Prints one markdown table and writes bench/out/relax.md.
 """
 import argparse
@@ -59,6 +60,7 @@ import numpy as np
 from core import membrane
 z = np.load(IN + ".npz")
 kw = json.load(open(IN + ".json"))
+kw.update(EXTRA)
 P, T, B, A = z["P"], z["T"], z["B"], z["A"]
 hist = []
 t0 = time.process_time()
@@ -91,8 +93,10 @@ def _py(code, **subs):
     return out.stdout
 
 
-def replay(core_root, inp):
-    return json.loads(_py(REPLAY, CORE=core_root, IN=inp).strip().splitlines()[-1])
+def replay(core_root, inp, **options):
+    """newton_sphere's run (dict) on the kept inputs with the core at core_root; `options`
+    override the kept keyword arguments."""
+    return json.loads(_py(REPLAY.replace("EXTRA", repr(options)), CORE=core_root, IN=inp).strip().splitlines()[-1])
 
 
 def reach(hist, energy):
@@ -132,9 +136,14 @@ def main():
         _py(CAPTURE, ROOT=ROOT, OUT=inp, KIND=kind, ARG=os.path.join(ROOT, arg))
         runs = [(name, replay(path, inp)) for name, path in cores]
         ref = runs[0][1]
-        for name, r in runs:
+        for i, (name, r) in enumerate(runs):
+            # a run that stops above the reference's energy is run again past its stop (a window
+            # no run fills: the same iterates, no convergence stop) for up to twice the
+            # reference's CPU seconds, for the reach column
+            go_on = r if i == 0 or r["energy"] <= ref["energy"] else \
+                replay(cores[i][1], inp, window=10 ** 9, time_budget=2 * ref["cpu"] + 0.5)
             row = (f"| {label} | {name} | {r['steps']} ({r['stop']}) | {r['energy']:.4g} | {r['cpu']:.2f} | "
-                   f"{reach(r['history'], ref['energy'])} | {curve(r['history'], ref['cpu'])} | "
+                   f"{reach(go_on['history'], ref['energy'])} | {curve(r['history'], ref['cpu'])} | "
                    f"{r['p95']:.3f} | {r['angle']:.2f} | {r['folded']} |")
             lines.append(row)
             print(row, flush=True)
