@@ -24,7 +24,6 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import numpy as np  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out")
 ROWS = [("hand_creature", "npz", "bench/out/creatures/hand_creature.npz"),
