@@ -16,7 +16,7 @@ from .mesh_data import MapError, MeshArrays, pole_vertices
 ROOT_PACKAGE = __name__.rsplit(".", 2)[0]     # "bl_ext.<repo>.domain_mapper" when installed
 
 DEFAULT_OPTIONS = {"axis": "AUTO", "pole_source": "AUTO", "pole_group": "", "cap_layers": 3,
-                   "area_ratio": 1.0, "relax": True, "interior": False, "tet_edge_length": 0.05,
+                   "area_ratio": 1.0, "relax": True, "relax_time": 0.0, "interior": False, "tet_edge_length": 0.05,
                    "time_budget": 120.0}
 
 _MEMORY = {}          # cache key -> result dict (this session)
@@ -29,6 +29,7 @@ def normalize_options(options=None):
     o["cap_layers"] = int(o["cap_layers"])
     o["area_ratio"] = float(o["area_ratio"])
     o["relax"] = bool(o["relax"])
+    o["relax_time"] = max(float(o["relax_time"]), 0.0)
     o["interior"] = bool(o["interior"])
     o["tet_edge_length"] = float(o["tet_edge_length"])
     o["time_budget"] = float(o["time_budget"])
@@ -39,7 +40,9 @@ def core_surface_options(obj, options, arrays):
     o = normalize_options(options)
     axis = None if o["axis"] == "AUTO" else o["axis"].lower()
     return {"axis": axis, "poles": pole_vertices(obj, o, arrays), "cap_layers": o["cap_layers"],
-            "area_ratio": o["area_ratio"], "relax": o["relax"]}
+            "area_ratio": o["area_ratio"], "relax": o["relax"],
+            # 0: automatic (core.map_surface's default budget, which follows the time rule)
+            "relax_time": o["relax_time"] or None}
 
 
 def job_args(obj, options, arrays=None, surface=None):

@@ -75,6 +75,8 @@ class DMAP_PT_panel(bpy.types.Panel):
         col.prop(s, "cap_layers")
         col.prop(s, "area_ratio")
         col.prop(s, "relax")
+        if s.relax:
+            col.prop(s, "relax_time")
         row = col.row(align=True)
         row.enabled = worker.has_pytetwild()
         row.prop(s, "interior")

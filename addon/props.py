@@ -30,6 +30,11 @@ def map_option_props():
                                     description="Sphere area / surface area (lambda; the radius follows 4 pi r^2 = lambda A)"),
         "relax": BoolProperty(name="Relax on Sphere", default=True,
                               description="Relax the map on the sphere to cut distortion (keeps zero flips)"),
+        "relax_time": FloatProperty(name="Relax Time", default=0.0, min=0.0, max=600.0,
+                                    subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE',
+                                    description="Seconds the relaxation may take (0 = automatic: it stops "
+                                                "once the area distortion is low and the map's time budget is "
+                                                "used, or when it converges). More time lowers the distortion"),
         "interior": BoolProperty(name="Interior (Ball)", default=False,
                                  description="Also map the enclosed solid onto the ball (tetrahedra; "
                                              "needed for path planning and carrying objects)"),
@@ -70,7 +75,7 @@ def morph_props():
 
 
 def options_from(src):
-    keys = ("axis", "pole_source", "pole_group", "cap_layers", "area_ratio", "relax", "interior",
+    keys = ("axis", "pole_source", "pole_group", "cap_layers", "area_ratio", "relax", "relax_time", "interior",
             "tet_edge_length", "time_budget")
     return {k: getattr(src, k) for k in keys}
 

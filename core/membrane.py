@@ -516,7 +516,7 @@ REWEIGHT_WORTH = 3.0
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3, area=0.0):
+                  window=3, area=0.0, soft_budget=None, good_enough=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -542,7 +542,12 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     |log area| ~1, a crushed fold-free start ~100); or after max_steps. Returns (P, info, J)
     with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
     (the step whose preconditioner was the first reweighted one, or None)). `history`
-    (a list) collects (seconds, energy) per step."""
+    (a list) collects (seconds, energy) per step.
+
+    `soft_budget(factor)` (seconds, a function of the preconditioner's factorisation time) with
+    `good_enough(P)`: past the
+    soft budget the relaxation also stops ('soft budget') at the first step whose map is good
+    enough; a map that is not keeps going up to `time_budget`."""
     C10, C01 = material
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
@@ -555,11 +560,16 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
                 time_budget=time_budget)
     if not np.isfinite(e):
         return P, info, J
+    t_f = time.perf_counter()
     if precond is None:
         precond = sphere_preconditioner(n, T, P)
+    setup = time.perf_counter() - t0
+    factor = time.perf_counter() - t_f   # ~ issue 8's floor: one factorisation of the Laplacian
     if time_budget is None:
-        time_budget = 30.0 * (time.perf_counter() - t0) + 3.0
+        time_budget = 30.0 * setup + 3.0
+    soft = soft_budget(factor) if soft_budget is not None and good_enough is not None else np.inf
     info["time_budget"] = time_budget
+    info["soft_budget"] = None if soft == np.inf else float(soft)
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = Dm.T @ (B @ B.transpose(0, 2, 1)) @ Dm                 # (m,3,3); einsum: 2.6x the time
     assemble = ElementAssembly(T, n, 2)
@@ -696,6 +706,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             break
         if used > time_budget:
             stopped = "time budget"
+            break
+        if used > soft and good_enough(P):
+            stopped = "soft budget"
             break
     info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,
                 reweighted_from=reweight_at)

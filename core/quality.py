@@ -53,6 +53,21 @@ def rest_measures(V, T):
     return _angles(V, T), _areas(V, T)
 
 
+def log_area_ratios(area, rest_area):
+    """|log area ratio| per triangle with a positive rest area, both area sets normalised to
+    their sums (the area distortion of sphere_quality); non-finite ones (zero image area) dropped."""
+    ok = rest_area > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lr = np.abs(np.log((area / area.sum()) / (rest_area / rest_area.sum())))[ok]
+    return lr[np.isfinite(lr)]
+
+
+def area_p95(P, T, rest_area):
+    """95th percentile of |log area ratio| of the chord triangles of P against rest_area."""
+    lr = log_area_ratios(_areas(P, T), rest_area)
+    return float(np.percentile(lr, 95)) if lr.size else 0.0
+
+
 def sphere_quality(V, T, P, center, radius, rest=None):
     """Report dict for the sphere image P of mesh (V, T); rest = rest_measures(V, T) if known."""
     # a chord plane through the centre (det ~ 0) is as bad as a flip: its solid angle is undefined
@@ -67,9 +82,7 @@ def sphere_quality(V, T, P, center, radius, rest=None):
     a1 = _angles(P, T)
     ok = A0 > 0
     dang = np.degrees(np.abs(a1 - a0))[ok]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lr = np.abs(np.log((area / area.sum()) / (A0 / A0.sum())))[ok]
-    lr = lr[np.isfinite(lr)]
+    lr = log_area_ratios(area, A0)
     return {
         "flipped": flipped,
         "degenerate": degenerate,

@@ -306,6 +306,20 @@ RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
 # term in the start's levels spider_fine keeps falling by 0.4-1% a step (p95 1.31 at 20 steps,
 # 1.18 at 40) and stops on its time budget, not on the window: so the window stays 3
 HIER_WINDOW = 3
+# The default relaxation budget follows issue 8's time rule: once the whole map has used
+# SOFT_FLOORS factorisations of the mesh Laplacian (the relaxation's preconditioner, ~ the rule's
+# floor) plus SOFT_SLACK seconds, the relaxation stops at the first step whose area distortion
+# (p95 |log area ratio|) is at most GOOD_AREA_P95; a map still worse than that keeps relaxing to
+# the hard budget (newton_sphere: 30 set-ups + 3 s of relaxation alone). Measured (loaded machine,
+# relaxation to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
+# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; octopus 9 vs 11 steps, p95 0.42 both;
+# quadruped and the hand creature converge within it; the coil at its soft budget is at p95 1.84
+# and keeps going (43 steps, 1.37)
+# The preconditioner's build (edges, weights, cholespy factorisation) measured 1.2-1.9 times the
+# rule's floor (one splu + solve): bunny 1.19, hand creature 1.44, octopus 1.63, spider 1.72,
+# spider_fine 1.91, so 16 of them stand for the rule's 30 floors
+SOFT_FLOORS, SOFT_SLACK = 16.0, 1.0
+GOOD_AREA_P95 = 1.0
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -315,9 +329,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
-    relax_time: seconds the relaxation on the sphere may take (None: scaled by the time of one
-    factorisation of the mesh Laplacian, see membrane.newton_sphere); it stops earlier once the
-    energy stops decreasing. report['relax'] says why it stopped.
+    relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
+    stops decreasing. None: the budget follows the time rule of issue 8 (SOFT_FLOORS, SOFT_SLACK:
+    past it the relaxation stops as soon as the area distortion p95 is at most GOOD_AREA_P95), at
+    most 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
+    report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
     hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), 0 on the paper route;
@@ -361,9 +377,15 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         window = HIER_WINDOW if start["route"] == "hierarchical" else 1
         if start["route"] != "hierarchical" and relax_area is None:
             kappa = 0.0
+        spent = time.perf_counter() - t_start
+        soft, good = None, None
+        if relax_time is None:     # an explicit relax_time is the user's: no early stop
+            soft = lambda factor: SOFT_FLOORS * factor + SOFT_SLACK - spent
+            good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
                                                   reweight=RELAX_REWEIGHT, window=window,
                                                   area=kappa * material[0],
+                                                  soft_budget=soft, good_enough=good,
                                                   progress=lambda f: prog("relaxing on the sphere", f))
         secs["relax"] = time.perf_counter() - tic
 

@@ -378,11 +378,23 @@ def test_panel_and_report_hints():
     rows = panel._report_rows({"surface": {"flipped": 0, "coverage": 1.0}, "seconds": 1.0})
     assert not any(h for _, _, h in rows)
     s = bpy.context.scene.dmap
-    assert s.cap_layers == 3 and s.axis == "AUTO" and s.relax
+    assert s.cap_layers == 3 and s.axis == "AUTO" and s.relax and s.relax_time == 0.0
     for op in ("map_domain", "plan_path", "animate_morph", "morph_to_target", "export_atlas"):
         cls = getattr(bpy.types, "DMAP_OT_" + op)
         assert cls.bl_options == {'REGISTER', 'UNDO'} and cls.__doc__
         assert not getattr(bpy.ops.dmap, op).poll()   # nothing selected in the empty scene
+
+
+def test_relax_time_reaches_the_core_and_zero_means_automatic():
+    obj = ico(subdivisions=2)
+    arrays = None      # automatic poles: the options need no mesh arrays
+    auto = DM.addon.api.core_surface_options(obj, {"relax_time": 0.0}, arrays)
+    assert auto["relax_time"] is None
+    given = DM.addon.api.core_surface_options(obj, {"relax_time": 2.5}, arrays)
+    assert given["relax_time"] == 2.5
+    assert bpy.ops.dmap.map_domain(cap_layers=2, relax_time=2.5) == {'FINISHED'}
+    assert obj.data.shape_keys.key_blocks.get("DM Sphere") is not None
+    assert json.loads(obj["dm_options"])["relax_time"] == 2.5
 
 
 def test_mapping_survives_save_and_reload(tmp_path):

@@ -2,7 +2,7 @@
 preconditioner paths (smoothly turning frames, and the 3-D lift where no such frames exist)."""
 import numpy as np
 
-from core import membrane
+from core import membrane, quality
 from demo_scenes.domains import icosphere_with_faces
 from core.mesh import unique_edges
 
@@ -64,3 +64,52 @@ def test_relaxation_is_fold_free_and_lowers_the_energy_on_either_path(monkeypatc
     monkeypatch.setattr(membrane, "_smooth_frames", lambda P: None)
     e_lift = _relax_ellipsoid()
     assert abs(e_smooth - e_lift) < 0.05 * e_lift, (e_smooth, e_lift)
+
+
+def _ellipsoid_problem():
+    V, T = icosphere_with_faces(1000)
+    P = V / np.linalg.norm(V, axis=1, keepdims=True)
+    E = P * np.array([2.5, 1.0, 0.6])
+    A3 = 0.5 * np.linalg.norm(np.cross(E[T[:, 1]] - E[T[:, 0]], E[T[:, 2]] - E[T[:, 0]]), axis=1)
+    B, A, _ = membrane.rest_shapes(E, T, np.sqrt(4 * np.pi / A3.sum()))
+    return P, T, B, A
+
+
+def test_soft_budget_stops_only_on_a_good_enough_map():
+    """Past the soft budget the relaxation stops at the first step whose map passes the quality
+    gate; a map that fails it keeps relaxing (here to its step limit)."""
+    P, T, B, A = _ellipsoid_problem()
+    seen = []
+
+    def gate(ok):
+        def good(X):
+            seen.append(quality.area_p95(X, T, A))
+            return ok
+        return good
+    _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
+                                        soft_budget=lambda f: 0.0, good_enough=gate(True))
+    assert info["stopped"] == "soft budget" and info["steps"] == 1, info
+    assert (J > 0).all()
+    _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
+                                        soft_budget=lambda f: 0.0, good_enough=gate(False))
+    assert info["stopped"] == "step limit" and info["steps"] == 12, info
+    assert (J > 0).all()
+    # the gate judged every step past the soft budget (1 + 12), on fold-free maps
+    assert len(seen) == 13 and all(np.isfinite(seen))
+
+
+def test_area_p95_is_sphere_quality_s():
+    P, T, B, A = _ellipsoid_problem()
+    q = quality.sphere_quality(P * [2.5, 1.0, 0.6], T, P, np.zeros(3), 1.0)
+    assert abs(quality.area_p95(P, T, A) - q["area_distortion_p95"]) < 1e-9
+
+
+def test_map_surface_soft_budget_only_by_default():
+    """With relax_time given the user's budget holds (no early stop); by default the report names
+    the soft budget that followed the time rule."""
+    from core import map_surface
+    V, T = icosphere_with_faces(1000)
+    V = V * np.array([2.0, 1.0, 0.7])
+    assert map_surface(V, T, relax_time=30.0).report["relax"]["soft_budget"] is None
+    rep = map_surface(V, T).report
+    assert rep["relax"]["soft_budget"] is not None and rep["flipped"] == 0
