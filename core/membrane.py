@@ -276,8 +276,8 @@ def tutte(k, T, fixed, fixed_pos, X3=None):
     return X, _embed(k, e, w, fixed, X)
 
 
-def tutte_reweighted(X, T, fixed, X3):
-    """The Tutte embedding X (of `tutte`) after one stretch-minimising reweighting (Yoshizawa,
+def tutte_reweighted(X, T, fixed, X3, rounds=None):
+    """The Tutte embedding X (of `tutte`) after stretch-minimising reweighting (Yoshizawa,
     Belyaev & Seidel 2004), or X itself when it is not crowded (no vertex's area stretch above
     REWEIGHT_ABOVE). Each vertex's area stretch sigma (sqrt of rest area share / embedded area
     share, rest-area-weighted over its triangles) divides the weights, w_ij / (sigma_i sigma_j):
@@ -286,14 +286,25 @@ def tutte_reweighted(X, T, fixed, X3):
     Measured (the membrane's energy after its first Newton step, plane metric): hand 1921 -> 3.8,
     spot 76 -> 1.6, bunny 4e7 -> 22, maze fine 1.9e6 -> 9. The first factorisation stays the
     Newton preconditioner: it did better than the reweighted one (hand: 8 steps against 5 to the
-    same energy). Costs one more factorisation."""
+    same energy). Each round costs one more factorisation.
+
+    Up to `rounds` (REWEIGHT_ROUNDS) rounds, each on the weights of the last, while the embedding
+    is still crowded: one round leaves max sigma 10.5 on the bunny, 7.1 on the maze fine, 5.4 on
+    bunny_30k, 4.1 on hand (967, 454, 114, 44 before). The second round starts the membrane at a
+    lower energy (sphere's metric, / NEAR_ISOMETRIC: bunny 1860 -> 771, hand 208 -> 122, maze fine
+    161 -> 108) and saved plane steps (bunny 11 -> 8) or relaxation steps (CPU, same run: bunny
+    7.20 -> 6.56 s, bunny_30k 2.66 -> 2.24, maze fine 5.36 -> 4.81, hand 0.14 -> 0.12; spot,
+    fandisk, fandisk_52k unchanged as they stop after one round; relaxed area p95 and mean angle
+    equal to 0.01). A third round (bunny: sigma 5.8) gained less than its factorisation."""
     k = X.shape[0]
-    sig = _area_stretch(X, T, X3, k)
-    if sig.max() <= REWEIGHT_ABOVE:
-        return X
     e, w = _edge_weights(T, X3)
-    X = X.copy()
-    _embed(k, e, w / (sig[e[:, 0]] * sig[e[:, 1]]), fixed, X)
+    for _ in range(REWEIGHT_ROUNDS if rounds is None else rounds):
+        sig = _area_stretch(X, T, X3, k)
+        if sig.max() <= REWEIGHT_ABOVE:
+            break
+        w = w / (sig[e[:, 0]] * sig[e[:, 1]])
+        X = X.copy()
+        _embed(k, e, w, fixed, X)
     return X
 
 
@@ -302,6 +313,7 @@ STRETCH_CLIP = 1e3   # sigma in [1/clip, clip]: weights change by at most 1e6, t
 # 8 to 81 on hand, spot, maze and fandisk, below 3.2 on the ico-spheres, star, revolution, blobby
 # and the noisy sphere, where the second factorisation would be pure cost (ico-sphere 100k: 0.3 s)
 REWEIGHT_ABOVE = 4.0
+REWEIGHT_ROUNDS = 2
 
 
 def _area_stretch(X, T, X3, k):

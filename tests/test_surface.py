@@ -169,6 +169,30 @@ def test_reweighted_tutte_start_opens_a_crowded_column_and_stays_bijective():
     assert worst[1] > 3 * worst[0]
 
 
+def test_second_reweighting_round_opens_a_still_crowded_start_further(monkeypatch):
+    # one round leaves this column at max stretch 2.7; with the threshold below that, the second
+    # round runs on the first round's weights (measured: worst area share 0.065 -> 0.13)
+    from core import membrane
+    X3, T, rim = _bump_disc()
+    X, _ = membrane.tutte(len(X3), T, rim, X3[rim, :2], X3)
+    monkeypatch.setattr(membrane, "REWEIGHT_ABOVE", 1.0)
+    rest = _areas(X3, T)
+    worst, stretch = [], []
+    for rounds in (1, 2):
+        Y = membrane.tutte_reweighted(X, T, rim, X3, rounds=rounds)
+        e1, e2 = Y[T[:, 1]] - Y[T[:, 0]], Y[T[:, 2]] - Y[T[:, 0]]
+        a = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        assert (a > 0).all()
+        assert np.array_equal(Y[rim], X3[rim, :2])
+        worst.append(((a / a.sum()) / (rest / rest.sum())).min())
+        stretch.append(membrane._area_stretch(Y, T, X3, len(X3)).max())
+    assert worst[1] > 1.5 * worst[0] and stretch[1] < stretch[0]
+    # an uncrowded start is left alone: the round count does not matter then
+    monkeypatch.setattr(membrane, "REWEIGHT_ABOVE", 4.0)
+    Y1 = membrane.tutte_reweighted(X, T, rim, X3, rounds=1)
+    assert np.array_equal(membrane.tutte_reweighted(X, T, rim, X3, rounds=3), Y1)
+
+
 def test_paper_chart_of_a_sphere_is_nearly_isometric():
     # the membrane measures strain in the sphere's metric (eq. 1 pulled back to the plane), so the
     # chart of a round mesh is close to an isometry before any relaxation (measured on this
