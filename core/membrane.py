@@ -557,9 +557,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     (a list) collects (seconds, energy) per step.
 
     `soft_budget(factor)` (seconds, a function of the preconditioner's factorisation time) with
-    `good_enough(P)`: past the
-    soft budget the relaxation also stops ('soft budget') at the first step whose map is good
-    enough; a map that is not keeps going up to `time_budget`."""
+    `good_enough(P)`: once the next step would end past the soft budget, the relaxation also
+    stops ('soft budget') at the first step whose map is good enough; a map that is not keeps
+    going up to `time_budget`."""
     C10, C01 = material
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
@@ -613,6 +613,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
     ls_ind = bc.astype(np.int32)
     reweight_at, e_prev, slow = None, np.inf, 0
+    last_used = time.perf_counter() - t0
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
@@ -719,7 +720,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         if used > time_budget:
             stopped = "time budget"
             break
-        if used > soft and good_enough(P):
+        # the next step would end past the soft budget (steps cost alike): stop now if good enough
+        step_dt, last_used = used - last_used, used
+        if used + step_dt > soft and good_enough(P):
             stopped = "soft budget"
             break
     info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,

@@ -317,8 +317,9 @@ HIER_WINDOW = 3
 # and keeps going (43 steps, 1.37)
 # The preconditioner's build (edges, weights, cholespy factorisation) measured 1.2-1.9 times the
 # rule's floor (one splu + solve): bunny 1.19, hand creature 1.44, octopus 1.63, spider 1.72,
-# spider_fine 1.91, so 16 of them stand for the rule's 30 floors
-SOFT_FLOORS, SOFT_SLACK = 16.0, 1.0
+# spider_fine 1.91, so 16 of them stand for the rule's 30 floors; 14 leave the atlas and report
+# after the relaxation their ~2-3 floors (octopus_fine 0.54 s, spider_fine 0.90 s)
+SOFT_FLOORS, SOFT_SLACK = 14.0, 1.0
 GOOD_AREA_P95 = 1.0
 
 
