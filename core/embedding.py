@@ -8,8 +8,8 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
 
 1. `simplify`: half-edge collapses v -> u that keep the link condition (u and v share exactly the
    two opposite vertices of their edge), one independent set of vertices per level (no two
-   adjacent, low degree and short edges first, u the nearest valid neighbour), checked and
-   applied with array operations, until a tetrahedron is left. A collapse only replaces v by u in
+   adjacent, the cheapest collapses first, u the valid neighbour of least quadric error: Garland
+   & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A collapse only replaces v by u in
    v's star, so a level's result is a valid triangulated sphere exactly when no two collapses
    create the same edge (checked; clashing collapses are postponed to the next level).
 2. The tetrahedron is placed on the unit sphere, positively oriented.
