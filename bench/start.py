@@ -194,17 +194,15 @@ def main_to_energy(a, env):
         if a.ref and name not in refs:
             continue
         arg = ["--ref-energy", repr(refs[name])] if a.ref else []
-        out = subprocess.run([sys.executable, __file__, "--one-energy", p] + arg, capture_output=True,
-                             text=True, timeout=TIMEOUT, env=env, cwd=ROOT)
-        try:
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+        r, err = _subrow("--one-energy", p, env, arg)
+        if r is None:
+            line = f"| {name} | | error: {err} |" + " |" * (hdr.count("|") - 4)
+        else:
             rows_out.append(r)
             line = (f"| {r['mesh']} | {r['triangles']} | {r['start_cpu']:.2f} | {r['relaxed_levels']} | "
                     f"{r['ref']:.3f}{'' if a.ref else ' (' + r['ref_stopped'] + ')'} | "
                     f"{r['steps'] if r['reached'] else 'not reached: ' + format(r['energy'], '.3f')} | "
                     f"{r['relax_cpu']:.2f} | {r['total_cpu']:.2f} |")
-        except Exception:
-            line = f"| {name} | | error: {out.stderr.strip()[-160:]} |" + " |" * (hdr.count("|") - 4)
         lines.append(line)
         print(line, flush=True)
     os.makedirs(OUT, exist_ok=True)
@@ -215,6 +213,17 @@ def main_to_energy(a, env):
             json.dump(rows_out, fh, indent=1)
 
 
+def _subrow(flag, path, env, extra=()):
+    """Run this script with `flag path *extra` in a subprocess: (its last stdout line as JSON,
+    None), or (None, the tail of its stderr) when it failed."""
+    out = subprocess.run([sys.executable, __file__, flag, path, *extra], capture_output=True,
+                         text=True, timeout=TIMEOUT, env=env, cwd=ROOT)
+    try:
+        return json.loads(out.stdout.strip().splitlines()[-1]), None
+    except Exception:
+        return None, out.stderr.strip()[-160:]
+
+
 def main_start_only(a, env):
     hdr = ("| mesh | F | start s | start CPU s | levels | relaxed levels (triangles) | folded | "
            "energy at hand-off | relax s | relax steps | stopped | energy relaxed | p95 area | floor s |")
@@ -223,16 +232,14 @@ def main_start_only(a, env):
     for p in rows(False):
         if a.only and not any(k in os.path.basename(p) for k in a.only):
             continue
-        out = subprocess.run([sys.executable, __file__, "--one-start", p], capture_output=True, text=True,
-                             timeout=TIMEOUT, env=env, cwd=ROOT)
-        try:
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+        r, err = _subrow("--one-start", p, env)
+        if r is None:
+            line = f"| {os.path.basename(p)} | | error: {err} |" + " |" * (hdr.count("|") - 4)
+        else:
             line = (f"| {r['mesh']} | {r['triangles']} | {r['start']:.3f} | {r['start_cpu']:.3f} | {r['levels']} | "
                     f"{r['relaxed_levels']} | {r['folded']} | {r['energy']:.2f} | {r['relax']:.2f} | "
                     f"{r['relax_steps']} | {r['stopped']} | {r['energy_relaxed']:.2f} | {r['p95']:.3f} | "
                     f"{r['floor']:.3f} |")
-        except Exception:
-            line = f"| {os.path.basename(p)} | | error: {out.stderr.strip()[-160:]} |" + " |" * (hdr.count("|") - 4)
         lines.append(line)
         print(line, flush=True)
     os.makedirs(OUT, exist_ok=True)

@@ -38,12 +38,18 @@ def test_smooth_frames_decline_points_on_every_axis():
     assert membrane._smooth_frames(P) is None
 
 
-def _relax_ellipsoid():
+def _ellipsoid_problem():
+    """A sphere map of an ellipsoid: start = the round sphere, rest shapes of the stretched mesh."""
     V, T = icosphere_with_faces(1000)
     P = V / np.linalg.norm(V, axis=1, keepdims=True)
     E = P * np.array([2.5, 1.0, 0.6])
     A3 = 0.5 * np.linalg.norm(np.cross(E[T[:, 1]] - E[T[:, 0]], E[T[:, 2]] - E[T[:, 0]]), axis=1)
     B, A, _ = membrane.rest_shapes(E, T, np.sqrt(4 * np.pi / A3.sum()))
+    return P, T, B, A
+
+
+def _relax_ellipsoid():
+    P, T, B, A = _ellipsoid_problem()
     hist = []
     Q, info, J = membrane.newton_sphere(P, T, B, A, max_steps=25, tol=1e-6, time_budget=60,
                                         reweight=10, area=64.0, history=hist)
@@ -64,15 +70,6 @@ def test_relaxation_is_fold_free_and_lowers_the_energy_on_either_path(monkeypatc
     monkeypatch.setattr(membrane, "_smooth_frames", lambda P: None)
     e_lift = _relax_ellipsoid()
     assert abs(e_smooth - e_lift) < 0.05 * e_lift, (e_smooth, e_lift)
-
-
-def _ellipsoid_problem():
-    V, T = icosphere_with_faces(1000)
-    P = V / np.linalg.norm(V, axis=1, keepdims=True)
-    E = P * np.array([2.5, 1.0, 0.6])
-    A3 = 0.5 * np.linalg.norm(np.cross(E[T[:, 1]] - E[T[:, 0]], E[T[:, 2]] - E[T[:, 0]]), axis=1)
-    B, A, _ = membrane.rest_shapes(E, T, np.sqrt(4 * np.pi / A3.sum()))
-    return P, T, B, A
 
 
 def test_soft_budget_stops_only_on_a_good_enough_map():
