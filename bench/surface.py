@@ -151,21 +151,9 @@ class _LogCatcher(logging.Handler):
 
 def laplacian_floor(V, T, repeats=3):
     """Seconds of one scipy splu factorisation + one solve of the mesh's graph Laplacian (best of
-    `repeats`): the cost unit of issue 8's time rule."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-    n = len(V)
-    from core.mesh import unique_edges
-    e = unique_edges(T)
-    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
-    b = np.random.default_rng(0).normal(size=n)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        spla.splu(L).solve(b)
-        best = min(best, time.perf_counter() - t0)
-    return best
+    `repeats`): the cost unit of issue 8's time rule (core.linalg.laplacian_floor)."""
+    from core.linalg import laplacian_floor as floor
+    return floor(np.asarray(T), len(V), repeats)
 
 
 def run_row(kind, arg):

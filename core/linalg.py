@@ -6,6 +6,8 @@ mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise
 `pcg` is plain preconditioned CG; `cross` a row-wise cross product. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
 each Newton step costs one bincount instead of a COO -> CSR conversion and index sort.
 """
+import time
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -34,6 +36,24 @@ def spd_solver(A, backend=None):
         return solve
     # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
+
+
+def laplacian_floor(T, n, repeats=1):
+    """Seconds of one SuperLU factorisation (COLAMD) + one solve of the graph Laplacian of the
+    triangles T on n vertices (best of `repeats`; the matrix build is not timed): the cost unit of
+    issue 8's time rule, "30 of these plus 1 s" per map, which map_surface's default relaxation
+    budget follows and bench/surface.py prints per row."""
+    from .mesh import unique_edges
+    e = unique_edges(T)
+    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
+    b = np.random.default_rng(0).normal(size=n)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        spla.splu(L, permc_spec="COLAMD").solve(b)
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def cross(a, b):

@@ -556,8 +556,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     (the step whose preconditioner was the first reweighted one, or None)). `history`
     (a list) collects (seconds, energy) per step.
 
-    `soft_budget(factor)` (seconds, a function of the preconditioner's factorisation time) with
-    `good_enough(P)`: once the next step would end past the soft budget, the relaxation also
+    `soft_budget` (seconds, like time_budget) with `good_enough(P)`: once the next step would end
+    past the soft budget, the relaxation also
     stops ('soft budget') at the first step whose map is good enough; a map that is not keeps
     going up to `time_budget`."""
     C10, C01 = material
@@ -572,14 +572,12 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
                 time_budget=time_budget)
     if not np.isfinite(e):
         return P, info, J
-    t_f = time.perf_counter()
     if precond is None:
         precond = sphere_preconditioner(n, T, P)
     setup = time.perf_counter() - t0
-    factor = time.perf_counter() - t_f   # ~ issue 8's floor: one factorisation of the Laplacian
     if time_budget is None:
         time_budget = 30.0 * setup + 3.0
-    soft = soft_budget(factor) if soft_budget is not None and good_enough is not None else np.inf
+    soft = float(soft_budget) if soft_budget is not None and good_enough is not None else np.inf
     info["time_budget"] = time_budget
     info["soft_budget"] = None if soft == np.inf else float(soft)
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])

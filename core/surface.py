@@ -13,6 +13,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
+from .linalg import laplacian_floor
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -306,20 +307,19 @@ RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
 # term in the start's levels spider_fine keeps falling by 0.4-1% a step (p95 1.31 at 20 steps,
 # 1.18 at 40) and stops on its time budget, not on the window: so the window stays 3
 HIER_WINDOW = 3
-# The default relaxation budget follows issue 8's time rule: once the whole map has used
-# SOFT_FLOORS factorisations of the mesh Laplacian (the relaxation's preconditioner, ~ the rule's
-# floor) plus SOFT_SLACK seconds, the relaxation stops at the first step whose area distortion
-# (p95 |log area ratio|) is at most GOOD_AREA_P95; a map still worse than that keeps relaxing to
-# the hard budget (newton_sphere: 30 set-ups + 3 s of relaxation alone). Measured (loaded machine,
-# relaxation to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
-# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; octopus 9 vs 11 steps, p95 0.42 both;
-# quadruped and the hand creature converge within it; the coil at its soft budget is at p95 1.84
+# The default relaxation budget follows issue 8's time rule, total <= RULE_FLOORS floors + RULE_SLACK
+# seconds, a floor being one splu + solve of the mesh's graph Laplacian (linalg.laplacian_floor,
+# timed here once: ~1/30 of the budget). Once the map has used that, less ATLAS_FLOORS for the atlas
+# and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine 0.54 s,
+# spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
+# ratio|) is at most GOOD_AREA_P95, or before a step that would end past it; a map still worse
+# than that keeps relaxing to the hard budget (newton_sphere: 30 factorisations + 3 s of relaxation
+# alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
+# build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
+# (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
+# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; the coil at the rule is at p95 1.84
 # and keeps going (43 steps, 1.37)
-# The preconditioner's build (edges, weights, cholespy factorisation) measured 1.2-1.9 times the
-# rule's floor (one splu + solve): bunny 1.19, hand creature 1.44, octopus 1.63, spider 1.72,
-# spider_fine 1.91, so 16 of them stand for the rule's 30 floors; 14 leave the atlas and report
-# after the relaxation their ~2-3 floors (octopus_fine 0.54 s, spider_fine 0.90 s)
-SOFT_FLOORS, SOFT_SLACK = 14.0, 1.0
+RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS = 30.0, 1.0, 3.0
 GOOD_AREA_P95 = 1.0
 
 
@@ -331,7 +331,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
     relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
-    stops decreasing. None: the budget follows the time rule of issue 8 (SOFT_FLOORS, SOFT_SLACK:
+    stops decreasing. None: the budget follows the time rule of issue 8 (RULE_FLOORS, RULE_SLACK:
     past it the relaxation stops as soon as the area distortion p95 is at most GOOD_AREA_P95), at
     most 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
@@ -378,16 +378,17 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         window = HIER_WINDOW if start["route"] == "hierarchical" else 1
         if start["route"] != "hierarchical" and relax_area is None:
             kappa = 0.0
-        spent = time.perf_counter() - t_start
-        soft, good = None, None
+        soft, good, floor = None, None, None
         if relax_time is None:     # an explicit relax_time is the user's: no early stop
-            soft = lambda factor: SOFT_FLOORS * factor + SOFT_SLACK - spent
+            floor = laplacian_floor(T, len(V))
+            soft = (RULE_FLOORS - ATLAS_FLOORS) * floor + RULE_SLACK - (time.perf_counter() - t_start)
             good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
                                                   reweight=RELAX_REWEIGHT, window=window,
                                                   area=kappa * material[0],
                                                   soft_budget=soft, good_enough=good,
                                                   progress=lambda f: prog("relaxing on the sphere", f))
+        relax_info["rule_floor"] = floor
         secs["relax"] = time.perf_counter() - tic
 
 

@@ -84,11 +84,11 @@ def test_soft_budget_stops_only_on_a_good_enough_map():
             return ok
         return good
     _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
-                                        soft_budget=lambda f: 0.0, good_enough=gate(True))
+                                        soft_budget=0.0, good_enough=gate(True))
     assert info["stopped"] == "soft budget" and info["steps"] == 1, info
     assert (J > 0).all()
     _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
-                                        soft_budget=lambda f: 0.0, good_enough=gate(False))
+                                        soft_budget=0.0, good_enough=gate(False))
     assert info["stopped"] == "step limit" and info["steps"] == 12, info
     assert (J > 0).all()
     # the gate judged every step past the soft budget (1 + 12), on fold-free maps
