@@ -319,7 +319,9 @@ HIER_WINDOW = 3
 # (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
 # 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; the coil at the rule is at p95 1.84
 # and keeps going (43 steps, 1.37)
-RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS = 30.0, 1.0, 3.0
+# RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
+# bench machine vary by 10-15% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
+RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
 GOOD_AREA_P95 = 1.0
 
 
@@ -381,7 +383,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         soft, good, floor = None, None, None
         if relax_time is None:     # an explicit relax_time is the user's: no early stop
             floor = laplacian_floor(T, len(V))
-            soft = (RULE_FLOORS - ATLAS_FLOORS) * floor + RULE_SLACK - (time.perf_counter() - t_start)
+            soft = (RULE_SHARE * (RULE_FLOORS * floor + RULE_SLACK) - ATLAS_FLOORS * floor
+                    - (time.perf_counter() - t_start))
             good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
                                                   reweight=RELAX_REWEIGHT, window=window,
