@@ -528,7 +528,7 @@ REWEIGHT_WORTH = 3.0
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3, area=0.0, soft_budget=None, good_enough=None):
+                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -559,7 +559,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     `soft_budget` (seconds, like time_budget) with `good_enough(P)`: once the next step would end
     past the soft budget, the relaxation also
     stops ('soft budget') at the first step whose map is good enough; a map that is not keeps
-    going up to `time_budget`."""
+    going up to `time_budget`. `soft_budget` may be a function returning those seconds, called
+    once, the first time a step could end past `soft_min` (a lower bound of it): map_surface's
+    times a Laplacian factorisation, which a map that ends sooner never needs."""
     C10, C01 = material
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
@@ -577,7 +579,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     setup = time.perf_counter() - t0
     if time_budget is None:
         time_budget = 30.0 * setup + 3.0
-    soft = float(soft_budget) if soft_budget is not None and good_enough is not None else np.inf
+    soft_fn = soft_budget if callable(soft_budget) else None
+    if soft_budget is None or good_enough is None:
+        soft = np.inf
+    else:
+        soft = float(soft_min) if soft_fn is not None else float(soft_budget)
     info["time_budget"] = time_budget
     info["soft_budget"] = None if soft == np.inf else float(soft)
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
@@ -720,6 +726,9 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             break
         # the next step would end past the soft budget (steps cost alike): stop now if good enough
         step_dt, last_used = used - last_used, used
+        if used + step_dt > soft and soft_fn is not None:
+            soft, soft_fn = max(float(soft_fn()), soft), None
+            info["soft_budget"] = soft
         if used + step_dt > soft and good_enough(P):
             stopped = "soft budget"
             break

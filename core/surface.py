@@ -309,8 +309,9 @@ RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
 HIER_WINDOW = 3
 # The default relaxation budget follows issue 8's time rule, total <= RULE_FLOORS floors + RULE_SLACK
 # seconds, a floor being one splu + solve of the mesh's graph Laplacian (linalg.laplacian_floor,
-# timed here once: ~1/30 of the budget). Once the map has used that, less ATLAS_FLOORS for the atlas
-# and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine 0.54 s,
+# timed here once, and only when a relaxation step could reach the budget: ~1/30 of it; 2-5% of
+# the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
+# the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine 0.54 s,
 # spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
 # ratio|) is at most GOOD_AREA_P95, or before a step that would end past it; a map still worse
 # than that keeps relaxing to the hard budget (newton_sphere: 30 factorisations + 3 s of relaxation
@@ -380,18 +381,23 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         window = HIER_WINDOW if start["route"] == "hierarchical" else 1
         if start["route"] != "hierarchical" and relax_area is None:
             kappa = 0.0
-        soft, good, floor = None, None, None
+        soft, good, floor, soft_min = None, None, [None], 0.0
         if relax_time is None:     # an explicit relax_time is the user's: no early stop
-            floor = laplacian_floor(T, len(V))
-            soft = (RULE_SHARE * (RULE_FLOORS * floor + RULE_SLACK) - ATLAS_FLOORS * floor
-                    - (time.perf_counter() - t_start))
+            spent = time.perf_counter() - t_start
+
+            def soft():            # timed only if a step could reach the budget
+                floor[0] = laplacian_floor(T, len(V))
+                return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
+                        + RULE_SHARE * RULE_SLACK - spent)
+            # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
+            soft_min = RULE_SHARE * RULE_SLACK - spent
             good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
         P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
                                                   reweight=RELAX_REWEIGHT, window=window,
                                                   area=kappa * material[0],
-                                                  soft_budget=soft, good_enough=good,
+                                                  soft_budget=soft, good_enough=good, soft_min=soft_min,
                                                   progress=lambda f: prog("relaxing on the sphere", f))
-        relax_info["rule_floor"] = floor
+        relax_info["rule_floor"] = floor[0]    # None: the map ended before it was needed
         secs["relax"] = time.perf_counter() - tic
 
 

@@ -110,3 +110,20 @@ def test_map_surface_soft_budget_only_by_default():
     assert map_surface(V, T, relax_time=30.0).report["relax"]["soft_budget"] is None
     rep = map_surface(V, T).report
     assert rep["relax"]["soft_budget"] is not None and rep["flipped"] == 0
+    # a map that ends well within the rule's 1 s never times the floor
+    assert rep["relax"]["rule_floor"] is None and rep["seconds"]["total"] < 0.9
+
+
+def test_soft_budget_function_is_called_once_and_only_when_reachable():
+    P, T, B, A = _ellipsoid_problem()
+    calls = []
+
+    def budget():
+        calls.append(1)
+        return 0.0
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
+                                        soft_budget=budget, soft_min=1e3, good_enough=lambda X: True)
+    assert not calls and info["steps"] == 6 and info["stopped"] == "step limit"
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
+                                        soft_budget=budget, soft_min=0.0, good_enough=lambda X: True)
+    assert calls == [1] and info["steps"] == 1 and info["stopped"] == "soft budget"
