@@ -184,30 +184,19 @@ def main_to_energy(a, env):
             refs = {r["mesh"]: r["ref"] for r in json.load(fh)}
     hdr = ("| mesh | F | start CPU s | relaxed levels | reference energy | steps to it | relax CPU s | "
            "start + relax CPU s |")
-    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
-    print(lines[0]); print(lines[1])
-    rows_out = []
+    jobs = []
     for p in rows(False):
         name = os.path.basename(p)
         if not p.endswith(".npz") or (a.only and not any(k in name for k in a.only)):
             continue
         if a.ref and name not in refs:
             continue
-        arg = ["--ref-energy", repr(refs[name])] if a.ref else []
-        r, err = _subrow("--one-energy", p, env, arg)
-        if r is None:
-            line = f"| {name} | | error: {err} |" + " |" * (hdr.count("|") - 4)
-        else:
-            rows_out.append(r)
-            line = (f"| {r['mesh']} | {r['triangles']} | {r['start_cpu']:.2f} | {r['relaxed_levels']} | "
-                    f"{r['ref']:.3f}{'' if a.ref else ' (' + r['ref_stopped'] + ')'} | "
-                    f"{r['steps'] if r['reached'] else 'not reached: ' + format(r['energy'], '.3f')} | "
-                    f"{r['relax_cpu']:.2f} | {r['total_cpu']:.2f} |")
-        lines.append(line)
-        print(line, flush=True)
-    os.makedirs(OUT, exist_ok=True)
-    with open(os.path.join(OUT, "start_energy.md"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+        jobs.append((name, "--one-energy", p, ["--ref-energy", repr(refs[name])] if a.ref else []))
+    fmt = lambda r: (f"| {r['mesh']} | {r['triangles']} | {r['start_cpu']:.2f} | {r['relaxed_levels']} | "
+                     f"{r['ref']:.3f}{'' if a.ref else ' (' + r['ref_stopped'] + ')'} | "
+                     f"{r['steps'] if r['reached'] else 'not reached: ' + format(r['energy'], '.3f')} | "
+                     f"{r['relax_cpu']:.2f} | {r['total_cpu']:.2f} |")
+    rows_out = _table(hdr, jobs, fmt, "start_energy.md", env)
     if not a.ref:
         with open(os.path.join(OUT, "start_energy.json"), "w") as fh:
             json.dump(rows_out, fh, indent=1)
@@ -215,36 +204,68 @@ def main_to_energy(a, env):
 
 def _subrow(flag, path, env, extra=()):
     """Run this script with `flag path *extra` in a subprocess: (its last stdout line as JSON,
-    None), or (None, the tail of its stderr) when it failed."""
-    out = subprocess.run([sys.executable, __file__, flag, path, *extra], capture_output=True,
-                         text=True, timeout=TIMEOUT, env=env, cwd=ROOT)
+    None), or (None, why) when it failed, timed out or reported an "error"."""
     try:
-        return json.loads(out.stdout.strip().splitlines()[-1]), None
+        out = subprocess.run([sys.executable, __file__, flag, path, *extra], capture_output=True,
+                             text=True, timeout=TIMEOUT, env=env, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return None, f"not finished in {TIMEOUT} s"
+    try:
+        r = json.loads(out.stdout.strip().splitlines()[-1])
     except Exception:
         return None, out.stderr.strip()[-160:]
+    return (None, r["error"]) if "error" in r else (r, None)
+
+
+def _table(hdr, jobs, fmt, md_name, env):
+    """Print and write (bench/out/md_name) a markdown table with one row per job (label, flag,
+    path, extra arguments), each run by _subrow and formatted by fmt; returns the rows' dicts."""
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    print(lines[0]); print(lines[1])
+    done = []
+    for label, flag, path, extra in jobs:
+        r, err = _subrow(flag, path, env, extra)
+        if r is None:
+            line = f"| {label} | | error: {err} |" + " |" * (hdr.count("|") - 4)
+        else:
+            done.append(r)
+            line = fmt(r)
+        lines.append(line)
+        print(line, flush=True)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, md_name), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return done
 
 
 def main_start_only(a, env):
     hdr = ("| mesh | F | start s | start CPU s | levels | relaxed levels (triangles) | folded | "
            "energy at hand-off | relax s | relax steps | stopped | energy relaxed | p95 area | floor s |")
-    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
-    print(lines[0]); print(lines[1])
-    for p in rows(False):
-        if a.only and not any(k in os.path.basename(p) for k in a.only):
-            continue
-        r, err = _subrow("--one-start", p, env)
-        if r is None:
-            line = f"| {os.path.basename(p)} | | error: {err} |" + " |" * (hdr.count("|") - 4)
-        else:
-            line = (f"| {r['mesh']} | {r['triangles']} | {r['start']:.3f} | {r['start_cpu']:.3f} | {r['levels']} | "
-                    f"{r['relaxed_levels']} | {r['folded']} | {r['energy']:.2f} | {r['relax']:.2f} | "
-                    f"{r['relax_steps']} | {r['stopped']} | {r['energy_relaxed']:.2f} | {r['p95']:.3f} | "
-                    f"{r['floor']:.3f} |")
-        lines.append(line)
-        print(line, flush=True)
-    os.makedirs(OUT, exist_ok=True)
-    with open(os.path.join(OUT, "start_only.md"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    jobs = [(os.path.basename(p), "--one-start", p, []) for p in rows(False)
+            if not a.only or any(k in os.path.basename(p) for k in a.only)]
+    fmt = lambda r: (f"| {r['mesh']} | {r['triangles']} | {r['start']:.3f} | {r['start_cpu']:.3f} | {r['levels']} | "
+                     f"{r['relaxed_levels']} | {r['folded']} | {r['energy']:.2f} | {r['relax']:.2f} | "
+                     f"{r['relax_steps']} | {r['stopped']} | {r['energy_relaxed']:.2f} | {r['p95']:.3f} | "
+                     f"{r['floor']:.3f} |")
+    _table(hdr, jobs, fmt, "start_only.md", env)
+
+
+def _quick_row(p):
+    try:
+        return len(load(p)[1]) <= 15000
+    except Exception:
+        return True
+
+
+def _surface_line(r):
+    s = r["seconds"]
+    rule = s["total"] / (30 * r["floor"] + 1.0)
+    return (f"| {r['mesh']} | {r['triangles']} | {r['path']} | "
+            f"{r['chart_folded'] if r['dissected'] else 'no dissection'} | {s.get('check', 0):.2f} | "
+            f"{s.get('dissection+shell', 0):.2f} | {s.get('sphere', 0):.2f} | {s.get('relax', 0):.2f} | "
+            f"{s['total']:.2f} | {r['floor']:.3f} | {rule:.2f}{'' if rule <= 1 else ' (missed)'} | "
+            f"{r['flipped']} | {r['degenerate']} | {r['coverage']:.6f} | {r['p95']:.2f} | "
+            f"{r['angle']:.1f} | {r['relax_iterations']} | {r['levels']} | {r['uv_flipped']} |")
 
 
 def main():
@@ -281,41 +302,10 @@ def main():
     hdr = ("| mesh | F | path | chart folded/crushed | check | dissection+shell | sphere | relax | total "
            "| floor (LU+solve) | total / (30 floor + 1 s) | flips | degenerate | coverage | p95 area | "
            "mean angle | relax it | levels | uv flipped |")
-    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
-    print(lines[0]); print(lines[1])
-    for p in rows(a.quick):
-        if a.only and not any(k in os.path.basename(p) for k in a.only):
-            continue
-        if a.quick:
-            try:
-                if len(load(p)[1]) > 15000:
-                    continue
-            except Exception:
-                pass
-        try:
-            out = subprocess.run([sys.executable, __file__, "--one", p], capture_output=True, text=True,
-                                 timeout=TIMEOUT, env=env, cwd=ROOT)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-        except subprocess.TimeoutExpired:
-            r = {"mesh": os.path.basename(p), "error": f"not finished in {TIMEOUT} s"}
-        except Exception as e:
-            r = {"mesh": os.path.basename(p), "error": f"{type(e).__name__}: {out.stderr[-200:]}"}
-        if "error" in r:
-            line = f"| {r['mesh']} | | {r['error']} |" + " |" * (hdr.count("|") - 4)
-        else:
-            s = r["seconds"]
-            rule = s["total"] / (30 * r["floor"] + 1.0)
-            line = (f"| {r['mesh']} | {r['triangles']} | {r['path']} | "
-                    f"{r['chart_folded'] if r['dissected'] else 'no dissection'} | {s.get('check', 0):.2f} | "
-                    f"{s.get('dissection+shell', 0):.2f} | {s.get('sphere', 0):.2f} | {s.get('relax', 0):.2f} | "
-                    f"{s['total']:.2f} | {r['floor']:.3f} | {rule:.2f}{'' if rule <= 1 else ' (missed)'} | "
-                    f"{r['flipped']} | {r['degenerate']} | {r['coverage']:.6f} | {r['p95']:.2f} | "
-                    f"{r['angle']:.1f} | {r['relax_iterations']} | {r['levels']} | {r['uv_flipped']} |")
-        lines.append(line)
-        print(line, flush=True)
-    os.makedirs(OUT, exist_ok=True)
-    with open(os.path.join(OUT, "start.md"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    jobs = [(os.path.basename(p), "--one", p, []) for p in rows(a.quick)
+            if (not a.only or any(k in os.path.basename(p) for k in a.only))
+            and (not a.quick or _quick_row(p))]
+    _table(hdr, jobs, _surface_line, "start.md", env)
 
 
 if __name__ == "__main__":
