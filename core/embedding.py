@@ -9,9 +9,10 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
 1. `simplify`: half-edge collapses v -> u that keep the link condition (u and v share exactly the
    two opposite vertices of their edge), one independent set of vertices per level (no two
    adjacent, the cheapest collapses first, u the valid neighbour of least quadric error: Garland
-   & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A collapse only replaces v by u in
-   v's star, so a level's result is a valid triangulated sphere exactly when no two collapses
-   create the same edge (checked; clashing collapses are postponed to the next level).
+   & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A
+   collapse only replaces v by u in v's star, so a level's result is a valid triangulated sphere
+   exactly when no two collapses create the same edge (checked; clashing collapses are postponed
+   to the next level).
 2. The tetrahedron is placed on the unit sphere, positively oriented.
 3. `embed`: levels are undone coarse to fine, each with its own membrane energy (paper Sec. 2.2,
    the energy of membrane.newton_sphere): rest shapes from the surviving vertices, rest areas
@@ -133,8 +134,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
     (time budget) -> 0.40 / 13). Collapsing into the lowest-degree neighbour instead (topology
     only) made coarse triangles that fold in the converged map (793 of 9350 one level up on a
     12.4k-triangle quadruped, 320 this way), so the coarse levels steered toward another map:
-    start energy 118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k) from fine to
-    coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
+    start energy 118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k)
+    from fine to coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
     remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k)."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)

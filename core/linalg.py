@@ -38,13 +38,13 @@ def spd_solver(A, backend=None):
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
 
 
-def laplacian_floor(T, n, repeats=1):
+def laplacian_floor(T, n, repeats=1, edges=None):
     """Seconds of one SuperLU factorisation (COLAMD) + one solve of the graph Laplacian of the
     triangles T on n vertices (best of `repeats`; the matrix build is not timed): the cost unit of
     issue 8's time rule, "30 of these plus 1 s" per map, which map_surface's default relaxation
-    budget follows and bench/surface.py prints per row."""
+    budget follows and bench/surface.py prints per row. `edges`: T's unique edges, if known."""
     from .mesh import unique_edges
-    e = unique_edges(T)
+    e = unique_edges(T) if edges is None else edges
     W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
     b = np.random.default_rng(0).normal(size=n)

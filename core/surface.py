@@ -311,8 +311,8 @@ HIER_WINDOW = 3
 # seconds, a floor being one splu + solve of the mesh's graph Laplacian (linalg.laplacian_floor,
 # timed here once, and only when a relaxation step could reach the budget: ~1/30 of it; 2-5% of
 # the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
-# the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine 0.54 s,
-# spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
+# the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine
+# 0.54 s, spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
 # ratio|) is at most GOOD_AREA_P95, or before a step that would end past it; a map still worse
 # than that keeps relaxing to the hard budget (newton_sphere: 30 factorisations + 3 s of relaxation
 # alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
@@ -321,7 +321,7 @@ HIER_WINDOW = 3
 # 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; the coil at the rule is at p95 1.84
 # and keeps going (43 steps, 1.37)
 # RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
-# bench machine vary by 10-15% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
+# bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
 RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
 GOOD_AREA_P95 = 1.0
 
@@ -386,7 +386,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
             spent = time.perf_counter() - t_start
 
             def soft():            # timed only if a step could reach the budget
-                floor[0] = laplacian_floor(T, len(V))
+                floor[0] = laplacian_floor(T, len(V), edges=graph[1])
                 return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
                         + RULE_SHARE * RULE_SLACK - spent)
             # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
