@@ -323,7 +323,14 @@ HIER_WINDOW = 3
 # RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
 # bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
 RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
-GOOD_AREA_P95 = 1.0
+# GOOD_AREA_P95: issue 8's target is 1.5; 1.25 keeps a margin. Measured on the spider (42k, loaded
+# machine): at 1.0 three steps past the budget (2.62 s, p95 0.98, 40.5 deg), at 1.25 its start is
+# the map (2.43 s, 1.15, 41.2 deg; allowed 2.71 s)
+GOOD_AREA_P95 = 1.25
+# the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
+# first step cost at least this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
+# and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed
+FIRST_STEP_FLOORS = 5.0
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -335,8 +342,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
     relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
     stops decreasing. None: the budget follows the time rule of issue 8 (RULE_FLOORS, RULE_SLACK:
-    past it the relaxation stops as soon as the area distortion p95 is at most GOOD_AREA_P95), at
-    most 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
+    past it the relaxation stops as soon as the area distortion p95 is at most GOOD_AREA_P95, and a
+    start that good is not relaxed when less than FIRST_STEP_FLOORS are left), at most 30
+    factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
@@ -386,17 +394,23 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
             spent = time.perf_counter() - t_start
 
             def soft():            # timed only if a step could reach the budget
-                floor[0] = laplacian_floor(T, len(V), edges=graph[1])
+                if floor[0] is None:
+                    floor[0] = laplacian_floor(T, len(V), edges=graph[1])
                 return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
                         + RULE_SHARE * RULE_SLACK - spent)
             # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
             soft_min = RULE_SHARE * RULE_SLACK - spent
             good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
-        P, relax_info, _ = membrane.newton_sphere(P, T, B, Ar, material, time_budget=relax_time,
-                                                  reweight=RELAX_REWEIGHT, window=window,
-                                                  area=kappa * material[0],
-                                                  soft_budget=soft, good_enough=good, soft_min=soft_min,
-                                                  progress=lambda f: prog("relaxing on the sphere", f))
+        if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
+            # the start is good enough and even the relaxation's set-up and first step would end
+            # past the budget: the start is the map
+            relax_info = dict(steps=0, stopped="soft budget", soft_budget=soft(),
+                              seconds=time.perf_counter() - tic)
+        else:
+            P, relax_info, _ = membrane.newton_sphere(
+                P, T, B, Ar, material, time_budget=relax_time, reweight=RELAX_REWEIGHT,
+                window=window, area=kappa * material[0], soft_budget=soft, good_enough=good,
+                soft_min=soft_min, progress=lambda f: prog("relaxing on the sphere", f))
         relax_info["rule_floor"] = floor[0]    # None: the map ended before it was needed
         secs["relax"] = time.perf_counter() - tic
 

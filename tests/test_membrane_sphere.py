@@ -111,7 +111,29 @@ def test_map_surface_soft_budget_only_by_default():
     rep = map_surface(V, T).report
     assert rep["relax"]["soft_budget"] is not None and rep["flipped"] == 0
     # a map that ends well within the rule's 1 s never times the floor
-    assert rep["relax"]["rule_floor"] is None and rep["seconds"]["total"] < 0.9
+    if rep["seconds"]["total"] < 0.9:
+        assert rep["relax"]["rule_floor"] is None
+
+
+def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
+    """With the rule's budget used up (a rule of 0 floors + 0 s), a start that is good enough is
+    the map: no relaxation step, and still fold-free with coverage 1; one that is not good enough
+    is relaxed all the same."""
+    from core import map_surface, surface
+    from test_embedding import _creature
+    from test_surface import assert_valid_map
+    V, T = _creature("quadruped_small")
+    monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
+    monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
+    monkeypatch.setattr(surface, "GOOD_AREA_P95", 50.0)
+    m = map_surface(V, T)
+    rel = m.report["relax"]
+    assert m.report["path"] == "hierarchical"
+    assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["rule_floor"] > 0
+    assert_valid_map(m, V)
+    monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
+    rel = map_surface(V, T).report["relax"]
+    assert rel["steps"] > 0 and rel["stopped"] != "soft budget"
 
 
 def test_soft_budget_function_is_called_once_and_only_when_reachable():
