@@ -270,12 +270,19 @@ def _south_down(P, south, frame):
     return P, int(np.argmax(P @ frame[2]))
 
 
-def _pole_labels(T, south, north):
-    """Parts when no dissection exists (a tetrahedron, an octahedron): the poles' stars are the
-    caps, the rest the shell, made a disc."""
-    labels = np.full(len(T), SHELL)
-    labels[(T == north).any(axis=1)] = NORTH_CAP
-    labels[(T == south).any(axis=1)] = SOUTH_CAP
+def _seam_labels(T, south, north, path, A, cap_layers):
+    """Parts of a map the paper's chart did not make, named as the paper's dissection names them:
+    the caps are the triangles within min(cap_layers, a little under half the pole distance) rings
+    of S and N, the path peel the other triangles at an inner vertex of the atlas seam, the shell
+    the rest, made a disc (the poles' stars alone, the old parts, left an annulus that was not a
+    disc: every triangle but one became peel). A = the mesh's edge adjacency."""
+    dS, dN = dis.bfs_distance(A, south), dis.bfs_distance(A, north)
+    k = max(1, min(cap_layers, (int(dS[north]) - 1) // 2))
+    cap_s = (dS[T] <= k).all(axis=1)
+    cap_n = (dN[T] <= k).all(axis=1) & ~cap_s
+    inner = np.zeros(len(dS), dtype=bool); inner[path[1:-1]] = True
+    labels = np.where(cap_s, SOUTH_CAP, np.where(cap_n, NORTH_CAP, SHELL))
+    labels[(labels == SHELL) & inner[T].any(axis=1)] = PEEL
     if (labels == SHELL).any():
         try:
             labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
@@ -427,7 +434,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         north = north if poles is not None else nearest
     sphere = center + radius * P
     labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
-                                                                graph[1])
+                                                                graph, cap_layers)
     rep = dict(info)
     rest = quality.rest_measures(V_in, T)
     q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
@@ -542,18 +549,18 @@ def _repair(out, T, chart):
     out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
 
 
-def _parts_and_atlas(P, T, chart, start, south, north, frame, edges):
+def _parts_and_atlas(P, T, chart, start, south, north, frame, graph, cap_layers):
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
-    (repaired or not) made the map; otherwise the dissection's parts (or the poles' stars) and a
-    lat-long atlas of the sphere itself with its poles at S and N and its seam on mesh edges
-    (atlas.sphere_atlas)."""
+    (repaired or not) made the map; otherwise a lat-long atlas of the sphere itself with its poles
+    at S and N and its seam on mesh edges (atlas.sphere_atlas), and parts around those poles and
+    that seam (_seam_labels). graph = (edge adjacency, edges)."""
+    A, edges = graph
     if start["route"] != "hierarchical":
         phi, theta = start["phi"], start["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
         return chart["labels"], chart["path"], phi, theta, uv, {}
-    labels = chart["labels"] if chart is not None else _pole_labels(T, south, north)
     path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dis.path_sides)
-    return labels, path, phi, theta, uv, info
+    return _seam_labels(T, south, north, path, A, cap_layers), path, phi, theta, uv, info
 
 
 def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):

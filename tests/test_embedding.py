@@ -88,6 +88,14 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
     assert_valid_map(m, V)
     assert rep["untangled_triangles"] == 0 and rep["subdivided_for_layout"] == 0
     assert rep["atlas"]["seam_phi_monotone"] and rep["atlas"]["seam_edges"] == len(m.path) - 1
+    # the parts are named around the map's own poles and seam: the caps hold the poles' stars, the
+    # seam is in the peel (or a cap), and the shell (a disc: assert_valid_map) is most of the surface
+    counts = np.bincount(m.labels, minlength=4)
+    assert counts[core.SHELL] > 0.5 * len(T) and (counts > 0).all(), counts
+    for pole, cap in ((m.south, core.SOUTH_CAP), (m.north, core.NORTH_CAP)):
+        assert (m.labels[(m.triangles == pole).any(axis=1)] == cap).all()
+    inner = np.zeros(len(m.vertices), dtype=bool); inner[m.path[1:-1]] = True
+    assert (m.labels[inner[m.triangles].any(axis=1)] != core.SHELL).all()
 
 
 def test_area_term_keeps_area_on_thin_limbs():
