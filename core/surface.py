@@ -77,11 +77,39 @@ def _frame(V, south, north, path):
     return np.stack([x, np.cross(z, x), z])
 
 
+def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
+    """Latitudes of the path vertices (DESIGN step 7): ring k of a cap at the latitude whose
+    spherical cap has the surface's area share of the cap's first k layers (equal-area rings, the
+    paper's "phi = k Delta" with Delta chosen per ring); the band's path vertices by arc length
+    between the two outer rings, as in the paper. By arc length along the whole path (as before)
+    a pole whose star has one short edge and long ones got its ring at a tiny latitude: the
+    oblong's one-layer cap (edges 4 to 54 long, the band 78) sat at phi 0.099 and its triangles'
+    chord area ratios at 5e-3..2e-2, 30800 of the relaxation's start energy 31000; equal-area:
+    phi 0.58, start energy 145, relaxation 23 -> 15 steps. Fandisk's chart then no longer folds
+    (relaxation 8 -> 6 steps); measured (loaded machine, CPU): oblong -13%, fandisk -6%, star,
+    revolution, maze -5..-15%, hand, blobby, ico-spheres within noise, spot +10% (7 -> 8 steps);
+    relaxed area p95 and mean angle equal to 0.01 (oblong 1.075 -> 1.063, 11.60 -> 11.51 deg)."""
+    total = tri_area.sum()
+    phi = np.zeros(len(path))
+    for k in range(1, KS + 1):
+        a = tri_area[(dS[T] <= k).all(axis=1)].sum() / total
+        phi[k] = np.arccos(np.clip(1 - 2 * a, -1, 1))
+    phi[-1] = np.pi
+    for k in range(1, KN + 1):
+        a = tri_area[(dN[T] <= k).all(axis=1)].sum() / total
+        phi[-1 - k] = np.pi - np.arccos(np.clip(1 - 2 * a, -1, 1))
+    seg = np.linalg.norm(np.diff(V[path[KS:len(path) - KN]], axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    phi[KS:len(path) - KN] = phi[KS] + (phi[-1 - KN] - phi[KS]) * cum / cum[-1]
+    return phi
+
+
 def _chart(V, T, south, north, cap_layers, material, prog, graph):
     """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError.
     graph = (edge-length adjacency, edges) of the mesh, shared by every pole pair."""
     n = V.shape[0]
     A_len, edges = graph
+    tri_area = _surface_area(V, T)
     dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
     rings = {}
@@ -102,7 +130,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     for _ in range(2 * cap_layers + 2):
         KS, KN = K["S"], K["N"]
         path = dis.band_path(A_len, T, dS, dN, KS, KN, south, north)
-        phi_path, _ = atlas.path_phi(V, path)
+        phi_path = _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area)
         frame = _frame(V, south, north, path)
         phi = np.zeros(n); theta = np.zeros(n)
         phi[path] = phi_path
@@ -519,16 +547,18 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
 
 def _repair(out, T, chart):
     """Try the local repair of a folded chart; on success set out's P, phi, theta and route.
-    First kernel moves (atlas.repair_folds: hand and fandisk, 1-2 folds, 2-3 ms instead of 0.2-0.5
-    s for the fold-free start); a patch they cannot untangle (more than 16 vertices, or still
-    folded) gets a Floater map in its gnomonic chart (atlas.untangle_gnomonic: the oblong's 10
-    folds in an inverted patch, 7 ms instead of 0.18 s). From either the relaxation reaches the
-    same quality as from the fold-free start (oblong: a little better). The atlas is the lat-long of the repaired sphere if that is fold-free, else
-    the paper's chart itself; the repair is kept only if one of them is fold-free."""
+    First a Floater map of the folded patch in its gnomonic chart (atlas.untangle_gnomonic: the
+    oblong's inverted patch, 7 ms instead of 0.18 s for the fold-free start); if it cannot, kernel
+    moves (atlas.repair_folds). The Floater map first: on the oblong the kernel moves spent 12 ms
+    before giving up, and from the Floater map the relaxation needs fewer steps (hand 11 -> 9,
+    bunny_30k 16 -> 11: CPU 2.40 -> 1.69 s; relaxed area p95 +0.004, mean angle +0.08 deg at
+    most). From either the relaxation reaches the same quality as from the fold-free start. The
+    atlas is the lat-long of the repaired sphere if that is fold-free, else the paper's chart
+    itself; the repair is kept only if one of them is fold-free."""
     path = chart["path"]
-    P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
+    P = atlas.untangle_gnomonic(out["paper_P"], T, path, VALID_DET)
     if P is None:
-        P = atlas.untangle_gnomonic(out["paper_P"], T, path, VALID_DET)
+        P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
     if P is None:
         return
     # the Floater correction also moves vertices away from the folds by round-off only

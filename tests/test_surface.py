@@ -359,13 +359,14 @@ def test_cone_with_fan_base(axis):
     assert_valid_map(m, V)
 
 
-@pytest.mark.parametrize("name, min_folded, max_moved", [("hand.off", 1, 10), ("oblong.off", 5, None)])
+@pytest.mark.parametrize("name, min_folded, max_moved", [("hand.off", 1, None), ("oblong.off", 5, None)])
 def test_chart_with_a_few_folds_is_repaired_locally(name, min_folded, max_moved):
-    # measured: the paper's chart of hand.off folds a chord triangle or two on the sphere; moving
-    # their vertices into their 1-ring kernels keeps the paper route. The oblong's chart folds 10
-    # in an inverted patch of long chart triangles, which kernel moves cannot untangle (the
-    # patch's rings wind twice round their kernels, coverage 2); the gnomonic Floater map of the
-    # patch does. Both keep the paper route, fold-free on the sphere and in the atlas.
+    # measured: the paper's chart of hand.off folds a chord triangle or two on the sphere, the
+    # oblong's 7 in an inverted patch of long chart triangles, which kernel moves cannot untangle
+    # (the patch's rings wind twice round their kernels, coverage 2). The gnomonic Floater map of
+    # the folded patch's hemisphere repairs both (surface._repair tries it first; kernel moves,
+    # atlas.repair_folds, are its fallback and have their own test below). Both keep the paper
+    # route, fold-free on the sphere and in the atlas.
     V, T = read_mesh(MESHES / "good" / name)
     for relax in (False, True):
         m = core.map_surface(V, T, relax=relax)
