@@ -240,7 +240,8 @@ def _vertex_fan_count(n, T, tri_edge, edges):
     ks, cs = keys[o], cid[o]
     same = ks[1:] == ks[:-1]
     A = sp.coo_matrix((np.ones(int(same.sum())), (cs[:-1][same], cs[1:][same])), shape=(3 * m, 3 * m))
-    _, lab = connected_components(A, directed=False)
-    # count distinct labels per vertex
-    pairs = unique_rows(np.stack([corner_v, lab], axis=1))
-    return np.bincount(pairs[:, 0], minlength=n)
+    k, lab = connected_components(A, directed=False)
+    # a fan joins corners of one vertex only: each label names its vertex
+    fan_vertex = np.empty(k, dtype=np.int64)
+    fan_vertex[lab] = corner_v
+    return np.bincount(fan_vertex, minlength=n)

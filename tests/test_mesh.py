@@ -68,3 +68,15 @@ def test_two_vertices_across_an_edge_at_one_position_map():
     assert m.report["welded_vertices"] == 0
     assert_valid_map(m, V)
     assert np.linalg.norm(m.sphere[a] - m.sphere[b]) > 1e-3 * m.radius
+
+
+def test_two_spheres_sharing_one_vertex_are_refused_naming_it():
+    """The C's tips glued into one vertex: every edge has two triangles, but the vertex has two
+    separate fans of triangles (non-manifold), and the message names it."""
+    V, T, a, b = kissing_c(2)
+    T = np.where(T == b, a, T)
+    T = T - (T > b)                       # vertex b is gone
+    V = np.delete(V, b, axis=0)
+    a = a - (a > b)
+    with pytest.raises(core.MeshError, match=rf"non-manifold: 1 vertices where separate sheets touch \(e.g. vertices \[?{a}"):
+        check_closed_genus0(V, T)
