@@ -3,6 +3,7 @@
     .venv/bin/python bench/relax.py                      # hand_creature quadruped coil octopus spider bunny
     .venv/bin/python bench/relax.py --against 969503b    # and the relaxation of that git revision
     .venv/bin/python bench/relax.py --only quadruped --against main
+    .venv/bin/python bench/relax.py --only coil --trace   # and the relaxation's steps, one per row
 
 For each mesh, map_surface runs once with the current core, and the inputs of its final
 membrane.newton_sphere call are kept (the start on the sphere, rest shapes, options). That call is
@@ -45,7 +46,14 @@ orig = membrane.newton_sphere
 def keep(P, T, B, A, material=(1.0, 0.1), **kw):
     if kw.get("reweight"):      # map_surface's relaxation (the start's level steps have none)
         np.savez(OUT + ".npz", P=P, T=T, B=B, A=A, material=np.array(material))
-        json.dump({k: v for k, v in kw.items() if k != "progress"}, open(OUT + ".json", "w"))
+        # map_surface's soft budget is a function (it times the rule's floor) and its gate a
+        # closure: kept as the budget's seconds and a flag, the gate rebuilt in the replay
+        kept = {k: v for k, v in kw.items() if k != "progress"}
+        if callable(kept.get("soft_budget")):
+            kept["soft_budget"] = float(kept["soft_budget"]())
+        if kept.get("good_enough") is not None:
+            kept["good_enough"] = True
+        json.dump(kept, open(OUT + ".json", "w"))
     return orig(P, T, B, A, material, **kw)
 membrane.newton_sphere = keep
 core.map_surface(*load(KIND, ARG))
@@ -61,7 +69,13 @@ z = np.load(IN + ".npz")
 kw = json.load(open(IN + ".json"))
 kw.update(EXTRA)
 P, T, B, A = z["P"], z["T"], z["B"], z["A"]
+if kw.get("good_enough"):
+    from core import quality, surface
+    kw["good_enough"] = lambda X: quality.area_p95(X, T, A) <= surface.GOOD_AREA_P95
 hist = []
+trace = [] if kw.pop("trace", False) else None
+if trace is not None:
+    kw["trace"] = trace
 t0 = time.process_time()
 Q, info, J = membrane.newton_sphere(P, T, B, A, tuple(z["material"]), history=hist, **kw)
 cpu = time.process_time() - t0
@@ -79,7 +93,7 @@ det = np.einsum("ij,ij->i", X[:, 0], np.cross(X[:, 1], X[:, 2]))
 print(json.dumps(dict(steps=info["steps"], stop=info["stopped"], energy=info["energy"], cpu=cpu,
                       p95=float(np.percentile(np.abs(np.log((ar / ar.sum()) / (A / A.sum()))), 95)),
                       angle=float(np.degrees(np.abs(angles(X) - angles(R))).mean()),
-                      folded=int((det <= 0).sum()), history=hist)))
+                      folded=int((det <= 0).sum()), history=hist, trace=trace)))
 '''
 
 
@@ -115,6 +129,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", nargs="*", help="row labels")
     ap.add_argument("--against", help="git revision whose core relaxes the same inputs")
+    ap.add_argument("--trace", action="store_true",
+                    help="also print the current core's steps: CG iterations and residual, the line "
+                         "search's first and accepted t, the first fold along the Newton step, "
+                         "actual / predicted decrease (a separate run: its tracing costs time)")
     args = ap.parse_args()
     os.makedirs(os.path.join(OUT, "relax"), exist_ok=True)
     cores = [("this", ROOT)]
@@ -127,6 +145,7 @@ def main():
     head = ("| mesh | core | steps (stop) | energy | CPU s | CPU s to the reference's energy | "
             "energy at 25/50/75/100% of the reference's CPU s | area p95 | angle° | folded |")
     lines = [head, "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|"]
+    traces = []
     print(head, flush=True)
     for label, kind, arg in ROWS:
         if args.only and label not in args.only:
@@ -146,6 +165,17 @@ def main():
                    f"{r['p95']:.3f} | {r['angle']:.2f} | {r['folded']} |")
             lines.append(row)
             print(row, flush=True)
+        if args.trace:
+            traces.append((label, replay(ROOT, inp, trace=True)["trace"]))
+    for label, tr in traces:
+        lines += ["", f"{label}: per step", "",
+                  "| step | CG its | CG residual | first t | accepted t | first fold t | actual / predicted |",
+                  "|--:|--:|--:|--:|--:|--:|--:|"]
+        for i, r in enumerate(tr, 1):
+            fold = "-" if r["fold"] is None else f"{r['fold']:.3f}"
+            lines.append(f"| {i} | {r['cg']} | {r['cg_residual']:.3f} | {r['first_trial']:.3f} | "
+                         f"{r['step']:.3f} | {fold} | {r['actual'] / max(r['predicted'], 1e-300):.2f} |")
+        print("\n".join(lines[-len(tr) - 4:]), flush=True)
     with open(os.path.join(OUT, "relax.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -68,11 +68,11 @@ def cross(a, b):
     return out
 
 
-def pcg(A, b, M, rtol, maxiter, miniter=0):
+def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
     dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few
     thousand vertices). Stops when |r| < rtol |b| (but not before miniter iterations) or after
-    maxiter iterations; returns x."""
+    maxiter iterations; returns x. `info` (a dict) receives the iterations and |r| / |b|."""
     x = np.zeros_like(b)
     nb = np.linalg.norm(b)
     tol = rtol * nb
@@ -90,6 +90,10 @@ def pcg(A, b, M, rtol, maxiter, miniter=0):
         x += alpha * p
         r -= alpha * q
         rho_prev = rho
+    else:
+        it = maxiter
+    if info is not None:
+        info.update(iterations=it, residual=float(np.linalg.norm(r) / max(nb, 1e-300)))
     return x
 
 

@@ -416,13 +416,32 @@ def _det_along(P, D, T, c):
                      dot(p0, x12) + dot(p1, _cross(d2, d0)) + dot(p2, _cross(d0, d1)), dot(d0, x12)])
 
 
-def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
+def _first_fold(P, D, T, c, samples=64):
+    """Smallest t in (0, 1] at which a triangle's det along P + t D reaches 0 (to 1e-3 of t), or
+    None: the flip-free cut of a step D (newton_sphere's `trace`; a diagnostic, not on the hot path)."""
+    k = _det_along(P, D, T, c)
+    det = lambda t: k[0] + t * (k[1] + t * (k[2] + t * k[3]))
+    grid = np.linspace(0.0, 1.0, samples + 1)[1:]
+    bad = [i for i, t in enumerate(grid) if (det(t) <= 0).any()]
+    if not bad:
+        return None
+    lo, hi = (grid[bad[0] - 1] if bad[0] else 0.0), grid[bad[0]]
+    while hi - lo > 1e-3 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if (det(mid) <= 0).any() else (mid, hi)
+    return float(hi)
+
+
+def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=None):
     """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
     energy, so accepted points are fold-free. With T and the cross products at P, trials that the
     cubic det along the step shows folded are skipped without an energy evaluation (measured: most
-    rejected trials on the bunny). Returns (P, energy, grad, J) or None."""
+    rejected trials on the bunny). Returns (P, energy, grad, J) or None; `out` (a dict) receives
+    the first trial's t and the accepted one."""
     t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
+    if out is not None:
+        out["first_trial"] = t
     cubic = None
     if T is not None:
         c = _det_along(P, D, T, cross)
@@ -442,6 +461,8 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None):
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
             if gn is None:
                 en, gn, Jn = terms(Pn)
+            if out is not None:
+                out["step"] = t
             return Pn, en, gn, Jn
         first = False
         t *= 0.5
@@ -528,7 +549,7 @@ REWEIGHT_WORTH = 3.0
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0):
+                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -561,7 +582,16 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     stops ('soft budget') at the first step whose map is good enough; a map that is not keeps
     going up to `time_budget`. `soft_budget` may be a function returning those seconds, called
     once, the first time a step could end past `soft_min` (a lower bound of it): map_surface's
-    times a Laplacian factorisation, which a map that ends sooner never needs."""
+    times a Laplacian factorisation, which a map that ends sooner never needs.
+
+    `trace` (a list) receives per step a dict: cg (iterations), cg_residual (|r| / |b|),
+    first_trial (the line search's first t, capped by the largest move), step (the accepted t;
+    the Newton step is t = 1), fold (the first t at which a triangle folds along the step, or
+    None: found by bisection on the det cubic, an extra cost only when tracing), actual and
+    predicted (by the quadratic model, at the accepted t) energy decrease. Measured on the coil
+    (bench/relax.py --trace): the Newton step would fold a triangle at t ~ 0.2-0.5 (a different
+    one each step), the accepted t is the power of 2 below that, and actual / predicted is
+    0.8-1.0 there; an exact solve instead of 30 CG iterations takes as many steps."""
     C10, C01 = material
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
@@ -690,18 +720,28 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         # decrease then passes for convergence (Skin quadruped: stopped at 18 steps with energy 74
         # and 43 deg mean angle distortion; with 5: 55 steps, energy 56, ~31 deg). 10 did as well
         # there but changed the bunny's first steps (43 relaxation steps instead of 31)
-        d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps, miniter=cg_min)
+        row = {} if trace is not None else None
+        d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps, miniter=cg_min, info=row)
         dec = float(gt @ d)
         if dec >= 0:
             d = -lifted(gt); dec = float(gt @ d)
+        if row is not None:
+            curv = float(d @ (Kmat @ d))
         d = d.reshape(n, 2)
+        D = Q0 * d[:, :1] + Q1 * d[:, 1:]
+        if row is not None:
+            row.update(cg=row.pop("iterations"), cg_residual=row.pop("residual"),
+                       fold=_first_fold(P, D, T, keep["c"]))
         # a step may move a vertex 8 rest edges: 2 (as before) cost the bunny 20% more energy at 30 steps
-        found = _sphere_line_search(P, Q0 * d[:, :1] + Q1 * d[:, 1:], 8.0 * h, e, dec, terms,
-                                    T, keep["c"])
+        found = _sphere_line_search(P, D, 8.0 * h, e, dec, terms, T, keep["c"], out=row)
         if found is None:
             stopped = "no descent"
             break
         Pn, en, gn, Jn = found
+        if row is not None:
+            t = row["step"]
+            row.update(actual=e - en, predicted=-(t * dec + 0.5 * t * t * curv))
+            trace.append(row)
         # converged = small actual and small predicted decrease: a line search that cuts a big
         # predicted step short (crushed triangles) is a stall, not convergence. The predicted
         # decrease (half the Newton decrement) is the model's estimate of what is left to gain, so

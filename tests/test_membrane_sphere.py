@@ -38,11 +38,11 @@ def test_smooth_frames_decline_points_on_every_axis():
     assert membrane._smooth_frames(P) is None
 
 
-def _ellipsoid_problem():
+def _ellipsoid_problem(axes=(2.5, 1.0, 0.6)):
     """A sphere map of an ellipsoid: start = the round sphere, rest shapes of the stretched mesh."""
     V, T = icosphere_with_faces(1000)
     P = V / np.linalg.norm(V, axis=1, keepdims=True)
-    E = P * np.array([2.5, 1.0, 0.6])
+    E = P * np.array(axes)
     A3 = 0.5 * np.linalg.norm(np.cross(E[T[:, 1]] - E[T[:, 0]], E[T[:, 2]] - E[T[:, 0]]), axis=1)
     B, A, _ = membrane.rest_shapes(E, T, np.sqrt(4 * np.pi / A3.sum()))
     return P, T, B, A
@@ -149,3 +149,22 @@ def test_soft_budget_function_is_called_once_and_only_when_reachable():
     _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
                                         soft_budget=budget, soft_min=0.0, good_enough=lambda X: True)
     assert calls == [1] and info["steps"] == 1 and info["stopped"] == "soft budget"
+
+
+def test_trace_reports_each_step_and_does_not_change_the_relaxation():
+    # a long ellipsoid from the round sphere: crushed enough that folds cut the first two steps
+    P, T, B, A = _ellipsoid_problem((8.0, 1.0, 0.25))
+    run = lambda **kw: membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-6, time_budget=60,
+                                              reweight=10, area=64.0, cg_steps=30, **kw)
+    Q0, info0, _ = run()
+    trace = []
+    Q1, info1, _ = run(trace=trace)
+    assert np.array_equal(Q0, Q1) and info0["steps"] == info1["steps"]
+    assert len(trace) == info1["steps"]
+    for r in trace:
+        assert 0 <= r["cg"] <= 30 and r["cg_residual"] >= 0
+        assert 0 < r["step"] <= r["first_trial"] <= 1
+        # the accepted step ends before the first fold along the Newton step, and lowers the energy
+        assert r["fold"] is None or r["step"] < r["fold"]
+        assert r["actual"] > 0 and r["predicted"] > 0
+    assert any(r["fold"] is not None for r in trace), "no step was cut by a fold: the test is too easy"
