@@ -48,6 +48,9 @@ REAL_DIR = os.path.join(ROOT, "bench", "out", "real")      # real meshes at 20k-
 STAGES = ["check", "dissection+shell", "sphere", "relax", "atlas+report", "total"]
 QUICK_MAX = 15000          # --quick keeps rows with at most this many triangles
 ROW_TIMEOUT = 900          # seconds per row subprocess
+# a row whose first map takes less than REPEAT_BELOW seconds is timed as the median of REPEATS
+# runs, ours and FLASH alike: at 10-100 ms one run's wall time varies 2x from run to run here
+REPEAT_BELOW, REPEATS = 1.0, 5
 
 # targets (issue 2 section 5, issue 8 section 2)
 T_SECONDS_PER_100K = 10.0
@@ -163,9 +166,17 @@ def run_row(kind, arg):
     T = np.asarray(T, dtype=np.int64)
     res = {"triangles": int(T.shape[0]), "vertices": int(V.shape[0])}
     try:
-        t0 = time.perf_counter()
-        sm = core.map_surface(V, T)
-        wall = time.perf_counter() - t0
+        runs = []       # (total, wall, SurfaceMap): more than one on the short rows (REPEAT_BELOW)
+        while True:
+            t0 = time.perf_counter()
+            sm = core.map_surface(V, T)
+            runs.append((float(sm.report["seconds"]["total"]), time.perf_counter() - t0, sm))
+            if len(runs) >= (REPEATS if runs[0][0] < REPEAT_BELOW else 1):
+                break
+        # the median run's stages and map (the quality is the same in every run unless the
+        # relaxation stopped on its wall-clock budget)
+        _, wall, sm = sorted(runs, key=lambda r: r[0])[len(runs) // 2]
+        res["runs"] = len(runs)
         rep = sm.report
         relax = rep.get("relax", {})
         res["ours"] = {"seconds": {k: float(rep["seconds"].get(k, 0.0)) for k in STAGES},
@@ -199,11 +210,13 @@ def run_row(kind, arg):
     try:
         import lapy
         from lapy.conformal import spherical_conformal_map
-        t0 = time.perf_counter()
-        tria = lapy.TriaMesh(Vc, Tc)
-        P = np.asarray(spherical_conformal_map(tria), dtype=float)
-        t = time.perf_counter() - t0
-        res["flash"] = {"seconds": t, **_peer_quality(Vc, Tc, P, np.zeros(3), 1.0)}
+        times = []
+        for _ in range(res.get("runs", 1)):     # as many runs as ours, the median of them
+            t0 = time.perf_counter()
+            tria = lapy.TriaMesh(Vc, Tc)
+            P = np.asarray(spherical_conformal_map(tria), dtype=float)
+            times.append(time.perf_counter() - t0)
+        res["flash"] = {"seconds": float(np.median(times)), **_peer_quality(Vc, Tc, P, np.zeros(3), 1.0)}
     except Exception as e:
         res["flash"] = _err(e)
     res["flash"]["warnings"] = catcher.msgs
@@ -341,7 +354,9 @@ def footnote(quick):
         f"Machine: {cpu_name()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}; "
         f"Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
         f"lapy {lapy.__version__}; {now}{' (--quick)' if quick else ''}. Other processes share "
-        "the machine, so timings are noisy. Each row ran in a fresh subprocess.",
+        "the machine, so timings are noisy. Each row ran in a fresh subprocess; a row whose first map "
+        f"took under {REPEAT_BELOW:g} s shows the median of {REPEATS} runs, ours and FLASH alike "
+        "(the same process, so all but the first run warm).",
         "",
         "Columns: stage times are `report['seconds']` of `core.map_surface(V, T)` (defaults, "
         "relax=True); *paper* = `report['paper_map']` (the paper's pipeline before relaxation), "
