@@ -4,6 +4,7 @@
     .venv/bin/python bench/relax.py --against 969503b    # and the relaxation of that git revision
     .venv/bin/python bench/relax.py --only quadruped --against main
     .venv/bin/python bench/relax.py --only coil --trace   # and the relaxation's steps, one per row
+    .venv/bin/python bench/relax.py --only coil --seeds 4 # and 4 replays from rounding-perturbed starts
 
 For each mesh, map_surface runs once with the current core, and the inputs of its final
 membrane.newton_sphere call are kept (the start on the sphere, rest shapes, options). That call is
@@ -69,6 +70,9 @@ z = np.load(IN + ".npz")
 kw = json.load(open(IN + ".json"))
 kw.update(EXTRA)
 P, T, B, A = z["P"], z["T"], z["B"], z["A"]
+seed = kw.pop("perturb", None)
+if seed is not None:        # the start moved by rounding-sized noise (1e-12 relative)
+    P = P * (1 + 1e-12 * np.random.default_rng(seed).standard_normal(P.shape))
 if kw.get("good_enough"):
     from core import quality, surface
     kw["good_enough"] = lambda X: quality.area_p95(X, T, A) <= surface.GOOD_AREA_P95
@@ -129,6 +133,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", nargs="*", help="row labels")
     ap.add_argument("--against", help="git revision whose core relaxes the same inputs")
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="also replay the current core this many times from the start moved by "
+                         "1e-12 relative noise (how far rounding alone moves the stop: the coil's "
+                         "'converged' stop sits on a plateau of ~0.3%% decrease per step)")
     ap.add_argument("--trace", action="store_true",
                     help="also print the current core's steps: CG iterations and residual, the line "
                          "search's first and accepted t, the first fold along the Newton step, "
@@ -163,6 +171,13 @@ def main():
             row = (f"| {label} | {name} | {r['steps']} ({r['stop']}) | {r['energy']:.4g} | {r['cpu']:.2f} | "
                    f"{reach(go_on['history'], ref['energy'])} | {curve(r['history'], ref['cpu'])} | "
                    f"{r['p95']:.3f} | {r['angle']:.2f} | {r['folded']} |")
+            lines.append(row)
+            print(row, flush=True)
+        for seed in range(1, args.seeds + 1):
+            r = replay(ROOT, inp, perturb=seed)
+            row = (f"| {label} | this, start + 1e-12 noise (seed {seed}) | {r['steps']} ({r['stop']}) | "
+                   f"{r['energy']:.4g} | {r['cpu']:.2f} | {reach(r['history'], ref['energy'])} | "
+                   f"{curve(r['history'], ref['cpu'])} | {r['p95']:.3f} | {r['angle']:.2f} | {r['folded']} |")
             lines.append(row)
             print(row, flush=True)
         if args.trace:
