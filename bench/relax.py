@@ -47,13 +47,14 @@ orig = membrane.newton_sphere
 def keep(P, T, B, A, material=(1.0, 0.1), **kw):
     if kw.get("reweight"):      # map_surface's relaxation (the start's level steps have none)
         np.savez(OUT + ".npz", P=P, T=T, B=B, A=A, material=np.array(material))
-        # map_surface's soft budget is a function (it times the rule's floor) and its gate a
-        # closure: kept as the budget's seconds and a flag, the gate rebuilt in the replay
+        # map_surface's soft budget is a function (it times the rule's floor) and its gates
+        # closures: kept as the budget's seconds and flags, the gates rebuilt in the replay
         kept = {k: v for k, v in kw.items() if k != "progress"}
         if callable(kept.get("soft_budget")):
             kept["soft_budget"] = float(kept["soft_budget"]())
-        if kept.get("good_enough") is not None:
-            kept["good_enough"] = True
+        for gate in ("good_enough", "converged_if"):
+            if kept.get(gate) is not None:
+                kept[gate] = True
         json.dump(kept, open(OUT + ".json", "w"))
     return orig(P, T, B, A, material, **kw)
 membrane.newton_sphere = keep
@@ -73,9 +74,12 @@ P, T, B, A = z["P"], z["T"], z["B"], z["A"]
 seed = kw.pop("perturb", None)
 if seed is not None:        # the start moved by rounding-sized noise (1e-12 relative)
     P = P * (1 + 1e-12 * np.random.default_rng(seed).standard_normal(P.shape))
-if kw.get("good_enough"):
-    from core import quality, surface
-    kw["good_enough"] = lambda X: quality.area_p95(X, T, A) <= surface.GOOD_AREA_P95
+from core import quality, surface
+for gate, bound in (("good_enough", "GOOD_AREA_P95"), ("converged_if", "FAIR_AREA_P95")):
+    if kw.get(gate):
+        kw[gate] = lambda X, b=getattr(surface, bound, None): quality.area_p95(X, T, A) <= b
+    elif gate in kw and bound not in vars(surface):
+        kw.pop(gate)         # a revision before the gate
 hist = []
 trace = [] if kw.pop("trace", False) else None
 if trace is not None:

@@ -549,7 +549,8 @@ REWEIGHT_WORTH = 3.0
 
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None):
+                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None,
+                  converged_if=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -583,6 +584,10 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     going up to `time_budget`. `soft_budget` may be a function returning those seconds, called
     once, the first time a step could end past `soft_min` (a lower bound of it): map_surface's
     times a Laplacian factorisation, which a map that ends sooner never needs.
+    `converged_if(P)`: a convergence stop also needs it true (map_surface: area p95 at most issue
+    8's target); a plateau with the map still worse goes on. Measured on the coil, whose stop sits
+    on a plateau of ~0.3% decrease a step: starts moved by 1e-12 stopped at 42, 43, 23 and 9
+    steps with area p95 1.38, 1.38, 1.62 and 1.90 (bench/relax.py --seeds).
 
     `trace` (a list) receives per step a dict: cg (iterations), cg_residual (|r| / |b|),
     first_trial (the line search's first t, capped by the largest move), step (the accepted t;
@@ -755,7 +760,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
             history.append((used, e))
         if progress:
             progress(min(1.0, max(it / max_steps, used / time_budget)))
-        if len(recent) == max(window, 1) and sum(recent) / len(recent) < tol:
+        if (len(recent) == max(window, 1) and sum(recent) / len(recent) < tol
+                and (converged_if is None or converged_if(P))):
             stopped = "converged"
             break
         if e < ISOMETRIC * A.sum():

@@ -362,6 +362,9 @@ RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
 # machine): at 1.0 three steps past the budget (2.62 s, p95 0.98, 40.5 deg), at 1.25 its start is
 # the map (2.43 s, 1.15, 41.2 deg; allowed 2.71 s)
 GOOD_AREA_P95 = 1.25
+# a relaxation stops as converged only with area p95 at most this (issue 8's target): the coil's
+# energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90 (membrane.newton_sphere)
+FAIR_AREA_P95 = 1.5
 # the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
 # first step cost at least this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
 # and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed
@@ -436,6 +439,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
             # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
             soft_min = RULE_SHARE * RULE_SLACK - spent
             good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
+        # issue 8's area target: a plateau of the energy with the map still worse is no convergence
+        fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
         if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
             # the start is good enough and even the relaxation's set-up and first step would end
             # past the budget: the start is the map
@@ -445,7 +450,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
             P, relax_info, _ = membrane.newton_sphere(
                 P, T, B, Ar, material, time_budget=relax_time, reweight=RELAX_REWEIGHT,
                 window=window, area=kappa * material[0], soft_budget=soft, good_enough=good,
-                soft_min=soft_min, progress=lambda f: prog("relaxing on the sphere", f))
+                soft_min=soft_min, converged_if=fair,
+                progress=lambda f: prog("relaxing on the sphere", f))
         relax_info["rule_floor"] = floor[0]    # None: the map ended before it was needed
         secs["relax"] = time.perf_counter() - tic
 

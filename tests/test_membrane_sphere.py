@@ -168,3 +168,16 @@ def test_trace_reports_each_step_and_does_not_change_the_relaxation():
         assert r["fold"] is None or r["step"] < r["fold"]
         assert r["actual"] > 0 and r["predicted"] > 0
     assert any(r["fold"] is not None for r in trace), "no step was cut by a fold: the test is too easy"
+
+
+def test_convergence_needs_converged_if():
+    """A step below tol is convergence only where converged_if holds (map_surface: area p95 at
+    most issue 8's target): with it false the relaxation goes on, here to its step limit."""
+    P, T, B, A = _ellipsoid_problem()
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
+                                        converged_if=lambda X: True)
+    assert info["stopped"] == "converged" and info["steps"] == 1
+    seen = []
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
+                                        converged_if=lambda X: seen.append(1) or False)
+    assert info["stopped"] == "step limit" and info["steps"] == 5 and len(seen) == 5
