@@ -112,11 +112,15 @@ _DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
 
 def _collapse_cost(Q, M, V, v, u):
     """Per half-edge v -> u: the area-weighted RMS distance of u from the planes v and u stand
-    for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before)."""
-    Qs = _take(Q, v) + _take(Q, u)
-    err = np.einsum("ij,ij->i", Qs, _take(M, u))
-    area = np.maximum(Qs[:, _DIAG3].sum(axis=1), 1e-300)
-    return np.sqrt(np.maximum(err, 0) / area) + 1e-3 * np.linalg.norm(_take(V, v) - _take(V, u), axis=1)
+    for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before).
+    u's own terms (its error u' Q_u u and area) are per vertex: only v's quadric is gathered per
+    half-edge (half the (r, 10) gathers; 168k spider: 0.38 -> 0.2 s over its 29 levels)."""
+    own = np.einsum("ij,ij->i", Q, M)
+    area = Q[:, _DIAG3].sum(axis=1)
+    err = np.einsum("ij,ij->i", _take(Q, v), _take(M, u)) + own[u]
+    d = _take(V, v) - _take(V, u)
+    return (np.sqrt(np.maximum(err, 0) / np.maximum(area[v] + area[u], 1e-300))
+            + 1e-3 * np.sqrt(np.einsum("ij,ij->i", d, d)))
 
 
 def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
@@ -371,6 +375,26 @@ def _colour_classes(A, verts, seed=0):
     return [np.sort(vs[a:b]) for a, b in zip(cut[:-1], cut[1:])]
 
 
+def _colour_inserted(A, colour, v, spare):
+    """Colour the vertices v just re-inserted (independent; every neighbour coloured) with the
+    lowest colour none of their neighbours has (`spare` when all 64 are taken: the v are
+    independent, so they may share it). A collapse v -> u only adds edges between the surviving
+    vertices, so a colouring of the coarser level stays proper on the finer one: each level's
+    colouring is the last one plus its inserted vertices, one pass over their rows instead of a
+    colouring of the whole level (_colour_classes: 0.38 s over the 168k spider's 29 levels)."""
+    cnt = np.diff(A.indptr)[v]
+    off = np.cumsum(cnt) - cnt
+    nb = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[v] - off, cnt)]
+    cn = colour[nb]
+    bit = np.where((cn >= 0) & (cn < 64), np.left_shift(np.uint64(1), np.clip(cn, 0, 63).astype(np.uint64)),
+                   np.uint64(0))
+    used = np.bitwise_or.reduceat(bit, off) if v.size else bit[:0]
+    free = ~used
+    low = free & (~free + np.uint64(1))               # lowest clear bit of `used`
+    colour[v] = np.where(free > 0, np.log2(np.maximum(low, 1).astype(np.float64)).astype(np.int64), spare)
+    return colour
+
+
 _TET = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)
 _EQUILATERAL = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]])
 
@@ -550,19 +574,29 @@ def _membrane_move(P, rows, material, iters, gain=None):
     return P
 
 
-def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
+def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=None, colour=None):
     """Nonlinear Gauss-Seidel on the membrane energy: sweeps over independent sets of `verts`,
     each vertex to the energy minimum of its star (exactly flip-free, see _membrane_move). It
     removes the local (high-frequency) excess of an insertion; the global share of area between
     parts is left to the membrane steps on whole levels (embed). With `tol`, a sweep after the
     first moves only the vertices whose star energy fell by more than the fraction `tol` in the
-    sweep before (the others are near their local minimum)."""
+    sweep before (the others are near their local minimum). `rows`: _corner_rows of Tk for all
+    its vertices when `verts` are all of them (embed builds them once per level for _insert too).
+    `colour`: a proper colouring of A on `verts` (embed's, see _colour_inserted), whose colour
+    classes are the independent sets (None: _colour_classes)."""
     n = P.shape[0]
-    classes = _colour_classes(A, verts)
+    if colour is None:
+        classes = _colour_classes(A, verts)
+    else:
+        cv = colour[verts]
+        o = np.argsort(cv, kind="stable")
+        cut = np.flatnonzero(np.r_[True, cv[o][1:] != cv[o][:-1], True])
+        classes = [verts[o[a:b]] for a, b in zip(cut[:-1], cut[1:])]
     colour = np.full(n, -1)
     for j, cls in enumerate(classes):
         colour[cls] = j
-    rows = _corner_rows(Tk, B, Ar, colour >= 0)
+    if rows is None:
+        rows = _corner_rows(Tk, B, Ar, colour >= 0)
     o = np.argsort(colour[rows[0]], kind="stable")     # by colour, then (stable) by vertex
     rows = tuple(_take(r, o) for r in rows)
     cuts = np.searchsorted(colour[rows[0]], np.arange(len(classes) + 1))
@@ -599,37 +633,43 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None):
     return P
 
 
-def _insert(P, Tk, B, Ar, v, u, material, iters=2):
+def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None):
     """Place the vertices v (independent, rings already placed): off u into the kernel, to the
     kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
     stars' membrane energy (2 iterations each: 4 gave the same start energy, 84 / 227 / 445 on the
-    quadruped / octopus / 168k spider, for 10-25% more time)."""
+    quadruped / octopus / 168k spider, for 10-25% more time). `rows`: _corner_rows of all of Tk's
+    vertices, of which v's are taken (sorted by vertex, so the selection stays sorted)."""
     n = P.shape[0]
     mark = np.zeros(n, dtype=bool); mark[v] = True
     c, a, b, w = _stars(Tk, Ar, mark)
     slot = np.full(n, -1); slot[v] = np.arange(v.size)
     P[v] = _wedge_start(P, c, a, b, _cross(_take(P, a), _take(P, b)), v, u, slot)
     P = _centre(P, c, a, b, w, iters)
-    return _membrane_move(P, _corner_rows(Tk, B, Ar, mark), material, iters)
+    if rows is None:
+        rows = _corner_rows(Tk, B, Ar, mark)
+    else:
+        sel = np.flatnonzero(mark[rows[0]])
+        rows = tuple(_take(r, sel) for r in rows)
+    return _membrane_move(P, rows, material, iters)
 
 
-def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0):
+def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1e-3):
     """Membrane steps (membrane.newton_sphere, with its area term of weight `area`) on one whole
     level: move area between parts (the low frequencies the local moves cannot) while the level
     is small. Returns (P, steps)."""
     from . import membrane
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
-    Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=1e-3,
+    Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=tol,
                                         time_budget=time_budget, area=area)
     if (_det(Q, Tl) > 0).all():
         P[idx] = Q
     return P, info["steps"]
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=3e-3, grow=4.0,
+def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
           relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=64, min_sweep=64,
-          time_budget=None, progress=None, seed=0, kappa=0.0):
+          time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -643,6 +683,13 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     brackets), before -> after the whole-level steps: 12.4k-triangle quadruped 330 -> 84 (55), 25k
     octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Whole-level steps up to 40% of the
     triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
+    The whole-level steps stop when the energy falls by less than relax_tol[0] (relative, on
+    average over 3 steps), relax_tol[1] on levels above `relax_big` triangles, where a step costs
+    20-30 ms and the tail gains little (99k octopus: 438 -> 267 in 8 steps, 257 after 46).
+    Measured with smooth_tol 1e-2 instead of 3e-3 and the colours carried between levels (CPU s
+    of embed, best of 3, loaded machine, hand-off energy / area p95; before -> after): 42k spider
+    1.93 -> 1.60 (530 / 1.15 -> 549 / 1.13), 99k octopus 3.78 -> 3.04 (237 / 0.74 -> 241 /
+    0.71), 168k spider 5.51 -> 4.67 (445 / 0.92 -> 447 / 0.90).
     `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
     membrane alone). `time_budget` (seconds, None: no limit) bounds the whole-level steps; the
     local moves cost a few passes per level.
@@ -685,6 +732,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     if (_det(P, T4) <= 0).any():
         raise EmbeddingError("the coarsest mesh is not a tetrahedron")
     alive = np.zeros(n, dtype=bool); alive[vs] = True
+    colour = np.full(n, -1, dtype=np.int64); colour[vs] = np.arange(4)
     work = np.cumsum([len(Tk) for _, _, Tk in reversed(levels)], dtype=np.float64)
     # the levels that get whole-level membrane steps, chosen from the finest allowed one down,
     # each at most 1/grow of the one above (chosen bottom-up, which level came last depended on
@@ -700,19 +748,25 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     relaxed, steps = [], 0
     for i, (v, u, Tk) in enumerate(reversed(levels)):
         B, Ar = _level_rest(V, Tk, masses[-1 - i])
-        P = _insert(P, Tk, B, Ar, v, u, material)
-        alive[v] = True
+        alive[v] = True      # Tk's vertices: all of them from here on
+        colour = _colour_inserted(adjacency[-1 - i], colour, v, 64 + i)
+        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
+        smooth = sw and len(Tk) >= min_sweep
+        # one set of corner rows per level for the insertion and the sweeps (a third of the
+        # rows' cost is the per-triangle table, which does not depend on the vertices chosen)
+        rows = _corner_rows(Tk, B, Ar, alive) if smooth else None
+        P = _insert(P, Tk, B, Ar, v, u, material, rows=rows)
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
         # a sweep is a few dozen tiny calls and the next whole-level relaxation (or the final
         # one) does the job for less (cube: 22 -> 4 ms)
-        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
-        if sw and len(Tk) >= min_sweep:
+        if smooth:
             P = _smooth(P, Tk, B, Ar, adjacency[-1 - i], np.flatnonzero(alive), material, sw,
-                        tol=smooth_tol)
+                        tol=smooth_tol, rows=rows, colour=colour)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if i in chosen and (left is None or left > 0):
-            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left, kappa)
+            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left, kappa,
+                                relax_tol[len(Tk) > relax_big])
             relaxed.append(len(Tk)); steps += k
         if progress:
             progress(min(1.0, 0.1 + 0.9 * work[i] / work[-1]))
