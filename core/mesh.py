@@ -168,6 +168,7 @@ def check_closed_genus0(vertices, triangles):
     e0, c0 = table[0], table[2]
     on_boundary = np.zeros(V.shape[0], dtype=bool)
     on_boundary[e0[c0 == 1].ravel()] = True
+    T_in = T
     V, T, nw, vmap = weld_coincident(V, T, on_boundary)
     info["welded_vertices"] = nw
     info["vertex_map"] = vmap
@@ -181,6 +182,12 @@ def check_closed_genus0(vertices, triangles):
         raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
     # nothing welded (the usual closed input): T is unchanged, so is its edge table
     edges, tri_edge, counts, he = table if nw == 0 else edge_table(T)
+    if nw and not (counts > 2).any():
+        V, T, vmap, ns = _unweld_pinches(V, T, tri_edge, edges, T_in, vmap)
+        if ns:
+            info["welded_vertices"] = nw = nw - ns
+            info["vertex_map"] = vmap
+            edges, tri_edge, counts, he = edge_table(T)
     nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
     if nb:
         loops = _boundary_loops(edges, counts)
@@ -225,8 +232,47 @@ def _zero_area(V, T, scale):
     return a <= 1e-14 * scale * scale
 
 
+def _unweld_pinches(V, T, tri_edge, edges, T_in, vmap):
+    """Undo the welds that glued a closed surface to itself at a point: an unwelded export (a
+    triangle soup) of a surface that touches itself has all its corners on the boundary, so the
+    weld also merges the touching point, which then has two fans (non-manifold). Such a welded
+    vertex gets one vertex per fan again (issue 8: never weld what the connectivity keeps apart).
+    A vertex that was already non-manifold in the input is left for the check to refuse.
+    Returns (V, T, vertex_map, number of vertices split off)."""
+    n = V.shape[0]
+    lab, fan_vertex = _vertex_fans(n, T, tri_edge, edges)
+    welded = np.bincount(vmap, minlength=n) > 1
+    bad = (np.bincount(fan_vertex, minlength=n) > 1) & welded
+    if not bad.any():
+        return V, T, vmap, 0
+    orig = np.asarray(T_in, dtype=np.int64).ravel()
+    at = bad[fan_vertex[lab]]
+    # an input vertex with corners in two fans was non-manifold as given: keep its weld (refused)
+    pairs = unique_rows(np.stack([orig[at], lab[at]], axis=1))
+    split_input = np.bincount(pairs[:, 0], minlength=vmap.size) > 1
+    bad[vmap[split_input]] = False
+    fans = np.flatnonzero(bad[fan_vertex])
+    if fans.size == 0:
+        return V, T, vmap, 0
+    fans = fans[np.argsort(fan_vertex[fans], kind="stable")]
+    fv = fan_vertex[fans]
+    extra = fans[np.r_[False, fv[1:] == fv[:-1]]]      # every fan but a vertex's first
+    target = fan_vertex.copy()
+    target[extra] = n + np.arange(extra.size)
+    T = target[lab].reshape(-1, 3)
+    vmap = vmap.copy()
+    vmap[orig] = T.ravel()
+    return np.vstack([V, V[fan_vertex[extra]]]), T, vmap, int(extra.size)
+
+
 def _vertex_fan_count(n, T, tri_edge, edges):
     """Number of edge-connected triangle fans around each vertex (1 for a manifold vertex)."""
+    return np.bincount(_vertex_fans(n, T, tri_edge, edges)[1], minlength=n)
+
+
+def _vertex_fans(n, T, tri_edge, edges):
+    """(fan label of each corner 3t+c, vertex of each fan): the edge-connected triangle fans
+    around each vertex."""
     m = T.shape[0]
     # corner c of triangle t: vertex T[t,c]; its two incident edges are tri_edge[t,c] (c->c+1)
     # and tri_edge[t,c-1]. Fans = components of graph on corners joined via shared (vertex, edge).
@@ -244,4 +290,4 @@ def _vertex_fan_count(n, T, tri_edge, edges):
     # a fan joins corners of one vertex only: each label names its vertex
     fan_vertex = np.empty(k, dtype=np.int64)
     fan_vertex[lab] = corner_v
-    return np.bincount(fan_vertex, minlength=n)
+    return lab, fan_vertex

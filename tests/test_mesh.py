@@ -80,3 +80,37 @@ def test_two_spheres_sharing_one_vertex_are_refused_naming_it():
     a = a - (a > b)
     with pytest.raises(core.MeshError, match=rf"non-manifold: 1 vertices where separate sheets touch \(e.g. vertices \[?{a}"):
         check_closed_genus0(V, T)
+
+
+def test_triangle_soup_touching_itself_at_a_point_maps():
+    """The C as an unwelded export (every corner its own vertex): welding closes it, and the weld
+    that glued its two tips into one non-manifold vertex is undone (one vertex per fan)."""
+    V, T, a, b = kissing_c(2)
+    S = V[T.ravel()]
+    U = np.arange(3 * len(T)).reshape(-1, 3)
+    Vw, Tw, info = check_closed_genus0(S, U)
+    assert len(Vw) == len(V) and len(Tw) == len(T)
+    assert info["welded_vertices"] == len(S) - len(V)
+    vm = info["vertex_map"]
+    tip_a, tip_b = np.flatnonzero((T == a).ravel()), np.flatnonzero((T == b).ravel())
+    # the soup corners of each tip share one vertex, and the two tips stay apart
+    assert len(set(vm[tip_a])) == 1 and len(set(vm[tip_b])) == 1 and vm[tip_a[0]] != vm[tip_b[0]]
+    m = core.map_surface(S, U)
+    assert_valid_map(m, S)
+    ia, ib = m.vertex_map[tip_a[0]], m.vertex_map[tip_b[0]]
+    assert np.linalg.norm(m.sphere[ia] - m.sphere[ib]) > 0.1 * m.radius
+
+
+def test_glued_tips_stay_refused_when_a_seam_is_welded_elsewhere():
+    """A vertex non-manifold as given is the input's, not the weld's: still refused by name."""
+    V, T, a, b = kissing_c(2)
+    T = np.where(T == b, a, T)
+    T = T - (T > b)
+    V = np.delete(V, b, axis=0)
+    a = a - (a > b)
+    t = int(np.flatnonzero((T == a).any(axis=1))[0])    # an unwelded seam at the glued vertex
+    V2 = np.vstack([V, V[T[t]]])
+    T2 = T.copy()
+    T2[t] = len(V) + np.arange(3)
+    with pytest.raises(core.MeshError, match=r"non-manifold: 1 vertices where separate sheets touch"):
+        check_closed_genus0(V2, T2)
