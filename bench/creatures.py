@@ -102,6 +102,15 @@ def skeleton(name, seed=0):
             s.chain(knee, pts, rad)
         pts, rad = _limb(s.V[a2], (1, 0, 0.2), 0.4, 2, 0.25, 0.2, rng=rng)
         s.chain(a2, pts, rad)
+    elif name == "centipede":        # a thin body with 38 thin legs (issue 8 probe: 2.9x the time rule)
+        sp = [s.add((0, 0, 0), 0.15)]
+        for x in np.linspace(0.25, 5, 20):
+            sp.append(s.add((x, 0, 0), 0.15, sp[-1]))
+        for j in sp[1:-1]:
+            for y in (1, -1):
+                pts, rad = _limb(np.array(s.V[j]) + (0, 0.1 * y, 0), (0, y, -0.6), 1.2, 5, 0.04, 0.015,
+                                 rng=rng)
+                s.chain(j, pts, rad)
     else:
         raise ValueError(f"unknown creature {name!r}")
     return np.array(s.V), np.array(s.R), np.array(s.E)
@@ -179,6 +188,23 @@ def real_variants():
     yield ("bunny_30k", *decimated(V, T, 0.4))
     V, T = read_mesh(os.path.join(good, "fandisk.off"))
     yield ("fandisk_52k", *split_in_four(V, T))
+    V, T = read_mesh(os.path.join(good, "hand.off"))
+    yield ("hand_slivers", *slivers(V, T))
+
+
+def slivers(V, T, fraction=0.05, eps=1e-9, seed=3):
+    """A random `fraction` of the triangles split in three at a point `eps` (relative) off one edge's
+    midpoint towards the centroid: one near-zero-area sliver each (relative area ~1e-10 at
+    eps=1e-9), above the zero-area thresholds of core.mesh and membrane.rest_shapes (issue 8 probe:
+    relaxation to its hard budget, area p95 3.4). Saved in float64: float32 would move the
+    sliver's apex by more than its height."""
+    pick = np.random.default_rng(seed).random(len(T)) < fraction
+    a, b, c = T[pick].T
+    m = 0.5 * (V[a] + V[b])
+    apex = m + eps * ((V[a] + V[b] + V[c]) / 3 - m)
+    k = len(V) + np.arange(int(pick.sum()))
+    Tn = np.concatenate([T[~pick], np.stack([a, b, k], 1), np.stack([b, c, k], 1), np.stack([c, a, k], 1)])
+    return np.vstack([V, apex]), Tn
 
 
 def split_pinched(V, T):
@@ -239,9 +265,9 @@ def noisy_sphere(level=4, amplitude=0.6, seed=0):
     return V * (1 + amplitude * rng.random(len(V)))[:, None], T
 
 
-def save(path, V, T):
+def save(path, V, T, dtype=np.float32):
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    np.savez_compressed(path, vertices=V.astype(np.float32), triangles=T.astype(np.int32))
+    np.savez_compressed(path, vertices=V.astype(dtype), triangles=T.astype(np.int32))
 
 
 def load(path):
@@ -252,7 +278,8 @@ def load(path):
 # (file name, builder, args): small ones for the tests, bigger ones for the bench
 TEST_MESHES = [("quadruped_small", "quadruped", 1), ("octopus_small", "octopus", 1)]
 BENCH_MESHES = [("quadruped", "quadruped", 2), ("octopus", "octopus", 2), ("hand_creature", "hand", 2),
-                ("spider", "spider", 2), ("octopus_fine", "octopus", 3), ("spider_fine", "spider", 3)]
+                ("spider", "spider", 2), ("octopus_fine", "octopus", 3), ("spider_fine", "spider", 3),
+                ("centipede", "centipede", 1)]
 
 
 def main():
@@ -275,7 +302,8 @@ def main():
     V, T = noisy_sphere()
     save(os.path.join(out, "noisy_sphere.npz"), V, T); print("noisy_sphere", len(V), len(T))
     for fname, V, T in real_variants():
-        save(os.path.join(ROOT, "bench", "out", "real", fname + ".npz"), V, T)
+        save(os.path.join(ROOT, "bench", "out", "real", fname + ".npz"), V, T,
+             np.float64 if fname == "hand_slivers" else np.float32)
         print(fname, len(V), len(T))
 
 
