@@ -26,16 +26,25 @@ from .mesh import unique_edges
 from .linalg import ElementAssembly, cross as _cross, pcg, spd_solver
 
 
+# a triangle whose |e1 x e2| is at most this times its mean edge length squared (a height of 2e-6
+# of its edges) is a sliver, given an equilateral rest shape. At 1e-10 slivers of 1e-9 relative
+# height kept near-singular rest shapes: a hand with 127 of them relaxed ~400 steps to its hard
+# budget (3.3 s, area p95 3.44); at 1e-6 it converges in 11 steps (0.22 s, p95 0.77). No bench
+# mesh has a triangle between the two (found by helper "probe")
+REST_SLIVER = 1e-6
+
+
 def rest_shapes(V, T, scale=1.0):
-    """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles get an
-    equilateral rest shape of the local mean edge length, so they are handled, not divided by 0."""
+    """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles and
+    slivers (REST_SLIVER) get an equilateral rest shape of the local mean edge length, so they are
+    handled, not divided by 0."""
     p0, p1, p2 = (V[T[:, i]] * scale for i in range(3))
     e1, e2 = p1 - p0, p2 - p0
     l1 = np.linalg.norm(e1, axis=1)
     cr = np.linalg.norm(np.cross(e1, e2), axis=1)
     mean_e = (l1 + np.linalg.norm(e2, axis=1) + np.linalg.norm(p2 - p1, axis=1)) / 3
     h = np.median(mean_e) if mean_e.size else 1.0
-    bad = (cr <= 1e-10 * np.maximum(mean_e, 1e-300) ** 2) | (l1 <= 1e-12 * h)
+    bad = (cr <= REST_SLIVER * np.maximum(mean_e, 1e-300) ** 2) | (l1 <= 1e-12 * h)
     safe = np.where(l1 > 0, l1, 1.0)
     Dm = np.empty((len(T), 2, 2))
     Dm[:, 0, 0] = l1

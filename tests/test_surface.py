@@ -436,3 +436,23 @@ def test_repaired_chart_keeps_a_fold_free_atlas(name, seed):
     m = core.map_surface(V, T, relax=False)
     assert_valid_map(m, V)
     assert m.report["path"] == "paper+repair" and m.report["paper_map"]["folded_or_crushed"] > 0
+
+
+def test_slivers_get_an_equilateral_rest_shape_and_the_map_converges():
+    """5% of the hand's triangles split in three round a point 1e-9 (relative) off an edge's
+    midpoint: 1e-10-area slivers, as a T-junction repair leaves them. They kept near-singular rest
+    shapes (membrane.REST_SLIVER was 1e-10): the relaxation ran ~400 steps to its hard budget and
+    raised area p95 from the chart's 1.95 to 3.44. Now it converges (measured 11 steps, p95 0.77)."""
+    V, T = read_mesh(str(MESHES / "good" / "hand.off"))[:2]
+    V, T = np.asarray(V, float), np.asarray(T, np.int64)
+    pick = np.random.default_rng(3).random(len(T)) < 0.05
+    a, b, c = T[pick].T
+    mid = 0.5 * (V[a] + V[b])
+    P = mid + 1e-9 * ((V[a] + V[b] + V[c]) / 3 - mid)
+    k = len(V) + np.arange(pick.sum())
+    T2 = np.concatenate([T[~pick], np.stack([a, b, k], 1), np.stack([b, c, k], 1), np.stack([c, a, k], 1)])
+    V2 = np.vstack([V, P])
+    m = core.map_surface(V2, T2)
+    assert m.report["relax"]["stopped"] == "converged", m.report["relax"]
+    assert m.report["area_distortion_p95"] <= 1.5
+    assert_valid_map(m, V2)
