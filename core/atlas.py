@@ -23,12 +23,6 @@ TWO_PI = 2 * np.pi
 SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097     # rad of latitude; samples of the seam's longitude curve
 
 
-def path_phi(V, path):
-    seg = np.linalg.norm(np.diff(V[path], axis=0), axis=1)
-    cum = np.r_[0.0, np.cumsum(seg)]
-    return np.pi * cum / cum[-1], cum[-1]
-
-
 def ring_theta(V, loop, start, reverse):
     """theta by arc length round an ordered ring, 0 at `start`."""
     loop = loop[::-1] if reverse else loop
