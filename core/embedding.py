@@ -668,7 +668,7 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1
 
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
-          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=60, min_relax=64, min_sweep=64,
+          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=40, min_relax=64, min_sweep=64,
           time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
@@ -685,7 +685,12 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
     The whole-level steps stop when the energy falls by less than relax_tol[0] (relative, on
     average over 3 steps), relax_tol[1] on levels above `relax_big` triangles, where a step costs
-    20-30 ms and the tail gains little (99k octopus: 438 -> 267 in 8 steps, 257 after 46).
+    20-30 ms and the tail gains little (99k octopus: 438 -> 267 in 8 steps, 257 after 46). At
+    most 40 steps a level (60 before): the 42k spider's 3136-triangle level took all 60 with its
+    energy still falling, yet the finer levels' sweeps end at the same hand-off energy after 40
+    (549.0 -> 548.2, area p95 1.13 both; embed CPU 1.51 -> 1.31 s); hand-off energy with 40
+    instead of 60 on the other creatures: -0.1% (168k spider) to +1.2% (25k octopus), area p95
+    within 0.02.
     Measured with smooth_tol 1e-2 instead of 3e-3 and the colours carried between levels (CPU s
     of embed, best of 3, loaded machine, hand-off energy / area p95; before -> after): 42k spider
     1.93 -> 1.60 (530 / 1.15 -> 549 / 1.13), 99k octopus 3.78 -> 3.04 (237 / 0.74 -> 241 /
