@@ -559,7 +559,7 @@ REWEIGHT_WORTH = 3.0
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
                   window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None,
-                  converged_if=None):
+                  converged_if=None, hand_back=False):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -593,6 +593,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     going up to `time_budget`. `soft_budget` may be a function returning those seconds, called
     once, the first time a step could end past `soft_min` (a lower bound of it): map_surface's
     times a Laplacian factorisation, which a map that ends sooner never needs.
+    With `hand_back`, a map not good enough at the soft budget is returned then ('not good
+    enough': map_surface relaxes it on with another energy) instead of relaxing on.
     `converged_if(P)`: a convergence stop also needs it true (map_surface: area p95 at most issue
     8's target); a plateau with the map still worse goes on. Measured on the coil, whose stop sits
     on a plateau of ~0.3% decrease a step: starts moved by 1e-12 stopped at 42, 43, 23 and 9
@@ -784,9 +786,13 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         if used + step_dt > soft and soft_fn is not None:
             soft, soft_fn = max(float(soft_fn()), soft), None
             info["soft_budget"] = soft
-        if used + step_dt > soft and good_enough(P):
-            stopped = "soft budget"
-            break
+        if used + step_dt > soft:
+            if good_enough(P):
+                stopped = "soft budget"
+                break
+            if hand_back:
+                stopped = "not good enough"
+                break
     info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,
                 reweighted_from=reweight_at)
     return P, info, J

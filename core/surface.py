@@ -386,8 +386,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
-    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), 0 on the paper route;
-    0 turns it off.
+    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), on the paper route 0 up
+    to the budget, then RELAX_AREA for a map still worse than GOOD_AREA_P95 (_relax); 0 turns it
+    off.
     """
     t_start = time.perf_counter()
     secs = {}
@@ -416,43 +417,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
-        prog("relaxing on the sphere", 0.0)
-        # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
-        # made its interior map solvable), so it stops on the energy, within a time budget. The
-        # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE). From the
-        # paper's chart (near its minimum) one step below tol is convergence (window=1: maze fine
-        # 9 -> 7 steps, mean angle 10.725 -> 10.733 deg); from the crushed hierarchical start a
-        # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
-        # so there the decrease is averaged over three steps
-        window = HIER_WINDOW if start["route"] == "hierarchical" else 1
-        if start["route"] != "hierarchical" and relax_area is None:
-            kappa = 0.0
-        soft, good, floor, soft_min = None, None, [None], 0.0
-        if relax_time is None:     # an explicit relax_time is the user's: no early stop
-            spent = time.perf_counter() - t_start
-
-            def soft():            # timed only if a step could reach the budget
-                if floor[0] is None:
-                    floor[0] = laplacian_floor(T, len(V), edges=graph[1])
-                return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
-                        + RULE_SHARE * RULE_SLACK - spent)
-            # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
-            soft_min = RULE_SHARE * RULE_SLACK - spent
-            good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
-        # issue 8's area target: a plateau of the energy with the map still worse is no convergence
-        fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
-        if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
-            # the start is good enough and even the relaxation's set-up and first step would end
-            # past the budget: the start is the map
-            relax_info = dict(steps=0, stopped="soft budget", soft_budget=soft(),
-                              seconds=time.perf_counter() - tic)
-        else:
-            P, relax_info, _ = membrane.newton_sphere(
-                P, T, B, Ar, material, time_budget=relax_time, reweight=RELAX_REWEIGHT,
-                window=window, area=kappa * material[0], soft_budget=soft, good_enough=good,
-                soft_min=soft_min, converged_if=fair,
-                progress=lambda f: prog("relaxing on the sphere", f))
-        relax_info["rule_floor"] = floor[0]    # None: the map ended before it was needed
+        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, relax_area, relax_time,
+                               t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog)
         secs["relax"] = time.perf_counter() - tic
 
 
@@ -495,6 +461,59 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       phi=phi, theta=theta, uv=uv, labels=np.asarray(labels, dtype=np.int64),
                       south=int(south), north=int(north), path=np.asarray(path, dtype=np.int64),
                       frame=frame, report=rep, vertex_map=vertex_map)
+
+
+def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start, time_floor, prog):
+    """The flip-free relaxation on the sphere (membrane.newton_sphere) with its budget and gates:
+    returns (P, report['relax'])."""
+    prog("relaxing on the sphere", 0.0)
+    # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
+    # made its interior map solvable), so it stops on the energy, within a time budget. The
+    # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE). From the
+    # paper's chart (near its minimum) one step below tol is convergence (window=1: maze fine
+    # 9 -> 7 steps, mean angle 10.725 -> 10.733 deg); from the crushed hierarchical start a
+    # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
+    # so there the decrease is averaged over three steps
+    tic = time.perf_counter()
+    window = HIER_WINDOW if route == "hierarchical" else 1
+    paper_only = route != "hierarchical" and relax_area is None
+    soft, good, floor, soft_min = None, None, [None], 0.0
+    if relax_time is None:     # an explicit relax_time is the user's: no early stop
+        spent = time.perf_counter() - t_start
+
+        def soft():            # timed only if a step could reach the budget
+            if floor[0] is None:
+                floor[0] = time_floor()
+            return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
+                    + RULE_SHARE * RULE_SLACK - spent)
+        # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
+        soft_min = RULE_SHARE * RULE_SLACK - spent
+        good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
+    # issue 8's area target: a plateau of the energy with the map still worse is no convergence
+    fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
+    if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
+        # the start is good enough and even the relaxation's set-up and first step would end
+        # past the budget: the start is the map
+        info = dict(steps=0, stopped="soft budget", soft_budget=soft(), seconds=time.perf_counter() - tic)
+    else:
+        run = lambda X, k, **kw: membrane.newton_sphere(
+            X, T, B, Ar, material, reweight=RELAX_REWEIGHT, window=window, area=k * material[0],
+            good_enough=good, converged_if=fair,
+            progress=lambda f: prog("relaxing on the sphere", f), **kw)
+        P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=relax_time, soft_budget=soft,
+                         soft_min=soft_min, hand_back=paper_only and good is not None)
+        if info["stopped"] == "not good enough":
+            # the paper's membrane alone spreads area unevenly on elongated shapes and converges
+            # slowly there: a 100:1 cigar (5k triangles) ran ~290 steps to its time budget (3.5 s)
+            # while its area p95 rose from 1.15 to 1.66. Past the budget such a map relaxes on
+            # with the area term (measured: 4 more steps, p95 0.65)
+            left = info["time_budget"] - info["seconds"]
+            P, more, _ = run(P, kappa, time_budget=max(left, 1e-3), soft_budget=0.0)
+            info = dict(more, steps=info["steps"] + more["steps"], area_term_from=info["steps"],
+                        energy_start=info["energy_start"], seconds=time.perf_counter() - tic,
+                        soft_budget=info["soft_budget"])
+    info["rule_floor"] = floor[0]    # None: the map ended before it was needed
+    return P, info
 
 
 def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None):

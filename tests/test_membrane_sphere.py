@@ -181,3 +181,29 @@ def test_convergence_needs_converged_if():
     _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
                                         converged_if=lambda X: seen.append(1) or False)
     assert info["stopped"] == "step limit" and info["steps"] == 5 and len(seen) == 5
+
+
+def test_hand_back_returns_a_map_not_good_enough_at_the_soft_budget():
+    P, T, B, A = _ellipsoid_problem()
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
+                                        soft_budget=0.0, good_enough=lambda X: False, hand_back=True)
+    assert info["stopped"] == "not good enough" and info["steps"] == 1
+    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
+                                        soft_budget=0.0, good_enough=lambda X: False)
+    assert info["stopped"] == "step limit" and info["steps"] == 6
+
+
+def test_paper_route_relaxes_an_elongated_shape_on_with_the_area_term():
+    """A 100:1 cigar: the paper's membrane alone ran ~290 steps to its time budget while area p95
+    rose from 1.15 to 1.66; past the rule's budget it now relaxes on with the area term and ends
+    within issue 8's area target."""
+    from core import map_surface
+    from demo_scenes import domains
+    from test_surface import assert_valid_map
+    V, T = domains.icosphere(4)
+    V = V * np.array([1.0, 0.01, 0.01])
+    m = map_surface(V, T)
+    rel = m.report["relax"]
+    assert m.report["path"] == "paper" and rel["area_term_from"] is not None, rel
+    assert rel["stopped"] in ("soft budget", "converged") and m.report["area_distortion_p95"] <= 1.5
+    assert_valid_map(m, V)
