@@ -366,9 +366,10 @@ GOOD_AREA_P95 = 1.25
 # energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90 (membrane.newton_sphere)
 FAIR_AREA_P95 = 1.5
 # the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
-# first step cost at least this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
-# and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed
-FIRST_STEP_FLOORS = 5.0
+# first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
+# and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
+# 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71)
+FIRST_STEP_FLOORS = 8.0
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
