@@ -159,19 +159,39 @@ def laplacian_floor(V, T, repeats=3):
     return floor(np.asarray(T), len(V), repeats)
 
 
+def _flash_once(V, T):
+    """(seconds, sphere positions) of one FLASH map, timed with building lapy.TriaMesh; or the
+    exception it raised."""
+    try:
+        import lapy
+        from lapy.conformal import spherical_conformal_map
+        t0 = time.perf_counter()
+        P = np.asarray(spherical_conformal_map(lapy.TriaMesh(np.asarray(V, float), np.asarray(T, np.int64))),
+                       dtype=float)
+        return time.perf_counter() - t0, P
+    except Exception as e:
+        return e
+
+
 def run_row(kind, arg):
     import core
     V, T = load(kind, arg)
     V = np.asarray(V, dtype=float)
     T = np.asarray(T, dtype=np.int64)
     res = {"triangles": int(T.shape[0]), "vertices": int(V.shape[0])}
+    flash = []          # FLASH runs interleaved with ours on the short rows: (seconds, P) or an error
     try:
         runs = []       # (total, wall, SurfaceMap): more than one on the short rows (REPEAT_BELOW)
         while True:
             t0 = time.perf_counter()
             sm = core.map_surface(V, T)
             runs.append((float(sm.report["seconds"]["total"]), time.perf_counter() - t0, sm))
-            if len(runs) >= (REPEATS if runs[0][0] < REPEAT_BELOW else 1):
+            if runs[0][0] >= REPEAT_BELOW:
+                break
+            # alternate with FLASH: the machine's speed drifts by ~30% over tens of seconds here
+            if not (flash and isinstance(flash[-1], Exception)):
+                flash.append(_flash_once(sm.vertices, sm.triangles))
+            if len(runs) >= REPEATS:
                 break
         # the median run's stages and map (the quality is the same in every run unless the
         # relaxation stopped on its wall-clock budget)
@@ -208,15 +228,13 @@ def run_row(kind, arg):
     lg.addHandler(catcher)
     lg.setLevel(logging.WARNING)
     try:
-        import lapy
-        from lapy.conformal import spherical_conformal_map
-        times = []
-        for _ in range(res.get("runs", 1)):     # as many runs as ours, the median of them
-            t0 = time.perf_counter()
-            tria = lapy.TriaMesh(Vc, Tc)
-            P = np.asarray(spherical_conformal_map(tria), dtype=float)
-            times.append(time.perf_counter() - t0)
-        res["flash"] = {"seconds": float(np.median(times)), **_peer_quality(Vc, Tc, P, np.zeros(3), 1.0)}
+        if not flash:
+            flash.append(_flash_once(Vc, Tc))
+        if isinstance(flash[-1], Exception):
+            raise flash[-1]
+        P = flash[-1][1]
+        res["flash"] = {"seconds": float(np.median([t for t, _ in flash])),
+                        **_peer_quality(Vc, Tc, P, np.zeros(3), 1.0)}
     except Exception as e:
         res["flash"] = _err(e)
     res["flash"]["warnings"] = catcher.msgs
@@ -355,8 +373,8 @@ def footnote(quick):
         f"Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
         f"lapy {lapy.__version__}; {now}{' (--quick)' if quick else ''}. Other processes share "
         "the machine, so timings are noisy. Each row ran in a fresh subprocess; a row whose first map "
-        f"took under {REPEAT_BELOW:g} s shows the median of {REPEATS} runs, ours and FLASH alike "
-        "(the same process, so all but the first run warm).",
+        f"took under {REPEAT_BELOW:g} s shows the median of {REPEATS} runs, ours and FLASH alike, "
+        "alternating in the same process (all but our first run warm).",
         "",
         "Columns: stage times are `report['seconds']` of `core.map_surface(V, T)` (defaults, "
         "relax=True); *paper* = `report['paper_map']` (the paper's pipeline before relaxation), "
