@@ -365,6 +365,9 @@ GOOD_AREA_P95 = 1.25
 # a relaxation stops as converged only with area p95 at most this (issue 8's target): the coil's
 # energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90 (membrane.newton_sphere)
 FAIR_AREA_P95 = 1.5
+# past RULE_LATE times the rule the gate is the target itself, FAIR_AREA_P95: the coil (the rule
+# 1.5 s) relaxed 61 steps to 4.7 s for p95 1.30, and reaches 1.5 at about step 28
+RULE_LATE = 1.5
 # the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
 # first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
 # and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
@@ -489,7 +492,11 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
                     + RULE_SHARE * RULE_SLACK - spent)
         # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
         soft_min = RULE_SHARE * RULE_SLACK - spent
-        good = lambda X: quality.area_p95(X, T, Ar) <= GOOD_AREA_P95
+
+        def good(X):           # late: past RULE_LATE times the rule (known once its floor is)
+            late = floor[0] is not None and (time.perf_counter() - t_start
+                                             > RULE_LATE * (RULE_FLOORS * floor[0] + RULE_SLACK))
+            return quality.area_p95(X, T, Ar) <= (FAIR_AREA_P95 if late else GOOD_AREA_P95)
     # issue 8's area target: a plateau of the energy with the map still worse is no convergence
     fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
     if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:

@@ -132,6 +132,7 @@ def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
     assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["rule_floor"] > 0
     assert_valid_map(m, V)
     monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
+    monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
     rel = map_surface(V, T).report["relax"]
     assert rel["steps"] > 0 and rel["stopped"] != "soft budget"
 
@@ -207,3 +208,20 @@ def test_paper_route_relaxes_an_elongated_shape_on_with_the_area_term():
     assert m.report["path"] == "paper" and rel["area_term_from"] is not None, rel
     assert rel["stopped"] in ("soft budget", "converged") and m.report["area_distortion_p95"] <= 1.5
     assert_valid_map(m, V)
+
+
+def test_late_map_stops_at_the_area_target(monkeypatch):
+    """Past RULE_LATE times the rule (here a rule of 0 s) the relaxation's gate is issue 8's target
+    (FAIR_AREA_P95) instead of the stricter GOOD_AREA_P95 (here never met)."""
+    from core import map_surface, surface
+    from test_embedding import _creature
+    V, T = _creature("quadruped_small")
+    monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
+    monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
+    monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
+    monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
+    rel = map_surface(V, T).report["relax"]
+    assert rel["steps"] == 1 and rel["stopped"] == "soft budget", rel
+    monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
+    rel = map_surface(V, T).report["relax"]
+    assert rel["steps"] > 1 and rel["stopped"] != "soft budget", rel
