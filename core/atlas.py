@@ -1,11 +1,12 @@
 """Atlas values (paper Sec. 2.1-2.3; DESIGN Stage 1 steps 7, 9, 10).
 
 phi is latitude (0 at S, pi at N), theta longitude (0 on the path). Cap ring k sits at constant
-phi (the path's arc-length latitude of its ring vertex) with theta the arc-length fraction round
-the ring from its path vertex; path vertices have theta = 0 and phi by arc length. The band between
-the caps, cut open along the path, fills the rectangle [0, 2 pi] x [phi_S, phi_N]. The sphere is
-r (sin phi cos theta, sin phi sin theta, -cos phi) in the pole frame, with 4 pi r^2 = lambda A
-(eq. 1). The UV atlas is u = theta / 2 pi, v = phi / pi per triangle corner.
+phi, its path vertex's (surface._cap_latitudes: the latitude whose spherical cap has the area share
+of the cap's first k layers), with theta the arc-length fraction round the ring from its path
+vertex; path vertices have theta = 0, and between the caps' outer rings phi by arc length. The
+band between the caps, cut open along the path, fills the rectangle [0, 2 pi] x [phi_S, phi_N].
+The sphere is r (sin phi cos theta, sin phi sin theta, -cos phi) in the pole frame, with
+4 pi r^2 = lambda A (eq. 1). The UV atlas is u = theta / 2 pi, v = phi / pi per triangle corner.
 
 When the map comes from the fold-free start instead (core.embedding), `sphere_atlas` makes the same
 kind of atlas from the sphere image itself: poles at the S and N vertices, seam on mesh edges, and

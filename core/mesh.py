@@ -2,9 +2,10 @@
 
 A closed, oriented, 2-manifold, connected triangle mesh with Euler characteristic 2 is accepted.
 Exactly coincident vertices on boundary edges are welded (that closes unwelded exports and
-triangle soups; coincident vertices of an already closed surface stay distinct) and inconsistent
-or inward winding is re-oriented (both reported); everything else raises `MeshError` naming the
-problem with counts.
+triangle soups; coincident vertices of an already closed surface stay distinct, and a weld that
+glued a soup's self-touching point into a non-manifold vertex is undone, _unweld_pinches) and
+inconsistent or inward winding is re-oriented (both reported); everything else raises `MeshError`
+naming the problem with counts.
 """
 import numpy as np
 import scipy.sparse as sp

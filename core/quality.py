@@ -1,4 +1,5 @@
-"""Quality of a sphere map (DESIGN "Quality and honesty").
+"""Quality of a sphere map (DESIGN "Quality and honesty"): is the boundary map of the paper's Sec. 2
+a bijection onto the sphere of eq. (1), and how much does it distort?
 
 Flipped triangles (chord triangle against the outward normal), degenerate triangles, coverage
 (summed signed solid angle / 4 pi, i.e. the degree of the map: 1 means every point of the sphere is

@@ -383,10 +383,12 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
     relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
-    stops decreasing. None: the budget follows the time rule of issue 8 (RULE_FLOORS, RULE_SLACK:
-    past it the relaxation stops as soon as the area distortion p95 is at most GOOD_AREA_P95, and a
-    start that good is not relaxed when less than FIRST_STEP_FLOORS are left), at most 30
-    factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
+    stops decreasing with the area distortion p95 at most FAIR_AREA_P95 (issue 8's target: a
+    plateau with the map still worse goes on). None: the budget follows the time rule of issue 8
+    (RULE_FLOORS floors + RULE_SLACK s): past it the relaxation stops at the first step whose area
+    p95 is at most GOOD_AREA_P95 (past RULE_LATE times the rule, FAIR_AREA_P95), a start that good
+    is not relaxed when less than FIRST_STEP_FLOORS floors are left, and a map still worse relaxes
+    on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
@@ -636,7 +638,7 @@ def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
     fail = (f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
             f"{start['inverted']} of them inverted)")
     if start["repaired"]:
-        fail += f"; repaired locally by moving {start['repaired']} vertices into their 1-ring kernels"
+        fail += f"; repaired locally by moving {start['repaired']} vertices"
     rep.update({
         "dissected": chart is not None or crushed > 0,
         "failure": None if ok else (fail if chart is not None else "; ".join(why[-2:])),
