@@ -552,10 +552,10 @@ def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None
 
 def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
-    det > VALID_DET; if a few fold, the chart with those vertices moved into the kernels of their
-    1-rings (atlas.repair_folds, milliseconds) when that leaves the sphere and the lat-long atlas
-    fold-free; else (many folds, crushed, or no chart) the fold-free start of core.embedding,
-    once: no untangling per pole pair, no subdivided retries. `area`: the weight of the area term
+    det > VALID_DET; if a few fold, the chart repaired locally (_repair: the folded patch's Floater
+    map, else kernel moves; milliseconds) when that leaves the sphere and an atlas fold-free;
+    else (many folds, crushed, or no chart) the fold-free start of core.embedding, once: no
+    untangling per pole pair, no subdivided retries. `area`: the weight of the area term
     in its whole-level membrane steps (embedding.embed's kappa)."""
     out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
