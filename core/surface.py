@@ -349,12 +349,13 @@ HIER_WINDOW = 3
 # the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine
 # 0.54 s, spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
 # ratio|) is at most GOOD_AREA_P95, or before a step that would end past it; a map still worse
-# than that keeps relaxing to the hard budget (newton_sphere: 30 factorisations + 3 s of relaxation
-# alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
+# than that keeps relaxing (past RULE_LATE times the rule the gate is FAIR_AREA_P95; on the paper
+# route with the area term, _relax) to the hard budget (newton_sphere: 30 factorisations + 3 s of
+# relaxation alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
 # build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
 # (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
 # 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; the coil at the rule is at p95 1.84
-# and keeps going (43 steps, 1.37)
+# and keeps going (then 43 steps, 1.37; it now stops past RULE_LATE, below)
 # RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
 # bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
 RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
