@@ -28,9 +28,9 @@ from .linalg import ElementAssembly, cross as _cross, pcg, spd_solver
 
 # a triangle whose |e1 x e2| is at most this times its mean edge length squared (a needle's height
 # below ~4e-7 of its long edges) is a sliver, given an equilateral rest shape. At 1e-10 slivers
-# of 1e-9 relative height kept near-singular rest shapes: a hand with 127 of them relaxed ~400 steps to its hard
-# budget (3.3 s, area p95 3.44); at 1e-6 it converges in 11 steps (0.22 s, p95 0.77). No bench
-# mesh has a triangle between the two (found by helper "probe")
+# of 1e-9 relative height kept near-singular rest shapes: a hand with 127 of them relaxed ~400
+# steps to its hard budget (3.3 s, area p95 3.44); at 1e-6 it converges in 11 steps (0.22 s, p95
+# 0.77). No bench mesh has a triangle between the two (found by helper "probe")
 REST_SLIVER = 1e-6
 
 
