@@ -456,6 +456,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["relax_iterations"] = int(relax_info["steps"])
     rep["relax"] = relax_info
     rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
+    # the old untangle-per-pole-pair and subdivision retries are gone (issue 8): kept, always 0
     rep["untangled_triangles"] = 0
     rep["subdivided_for_layout"] = 0
     rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
