@@ -1,4 +1,5 @@
-"""Mesh checks and repairs: the input contract of the boundary map (DESIGN Stage 1, "Input").
+"""Mesh checks and repairs: the input contract of the boundary map (paper Sec. 2: a closed genus-0
+surface; DESIGN Stage 1, "Input").
 
 A closed, oriented, 2-manifold, connected triangle mesh with Euler characteristic 2 is accepted.
 Exactly coincident vertices on boundary edges are welded (that closes unwelded exports and
