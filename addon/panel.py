@@ -1,6 +1,7 @@
 """View3D > Sidebar > 'Domain Map' tab."""
 import bpy
 
+from .. import core
 from . import api, operators, props, worker
 
 _HINTS = {
@@ -11,7 +12,10 @@ _HINTS = {
     "boundary_flipped": "flipped boundary faces on the sphere: try a smaller Tet Size",
     "uv_flipped": "flipped atlas triangles: try more cap layers",
 }
-_LIMITS = {"area_distortion_p95": (1.0, "high area distortion: try Relax or other poles"),
+# area p95 above issue 8's target (core.surface.FAIR_AREA_P95): the automatic budget stops the
+# relaxation anywhere up to it, so only past it is a longer Relax Time worth a try
+_LIMITS = {"area_distortion_p95": (core.surface.FAIR_AREA_P95,
+                                   "high area distortion: try a longer Relax Time or other poles"),
            "angle_distortion_max_deg": (80.0, "large angle distortion: try Relax or other poles")}
 
 

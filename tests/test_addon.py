@@ -377,6 +377,10 @@ def test_panel_and_report_hints():
     assert any(h for lab, v, h in rows if lab == "flipped")
     rows = panel._report_rows({"surface": {"flipped": 0, "coverage": 1.0}, "seconds": 1.0})
     assert not any(h for _, _, h in rows)
+    # area distortion is flagged only past the target the automatic relaxation budget aims at
+    hint = lambda p95: dict((lab, h) for lab, _, h in panel._report_rows(
+        {"surface": {"area_distortion_p95": p95}, "seconds": 1.0}))["area distortion p95"]
+    assert hint(1.3) is None and "Relax Time" in hint(1.6)
     s = bpy.context.scene.dmap
     assert s.cap_layers == 3 and s.axis == "AUTO" and s.relax and s.relax_time == 0.0
     for op in ("map_domain", "plan_path", "animate_morph", "morph_to_target", "export_atlas"):
