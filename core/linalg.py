@@ -131,9 +131,9 @@ class ElementAssembly:
         self.S = sp.csr_matrix((np.ones(inv.size), (inv.ravel(), np.flatnonzero(ok))),
                                shape=(uk.size, ok.size))
 
-    def __call__(self, H):
+    def __call__(self, H, out=None):
         b = self.b
-        return self.from_blocks(H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b))
+        return self.from_blocks(H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b), out=out)
 
     def from_blocks(self, blocks, extra=None, out=None):
         """The same from per-triangle blocks laid out (triangle, row corner, column corner) x

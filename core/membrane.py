@@ -90,16 +90,25 @@ def _grad_op(B):
     return G
 
 
-def _plane_terms(X, T, B, A, C10, C01, want_hess, metric=None):
+def _plane_F(X, T, B, Tt=None):
+    """vec F row-major (m,4) of the plane map X on the triangles T (Tt: T's transpose, contiguous)."""
+    Xc = X.take(np.ascontiguousarray(T.T) if Tt is None else Tt, axis=0)   # one take, not 3 gathers
+    e1, e2 = Xc[1] - Xc[0], Xc[2] - Xc[0]
+    # F = [e1 e2] B column by column (3x faster than a batched (m,2,2) matmul)
+    f = np.empty((T.shape[0], 4))
+    f[:, 0::2] = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
+    f[:, 1::2] = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
+    return f
+
+
+def _plane_terms(X, T, B, A, C10, C01, want_hess, metric=None, f=None, Tt=None):
     """(energy, dW/dF (m,4), projected Hessian) of the plane energy at X; without `want_hess` the
     third item is a function that computes the Hessian later (the line search needs it only at
     the accepted point, and then without evaluating the energy again). metric (m,4): per triangle
-    the factors (a, a, b, b) of F -> diag(a, b) F, the target's metric in plane coordinates."""
-    e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
-    # F = [e1 e2] B column by column (3x faster than a batched (m,2,2) matmul); f = vec F row-major
-    c0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
-    c1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
-    f = np.stack([c0[:, 0], c1[:, 0], c0[:, 1], c1[:, 1]], axis=1)
+    the factors (a, a, b, b) of F -> diag(a, b) F, the target's metric in plane coordinates.
+    f: _plane_F(X, T, B) if known (solve_plane re-evaluates the accepted point in a new metric)."""
+    if f is None:
+        f = _plane_F(X, T, B, Tt)
     if metric is not None:
         f = f * metric
     J = f[:, 0] * f[:, 3] - f[:, 1] * f[:, 2]
@@ -207,12 +216,14 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
         return X, 0, []
     G = _grad_op(B)
     dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(-1, 6)   # (x0,y0,x1,y1,x2,y2)
+    Tt = np.ascontiguousarray(T.T)
     assemble = ElementAssembly(T, k, 2, keep=free)
     M = (lambda v: precond(v.reshape(-1, 2)).ravel()) if precond is not None else (lambda v: v)
     energies = []
     Mt = metric(X) if metric is not None else None
-    e, gF, H = _plane_terms(X, T, B, A, C10, C01, True, Mt)
+    e, gF, H = _plane_terms(X, T, B, A, C10, C01, True, Mt, Tt=Tt)
     it = 0
+    K = None
     for it in range(1, iters + 1):
         # matmul, not einsum: the 3-operand einsum was 1/4 of the bunny's shell time
         gx = (gF[:, None, :] @ G)[:, 0, :] * A[:, None]
@@ -220,7 +231,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
         q = vecs @ G                                    # (m, modes, 6): G^T w per mode
         Hx = (q * (vals * A[:, None])[:, :, None]).transpose(0, 2, 1) @ q
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
-        K = assemble(Hx)
+        K = assemble(Hx, out=K)
         step = pcg(K, -grad, M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = float(grad @ step)
@@ -231,7 +242,8 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
         while True:   # the projected Hessian only at the accepted point
             Xn = X + t * D
-            en, gFn, hess = _plane_terms(Xn, T, B, A, C10, C01, False, Mt)
+            fn = _plane_F(Xn, T, B, Tt)
+            en, gFn, hess = _plane_terms(Xn, T, B, A, C10, C01, False, Mt, f=fn)
             if en <= e + 1e-4 * t * dec or t < 1e-12:
                 break
             t *= 0.5
@@ -240,7 +252,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
         rel = (e - en) / max(abs(e), 1e-30)
         if metric is not None:   # the metric at the new point, held during the next step
             Mt = metric(Xn)
-            en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True, Mt)
+            en, gFn, Hn = _plane_terms(Xn, T, B, A, C10, C01, True, Mt, f=fn)
         else:
             Hn = hess()
         X, e, gF, H = Xn, en, gFn, Hn
