@@ -140,8 +140,8 @@ def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
     on span{f+, f-} as a 2x2 block and as a scalar on the rest. Returns (vecs (m,4,4), vals (m,4));
     with `metric` the vectors are pulled back through the scaling (H = M V' diag(vals) V M)."""
     cp, cm = f @ _EP.T, f @ _EM.T                      # coordinates of f in E+ and E-
-    a = np.linalg.norm(cp, axis=1)
-    b = np.linalg.norm(cm, axis=1)
+    a = np.sqrt(cp[:, 0] * cp[:, 0] + cp[:, 1] * cp[:, 1])   # = norm(axis=1), in 1/3 of its time
+    b = np.sqrt(cm[:, 0] * cm[:, 0] + cm[:, 1] * cm[:, 1])
     up = (cp / a[:, None]) @ _EP
     small = b < 1e-12 * np.maximum(a, 1e-300)
     cm_n = np.where(small[:, None], np.array([1.0, 0.0]), cm / np.where(small, 1, b)[:, None])
@@ -157,13 +157,18 @@ def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
     l1, l2 = tr + rad, tr - rad
     ang = 0.5 * np.arctan2(2 * h12, h11 - h22)
     c, sn = np.cos(ang), np.sin(ang)
-    w1 = c[:, None] * up + sn[:, None] * um
-    w2 = -sn[:, None] * up + c[:, None] * um
-    vals = np.stack([l1, l2, 2 * Ws + WJ, 2 * Ws - WJ], axis=1)
-    vecs = np.stack([w1, w2, vp, vm], axis=1)          # (m, 4 modes, 4)
+    vecs = np.empty((f.shape[0], 4, 4))                # (m, 4 modes, 4)
+    np.add(c[:, None] * up, sn[:, None] * um, out=vecs[:, 0])
+    np.add(-sn[:, None] * up, c[:, None] * um, out=vecs[:, 1])
+    vecs[:, 2], vecs[:, 3] = vp, vm
     if metric is not None:
-        vecs = vecs * metric[:, None, :]
-    return vecs, np.maximum(vals, 1e-8 * np.abs(vals).max(axis=1, keepdims=True))
+        vecs *= metric[:, None, :]
+    v3, v4 = 2 * Ws + WJ, 2 * Ws - WJ
+    vals = np.stack([l1, l2, v3, v4], axis=1)
+    # the largest |eigen-value| per triangle by pairwise maxima (a row-wise reduction over 4
+    # columns took 5x as long); the maximum is exact, so the clamp is the same
+    big = np.maximum(np.maximum(np.abs(l1), np.abs(l2)), np.maximum(np.abs(v3), np.abs(v4)))
+    return vecs, np.maximum(vals, (1e-8 * big)[:, None])
 
 
 def _max_step_2d(X, D, T):
