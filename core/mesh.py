@@ -105,10 +105,12 @@ def edge_table(T):
     return edges, inv.reshape(-1, 3), counts, he
 
 
-def components(n, T):
-    rows = np.repeat(np.arange(T.shape[0]), 3)
-    A = sp.coo_matrix((np.ones(rows.size), (rows, T.ravel())), shape=(T.shape[0], n)).tocsr()
-    A = (A.T @ A).tocsr()
+def components(n, T, edges=None):
+    """(count, vertex labels) of the edge-connected components of T; `edges` (unique_edges(T))
+    if known: the graph of the edges, not the product of the triangle-vertex incidence with its
+    transpose, which cost 4x as much (the same components, so the same labels)."""
+    e = unique_edges(T) if edges is None else edges
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
     return connected_components(A, directed=False)
 
 
@@ -203,7 +205,7 @@ def check_closed_genus0(vertices, triangles):
     if not used.all():
         loose = np.flatnonzero(~used)
         raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
-    ncomp, lab = components(n, T)
+    ncomp, lab = components(n, T, edges)
     if nn:
         bad = edges[counts > 2]
         raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")
@@ -279,6 +281,23 @@ def _vertex_fans(n, T, tri_edge, edges):
     # corner c of triangle t: vertex T[t,c]; its two incident edges are tri_edge[t,c] (c->c+1)
     # and tri_edge[t,c-1]. Fans = components of graph on corners joined via shared (vertex, edge).
     corner_v = T.ravel()
+    e = tri_edge.ravel()
+    o = np.argsort(e, kind="stable")
+    pair = e[o[1:]] == e[o[:-1]]
+    if not (pair[1:] & pair[:-1]).any():
+        # every edge in at most two triangles (a manifold, maybe open): the two half-edges of an
+        # edge join the corners of its ends pairwise, found by one sort of the 3m half-edges
+        # (the same graph as below, in half its time)
+        h1, h2 = o[:-1][pair], o[1:][pair]
+        nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3     # the corner at the half-edge's end
+        same = corner_v[h1] == corner_v[h2]              # both half-edges run the same way
+        r = np.concatenate([h1, nxt(h1)])
+        c = np.concatenate([np.where(same, h2, nxt(h2)), np.where(same, nxt(h2), h2)])
+        A = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(3 * m, 3 * m))
+        k, lab = connected_components(A, directed=False)
+        fan_vertex = np.empty(k, dtype=np.int64)
+        fan_vertex[lab] = corner_v
+        return lab, fan_vertex
     c_idx = np.arange(3 * m)
     e_a = tri_edge.ravel()
     e_b = np.roll(tri_edge, 1, axis=1).ravel()
