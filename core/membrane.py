@@ -281,13 +281,27 @@ def _embed(k, e, w, fixed, X):
     """Solve the weighted Laplacian for the free vertices of X (fixed rows kept); returns the
     factorised free-vertex solve."""
     W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
-    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    deg = np.asarray(W.sum(axis=1)).ravel()
     isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
     fr = np.flatnonzero(~isfix)
     if fr.size == 0:
         return None
-    solve = spd_solver(L[fr][:, fr])
-    rhs = -(L[fr][:, np.flatnonzero(isfix)] @ X[isfix])
+    # the free rows of L = diag(deg) - W straight from W's entries (scipy's difference and two
+    # fancy slicings cost a third of the factorisation on meshes of a few thousand vertices)
+    pos = np.cumsum(~isfix) - 1                       # free index of each free vertex
+    rows = np.repeat(np.arange(k), np.diff(W.indptr))
+    cols, vals = W.indices, -W.data
+    ff = ~isfix[rows] & ~isfix[cols]
+    Lff = sp.csr_matrix((np.r_[deg[fr], vals[ff]], (np.r_[np.arange(fr.size), pos[rows[ff]]],
+                                                      np.r_[np.arange(fr.size), pos[cols[ff]]])),
+                        shape=(fr.size, fr.size))
+    Lff.sort_indices()      # the entry order of scipy's slice: cholespy's factor depends on it
+    solve = spd_solver(Lff)
+    # free rows x fixed columns in W's (row, column) order: the products sum as scipy's slice did
+    fx = ~isfix[rows] & isfix[cols]
+    fpos = np.cumsum(isfix) - 1
+    Lfx = sp.csr_matrix((vals[fx], (pos[rows[fx]], fpos[cols[fx]])), shape=(fr.size, int(isfix.sum())))
+    rhs = -(Lfx @ X[isfix])
     X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
     return solve
 
