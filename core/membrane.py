@@ -173,8 +173,9 @@ def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
 
 def _max_step_2d(X, D, T):
     """Largest t in (0, inf) before any triangle's signed area reaches zero along X + t D."""
-    a0, a1, a2 = X[T[:, 0]], X[T[:, 1]], X[T[:, 2]]
-    d0, d1, d2 = D[T[:, 0]], D[T[:, 1]], D[T[:, 2]]
+    Tt = np.ascontiguousarray(T.T)
+    a0, a1, a2 = X.take(Tt, axis=0)
+    d0, d1, d2 = D.take(Tt, axis=0)
     e1, e2, f1, f2 = a1 - a0, a2 - a0, d1 - d0, d2 - d0
     cr = lambda u, v: u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
     c0, c1, c2 = cr(e1, e2), cr(e1, f2) + cr(f1, e2), cr(f1, f2)
@@ -270,6 +271,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
 
 
 def _edge_weights(T, X3):
+    """(unique edges of T, their Tutte weights: 1/length in X3, mean 1; all 1 without X3)."""
     e = unique_edges(T)
     if X3 is None:
         return e, np.ones(len(e))
@@ -306,17 +308,18 @@ def _embed(k, e, w, fixed, X):
     return solve
 
 
-def tutte(k, T, fixed, fixed_pos, X3=None):
+def tutte(k, T, fixed, fixed_pos, X3=None, weights=None):
     """Floater/Tutte embedding: every free vertex is a positive combination of its neighbours
     (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
     (Floater 2003), for any positive weights. Returns (X, solve) where solve applies the
-    factorised free-vertex Laplacian inverse (reused as the Newton preconditioner)."""
-    e, w = _edge_weights(T, X3)
+    factorised free-vertex Laplacian inverse (reused as the Newton preconditioner). `weights`:
+    _edge_weights(T, X3), if known (map_surface's chart computes them once for both Tutte maps)."""
+    e, w = _edge_weights(T, X3) if weights is None else weights
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
     return X, _embed(k, e, w, fixed, X)
 
 
-def tutte_reweighted(X, T, fixed, X3, rounds=None):
+def tutte_reweighted(X, T, fixed, X3, rounds=None, weights=None):
     """The Tutte embedding X (of `tutte`) after stretch-minimising reweighting (Yoshizawa,
     Belyaev & Seidel 2004), or X itself when it is not crowded (no vertex's area stretch above
     REWEIGHT_ABOVE). Each vertex's area stretch sigma (sqrt of rest area share / embedded area
@@ -335,9 +338,10 @@ def tutte_reweighted(X, T, fixed, X3, rounds=None):
     161 -> 108) and saved plane steps (bunny 11 -> 8) or relaxation steps (CPU, same run: bunny
     7.20 -> 6.56 s, bunny_30k 2.66 -> 2.24, maze fine 5.36 -> 4.81, hand 0.14 -> 0.12; spot,
     fandisk, fandisk_52k unchanged as they stop after one round; relaxed area p95 and mean angle
-    equal to 0.01). A third round (bunny: sigma 5.8) gained less than its factorisation."""
+    equal to 0.01). A third round (bunny: sigma 5.8) gained less than its factorisation.
+    `weights`: as in `tutte`."""
     k = X.shape[0]
-    e, w = _edge_weights(T, X3)
+    e, w = _edge_weights(T, X3) if weights is None else weights
     for _ in range(REWEIGHT_ROUNDS if rounds is None else rounds):
         sig = _area_stretch(X, T, X3, k)
         if sig.max() <= REWEIGHT_ABOVE:

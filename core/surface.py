@@ -185,7 +185,8 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     W = Ab / H
     Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
     prog("shell: Tutte start", 0.0)
-    X, lap_solve = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig])
+    ew = membrane._edge_weights(Tl, V[orig])      # for both Tutte maps
+    X, lap_solve = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig], ew)
     B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
     J0 = membrane._plane_terms(X, Tl, B, Ar, *material, False)[0]
     if not np.isfinite(J0):
@@ -201,7 +202,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     if crushed:
         raise ChartCrushed(f"the Tutte start crushes {crushed} triangles below {CRUSHED:g} of their "
                            "area share", crushed)
-    X = membrane.tutte_reweighted(X, Tl, np.flatnonzero(fixed), V[orig])
+    X = membrane.tutte_reweighted(X, Tl, np.flatnonzero(fixed), V[orig], weights=ew)
     prog("shell: membrane", 0.0)
     # The membrane measures strain as it will be on the sphere: eq. (1) takes plane (x, y) to
     # theta = 2 pi x / W, phi = phS + (phN - phS) y / H, so the sphere (radius R, 4 pi R^2 = the
@@ -214,7 +215,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     b_y = R * (phN - phS) / H
 
     def sphere_metric(X):
-        a = (2 * np.pi * R / W) * np.sin(phS + X[Tl, 1].mean(axis=1) * ((phN - phS) / H))
+        a = (2 * np.pi * R / W) * np.sin(phS + X[:, 1].take(Tl).mean(axis=1) * ((phN - phS) / H))
         return np.stack([a, a, np.full_like(a, b_y), np.full_like(a, b_y)], axis=1)
     X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f),
