@@ -13,7 +13,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import laplacian_floor
+from .linalg import cross as _cross, laplacian_floor
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -63,7 +63,10 @@ class SurfaceMap:
 
 
 def _surface_area(V, T):
-    return 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    """Triangle areas (m,): the same numbers as norm(np.cross(e1, e2), axis=1) / 2, in half the time."""
+    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0)
+    c = _cross(p1 - p0, p2 - p0)
+    return 0.5 * np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2])
 
 
 def _frame(V, south, north, path):
@@ -181,7 +184,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     phS, phN = phi[pm[0]], phi[pm[-1]]
     seg = np.linalg.norm(np.diff(V[pm], axis=0), axis=1)
     H = float(seg.sum())
-    Ab = float(_surface_area(V, T[band]).sum())
+    Ab = float(tri_area[band].sum())
     W = Ab / H
     Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
     prog("shell: Tutte start", 0.0)
@@ -211,7 +214,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     # membrane's minimum is not the sphere's (the band keeps its width W up to the caps, where the
     # sphere's circles shrink), and the relaxation then had to undo it (maze fine: its first steps
     # from 250 down to 11; with the sphere's metric it starts at 7.4, paper area p95 0.87 -> 0.44).
-    R = np.sqrt(float(_surface_area(V, T).sum()) / (4 * np.pi))
+    R = np.sqrt(float(tri_area.sum()) / (4 * np.pi))
     b_y = R * (phN - phS) / H
 
     def sphere_metric(X):
