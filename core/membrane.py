@@ -38,11 +38,13 @@ def rest_shapes(V, T, scale=1.0):
     """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles and
     slivers (REST_SLIVER) get an equilateral rest shape of the local mean edge length, so they are
     handled, not divided by 0."""
-    p0, p1, p2 = (V[T[:, i]] * scale for i in range(3))
+    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0) * scale
     e1, e2 = p1 - p0, p2 - p0
-    l1 = np.linalg.norm(e1, axis=1)
-    cr = np.linalg.norm(np.cross(e1, e2), axis=1)
-    mean_e = (l1 + np.linalg.norm(e2, axis=1) + np.linalg.norm(p2 - p1, axis=1)) / 3
+    # norm(axis=1) and np.cross written out: the same numbers in a third of the time
+    nrm = lambda u: np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
+    l1 = nrm(e1)
+    cr = nrm(_cross(e1, e2))
+    mean_e = (l1 + nrm(e2) + nrm(p2 - p1)) / 3
     h = np.median(mean_e) if mean_e.size else 1.0
     bad = (cr <= REST_SLIVER * np.maximum(mean_e, 1e-300) ** 2) | (l1 <= 1e-12 * h)
     safe = np.where(l1 > 0, l1, 1.0)
