@@ -13,6 +13,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra, breadth_first_order, connected_components
 
 from .mesh import MeshError, unique_rows, unique_edges
+from .linalg import row_norm
 
 
 class DissectionError(RuntimeError):
@@ -21,7 +22,7 @@ class DissectionError(RuntimeError):
 
 def adjacency(n, T, V=None):
     e = unique_edges(T)
-    w = np.ones(len(e)) if V is None else np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    w = np.ones(len(e)) if V is None else row_norm(V[e[:, 0]] - V[e[:, 1]])
     A = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     return A.tocsr(), e
 

@@ -68,6 +68,15 @@ def cross(a, b):
     return out
 
 
+def row_norm(u):
+    """Euclidean norm of each row of an (m, 2) or (m, 3) array: the same numbers as
+    np.linalg.norm(u, axis=1) (the squares summed left to right), in a third of its time."""
+    s = u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1]
+    if u.shape[1] == 3:
+        s += u[:, 2] * u[:, 2]
+    return np.sqrt(s)
+
+
 def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
     dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few

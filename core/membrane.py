@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .mesh import unique_edges
-from .linalg import ElementAssembly, cross as _cross, pcg, spd_solver
+from .linalg import ElementAssembly, cross as _cross, pcg, row_norm, spd_solver
 
 
 # a triangle whose |e1 x e2| is at most this times its mean edge length squared (a needle's height
@@ -40,11 +40,9 @@ def rest_shapes(V, T, scale=1.0):
     handled, not divided by 0."""
     p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0) * scale
     e1, e2 = p1 - p0, p2 - p0
-    # norm(axis=1) and np.cross written out: the same numbers in a third of the time
-    nrm = lambda u: np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
-    l1 = nrm(e1)
-    cr = nrm(_cross(e1, e2))
-    mean_e = (l1 + nrm(e2) + nrm(p2 - p1)) / 3
+    l1 = row_norm(e1)
+    cr = row_norm(_cross(e1, e2))
+    mean_e = (l1 + row_norm(e2) + row_norm(p2 - p1)) / 3
     h = np.median(mean_e) if mean_e.size else 1.0
     bad = (cr <= REST_SLIVER * np.maximum(mean_e, 1e-300) ** 2) | (l1 <= 1e-12 * h)
     safe = np.where(l1 > 0, l1, 1.0)
@@ -277,7 +275,7 @@ def _edge_weights(T, X3):
     e = unique_edges(T)
     if X3 is None:
         return e, np.ones(len(e))
-    w = 1.0 / np.maximum(np.linalg.norm(X3[e[:, 0]] - X3[e[:, 1]], axis=1), 1e-300)
+    w = 1.0 / np.maximum(row_norm(X3[e[:, 0]] - X3[e[:, 1]]), 1e-300)
     return e, w / w.mean()
 
 
@@ -366,7 +364,8 @@ def _area_stretch(X, T, X3, k):
     """Per vertex sqrt(rest area share / embedded area share), rest-area-weighted over its triangles."""
     e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
     a2 = np.abs(0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))
-    a3 = 0.5 * np.linalg.norm(np.cross(X3[T[:, 1]] - X3[T[:, 0]], X3[T[:, 2]] - X3[T[:, 0]]), axis=1)
+    q0, q1, q2 = X3.take(np.ascontiguousarray(T.T), axis=0)
+    a3 = 0.5 * row_norm(_cross(q1 - q0, q2 - q0))
     r = (a3 / max(a3.sum(), 1e-300)) / np.maximum(a2 / max(a2.sum(), 1e-300), 1e-300)
     num = np.bincount(T.ravel(), np.repeat(a3 * np.minimum(r, STRETCH_CLIP ** 2), 3), minlength=k)
     den = np.bincount(T.ravel(), np.repeat(a3, 3), minlength=k)

@@ -12,6 +12,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .linalg import cross, row_norm
+
 
 class MeshError(ValueError):
     """Bad input mesh. The message names the problem and gives counts."""
@@ -154,8 +156,8 @@ def orient_consistently(T, edges, tri_edge, he):
 
 
 def signed_volume(V, T):
-    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+    a, b, c = V.take(np.ascontiguousarray(T.T), axis=0)
+    return float(np.einsum("ij,ij->i", a, cross(b, c)).sum() / 6.0)
 
 
 def check_closed_genus0(vertices, triangles):
@@ -232,7 +234,8 @@ def check_closed_genus0(vertices, triangles):
 
 
 def _zero_area(V, T, scale):
-    a = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0)
+    a = row_norm(cross(p1 - p0, p2 - p0))
     return a <= 1e-14 * scale * scale
 
 

@@ -13,7 +13,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import cross as _cross, laplacian_floor
+from .linalg import cross as _cross, laplacian_floor, row_norm
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -66,7 +66,7 @@ def _surface_area(V, T):
     """Triangle areas (m,): the same numbers as norm(np.cross(e1, e2), axis=1) / 2, in half the time."""
     p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0)
     c = _cross(p1 - p0, p2 - p0)
-    return 0.5 * np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2])
+    return 0.5 * row_norm(c)
 
 
 def _frame(V, south, north, path):

@@ -76,3 +76,15 @@ def test_pcg_matches_a_direct_solve():
     # and a truncated run is still a descent direction for 0.5 x'Ax - b'x
     x5 = linalg.pcg(A, b, lambda r: r / 2.05, rtol=1e-10, maxiter=5)
     assert 0.5 * x5 @ (A @ x5) - b @ x5 < 0
+
+
+def test_row_norm_and_cross_match_numpy_bit_for_bit():
+    # the fast row norms and cross products replace numpy's in the mesh checks, rest shapes and
+    # areas on the claim that the maps stay bit-identical: the numbers must be numpy's exactly
+    rng = np.random.default_rng(3)
+    for scale in (1e-150, 1e-6, 1.0, 1e6, 1e150):
+        for d in (2, 3):
+            u = rng.normal(size=(2000, d)) * scale
+            assert np.array_equal(linalg.row_norm(u), np.linalg.norm(u, axis=1))
+        a, b = rng.normal(size=(2, 2000, 3)) * scale
+        assert np.array_equal(linalg.cross(a, b), np.cross(a, b))
