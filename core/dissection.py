@@ -72,12 +72,17 @@ def boundary_loop(T_sub):
     return np.array(loop) if len(loop) == len(b) else None
 
 
-def _is_disc(T_sub):
+def _disc_loop(T_sub):
+    """The boundary loop of T_sub (boundary_loop) if T_sub is a disc, else None."""
     if len(T_sub) == 0:
-        return False
+        return None
     vs = np.unique(T_sub)
     e = unique_edges(T_sub)
-    return vs.size - len(e) + len(T_sub) == 1 and boundary_loop(T_sub) is not None
+    return boundary_loop(T_sub) if vs.size - len(e) + len(T_sub) == 1 else None
+
+
+def _is_disc(T_sub):
+    return _disc_loop(T_sub) is not None
 
 
 def cap_rings(T, dist, K, edges):
@@ -87,10 +92,9 @@ def cap_rings(T, dist, K, edges):
     tri_d = dist[T]
     for k in range(1, K + 1):
         inside = (tri_d <= k).all(axis=1)
-        sub = T[inside]
-        if not _is_disc(sub):
+        loop = _disc_loop(T[inside])
+        if loop is None:
             raise DissectionError(f"cap of {k} layers is not a disc")
-        loop = boundary_loop(sub)
         ring = np.flatnonzero(dist == k)
         if loop.size != ring.size or not np.all(dist[loop] == k):
             raise DissectionError(f"ring {k} is not a simple cycle")
