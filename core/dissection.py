@@ -222,7 +222,7 @@ def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50):
             # the triangles there are searched (octopus_fine's shell: 0.15 -> 0.01 s)
             b = np.unique(edges[counts == 1])
             near = np.isin(subl, b).any(axis=1)
-            fans = _vertex_fan_count(vs.size, subl[near], tri_edge[near], edges)
+            fans = _vertex_fan_count(vs.size, subl[near], tri_edge[near])
             pinched = b[fans[b] > 1]
             if pinched.size:
                 labels[idx[np.isin(subl, pinched).any(axis=1)]] = peel_label

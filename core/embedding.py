@@ -37,7 +37,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .linalg import cross as _cross
+from .linalg import cross as _cross, triangle_areas
 
 
 class EmbeddingError(RuntimeError):
@@ -726,7 +726,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     if V is None:
         area = np.ones(len(T))
     else:
-        area = 0.5 * np.linalg.norm(_cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+        area = triangle_areas(V, T)
         area = np.maximum(area, 1e-3 * area.mean() if area.any() else 1.0)  # zero-area ones get a share
     masses = _level_masses(T, levels, area)
     P = np.zeros((n, 3))

@@ -23,7 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .mesh import unique_edges
-from .linalg import ElementAssembly, cross as _cross, pcg, row_norm, spd_solver
+from .linalg import ElementAssembly, corners as _corners, cross as _cross, pcg, row_norm, spd_solver, \
+    triangle_areas
 
 
 # a triangle whose |e1 x e2| is at most this times its mean edge length squared (a needle's height
@@ -38,7 +39,7 @@ def rest_shapes(V, T, scale=1.0):
     """Inverse rest matrices B = Dm^-1 (m,2,2) and rest areas (m,). Zero-area input triangles and
     slivers (REST_SLIVER) get an equilateral rest shape of the local mean edge length, so they are
     handled, not divided by 0."""
-    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0) * scale
+    p0, p1, p2 = _corners(V, T) * scale
     e1, e2 = p1 - p0, p2 - p0
     l1 = row_norm(e1)
     cr = row_norm(_cross(e1, e2))
@@ -364,8 +365,7 @@ def _area_stretch(X, T, X3, k):
     """Per vertex sqrt(rest area share / embedded area share), rest-area-weighted over its triangles."""
     e1, e2 = X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]
     a2 = np.abs(0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))
-    q0, q1, q2 = X3.take(np.ascontiguousarray(T.T), axis=0)
-    a3 = 0.5 * row_norm(_cross(q1 - q0, q2 - q0))
+    a3 = triangle_areas(X3, T)
     r = (a3 / max(a3.sum(), 1e-300)) / np.maximum(a2 / max(a2.sum(), 1e-300), 1e-300)
     num = np.bincount(T.ravel(), np.repeat(a3 * np.minimum(r, STRETCH_CLIP ** 2), 3), minlength=k)
     den = np.bincount(T.ravel(), np.repeat(a3, 3), minlength=k)
@@ -374,12 +374,6 @@ def _area_stretch(X, T, X3, k):
 
 
 # -------------------------------------------------------------------- sphere (relaxation)
-
-def _corners(X, T):
-    """X at the corners of the triangles T as one (3, m, ...) array: one take on T's transpose
-    (0.11 ms at 25k triangles, against 0.97 ms for the three fancy indexings X[T[:, i]])."""
-    return X.take(np.ascontiguousarray(T.T), axis=0)
-
 
 def _area_dW(Jc, kappa):
     """The relaxation's area term kappa (log Jc)^2 per unit rest area, Jc = chord area ratio:

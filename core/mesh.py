@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .linalg import cross, row_norm
+from .linalg import corners, cross, triangle_areas
 
 
 class MeshError(ValueError):
@@ -156,7 +156,7 @@ def orient_consistently(T, edges, tri_edge, he):
 
 
 def signed_volume(V, T):
-    a, b, c = V.take(np.ascontiguousarray(T.T), axis=0)
+    a, b, c = corners(V, T)
     return float(np.einsum("ij,ij->i", a, cross(b, c)).sum() / 6.0)
 
 
@@ -189,7 +189,7 @@ def check_closed_genus0(vertices, triangles):
     # nothing welded (the usual closed input): T is unchanged, so is its edge table
     edges, tri_edge, counts, he = table if nw == 0 else edge_table(T)
     if nw and not (counts > 2).any():
-        V, T, vmap, ns = _unweld_pinches(V, T, tri_edge, edges, T_in, vmap)
+        V, T, vmap, ns = _unweld_pinches(V, T, tri_edge, T_in, vmap)
         if ns:
             info["welded_vertices"] = nw = nw - ns
             info["vertex_map"] = vmap
@@ -215,7 +215,7 @@ def check_closed_genus0(vertices, triangles):
         sizes = np.bincount(lab)
         raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part")
     # non-manifold vertices: the triangle fan around a vertex must be one cycle
-    nv_fan = _vertex_fan_count(n, T, tri_edge, edges)
+    nv_fan = _vertex_fan_count(n, T, tri_edge)
     if (nv_fan > 1).any():
         bad = np.flatnonzero(nv_fan > 1)
         raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)})")
@@ -234,12 +234,10 @@ def check_closed_genus0(vertices, triangles):
 
 
 def _zero_area(V, T, scale):
-    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0)
-    a = row_norm(cross(p1 - p0, p2 - p0))
-    return a <= 1e-14 * scale * scale
+    return 2 * triangle_areas(V, T) <= 1e-14 * scale * scale
 
 
-def _unweld_pinches(V, T, tri_edge, edges, T_in, vmap):
+def _unweld_pinches(V, T, tri_edge, T_in, vmap):
     """Undo the welds that glued a closed surface to itself at a point: an unwelded export (a
     triangle soup) of a surface that touches itself has all its corners on the boundary, so the
     weld also merges the touching point, which then has two fans (non-manifold). Such a welded
@@ -247,7 +245,7 @@ def _unweld_pinches(V, T, tri_edge, edges, T_in, vmap):
     A vertex that was already non-manifold in the input is left for the check to refuse.
     Returns (V, T, vertex_map, number of vertices split off)."""
     n = V.shape[0]
-    lab, fan_vertex = _vertex_fans(n, T, tri_edge, edges)
+    lab, fan_vertex = _vertex_fans(n, T, tri_edge)
     welded = np.bincount(vmap, minlength=n) > 1
     bad = (np.bincount(fan_vertex, minlength=n) > 1) & welded
     if not bad.any():
@@ -272,44 +270,29 @@ def _unweld_pinches(V, T, tri_edge, edges, T_in, vmap):
     return np.vstack([V, V[fan_vertex[extra]]]), T, vmap, int(extra.size)
 
 
-def _vertex_fan_count(n, T, tri_edge, edges):
+def _vertex_fan_count(n, T, tri_edge):
     """Number of edge-connected triangle fans around each vertex (1 for a manifold vertex)."""
-    return np.bincount(_vertex_fans(n, T, tri_edge, edges)[1], minlength=n)
+    return np.bincount(_vertex_fans(n, T, tri_edge)[1], minlength=n)
 
 
-def _vertex_fans(n, T, tri_edge, edges):
+def _vertex_fans(n, T, tri_edge):
     """(fan label of each corner 3t+c, vertex of each fan): the edge-connected triangle fans
-    around each vertex."""
+    around each vertex of T, a mesh whose edges have at most two triangles each (every caller's:
+    the closed manifold input, or part of it). The two half-edges of an edge join the corners at
+    its two ends pairwise, found by one sort of the 3m half-edges."""
     m = T.shape[0]
-    # corner c of triangle t: vertex T[t,c]; its two incident edges are tri_edge[t,c] (c->c+1)
-    # and tri_edge[t,c-1]. Fans = components of graph on corners joined via shared (vertex, edge).
     corner_v = T.ravel()
     e = tri_edge.ravel()
     o = np.argsort(e, kind="stable")
     pair = e[o[1:]] == e[o[:-1]]
-    if not (pair[1:] & pair[:-1]).any():
-        # every edge in at most two triangles (a manifold, maybe open): the two half-edges of an
-        # edge join the corners of its ends pairwise, found by one sort of the 3m half-edges
-        # (the same graph as below, in half its time)
-        h1, h2 = o[:-1][pair], o[1:][pair]
-        nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3     # the corner at the half-edge's end
-        same = corner_v[h1] == corner_v[h2]              # both half-edges run the same way
-        r = np.concatenate([h1, nxt(h1)])
-        c = np.concatenate([np.where(same, h2, nxt(h2)), np.where(same, nxt(h2), h2)])
-        A = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(3 * m, 3 * m))
-        k, lab = connected_components(A, directed=False)
-        fan_vertex = np.empty(k, dtype=np.int64)
-        fan_vertex[lab] = corner_v
-        return lab, fan_vertex
-    c_idx = np.arange(3 * m)
-    e_a = tri_edge.ravel()
-    e_b = np.roll(tri_edge, 1, axis=1).ravel()
-    keys = np.concatenate([corner_v * edges.shape[0] + e_a, corner_v * edges.shape[0] + e_b])
-    cid = np.concatenate([c_idx, c_idx])
-    o = np.argsort(keys, kind="stable")
-    ks, cs = keys[o], cid[o]
-    same = ks[1:] == ks[:-1]
-    A = sp.coo_matrix((np.ones(int(same.sum())), (cs[:-1][same], cs[1:][same])), shape=(3 * m, 3 * m))
+    if (pair[1:] & pair[:-1]).any():
+        raise ValueError("_vertex_fans needs every edge in at most two triangles")
+    h1, h2 = o[:-1][pair], o[1:][pair]
+    nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3     # the corner at the half-edge's end
+    same = corner_v[h1] == corner_v[h2]              # both half-edges run the same way
+    r = np.concatenate([h1, nxt(h1)])
+    c = np.concatenate([np.where(same, h2, nxt(h2)), np.where(same, nxt(h2), h2)])
+    A = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(3 * m, 3 * m))
     k, lab = connected_components(A, directed=False)
     # a fan joins corners of one vertex only: each label names its vertex
     fan_vertex = np.empty(k, dtype=np.int64)

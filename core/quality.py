@@ -7,6 +7,8 @@ covered once), angle distortion (|delta angle| in degrees) and area distortion (
 """
 import numpy as np
 
+from .linalg import triangle_areas
+
 
 def chord_orientation(P, T, center=None):
     """det[p0-c, p1-c, p2-c] per triangle: > 0 when the chord triangle faces outward."""
@@ -43,15 +45,11 @@ def _angles(P, T):
     return np.stack(out, axis=1)
 
 
-def _areas(P, T):
-    return 0.5 * np.linalg.norm(np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]]), axis=1)
-
-
 def rest_measures(V, T):
     """(corner angles, areas) of the input triangles: the reference of sphere_quality, computed
     once when several maps of the same mesh are scored (map_surface scores the paper's and the
     relaxed map)."""
-    return _angles(V, T), _areas(V, T)
+    return _angles(V, T), triangle_areas(V, T)
 
 
 def log_area_ratios(area, rest_area):
@@ -65,7 +63,7 @@ def log_area_ratios(area, rest_area):
 
 def area_p95(P, T, rest_area):
     """95th percentile of |log area ratio| of the chord triangles of P against rest_area."""
-    lr = log_area_ratios(_areas(P, T), rest_area)
+    lr = log_area_ratios(triangle_areas(P, T), rest_area)
     return float(np.percentile(lr, 95)) if lr.size else 0.0
 
 
@@ -73,7 +71,7 @@ def sphere_quality(V, T, P, center, radius, rest=None):
     """Report dict for the sphere image P of mesh (V, T); rest = rest_measures(V, T) if known."""
     # a chord plane through the centre (det ~ 0) is as bad as a flip: its solid angle is undefined
     o = chord_orientation(P, T, center) / radius ** 3
-    area = _areas(P, T)
+    area = triangle_areas(P, T)
     scale = radius * radius
     deg = area <= 1e-12 * scale
     degenerate = int(deg.sum())

@@ -13,7 +13,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import cross as _cross, laplacian_floor, row_norm
+from .linalg import laplacian_floor, triangle_areas
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -62,13 +62,6 @@ class SurfaceMap:
 
 
 
-def _surface_area(V, T):
-    """Triangle areas (m,): the same numbers as norm(np.cross(e1, e2), axis=1) / 2, in half the time."""
-    p0, p1, p2 = V.take(np.ascontiguousarray(T.T), axis=0)
-    c = _cross(p1 - p0, p2 - p0)
-    return 0.5 * row_norm(c)
-
-
 def _frame(V, south, north, path):
     z = V[north] - V[south]
     z = z / np.linalg.norm(z)
@@ -112,7 +105,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     graph = (edge-length adjacency, edges) of the mesh, shared by every pole pair."""
     n = V.shape[0]
     A_len, edges = graph
-    tri_area = _surface_area(V, T)
+    tri_area = triangle_areas(V, T)
     dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
     rings = {}
@@ -423,7 +416,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
 
-    scale = np.sqrt(4 * np.pi / _surface_area(V, T).sum())
+    scale = np.sqrt(4 * np.pi / triangle_areas(V, T).sum())
     B, Ar, _ = membrane.rest_shapes(V, T, scale)
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
@@ -434,10 +427,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
 
 
     tic = time.perf_counter()
-    area_world = _surface_area(V_in, T).sum()
-    radius = float(np.sqrt(area_ratio * area_world / (4 * np.pi)))
+    aw = triangle_areas(V_in, T)
+    radius = float(np.sqrt(area_ratio * aw.sum() / (4 * np.pi)))
     tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
-    aw = _surface_area(V_in, T)
     center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
     south, north, frame = start["south"], start["north"], start["frame"]
     if start["route"] == "hierarchical":
