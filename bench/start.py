@@ -30,7 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 
-from bench.surface import laplacian_floor  # noqa: E402  (one definition of issue 8's cost unit)
+from core.linalg import laplacian_floor  # noqa: E402  (one definition of issue 8's cost unit)
 
 OUT = os.path.join(ROOT, "bench", "out")
 TIMEOUT = 600
@@ -66,7 +66,7 @@ def run_one(path):
     m = core.map_surface(V, T)
     wall = time.perf_counter() - t
     r = m.report
-    floor = laplacian_floor(m.vertices, m.triangles)
+    floor = laplacian_floor(np.asarray(m.triangles), len(m.vertices), repeats=3)
     return {"mesh": os.path.basename(path), "triangles": int(len(m.triangles)), "path": r["path"],
             "chart_folded": r["paper_map"].get("folded_or_crushed"),
             "dissected": r["paper_map"].get("dissected"), "seconds": r["seconds"], "wall": wall,
@@ -129,7 +129,7 @@ def start_only(path, repeats):
             "levels": info["levels"], "relaxed_levels": info["relaxed_levels"], "folded": info["folded"],
             "energy": e0, "relax": relax, "relax_steps": ri["steps"], "stopped": ri["stopped"],
             "energy_relaxed": ri["energy"], "p95": q["area_distortion_p95"],
-            "floor": laplacian_floor(V, T)}
+            "floor": laplacian_floor(np.asarray(T), len(V), repeats=3)}
 
 
 class _Reached(Exception):

@@ -41,6 +41,8 @@ if ROOT not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from core.linalg import laplacian_floor  # noqa: E402  (issue 8's cost unit)
+
 OUT = os.path.join(ROOT, "bench", "out", "surface.md")
 MESH_DIR = os.path.join(ROOT, "tests", "data", "meshes", "good")
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
@@ -152,13 +154,6 @@ class _LogCatcher(logging.Handler):
         self.msgs.append(record.getMessage()[:160])
 
 
-def laplacian_floor(V, T, repeats=3):
-    """Seconds of one scipy splu factorisation + one solve of the mesh's graph Laplacian (best of
-    `repeats`): the cost unit of issue 8's time rule (core.linalg.laplacian_floor)."""
-    from core.linalg import laplacian_floor as floor
-    return floor(np.asarray(T), len(V), repeats)
-
-
 def _flash_once(V, T):
     """(seconds, sphere positions) of one FLASH map, timed with building lapy.TriaMesh; or the
     exception it raised."""
@@ -220,7 +215,7 @@ def run_row(kind, arg):
         A = 0.5 * np.linalg.norm(np.cross(Vc[Tc[:, 1]] - Vc[Tc[:, 0]], Vc[Tc[:, 2]] - Vc[Tc[:, 0]]), axis=1)
         radius = float(np.sqrt(A.sum() / (4 * np.pi)))
 
-    res["floor"] = laplacian_floor(Vc, Tc)
+    res["floor"] = laplacian_floor(np.asarray(Tc), len(Vc), repeats=3)   # best of 3
 
     # FLASH (lapy)
     catcher = _LogCatcher()
