@@ -25,13 +25,20 @@ CRUSHED = 1e-8    # Tutte-start area share / rest area share below this counts a
 # percent, which the relaxation removes in a few steps (ico-sphere 10k: the chart took 11 steps
 # down to 0.0033 and the relaxation 6 more; stopped at 0.006 after 5 steps, it leaves the same 6)
 NEAR_ISOMETRIC = 1e-2
+# A chart crushing fewer than this share of the triangles has a pole pair off the shape's ends,
+# not protrusions off its band: the coils' first pairs (mid-tube) crush 0.5% and 2.9%, and at the
+# ends of a graph diameter they do not crush (coil: chart area p95 1.08, 0.15 s; relaxed with the
+# area term in 3 steps, 2.7 -> 0.4 s). Every creature's first crushed pair crushes 7-40%, and its
+# diameter pair as many (a retry would cost octopus_fine 0.48 s for nothing)
+CRUSH_RETRY = 0.05
 
 
 class ChartCrushed(DissectionError):
     """The chart is crushed: the Tutte start shrinks a protrusion exponentially (area shares of
     1e-10..1e-26 measured on creatures and a coil, >= 1.5e-4 on every mesh whose chart works), and
     the membrane's few flip-free steps cannot decompress it. Another pole pair crushes the same
-    limbs, so this goes straight to the fold-free start. `count` = crushed triangles."""
+    limbs, so this goes straight to the fold-free start (but see CRUSH_RETRY). `count` = crushed
+    triangles."""
 
     def __init__(self, msg, count):
         super().__init__(msg)
@@ -248,13 +255,15 @@ def _pole_pairs(V, T, axis, poles, A):
     return pairs
 
 
-def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph):
+def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
-    milliseconds and moves on to the next pair; a crushed chart stops (another pair crushes the
-    same protrusions). Returns (chart or None, reasons, crushed triangle count)."""
+    milliseconds and moves on to the next pair. A crushed chart stops: another pair crushes the
+    same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles gets one
+    more try, at `retry` (the ends of a graph diameter). Returns (chart or None, reasons, crushed
+    triangle count, whether the chart is the retry's)."""
     why = []
     tic = time.perf_counter()
-    chart, crushed = None, 0
+    chart, crushed, retried = None, 0, False
     for s, nn in pairs:
         try:
             chart = _chart(V, T, s, nn, cap_layers, material, prog, graph)
@@ -262,11 +271,17 @@ def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph):
         except ChartCrushed as e:
             why.append(str(e))
             crushed = e.count
+            if retry is not None and e.count < CRUSH_RETRY * len(T) and {s, nn} != set(retry):
+                try:
+                    chart = _chart(V, T, *retry, cap_layers, material, prog, graph)
+                    retried = True
+                except DissectionError as e2:
+                    why.append(str(e2))
             break
         except DissectionError as e:
             why.append(str(e))
     secs["dissection+shell"] = time.perf_counter() - tic
-    return chart, why, crushed
+    return chart, why, crushed, retried
 
 
 def _face_like_object(P, V):
@@ -408,7 +423,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     pairs = _pole_pairs(V, T, axis, poles, graph[0])
     secs["check"] = time.perf_counter() - tic
 
-    chart, why, crushed = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph)
+    retry = pairs[-1] if axis is None and poles is None else None
+    chart, why, crushed, retried = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph,
+                                                retry)
     tic = time.perf_counter()
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
@@ -421,7 +438,11 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
-        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, relax_area, relax_time,
+        # the area term from the first step on the hierarchical route and on a chart from the
+        # crush retry (elongated shapes: the membrane alone trades their area for angle)
+        area = relax_area if relax_area is not None else (
+            kappa if start["route"] == "hierarchical" or retried else None)
+        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
                                t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog)
         secs["relax"] = time.perf_counter() - tic
 
@@ -451,6 +472,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
     rep["relax_iterations"] = int(relax_info["steps"])
     rep["relax"] = relax_info
+    rep["crush_retry"] = retried      # the chart is from the ends of a graph diameter (CRUSH_RETRY)
     rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
     # the old untangle-per-pole-pair and subdivision retries are gone (issue 8): kept, always 0
     rep["untangled_triangles"] = 0
@@ -496,9 +518,18 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
         def good(X):           # late: past RULE_LATE times the rule (known once its floor is)
             late = floor[0] is not None and (time.perf_counter() - t_start
                                              > RULE_LATE * (RULE_FLOORS * floor[0] + RULE_SLACK))
-            return quality.area_p95(X, T, Ar) <= (FAIR_AREA_P95 if late else GOOD_AREA_P95)
-    # issue 8's area target: a plateau of the energy with the map still worse is no convergence
+            p = quality.area_p95(X, T, Ar)
+            # from a start within the target, a relaxation that has made the area worse stops
+            # at the budget (the start is kept below if the map is now past the target); a paper
+            # map hands back to the area term instead
+            return p <= (FAIR_AREA_P95 if late else GOOD_AREA_P95) or (
+                start_fair and not paper_only and p > p95_start)
+    # issue 8's area target: a plateau of the energy with the map still worse is no convergence,
+    # unless the start met it (the start is then kept)
     fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
+    p95_start = quality.area_p95(P, T, Ar)
+    start_fair = p95_start <= FAIR_AREA_P95
+    P_start = P
     if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
         # the start is good enough and even the relaxation's set-up and first step would end
         # past the budget: the start is the map
@@ -506,20 +537,26 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
     else:
         run = lambda X, k, **kw: membrane.newton_sphere(
             X, T, B, Ar, material, reweight=RELAX_REWEIGHT, window=window, area=k * material[0],
-            good_enough=good, converged_if=fair,
+            good_enough=good, converged_if=lambda X: start_fair or fair(X),
             progress=lambda f: prog("relaxing on the sphere", f), **kw)
         P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=relax_time, soft_budget=soft,
                          soft_min=soft_min, hand_back=paper_only and good is not None)
-        if info["stopped"] == "not good enough":
+        if paper_only and (info["stopped"] == "not good enough"
+                           or info["stopped"] == "converged" and not fair(P)):
             # the paper's membrane alone spreads area unevenly on elongated shapes and converges
             # slowly there: a 100:1 cigar (5k triangles) ran ~290 steps to its time budget (3.5 s)
-            # while its area p95 rose from 1.15 to 1.66. Past the budget such a map relaxes on
-            # with the area term (measured: 4 more steps, p95 0.65)
+            # while its area p95 rose from 1.15 to 1.66 (with its start's plateau accepted, it
+            # stops at 7 steps past 1.5). Past the budget, or at such a plateau, the map relaxes
+            # on with the area term (measured: 4 more steps, p95 0.65)
             left = info["time_budget"] - info["seconds"]
             P, more, _ = run(P, kappa, time_budget=max(left, 1e-3), soft_budget=0.0)
             info = dict(more, steps=info["steps"] + more["steps"], area_term_from=info["steps"],
                         energy_start=info["energy_start"], seconds=time.perf_counter() - tic,
                         soft_budget=info["soft_budget"])
+    if start_fair and P is not P_start and not fair(P):
+        # thin tubes: the membrane trades area for angle, and from the thin coil's chart (area
+        # p95 1.37, mean angle 50.3 deg) the relaxation converged at p95 1.71, 51.4 deg
+        P, info["start_kept"] = P_start, True
     info["rule_floor"] = floor[0]    # None: the map ended before it was needed
     return P, info
 
