@@ -384,8 +384,9 @@ RULE_LATE = 1.5
 # the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
 # first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
 # and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
-# 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71)
-FIRST_STEP_FLOORS = 8.0
+# 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71; at 8,
+# spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5)
+FIRST_STEP_FLOORS = 12.0
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
