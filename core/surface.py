@@ -473,7 +473,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
     rep["relax_iterations"] = int(relax_info["steps"])
     rep["relax"] = relax_info
-    rep["crush_retry"] = retried      # the chart is from the ends of a graph diameter (CRUSH_RETRY)
+    # the chart is from the ends of a graph diameter (CRUSH_RETRY): why the first pair was not used
+    rep["crush_retry"] = why[-1] if retried else None
     rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
     # the old untangle-per-pole-pair and subdivision retries are gone (issue 8): kept, always 0
     rep["untangled_triangles"] = 0

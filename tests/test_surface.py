@@ -5,6 +5,8 @@ report, so a wrong report cannot make them pass.
 """
 from pathlib import Path
 
+import time
+
 import numpy as np
 import pytest
 
@@ -456,3 +458,37 @@ def test_slivers_get_an_equilateral_rest_shape_and_the_map_converges():
     assert m.report["relax"]["stopped"] == "converged", m.report["relax"]
     assert m.report["area_distortion_p95"] <= 1.5
     assert_valid_map(m, V2)
+
+
+def test_chart_crushed_off_the_ends_is_retried_at_a_graph_diameter():
+    """A thin helix (issue 8): the paper's first pole pair lies off the tube's ends and its Tutte
+    start crushes a few per cent of the triangles (CRUSH_RETRY); at the ends of a graph diameter
+    the chart does not crush, and relaxed with the area term it is the map."""
+    V, T = domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)
+    m = core.map_surface(V, T)
+    r = m.report
+    assert r["path"] == "paper" and "crushes" in r["crush_retry"], r["crush_retry"]
+    assert {m.south, m.north} == set(core.surface._pole_pairs(
+        m.vertices, m.triangles, None, None, dissection.adjacency(len(V), T, V)[0])[-1])
+    assert r["area_distortion_p95"] <= core.surface.FAIR_AREA_P95
+    assert_valid_map(m, V)
+
+
+def test_relaxation_that_ends_past_the_area_target_keeps_a_fair_start(monkeypatch):
+    """From a start within issue 8's area target, a relaxation ending past it (the thin coil's: area
+    p95 1.37 -> 1.71) returns the start, and says so."""
+    from core import membrane, quality, surface
+    V, T = domains.icosphere(3)
+    P0 = V / np.linalg.norm(V, axis=1, keepdims=True)
+    B, Ar, _ = membrane.rest_shapes(V, T, 1.0)
+    worse = P0.copy()
+    worse[:len(V) // 3] *= np.array([1.0, 1.0, 0.05])      # squash a cap: far past the target
+    worse /= np.linalg.norm(worse, axis=1, keepdims=True)
+    assert quality.area_p95(P0, T, Ar) <= surface.FAIR_AREA_P95 < quality.area_p95(worse, T, Ar)
+
+    def fake(P, *a, **k):
+        return worse, dict(steps=3, stopped="converged", time_budget=1.0, seconds=0.0), None
+    monkeypatch.setattr(membrane, "newton_sphere", fake)
+    P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "hierarchical", 64.0, 64.0, 5.0,
+                             time.perf_counter(), lambda: 1e-3, lambda s, f: None)
+    assert P is P0 and info["start_kept"]
