@@ -3,9 +3,8 @@
 The checks below recompute orientation, coverage and radius themselves rather than trusting the
 report, so a wrong report cannot make them pass.
 """
-from pathlib import Path
-
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
