@@ -271,12 +271,19 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
     return X, it, energies
 
 
+EDGE_FLOOR = 1e-6   # Tutte weights: edge lengths below this share of the median count as this
+
+
 def _edge_weights(T, X3):
     """(unique edges of T, their Tutte weights: 1/length in X3, mean 1; all 1 without X3)."""
     e = unique_edges(T)
     if X3 is None:
         return e, np.ones(len(e))
-    w = 1.0 / np.maximum(row_norm(X3[e[:, 0]] - X3[e[:, 1]]), 1e-300)
+    length = row_norm(X3[e[:, 0]] - X3[e[:, 1]])
+    # a zero-length edge (coincident vertices joined by an edge, e.g. a tube's bend collapsed to
+    # a point) would get weight 1e300 and leave the Laplacian numerically singular (cholespy:
+    # "Matrix is not positive definite"); any positive weights keep Tutte's map bijective
+    w = 1.0 / np.maximum(length, EDGE_FLOOR * max(float(np.median(length)), 1e-300))
     return e, w / w.mean()
 
 

@@ -197,7 +197,7 @@ def check_closed_genus0(vertices, triangles):
     nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
     if nb:
         loops = _boundary_loops(edges, counts)
-        zero = np.flatnonzero(_zero_area(V, T, scale))
+        zero = np.flatnonzero(zero_area(V, T, scale))
         also = (f"; it also has {zero.size} zero-area triangle{'s' if zero.size != 1 else ''} "
                 f"(e.g. {_sample(zero)})") if zero.size else ""
         raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); "
@@ -229,11 +229,12 @@ def check_closed_genus0(vertices, triangles):
         T = T[:, ::-1].copy()
         nf = T.shape[0] - nf
     info["reoriented_triangles"] = int(nf)
-    info["degenerate_input_triangles"] = int(_zero_area(V, T, scale).sum())
+    info["degenerate_input_triangles"] = int(zero_area(V, T, scale).sum())
     return V, T, info
 
 
-def _zero_area(V, T, scale):
+def zero_area(V, T, scale):
+    """Triangles of zero area up to round-off (scale = the mesh's largest extent)."""
     return 2 * triangle_areas(V, T) <= 1e-14 * scale * scale
 
 

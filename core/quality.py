@@ -8,6 +8,7 @@ covered once), angle distortion (|delta angle| in degrees) and area distortion (
 import numpy as np
 
 from .linalg import triangle_areas
+from .mesh import zero_area
 
 
 def chord_orientation(P, T, center=None):
@@ -48,8 +49,12 @@ def _angles(P, T):
 def rest_measures(V, T):
     """(corner angles, areas) of the input triangles: the reference of sphere_quality, computed
     once when several maps of the same mesh are scored (map_surface scores the paper's and the
-    relaxed map)."""
-    return _angles(V, T), triangle_areas(V, T)
+    relaxed map). A triangle the mesh check counts as zero-area (degenerate_input_triangles) gets
+    rest area 0, so no area ratio and no angle change: a U-tube whose bend collapses its inner side
+    to a point has 36 of 624 at 1e-18 of the total area, and its area p95 read 34 for a map at 0.2."""
+    area = triangle_areas(V, T)
+    area[zero_area(V, T, float(np.ptp(V, axis=0).max()))] = 0.0
+    return _angles(V, T), area
 
 
 def log_area_ratios(area, rest_area):

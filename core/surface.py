@@ -71,6 +71,10 @@ class SurfaceMap:
 
 def _frame(V, south, north, path):
     z = V[north] - V[south]
+    if not np.linalg.norm(z) > 1e-12:
+        # the poles share a position (a surface that touches itself there; the C-tube whose cap
+        # tips meet: they are its graph diameter's ends): any axis makes a frame
+        z = dis.pole_frame(V, None)
     z = z / np.linalg.norm(z)
     mid = V[path[len(path) // 2]] - 0.5 * (V[south] + V[north])
     x = mid - (mid @ z) * z
@@ -599,7 +603,8 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
         out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
         out.update(phi=chart["phi"], theta=chart["theta"])
         det = quality.chord_orientation(out["paper_P"], T)
-        out["folded"], out["inverted"] = int((det <= VALID_DET).sum()), int((det <= 0).sum())
+        # a NaN determinant (a non-finite chart) counts as folded and inverted, never as valid
+        out["folded"], out["inverted"] = int((~(det > VALID_DET)).sum()), int((~(det > 0)).sum())
         if out["folded"] == 0:
             out["P"] = out["paper_P"]
         else:

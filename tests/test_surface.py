@@ -491,3 +491,53 @@ def test_relaxation_that_ends_past_the_area_target_keeps_a_fair_start(monkeypatc
     P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "hierarchical", 64.0, 64.0, 5.0,
                              time.perf_counter(), lambda: 1e-3, lambda s, f: None)
     assert P is P0 and info["start_kept"]
+
+
+def _planar_tube(C, r, k):
+    """A closed tube of k-gon rings around the planar (z = 0) centre line C, with a one-vertex tip
+    at radius r beyond each end (the last two vertices; each end ring fans to its tip)."""
+    tg = np.gradient(C, axis=0)
+    tg /= np.linalg.norm(tg, axis=1, keepdims=True)
+    side = np.cross(tg, [0.0, 0.0, 1.0])
+    a = 2 * np.pi * np.arange(k) / k
+    rings = C[:, None] + r * (np.cos(a)[None, :, None] * side[:, None] + np.sin(a)[None, :, None] * [0, 0, 1.0])
+    V = np.vstack([rings.reshape(-1, 3), C[0] - r * tg[0], C[-1] + r * tg[-1]])
+    i, j = np.arange(len(C) - 1)[:, None] * k, np.arange(k)[None, :]
+    a0, a1 = i + j, i + (j + 1) % k
+    T = np.vstack([np.stack([a0, a1, a1 + k], -1).reshape(-1, 3),
+                   np.stack([a0, a1 + k, a0 + k], -1).reshape(-1, 3)])
+    j, last = j[0], (len(C) - 1) * k
+    T = np.vstack([T, np.stack([np.full(k, len(V) - 2), (j + 1) % k, j], 1),
+                   np.stack([np.full(k, len(V) - 1), last + j, last + (j + 1) % k], 1)])
+    return V, T
+
+
+def test_poles_at_one_position_map():
+    # a C-shaped tube whose two tips are moved to one point: distinct vertices at one position,
+    # the ends of its graph diameter (where the crush retry puts the poles on a finer C). The pole
+    # frame's axis S -> N was 0/0: every sphere position NaN, reported as a paper map, 0 flips
+    r = 0.1
+    t = np.linspace(r, 2 * np.pi - r, 60)
+    V, T = _planar_tube(np.stack([np.cos(t), np.sin(t), 0 * t], 1), r, 8)
+    V[-2:] = V[-2:].mean(axis=0)
+    m = core.map_surface(V, T, poles=(len(V) - 2, len(V) - 1))
+    assert np.isfinite(m.sphere).all()
+    assert_valid_map(m, V)
+
+
+def test_tube_bend_collapsed_to_a_point_maps():
+    # a U-tube whose bend radius is the tube's radius: the bend's inner side is one point (edges
+    # of length ~1e-17, 36 zero-area triangles). Tutte's 1/length weights made the Laplacian
+    # numerically singular (cholespy: "Matrix is not positive definite!"), and the zero-area
+    # triangles' area ratios of ~1e17 made the area p95 read 34 for a map at 0.2
+    r, legs = 0.1, 10
+    s = np.linspace(0, np.pi, 21)
+    x = np.linspace(1, 0, legs)[:-1]
+    C = np.vstack([np.stack([x, np.full(legs - 1, -r), 0 * x], 1),
+                   np.stack([-r * np.sin(s), -r * np.cos(s), 0 * s], 1),
+                   np.stack([x[::-1], np.full(legs - 1, r), 0 * x], 1)])
+    V, T = _planar_tube(C, r, 8)
+    m = core.map_surface(V, T)
+    assert m.report["degenerate_input_triangles"] == 36
+    assert_valid_map(m, V)
+    assert m.report["area_distortion_p95"] <= 1.5
