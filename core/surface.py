@@ -5,6 +5,7 @@ values for caps and path; Mooney-Rivlin membrane on the shell in the plane of st
 (eq. 1) with a fold check -> if the chart folds or is crushed, a start that is fold-free by
 construction (core.embedding) -> optional flip-free relaxation on the sphere -> checks and report.
 """
+import operator
 import time
 from dataclasses import dataclass, field
 import numpy as np
@@ -234,14 +235,21 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
                 layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg)
 
 
-def _pole_pairs(V, T, axis, poles, A):
+def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
     if poles is not None:
+        # the user's poles index the input's vertices; the map's, the welded ones (vertex_map:
+        # input -> welded; None: the same)
+        vertex_map = np.arange(len(V)) if vertex_map is None else vertex_map
+        n_in = len(vertex_map)
         try:
-            s, nn = (int(p) for p in poles)
+            s, nn = (operator.index(p) for p in poles)
         except (TypeError, ValueError):
             raise MeshError(f"poles must be a pair of vertex indices, got {poles!r}") from None
-        if not (0 <= s < len(V) and 0 <= nn < len(V)) or s == nn:
-            raise MeshError(f"poles must be two different vertex indices in 0..{len(V) - 1}, got {poles!r}")
+        if not (0 <= s < n_in and 0 <= nn < n_in) or s == nn:
+            raise MeshError(f"poles must be two different vertex indices in 0..{n_in - 1}, got {poles!r}")
+        s, nn = int(vertex_map[s]), int(vertex_map[nn])
+        if s == nn:
+            raise MeshError(f"poles {poles!r} are one vertex once coincident vertices are welded")
         return [(s, nn)]
     a = dis.pole_frame(V, axis)
     h = V @ a
@@ -425,7 +433,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
     graph = dis.adjacency(len(V), T, V)     # (edge-length adjacency, edges): built once
-    pairs = _pole_pairs(V, T, axis, poles, graph[0])
+    pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
     secs["check"] = time.perf_counter() - tic
 
     retry = pairs[-1] if axis is None and poles is None else None

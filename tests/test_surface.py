@@ -541,3 +541,20 @@ def test_tube_bend_collapsed_to_a_point_maps():
     assert m.report["degenerate_input_triangles"] == 36
     assert_valid_map(m, V)
     assert m.report["area_distortion_p95"] <= 1.5
+
+
+def test_poles_index_the_input_vertices_of_a_welded_mesh():
+    # an unwelded input (an STL soup, a Blender mesh with split vertices): the user's poles are
+    # input indices. They were taken as welded indices: refused as out of range ("0..161" for a
+    # 960-vertex input) or, when in range, silently other vertices
+    V, T = domains.icosphere(2)
+    soup, Ts = V[T.ravel()], np.arange(3 * len(T)).reshape(-1, 3)
+    s, n = int(np.argmin(soup[:, 2])), int(np.argmax(soup[:, 0]))
+    m = core.map_surface(soup, Ts, poles=(s, n))
+    assert m.vertex_map[s] == m.south and m.vertex_map[n] == m.north
+    assert np.array_equal(m.vertices[m.south], soup[s]) and np.array_equal(m.vertices[m.north], soup[n])
+    assert_valid_map(m, soup)
+    twin = int(np.flatnonzero((soup == soup[s]).all(axis=1))[1])     # another corner at S
+    for poles, words in (((s, twin), "one vertex"), ((1.5, 3), "vertex indices"), ((0, len(soup)), "0..959")):
+        with pytest.raises(core.MeshError, match=words):
+            core.map_surface(soup, Ts, poles=poles)
