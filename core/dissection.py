@@ -32,6 +32,21 @@ def bfs_distance(A, src):
     return np.where(np.isfinite(d), d, -1).astype(np.int64)
 
 
+def branch_tips(A, src):
+    """Number of tips the surface has seen from vertex `src`: connected plateaus of local maxima
+    of the hop distance from it (vertices no neighbour of which is farther). A tube, however bent
+    or coiled, has one (its other end); a shape with limbs has one per limb at least. Measured
+    from a graph diameter's end: 1 on every coil, cigar, U- and S-tube, spiral and snake tried
+    (and on round shapes), 20-2800 on the creatures, trees and scans."""
+    A = A.tocsr()
+    d = bfs_distance(A, src)
+    has = np.diff(A.indptr) > 0
+    far = np.full(len(d), -1)
+    far[has] = np.maximum.reduceat(d[A.indices], A.indptr[:-1][has])
+    top = np.flatnonzero(d >= far)
+    return int(connected_components(A[top][:, top], directed=False)[0])
+
+
 def pole_frame(V, axis):
     """Unit axis vector from the user's choice: None (principal axis), 'x'/'y'/'z', or a 3-vector."""
     if axis is None:

@@ -30,7 +30,9 @@ NEAR_ISOMETRIC = 1e-2
 # not protrusions off its band: the coils' first pairs (mid-tube) crush 0.5% and 2.9%, and at the
 # ends of a graph diameter they do not crush (coil: chart area p95 1.08, 0.15 s; relaxed with the
 # area term in 3 steps, 2.7 -> 0.4 s). Every creature's first crushed pair crushes 7-40%, and its
-# diameter pair as many (a retry would cost octopus_fine 0.48 s for nothing)
+# diameter pair as many (a retry would cost octopus_fine 0.48 s for nothing). A tube is retried
+# whatever its first chart crushes: a flat spiral's principal-axis extremes crush 43%, and at its
+# diameter's ends the chart maps it in 0.7 s instead of 6.3 s (helper "probe")
 CRUSH_RETRY = 0.05
 
 
@@ -270,7 +272,8 @@ def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
 def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
     milliseconds and moves on to the next pair. A crushed chart stops: another pair crushes the
-    same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles gets one
+    same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles, or one of
+    a tube (a single branch tip seen from the diameter's end: dissection.branch_tips), gets one
     more try, at `retry` (the ends of a graph diameter). Returns (chart or None, reasons, crushed
     triangle count, whether the chart is the retry's)."""
     why = []
@@ -283,7 +286,8 @@ def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=Non
         except ChartCrushed as e:
             why.append(str(e))
             crushed = e.count
-            if retry is not None and e.count < CRUSH_RETRY * len(T) and {s, nn} != set(retry):
+            if retry is not None and {s, nn} != set(retry) and (
+                    e.count < CRUSH_RETRY * len(T) or dis.branch_tips(graph[0], retry[1]) == 1):
                 try:
                     chart = _chart(V, T, *retry, cap_layers, material, prog, graph)
                     retried = True

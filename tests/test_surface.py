@@ -558,3 +558,15 @@ def test_poles_index_the_input_vertices_of_a_welded_mesh():
     for poles, words in (((s, twin), "one vertex"), ((1.5, 3), "vertex indices"), ((0, len(soup)), "0..959")):
         with pytest.raises(core.MeshError, match=words):
             core.map_surface(soup, Ts, poles=poles)
+
+
+def test_branch_tips_tell_a_tube_from_a_shape_with_limbs():
+    """dissection.branch_tips from a graph diameter's end: 1 on a coiled tube (the crush retry is
+    then tried whatever the first chart crushes), one per limb at least on a creature."""
+    def tips(V, T):
+        A = dissection.adjacency(len(V), T, V)[0]
+        far = int(np.argmax(dissection.bfs_distance(A, 0)))
+        return dissection.branch_tips(A, int(np.argmax(dissection.bfs_distance(A, far))))
+    assert tips(*domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)) == 1
+    with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
+        assert tips(z["vertices"], z["triangles"]) >= 5      # four legs and a head at least
