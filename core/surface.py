@@ -9,6 +9,7 @@ import operator
 import time
 from dataclasses import dataclass, field
 import numpy as np
+from scipy.sparse.csgraph import dijkstra
 
 from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
@@ -34,6 +35,11 @@ NEAR_ISOMETRIC = 1e-2
 # whatever its first chart crushes: a flat spiral's principal-axis extremes crush 43%, and at its
 # diameter's ends the chart maps it in 0.7 s instead of 6.3 s (helper "probe")
 CRUSH_RETRY = 0.05
+# an elongated tube's paper chart is relaxed with the area term from the first step, as the crush
+# retry's is (_elongated_tube): the membrane alone trades a long tube's area for angle (100:1
+# cigar, 10k triangles: 11 steps, 0.63 s, area p95 1.18; with the term 4 steps, 0.26 s, p95 0.46,
+# mean angle 46.4 -> 46.7 deg); on a round shape the term costs angle (noisy sphere 25.3 -> 30.5)
+ELONGATED = 4.0
 
 
 class ChartCrushed(DissectionError):
@@ -262,11 +268,24 @@ def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
     pairs = [(int(o[i]), int(o[-1 - j])) for i in range(k) for j in range(k)]
     if axis is None:
         # fall back to the ends of a graph diameter: the caps then have the most room
-        d = dis.bfs_distance(A, pairs[0][0])
-        far = int(np.argmax(d))
-        d2 = dis.bfs_distance(A, far)
-        pairs.append((int(np.argmax(d2)), far))
+        pairs.append(_diameter(A, pairs[0][0]))
     return pairs
+
+
+def _diameter(A, start):
+    """The ends of a graph diameter (two BFS sweeps from `start`), the second sweep's source last."""
+    far = int(np.argmax(dis.bfs_distance(A, start)))
+    return int(np.argmax(dis.bfs_distance(A, far))), far
+
+
+def _elongated_tube(A, pair, area):
+    """A tube (one branch tip seen from the diameter's end `pair[1]`: dissection.branch_tips) whose
+    geodesic length D along the diameter is long for its area, D^2 / area > ELONGATED: cigars and
+    coils 6-65, round shapes (ico-spheres, the paper domains, a noisy sphere) 0.5-1.0."""
+    if dis.branch_tips(A, pair[1]) != 1:
+        return False
+    D = float(dijkstra(A, indices=pair[1])[pair[0]])
+    return D * D > ELONGATED * area
 
 
 def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None):
@@ -450,15 +469,17 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
 
-    scale = np.sqrt(4 * np.pi / triangle_areas(V, T).sum())
-    B, Ar, _ = membrane.rest_shapes(V, T, scale)
+    area_total = float(triangle_areas(V, T).sum())
+    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
-        # the area term from the first step on the hierarchical route and on a chart from the
-        # crush retry (elongated shapes: the membrane alone trades their area for angle)
+        # the area term from the first step on the hierarchical route, on a chart from the crush
+        # retry and on an elongated tube's (the membrane alone trades their area for angle)
         area = relax_area if relax_area is not None else (
-            kappa if start["route"] == "hierarchical" or retried else None)
+            kappa if start["route"] == "hierarchical" or retried
+            or _elongated_tube(graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total)
+            else None)
         P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
                                t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog)
         secs["relax"] = time.perf_counter() - tic
@@ -559,6 +580,7 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
             progress=lambda f: prog("relaxing on the sphere", f), **kw)
         P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=relax_time, soft_budget=soft,
                          soft_min=soft_min, hand_back=paper_only and good is not None)
+        info["area_term_from"] = None if paper_only or kappa == 0 else 0
         if paper_only and (info["stopped"] == "not good enough"
                            or info["stopped"] == "converged" and not fair(P)):
             # the paper's membrane alone spreads area unevenly on elongated shapes and converges

@@ -194,18 +194,25 @@ def test_hand_back_returns_a_map_not_good_enough_at_the_soft_budget():
     assert info["stopped"] == "step limit" and info["steps"] == 6
 
 
-def test_paper_route_relaxes_an_elongated_shape_on_with_the_area_term():
+def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
     """A 100:1 cigar: the paper's membrane alone ran ~290 steps to its time budget while area p95
-    rose from 1.15 to 1.66; past the rule's budget it now relaxes on with the area term and ends
-    within issue 8's area target."""
-    from core import map_surface
+    rose from 1.15 to 1.66. An elongated tube (surface._elongated_tube) now has the area term from
+    the first step; a paper map that is not one relaxes on with it at an energy plateau past the
+    area target or past the rule's budget. Both end within issue 8's area target."""
+    from core import map_surface, surface
     from demo_scenes import domains
     from test_surface import assert_valid_map
     V, T = domains.icosphere(4)
     V = V * np.array([1.0, 0.01, 0.01])
     m = map_surface(V, T)
     rel = m.report["relax"]
-    assert m.report["path"] == "paper" and rel["area_term_from"] is not None, rel
+    assert m.report["path"] == "paper" and rel["area_term_from"] == 0, rel
+    assert m.report["area_distortion_p95"] <= 1.5
+    assert_valid_map(m, V)
+    monkeypatch.setattr(surface, "_elongated_tube", lambda *a: False)
+    m = map_surface(V, T)
+    rel = m.report["relax"]
+    assert m.report["path"] == "paper" and rel["area_term_from"] > 0, rel
     assert rel["stopped"] in ("soft budget", "converged") and m.report["area_distortion_p95"] <= 1.5
     assert_valid_map(m, V)
 

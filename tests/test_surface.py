@@ -570,3 +570,17 @@ def test_branch_tips_tell_a_tube_from_a_shape_with_limbs():
     assert tips(*domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)) == 1
     with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
         assert tips(z["vertices"], z["triangles"]) >= 5      # four legs and a head at least
+
+
+def test_elongated_tube_is_a_long_tube_not_a_round_shape_or_a_creature():
+    from core.linalg import triangle_areas
+    from core.surface import _diameter, _elongated_tube
+
+    def elongated(V, T):
+        A = dissection.adjacency(len(V), T, V)[0]
+        return _elongated_tube(A, _diameter(A, 0), float(triangle_areas(V, T).sum()))
+    V, T = domains.icosphere(3)
+    assert not elongated(V, T)
+    assert elongated(V * np.array([1.0, 0.1, 0.1]), T)
+    with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
+        assert not elongated(z["vertices"], z["triangles"])
