@@ -279,9 +279,11 @@ def _diameter(A, start):
 
 
 def _elongated_tube(A, pair, area):
-    """A tube (one branch tip seen from the diameter's end `pair[1]`: dissection.branch_tips) whose
-    geodesic length D along the diameter is long for its area, D^2 / area > ELONGATED: cigars and
-    coils 6-65, round shapes (ico-spheres, the paper domains, a noisy sphere) 0.5-1.0."""
+    """A tube (one branch tip seen from the diameter's end pair[1]: dissection.branch_tips) whose
+    geodesic length D between the diameter's ends is long for its area, D^2 / area > ELONGATED:
+    cigars and coils 6-65, round shapes (ico-spheres, the paper domains, a noisy sphere) 0.5-1.0.
+    The diameter is one of hops, which follows the geometry on an evenly sampled mesh (not on a
+    stretched ico-sphere: such a mesh keeps the membrane alone, and the hand-back of _relax)."""
     if dis.branch_tips(A, pair[1]) != 1:
         return False
     D = float(dijkstra(A, indices=pair[1])[pair[0]])

@@ -204,6 +204,7 @@ def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
     from test_surface import assert_valid_map
     V, T = domains.icosphere(4)
     V = V * np.array([1.0, 0.01, 0.01])
+    monkeypatch.setattr(surface, "_elongated_tube", lambda *a: True)
     m = map_surface(V, T)
     rel = m.report["relax"]
     assert m.report["path"] == "paper" and rel["area_term_from"] == 0, rel

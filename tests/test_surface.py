@@ -579,8 +579,7 @@ def test_elongated_tube_is_a_long_tube_not_a_round_shape_or_a_creature():
     def elongated(V, T):
         A = dissection.adjacency(len(V), T, V)[0]
         return _elongated_tube(A, _diameter(A, 0), float(triangle_areas(V, T).sum()))
-    V, T = domains.icosphere(3)
-    assert not elongated(V, T)
-    assert elongated(V * np.array([1.0, 0.1, 0.1]), T)
+    assert not elongated(*domains.icosphere(3))
+    assert elongated(*domains.helix(turns=3, n_along=300, radius=0.06, n_around=10))
     with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
         assert not elongated(z["vertices"], z["triangles"])
