@@ -575,6 +575,29 @@ def test_split_vertices_transformed_object_and_invoke_headless():
     assert H.flipped_on_sphere(S, T, sm.center) == 0
 
 
+def test_selected_poles_on_split_vertices_are_the_selected_points():
+    # Edge Split leaves 240 vertices for 42 points: the selection's indices are Blender's, the
+    # core welds. They were taken as welded indices: refused as out of range, or other points
+    obj = ico(subdivisions=2)
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.select_all(action='SELECT')
+    bpy.ops.mesh.edge_split(type='EDGE')
+    bpy.ops.object.mode_set(mode='OBJECT')
+    me = obj.data
+    co = np.empty(3 * len(me.vertices)); me.vertices.foreach_get("co", co); co = co.reshape(-1, 3)
+    # the last of the split copies at the lowest and at the rightmost point
+    a = int(np.flatnonzero(co[:, 2] == co[:, 2].min())[-1])
+    b = int(np.flatnonzero(co[:, 0] == co[:, 0].max())[-1])
+    assert max(a, b) >= len(np.unique(co, axis=0))      # past the welded mesh's indices
+    sel = np.zeros(len(me.vertices), dtype=bool); sel[[a, b]] = True
+    me.vertices.foreach_set("select", sel)
+    assert bpy.ops.dmap.map_domain(pole_source="SELECTED") == {'FINISHED'}
+    sm = api.get_mapping(obj)[1]["surface"]
+    assert {sm.south, sm.north} == {int(sm.vertex_map[a]), int(sm.vertex_map[b])}
+    np.testing.assert_allclose(sorted(map(tuple, sm.vertices[[sm.south, sm.north]])),
+                               sorted(map(tuple, co[[a, b]])), atol=1e-6)
+
+
 def test_reference_key_named_like_ours_is_refused():
     obj = ico(subdivisions=1)
     obj.shape_key_add(name="DM Sphere")
