@@ -37,6 +37,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from . import membrane
 from .linalg import cross as _cross, triangle_areas
 
 
@@ -123,7 +124,7 @@ def _collapse_cost(Q, M, V, v, u):
             + 1e-3 * np.sqrt(np.einsum("ij,ij->i", d, d)))
 
 
-def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
+def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.0):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
     With the 3D vertices V, each vertex goes into the valid neighbour of least quadric error
@@ -140,7 +141,18 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
     12.4k-triangle quadruped, 320 this way), so the coarse levels steered toward another map:
     start energy 118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k)
     from fine to coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
-    remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k)."""
+    remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k).
+
+    With V, a level collapses only vertices that stand for at most `area_cap` times the median
+    area of the live vertices (the area their quadric carries; None or 0: no cap), so every level
+    spends its vertices on the surface's area, not on where the input was finely cut. A Skin
+    creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
+    the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (71
+    body vertices of 1145 at 2286 triangles, 19 of 110 at 216), a strip too thin to carry its
+    area: the start then gave the body's middle half the sphere and crushed its ends and the legs
+    (area p95 2.32 at the hand-off). With the cap at the median: 361 body vertices of 1031 at
+    2058 triangles, 10 more levels (33), the largest relaxed level ends at area p95 0.97 instead
+    of 1.70 (see embed for the hand-off)."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
@@ -162,6 +174,13 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None):
         ok_he = cnt == 2
         v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
         collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
+        if area_cap and Q is not None:
+            stands = Q[:, _DIAG3].sum(axis=1)
+            small = collapsible & (stands <= area_cap * np.median(stands[alive]))
+            if small.any():      # never empty while a live vertex is collapsible at the median
+                collapsible = small
+                ok_he &= small[Ac.row]
+                v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
         if not collapsible.any():
             raise EmbeddingError(f"no collapse keeps the link condition with {int(alive.sum())} vertices left")
         # independent set: a collapsible vertex whose priority beats every collapsible neighbour;
@@ -430,7 +449,6 @@ def _level_rest(V, Tk, mass):
     3D area instead, a thin limb's coarse triangles are slivers of small area, the limb is crushed
     on the coarse levels and every finer level inherits it (measured on an octopus: the
     tentacles' area share in the start rose from 0.4-0.6 to 0.8-0.9 of the converged map's)."""
-    from . import membrane
     m = len(Tk)
     if V is None:
         B = np.broadcast_to(np.linalg.inv(_EQUILATERAL), (m, 2, 2)).copy()
@@ -462,12 +480,14 @@ def _corner_rows(Tk, B, Ar, centre_ok):
     return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], _take(tab.reshape(3 * m, 6), j * m + t)
 
 
-def _membrane_move(P, rows, material, iters, gain=None):
+def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     """Move each vertex c (an independent set: no triangle holds two of them) toward the minimum of
     the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
     (the same Hessian terms as newton_sphere, per vertex in closed form). J = det[p, a, b] / (2 A)
     is linear in p, so the step is capped exactly before any J reaches 0, and a trial is
-    accepted only if the star's energy drops (Armijo): no triangle ever folds. Returns P."""
+    accepted only if the star's energy drops (Armijo): no triangle ever folds. `kappa` adds the
+    area term kappa (log J)^2 (newton_sphere's, on J rather than the chord area, which is not
+    linear in p; the two agree on small triangles). Returns P."""
     c, a, b, A, gp = rows
     if c.size == 0:
         return P
@@ -491,6 +511,8 @@ def _membrane_move(P, rows, material, iters, gain=None):
         Js = np.where(J > 0, J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
+        if kappa:
+            W = W + membrane._area_dW(Js, kappa)[0]
         return np.add.reduceat(np.where(J > 0, A * W, np.inf), start)
 
     p = P[verts].copy()
@@ -509,6 +531,9 @@ def _membrane_move(P, rows, material, iters, gain=None):
         WJ = -2 * C10 * Jm3 + C01 * (2 * Js - 2 * s * Jm3)
         WJJ = (6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)) * np.where(Js < 1, 1 / 3, 1.0)
         # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
+        if kappa:
+            _, dA, ddA = membrane._area_dW(Js, kappa)
+            WJ, WJJ = WJ + dA, WJJ + ddA
         e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
         q2 = _cross(p, q1)
@@ -574,7 +599,8 @@ def _membrane_move(P, rows, material, iters, gain=None):
     return P
 
 
-def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=None, colour=None):
+def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=None, colour=None,
+            kappa=0.0):
     """Nonlinear Gauss-Seidel on the membrane energy: sweeps over independent sets of `verts`,
     each vertex to the energy minimum of its star (exactly flip-free, see _membrane_move). It
     removes the local (high-frequency) excess of an insertion; the global share of area between
@@ -583,7 +609,7 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
     sweep before (the others are near their local minimum). `rows`: _corner_rows of Tk for all
     its vertices when `verts` are all of them (embed builds them once per level for _insert too).
     `colour`: a proper colouring of A on `verts` (embed's, see _colour_inserted), whose colour
-    classes are the independent sets (None: _colour_classes)."""
+    classes are the independent sets (None: _colour_classes). `kappa`: _membrane_move's area term."""
     n = P.shape[0]
     if colour is None:
         classes = _colour_classes(A, verts)
@@ -619,7 +645,7 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
                 r = tuple(_take(x, idx) for x in rows)
             else:
                 continue
-            P = _membrane_move(P, r, material, iters, gain)
+            P = _membrane_move(P, r, material, iters, gain, kappa)
         if tol is None or sweep == sweeps - 1:
             continue
         moved = gain > tol
@@ -633,12 +659,13 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
     return P
 
 
-def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None):
+def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None, kappa=0.0):
     """Place the vertices v (independent, rings already placed): off u into the kernel, to the
     kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
     stars' membrane energy (2 iterations each: 4 gave the same start energy, 84 / 227 / 445 on the
     quadruped / octopus / 168k spider, for 10-25% more time). `rows`: _corner_rows of all of Tk's
-    vertices, of which v's are taken (sorted by vertex, so the selection stays sorted)."""
+    vertices, of which v's are taken (sorted by vertex, so the selection stays sorted). `kappa`:
+    _membrane_move's area term."""
     n = P.shape[0]
     mark = np.zeros(n, dtype=bool); mark[v] = True
     c, a, b, w = _stars(Tk, Ar, mark)
@@ -650,14 +677,13 @@ def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None):
     else:
         sel = np.flatnonzero(mark[rows[0]])
         rows = tuple(_take(r, sel) for r in rows)
-    return _membrane_move(P, rows, material, iters)
+    return _membrane_move(P, rows, material, iters, kappa=kappa)
 
 
 def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1e-3):
     """Membrane steps (membrane.newton_sphere, with its area term of weight `area`) on one whole
     level: move area between parts (the low frequencies the local moves cannot) while the level
     is small. Returns (P, steps)."""
-    from . import membrane
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
     Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=tol,
@@ -760,14 +786,14 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         # one set of corner rows per level for the insertion and the sweeps (a third of the
         # rows' cost is the per-triangle table, which does not depend on the vertices chosen)
         rows = _corner_rows(Tk, B, Ar, alive) if smooth else None
-        P = _insert(P, Tk, B, Ar, v, u, material, rows=rows)
+        P = _insert(P, Tk, B, Ar, v, u, material, rows=rows, kappa=kappa)
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
         # a sweep is a few dozen tiny calls and the next whole-level relaxation (or the final
         # one) does the job for less (cube: 22 -> 4 ms)
         if smooth:
             P = _smooth(P, Tk, B, Ar, adjacency[-1 - i], np.flatnonzero(alive), material, sw,
-                        tol=smooth_tol, rows=rows, colour=colour)
+                        tol=smooth_tol, rows=rows, colour=colour, kappa=kappa)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if i in chosen and (left is None or left > 0):
             P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left, kappa,
