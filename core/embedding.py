@@ -12,7 +12,8 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A
    collapse only replaces v by u in v's star, so a level's result is a valid triangulated sphere
    exactly when no two collapses create the same edge (checked; clashing collapses are postponed
-   to the next level).
+   to the next level). Only vertices standing for at most the median area collapse, so the
+   coarse levels spend their vertices on the surface's area, not on where it was finely cut.
 2. The tetrahedron is placed on the unit sphere, positively oriented.
 3. `embed`: levels are undone coarse to fine, each with its own membrane energy (paper Sec. 2.2,
    the energy of membrane.newton_sphere): rest shapes from the surviving vertices, rest areas
@@ -20,7 +21,7 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    collapses). Each re-inserted vertex v starts just off the vertex u it was collapsed into,
    inside the kernel of its 1-ring polygon on the sphere, moves to the kernel's analytic centre
    (damped Newton on sum_i w_i log det[p, a_i, b_i]) and then to the minimum of its star's
-   membrane energy. Every constraint det[p, a, b] > 0 (one per ring edge a-b) is linear in p and
+   membrane energy (with the area term of step 4). Every constraint det[p, a, b] > 0 (one per ring edge a-b) is linear in p and
    p moves along straight segments (normalised afterwards, which keeps the sign), so the largest
    valid step is exact: no triangle ever gets det <= 0. The vertices of one level are
    independent (their rings are already placed), so a level is one vectorised step.
@@ -695,7 +696,8 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1
 
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
           relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=40, min_relax=64, min_sweep=64,
-          time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000):
+          time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000,
+          area_cap=1.0):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -722,8 +724,17 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     1.93 -> 1.60 (530 / 1.15 -> 549 / 1.13), 99k octopus 3.78 -> 3.04 (237 / 0.74 -> 241 /
     0.71), 168k spider 5.51 -> 4.67 (445 / 0.92 -> 447 / 0.90).
     `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
-    membrane alone). `time_budget` (seconds, None: no limit) bounds the whole-level steps; the
-    local moves cost a few passes per level.
+    membrane alone) and in the local moves (_membrane_move). Without it in the local moves the
+    sweeps undo what the whole-level steps gained: the centipede's largest relaxed level (2728
+    triangles) ends at area p95 0.97, and the sweeps of the next level alone raised it to 1.72
+    (1.96 at the hand-off); with it 1.15 and 1.30-1.41 (seeds). Measured with simplify's area
+    cap, map_surface on the creatures (loaded machine, main -> both, total s / relaxation steps):
+    centipede 3.48 / 13 -> 2.30 / 3 (area p95 1.46 -> 1.22), quadruped 1.34 / 19 -> 1.34 / 12,
+    octopus 1.81-2.01 -> 1.47-1.51 (no relaxation step), spider 2.81 -> 2.17, hand creature
+    0.78-0.81 / 12 -> 1.08-1.14 / 21 (both converged; the cap alone 0.82 / 14, the area term in
+    the local moves alone 0.87 / 21), octopus_fine 5.24 -> 5.23, spider_fine 8.10 -> 8.71 (40
+    levels instead of 29). `area_cap`: simplify's. `time_budget` (seconds, None: no limit) bounds
+    the whole-level steps; the local moves cost a few passes per level.
     Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
     from the finest down, no sweeps below 64 triangles and the vectorised line search, start
     energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
@@ -740,13 +751,14 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     quadruped / octopus / coil: these defaults 0.67 / 1.03 / 1.91 / 3.29; 1 sweep below 30% of the
     triangles 0.62 / 0.98 / 1.88 / 3.62, none 0.61 / 1.28 / 2.34 / 4.28; relax_share 0.05 0.88 /
     1.01 / 2.02 / 3.43, 0.2 0.71 / 1.09 / 1.97 / 3.99; grow 8 0.61 / 1.12 / 2.09 / 3.64; the
-    relaxation's area term in the local moves too 11.3 (not reached) / 1.48 / 3.06 / 4.91; 99k
+    relaxation's area term in the local moves too (before simplify's area cap; to the membrane
+    energy, not to an area target) 11.3 (not reached) / 1.48 / 3.06 / 4.91; 99k
     octopus with the large level's steps capped at 30: 9.17 instead of 9.24. A cheaper start is
     paid back in relaxation steps."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     adjacency = []          # each level's, for its sweeps (built once, by the simplification)
-    levels, T4 = simplify(T, n, seed, V, adjacency=adjacency)
+    levels, T4 = simplify(T, n, seed, V, adjacency=adjacency, area_cap=area_cap)
     if progress:
         progress(0.1)    # simplification costs about a tenth of the whole (measured at 12k-99k)
     if V is None:

@@ -167,6 +167,18 @@ def test_local_membrane_moves_lower_the_energy_and_never_fold():
     gain = np.full(len(V), -1.0)
     embedding._membrane_move(Q.copy(), embedding._corner_rows(T, B, Ar, mark), (1.0, 0.1), 1, gain)
     assert (gain[cls] >= 0).all() and (gain[~mark] == -1).all() and (gain[cls] > 0).any()
+    # with the area term (kappa (log J)^2, as embed's levels use it): still fold-free, and the
+    # energy it adds to the membrane's falls sweep by sweep
+    def with_area(X):
+        from core import membrane
+        e, _, J = membrane._sphere_terms(X, T, B, Ar, 1.0, 0.1, grad=False)
+        return e + float((Ar * 64.0 * np.log(J) ** 2).sum())
+    energies = [with_area(Q)]
+    for _ in range(3):
+        Q = embedding._smooth(Q, T, B, Ar, A, np.arange(len(V)), (1.0, 0.1), sweeps=1, kappa=64.0)
+        _assert_embedding(Q, T)
+        energies.append(with_area(Q))
+    assert all(b < a for a, b in zip(energies, energies[1:])), energies
 
 
 def test_colour_classes_are_independent_sets_covering_the_vertices():
@@ -199,6 +211,33 @@ def test_level_masses_keep_the_whole_area_on_every_level():
     Tc, mc = levels[-1][2], masses[-1]
     own = np.linalg.norm(np.cross(V[Tc[:, 1]] - V[Tc[:, 0]], V[Tc[:, 2]] - V[Tc[:, 0]]), axis=1) / 2
     assert own.sum() < 0.5 * mc.sum()
+
+
+def _coarse_area_spread(V, T, levels):
+    """Per level with 20 to n/6 live vertices: p95 / median of the area each vertex stands for
+    (a third of its triangles' level masses)."""
+    ar = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1) / 2
+    out = []
+    for (_, _, Tk), mk in zip(levels, embedding._level_masses(T, levels, ar)):
+        vs = np.unique(Tk)
+        if 20 <= vs.size <= len(V) / 6:
+            st = np.bincount(Tk.ravel(), np.repeat(mk / 3, 3), minlength=len(V))[vs]
+            out.append(np.percentile(st, 95) / np.median(st))
+    return np.array(out)
+
+
+def test_coarse_levels_spend_their_vertices_on_area():
+    """simplify's area cap: a vertex standing for more than the median area waits, so a Skin
+    creature's finely cut limbs are decimated before its coarsely cut body and every coarse
+    level's vertices stand for similar areas (measured p95 / median 1.5-2.2 on the quadruped;
+    without the cap 7.8-11.7: the body a strip of a few vertices)."""
+    V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
+    levels, T4 = embedding.simplify(T, len(V), V=V)
+    assert len(np.unique(T4)) == 4
+    spread = _coarse_area_spread(V, T, levels)
+    assert spread.size >= 5 and spread.max() < 3.0, spread
+    uncapped = _coarse_area_spread(V, T, embedding.simplify(T, len(V), V=V, area_cap=0)[0])
+    assert uncapped.max() > 5.0, uncapped
 
 
 @pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
