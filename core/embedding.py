@@ -125,7 +125,7 @@ def _collapse_cost(Q, M, V, v, u):
             + 1e-3 * np.sqrt(np.einsum("ij,ij->i", d, d)))
 
 
-def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.0):
+def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
     With the 3D vertices V, each vertex goes into the valid neighbour of least quadric error
@@ -148,12 +148,15 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.0):
     area of the live vertices (the area their quadric carries; None or 0: no cap), so every level
     spends its vertices on the surface's area, not on where the input was finely cut. A Skin
     creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
-    the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (71
-    body vertices of 1145 at 2286 triangles, 19 of 110 at 216), a strip too thin to carry its
-    area: the start then gave the body's middle half the sphere and crushed its ends and the legs
-    (area p95 2.32 at the hand-off). With the cap at the median: 361 body vertices of 1031 at
-    2058 triangles, 10 more levels (33), the largest relaxed level ends at area p95 0.97 instead
-    of 1.70 (see embed for the hand-off)."""
+    the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (73
+    body vertices of 1146 at 2288 triangles, 19 of 130 at 256), a strip too thin to carry its
+    area: the start gave the body's middle half the sphere (48% of it for 14% of the area) and
+    crushed the body's ends and the legs (area p95 2.25-2.32 at the hand-off). With the cap at
+    1.5: 287 body vertices of 1019 at 2034 triangles. Cap 1 / 1.5 / 2, centipede hand-off p95
+    (with embed's area term in the local moves) 1.41 / 1.57 / 1.68, levels 34 / 30 / 26, 168k
+    spider 40 / 31 / 32 levels (29 without): at 1 half the vertices wait on every level, even
+    on evenly cut meshes. The levels' triangles summed over the hierarchy (the start's work)
+    rise by ~20% on every creature (3.6-3.8 -> 4.3-4.5 times the input's)."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
@@ -486,9 +489,11 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
     (the same Hessian terms as newton_sphere, per vertex in closed form). J = det[p, a, b] / (2 A)
     is linear in p, so the step is capped exactly before any J reaches 0, and a trial is
-    accepted only if the star's energy drops (Armijo): no triangle ever folds. `kappa` adds the
-    area term kappa (log J)^2 (newton_sphere's, on J rather than the chord area, which is not
-    linear in p; the two agree on small triangles). Returns P."""
+    accepted only if the star's energy drops (Armijo): no triangle ever folds. `kappa` adds an
+    area term kappa (J + 1/J - 2) = 2 kappa (cosh log J - 1), which is newton_sphere's kappa
+    (log J)^2 near J = 1 (on J rather than the chord area, which is not linear in p; the two
+    agree on small triangles), convex in J and free of logarithms (np.log on every corner row
+    made the 99k octopus's start 0.5 s slower). Returns P."""
     c, a, b, A, gp = rows
     if c.size == 0:
         return P
@@ -513,7 +518,7 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         Jm2 = 1.0 / (Js * Js)
         W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
         if kappa:
-            W = W + membrane._area_dW(Js, kappa)[0]
+            W = W + kappa * (Js + 1.0 / Js - 2.0)
         return np.add.reduceat(np.where(J > 0, A * W, np.inf), start)
 
     p = P[verts].copy()
@@ -533,8 +538,7 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         WJJ = (6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)) * np.where(Js < 1, 1 / 3, 1.0)
         # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
         if kappa:
-            _, dA, ddA = membrane._area_dW(Js, kappa)
-            WJ, WJJ = WJ + dA, WJJ + ddA
+            WJ, WJJ = WJ + kappa * (1.0 - Jm2), WJJ + 2.0 * kappa * Jm3
         e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
         q2 = _cross(p, q1)
@@ -697,7 +701,7 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1
 def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
           relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=40, min_relax=64, min_sweep=64,
           time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000,
-          area_cap=1.0):
+          area_cap=1.5):
     """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
     (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
 
@@ -725,15 +729,17 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     0.71), 168k spider 5.51 -> 4.67 (445 / 0.92 -> 447 / 0.90).
     `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
     membrane alone) and in the local moves (_membrane_move). Without it in the local moves the
-    sweeps undo what the whole-level steps gained: the centipede's largest relaxed level (2728
-    triangles) ends at area p95 0.97, and the sweeps of the next level alone raised it to 1.72
-    (1.96 at the hand-off); with it 1.15 and 1.30-1.41 (seeds). Measured with simplify's area
-    cap, map_surface on the creatures (loaded machine, main -> both, total s / relaxation steps):
-    centipede 3.48 / 13 -> 2.30 / 3 (area p95 1.46 -> 1.22), quadruped 1.34 / 19 -> 1.34 / 12,
-    octopus 1.81-2.01 -> 1.47-1.51 (no relaxation step), spider 2.81 -> 2.17, hand creature
-    0.78-0.81 / 12 -> 1.08-1.14 / 21 (both converged; the cap alone 0.82 / 14, the area term in
-    the local moves alone 0.87 / 21), octopus_fine 5.24 -> 5.23, spider_fine 8.10 -> 8.71 (40
-    levels instead of 29). `area_cap`: simplify's. `time_budget` (seconds, None: no limit) bounds
+    sweeps undo what the whole-level steps gained: with simplify's area cap the centipede's
+    largest relaxed level (2728 triangles) ends at area p95 0.97, and the sweeps of the next level
+    alone raised it to 1.72 (1.96 at the hand-off); with it 1.15 (1.30-1.41 at the hand-off).
+    Hand-off area p95, main -> both (cap 1.5): centipede 2.25 -> 1.55, octopus_fine 0.72 -> 0.53,
+    spider_fine 0.90 -> 0.82. map_surface, loaded machine (other jobs running; +-20% run to run),
+    total s / relaxation steps, main -> both: centipede 2.94 / 16 -> 2.34 / 6 (allowed 1.81-1.86;
+    two probe centipedes of other seeds 2.80 / 2.86 -> 1.96 / 2.04), spider 2.44 / 5 -> 2.02 / 0,
+    octopus 1.73 / 8 -> 1.79 / 5, quadruped 1.30 / 20 -> 1.31 / 16, hand creature 0.70 / 12 ->
+    0.84 / 16 (both converged: the area term in the local moves alone took it to 21 steps),
+    octopus_fine 3.65 -> 4.75 and spider_fine 6.86 -> 7.82 (0 steps both; start CPU in paired
+    runs 2.67-3.36 -> 3.16-3.61 and 4.54-4.95 -> 4.84-5.32). `area_cap`: simplify's. `time_budget` (seconds, None: no limit) bounds
     the whole-level steps; the local moves cost a few passes per level.
     Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
     from the finest down, no sweeps below 64 triangles and the vectorised line search, start

@@ -172,7 +172,7 @@ def test_local_membrane_moves_lower_the_energy_and_never_fold():
     def with_area(X):
         from core import membrane
         e, _, J = membrane._sphere_terms(X, T, B, Ar, 1.0, 0.1, grad=False)
-        return e + float((Ar * 64.0 * np.log(J) ** 2).sum())
+        return e + float((Ar * 64.0 * (J + 1 / J - 2)).sum())
     energies = [with_area(Q)]
     for _ in range(3):
         Q = embedding._smooth(Q, T, B, Ar, A, np.arange(len(V)), (1.0, 0.1), sweeps=1, kappa=64.0)
@@ -229,8 +229,8 @@ def _coarse_area_spread(V, T, levels):
 def test_coarse_levels_spend_their_vertices_on_area():
     """simplify's area cap: a vertex standing for more than the median area waits, so a Skin
     creature's finely cut limbs are decimated before its coarsely cut body and every coarse
-    level's vertices stand for similar areas (measured p95 / median 1.5-2.2 on the quadruped;
-    without the cap 7.8-11.7: the body a strip of a few vertices)."""
+    level's vertices stand for similar areas (measured p95 / median 1.5-2.0 on the quadruped;
+    without the cap up to 11.2: the body a strip of a few vertices)."""
     V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
     levels, T4 = embedding.simplify(T, len(V), V=V)
     assert len(np.unique(T4)) == 4
