@@ -12,8 +12,9 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A
    collapse only replaces v by u in v's star, so a level's result is a valid triangulated sphere
    exactly when no two collapses create the same edge (checked; clashing collapses are postponed
-   to the next level). Only vertices standing for at most the median area collapse, so the
-   coarse levels spend their vertices on the surface's area, not on where it was finely cut.
+   to the next level). Only vertices standing for at most 1.5 times the median area collapse,
+   so the coarse levels spend their vertices on the surface's area, not on where it was finely
+   cut.
 2. The tetrahedron is placed on the unit sphere, positively oriented.
 3. `embed`: levels are undone coarse to fine, each with its own membrane energy (paper Sec. 2.2,
    the energy of membrane.newton_sphere): rest shapes from the surviving vertices, rest areas
@@ -21,15 +22,16 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    collapses). Each re-inserted vertex v starts just off the vertex u it was collapsed into,
    inside the kernel of its 1-ring polygon on the sphere, moves to the kernel's analytic centre
    (damped Newton on sum_i w_i log det[p, a_i, b_i]) and then to the minimum of its star's
-   membrane energy (with the area term of step 4). Every constraint det[p, a, b] > 0 (one per ring edge a-b) is linear in p and
-   p moves along straight segments (normalised afterwards, which keeps the sign), so the largest
-   valid step is exact: no triangle ever gets det <= 0. The vertices of one level are
-   independent (their rings are already placed), so a level is one vectorised step.
+   membrane energy plus an area term (the relaxation's, kappa). Every constraint det[p, a, b] > 0
+   (one per ring edge a-b) is linear in p and p moves along straight segments (normalised
+   afterwards, which keeps the sign), so the largest valid step is exact: no triangle ever gets
+   det <= 0. The vertices of one level are independent (their rings are already placed), so a
+   level is one vectorised step.
 4. Per level, Gauss-Seidel sweeps of the same local energy minimisation (one independent set of
    vertices at a time: exactly flip-free) and, on the small levels, membrane steps on the whole
-   level (newton_sphere), which move area between parts: so coarse crowding is not inherited
-   exponentially by the finer levels (the root cause of the crushed Tutte charts) and the start
-   is near the rest shape.
+   level (newton_sphere, with the same area term), which move area between parts: so coarse
+   crowding is not inherited exponentially by the finer levels (the root cause of the crushed
+   Tutte charts) and the start is near the rest shape.
 
 The result goes to the flip-free membrane relaxation on the sphere (membrane.newton_sphere).
 """
@@ -181,7 +183,7 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         if area_cap and Q is not None:
             stands = Q[:, _DIAG3].sum(axis=1)
             small = collapsible & (stands <= area_cap * np.median(stands[alive]))
-            if small.any():      # never empty while a live vertex is collapsible at the median
+            if small.any():      # else every collapsible vertex is large: the level takes them
                 collapsible = small
                 ok_he &= small[Ac.row]
                 v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
@@ -492,8 +494,8 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     accepted only if the star's energy drops (Armijo): no triangle ever folds. `kappa` adds an
     area term kappa (J + 1/J - 2) = 2 kappa (cosh log J - 1), which is newton_sphere's kappa
     (log J)^2 near J = 1 (on J rather than the chord area, which is not linear in p; the two
-    agree on small triangles), convex in J and free of logarithms (np.log on every corner row
-    made the 99k octopus's start 0.5 s slower). Returns P."""
+    agree on small triangles), convex in J and free of logarithms (this energy is evaluated for
+    every corner row at every trial of the line search). Returns P."""
     c, a, b, A, gp = rows
     if c.size == 0:
         return P
