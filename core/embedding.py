@@ -12,9 +12,9 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
    & Heckbert 1997), checked and applied with array operations, until a tetrahedron is left. A
    collapse only replaces v by u in v's star, so a level's result is a valid triangulated sphere
    exactly when no two collapses create the same edge (checked; clashing collapses are postponed
-   to the next level). Only vertices standing for at most 1.5 times the median area collapse,
-   so the coarse levels spend their vertices on the surface's area, not on where it was finely
-   cut.
+   to the next level). Only vertices standing for at most a few times the median area collapse
+   (1.5 times on the coarse levels), so the coarse levels spend their vertices on the surface's
+   area, not on where it was finely cut.
 2. The tetrahedron is placed on the unit sphere, positively oriented.
 3. `embed`: levels are undone coarse to fine, each with its own membrane energy (paper Sec. 2.2,
    the energy of membrane.newton_sphere): rest shapes from the surviving vertices, rest areas
@@ -146,23 +146,28 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     from fine to coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
     remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k).
 
-    With V, a level collapses only vertices that stand for at most `area_cap` times the median
-    area of the live vertices (the area their quadric carries; None or 0: no cap), so every level
-    spends its vertices on the surface's area, not on where the input was finely cut. A Skin
+    With V, a level collapses only vertices that stand for at most `area_cap` (1 + 2 s) times the
+    median area of the live vertices (the area their quadric carries; s the share of the input's
+    vertices still live: 4.5 times at the input, 1.5 on the coarse levels; None or 0: no cap), so
+    the coarse levels spend their vertices on the surface's area, not on where the input was
+    finely cut. A Skin
     creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
     the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (73
     body vertices of 1146 at 2288 triangles, 19 of 130 at 256), a strip too thin to carry its
     area: the start gave the body's middle half the sphere (48% of it for 14% of the area) and
     crushed the body's ends and the legs (area p95 2.25-2.32 at the hand-off). With the cap at
-    1.5: 287 body vertices of 1019 at 2034 triangles. Cap 1 / 1.5 / 2, centipede hand-off p95
-    (with embed's area term in the local moves) 1.41 / 1.57 / 1.68, levels 34 / 30 / 26, 168k
-    spider 40 / 31 / 32 levels (29 without): at 1 half the vertices wait on every level, even
-    on evenly cut meshes. The levels' triangles summed over the hierarchy (the start's work)
-    rise by ~20% on every creature (3.6-3.8 -> 4.3-4.5 times the input's)."""
+    1.5: 287 body vertices of 1019 at 2034 triangles. A fixed cap of 1 / 1.5 / 2 times the median:
+    centipede hand-off p95 (with embed's area term in the local moves) 1.41 / 1.57 / 1.68, levels
+    34 / 30 / 26, 168k spider 40 / 31 / 32 levels (29 without): a tight cap holds half the
+    vertices back on every level, even on evenly cut meshes, and the levels' triangles summed
+    over the hierarchy (the start's work) rose from 3.6-3.8 to 4.4-4.5 times the input's. Loosened
+    on the fine levels as now: 4.0-4.1 (centipede, quadruped, 168k spider), centipede hand-off
+    1.51."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
     alive = np.zeros(n, dtype=bool); alive[np.unique(T)] = True
+    n_live = int(alive.sum())
     jitter = rng.random(n)
     Q = None if V is None else _quadrics(V, T, n)
     M = None if V is None else _monomials(V)
@@ -182,7 +187,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
         if area_cap and Q is not None:
             stands = Q[:, _DIAG3].sum(axis=1)
-            small = collapsible & (stands <= area_cap * np.median(stands[alive]))
+            cap = area_cap * (1 + 2 * alive.sum() / n_live) * np.median(stands[alive])
+            small = collapsible & (stands <= cap)
             if small.any():      # else every collapsible vertex is large: the level takes them
                 collapsible = small
                 ok_he &= small[Ac.row]
@@ -731,18 +737,20 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     0.71), 168k spider 5.51 -> 4.67 (445 / 0.92 -> 447 / 0.90).
     `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
     membrane alone) and in the local moves (_membrane_move). Without it in the local moves the
-    sweeps undo what the whole-level steps gained: with simplify's area cap the centipede's
-    largest relaxed level (2728 triangles) ends at area p95 0.97, and the sweeps of the next level
-    alone raised it to 1.72 (1.96 at the hand-off); with it 1.15 (1.30-1.41 at the hand-off).
-    Hand-off area p95, main -> both (cap 1.5): centipede 2.25 -> 1.55, octopus_fine 0.72 -> 0.53,
-    spider_fine 0.90 -> 0.82. map_surface, loaded machine (other jobs running; +-20% run to run),
-    total s / relaxation steps, main -> both: centipede 2.94 / 16 -> 2.34 / 6 (allowed 1.81-1.86;
-    two probe centipedes of other seeds 2.80 / 2.86 -> 1.96 / 2.04), spider 2.44 / 5 -> 2.02 / 0,
-    octopus 1.73 / 8 -> 1.79 / 5, quadruped 1.30 / 20 -> 1.31 / 16, hand creature 0.70 / 12 ->
-    0.84 / 16 (both converged: the area term in the local moves alone took it to 21 steps),
-    octopus_fine 3.65 -> 4.75 and spider_fine 6.86 -> 7.82 (0 steps both; start CPU in paired
-    runs 2.67-3.36 -> 3.16-3.61 and 4.54-4.95 -> 4.84-5.32). `area_cap`: simplify's. `time_budget` (seconds, None: no limit) bounds
-    the whole-level steps; the local moves cost a few passes per level.
+    sweeps undo what the whole-level steps gained: with simplify's area cap (at 1x the median)
+    the centipede's largest relaxed level (2728 triangles) ends at area p95 0.97, and the sweeps
+    of the next level alone raised it to 1.72 (1.96 at the hand-off); with it 1.15 (1.30-1.41
+    at the hand-off).
+    Hand-off area p95 before -> with both (simplify's cap and this): centipede 2.25 -> 1.51,
+    quadruped 0.92 -> 0.49, hand creature 0.87 -> 0.46, octopus_fine 0.72 -> 0.56, spider_fine
+    0.90 -> 0.81. map_surface, loaded machine (+-20% run to run; each row alternating in one
+    session), total s / relaxation steps, before -> after: centipede 2.88 / 15 -> 2.14 / 5
+    (allowed 1.83-1.85), spider 2.55 / 5 -> 2.03 / 0, octopus 1.84 / 8 -> 1.83 / 6, quadruped
+    1.33 / 18 -> 1.37 / 15, hand creature 0.79 / 12 -> 1.02 / 20 (both converged: the area term in
+    the local moves alone took it to 21 steps), octopus_fine 3.99 -> 4.20 and spider_fine 7.16 ->
+    7.75 (0 steps both: the start's ~8% more work). `area_cap`: simplify's. `time_budget`
+    (seconds, None: no limit) bounds the whole-level steps; the local moves cost a few passes
+    per level.
     Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
     from the finest down, no sweeps below 64 triangles and the vectorised line search, start
     energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
