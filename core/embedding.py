@@ -146,9 +146,10 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     from fine to coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
     remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k).
 
-    With V, a level collapses only vertices that stand for at most `area_cap` (1 + 2 s) times the
-    median area of the live vertices (the area their quadric carries; s the share of the input's
-    vertices still live: 4.5 times at the input, 1.5 on the coarse levels; None or 0: no cap), so
+    With V, a level collapses only vertices that stand for at most `area_cap` (1 + s / 2) times
+    the median area of the live vertices (the area their quadric carries; s the share of the
+    input's vertices still live: 2.25 times at the input, 1.5 on the coarse levels; None or 0: no
+    cap), so
     the coarse levels spend their vertices on the surface's area, not on where the input was
     finely cut. A Skin
     creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
@@ -161,8 +162,9 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     34 / 30 / 26, 168k spider 40 / 31 / 32 levels (29 without): a tight cap holds half the
     vertices back on every level, even on evenly cut meshes, and the levels' triangles summed
     over the hierarchy (the start's work) rose from 3.6-3.8 to 4.4-4.5 times the input's. Loosened
-    on the fine levels as now: 4.0-4.1 (centipede, quadruped, 168k spider), centipede hand-off
-    1.51."""
+    on the fine levels as now: 4.2-4.3 (centipede, quadruped, 168k spider). The hand-off is
+    chaotic in these settings; over 3 centipedes x seeds (9 runs) its area p95 is 1.47-1.61 as
+    now, 1.47-1.62 with the fixed 1.5, 1.51-1.83 with 1.5 (1 + 2 s), 2.25-2.33 without a cap."""
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
@@ -187,7 +189,7 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
         if area_cap and Q is not None:
             stands = Q[:, _DIAG3].sum(axis=1)
-            cap = area_cap * (1 + 2 * alive.sum() / n_live) * np.median(stands[alive])
+            cap = area_cap * (1 + 0.5 * alive.sum() / n_live) * np.median(stands[alive])
             small = collapsible & (stands <= cap)
             if small.any():      # else every collapsible vertex is large: the level takes them
                 collapsible = small
@@ -741,16 +743,18 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     the centipede's largest relaxed level (2728 triangles) ends at area p95 0.97, and the sweeps
     of the next level alone raised it to 1.72 (1.96 at the hand-off); with it 1.15 (1.30-1.41
     at the hand-off).
-    Hand-off area p95 before -> with both (simplify's cap and this): centipede 2.25 -> 1.51,
-    quadruped 0.92 -> 0.49, hand creature 0.87 -> 0.46, octopus_fine 0.72 -> 0.56, spider_fine
-    0.90 -> 0.81. map_surface, loaded machine (+-20% run to run; each row alternating in one
-    session), total s / relaxation steps, before -> after: centipede 2.88 / 15 -> 2.14 / 5
-    (allowed 1.83-1.85), spider 2.55 / 5 -> 2.03 / 0, octopus 1.84 / 8 -> 1.83 / 6, quadruped
-    1.33 / 18 -> 1.37 / 15, hand creature 0.79 / 12 -> 1.02 / 20 (both converged: the area term in
-    the local moves alone took it to 21 steps), octopus_fine 3.99 -> 4.20 and spider_fine 7.16 ->
-    7.75 (0 steps both: the start's ~8% more work). `area_cap`: simplify's. `time_budget`
-    (seconds, None: no limit) bounds the whole-level steps; the local moves cost a few passes
-    per level.
+    Hand-off area p95 before -> with both (simplify's cap and this): centipede 2.25 -> 1.55,
+    quadruped 0.92 -> 0.48, hand creature 0.87 -> 0.49, octopus_fine 0.72 -> 0.54, spider_fine
+    0.90 -> 0.80. map_surface, loaded machine (+-20% run to run; each row alternating in one
+    session), total s / relaxation steps / final area p95, before -> after: centipede 2.91 / 13 /
+    1.46 -> 2.75 / 8 / 1.24 (allowed 2.05-2.15), probe centipedes of other seeds 3.11 / 2.89 ->
+    2.44 / 2.27 (allowed 1.83-2.15), spider 2.55 -> 2.13 (0 steps both; p95 1.13 -> 0.91),
+    octopus 2.14 / 4 -> 1.87 / 0, quadruped 1.46 / 11 -> 1.32 / 15 (a probe quadruped 1.04 ->
+    1.31), hand creature 0.78 / 12 -> 1.24 / 17 (converged both; a probe hand 0.72 -> 0.87),
+    octopus_fine 4.05 -> 4.81 and spider_fine 6.60 -> 7.27 (0 steps both: the start's ~15% more
+    work). Mean angle distortion +0-5 deg where the relaxation took fewer steps. `area_cap`:
+    simplify's. `time_budget` (seconds, None: no limit) bounds the whole-level steps; the local
+    moves cost a few passes per level.
     Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
     from the finest down, no sweeps below 64 triangles and the vectorised line search, start
     energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
