@@ -229,7 +229,7 @@ def _coarse_area_spread(V, T, levels):
 def test_coarse_levels_spend_their_vertices_on_area():
     """simplify's area cap: a vertex standing for more than the median area waits, so a Skin
     creature's finely cut limbs are decimated before its coarsely cut body and every coarse
-    level's vertices stand for similar areas (measured p95 / median 1.5-2.0 on the quadruped;
+    level's vertices stand for similar areas (measured p95 / median 1.7-2.6 on the quadruped;
     without the cap up to 11.2: the body a strip of a few vertices)."""
     V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
     levels, T4 = embedding.simplify(T, len(V), V=V)
