@@ -149,10 +149,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     With V, a level collapses only vertices that stand for at most `area_cap` (1 + s / 2) times
     the median area of the live vertices (the area their quadric carries; s the share of the
     input's vertices still live: 2.25 times at the input, 1.5 on the coarse levels; None or 0: no
-    cap), so
-    the coarse levels spend their vertices on the surface's area, not on where the input was
-    finely cut. A Skin
-    creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
+    cap), so the coarse levels spend their vertices on the surface's area, not on where the input
+    was finely cut. A Skin creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
     the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (73
     body vertices of 1146 at 2288 triangles, 19 of 130 at 256), a strip too thin to carry its
     area: the start gave the body's middle half the sphere (48% of it for 14% of the area) and
