@@ -173,7 +173,7 @@ def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
     convex, so fold-freeness is checked in the chart, not assumed. Kernel moves (repair_folds)
     cannot untangle such a patch: its ring winds twice round their kernels. At most `passes` small
     sparse solves; returns the untangled copy of P (fold-free, covering the sphere once) or None."""
-    n, m = len(P), len(T)
+    n = len(P)
     P = P.copy()
     keep = np.ones(n, dtype=bool); keep[fixed] = False
 

@@ -10,7 +10,7 @@ duplicated (left copy theta = 0, right copy theta = 2 pi).
 """
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra, breadth_first_order, connected_components
+from scipy.sparse.csgraph import dijkstra, connected_components
 
 from .mesh import MeshError, unique_rows, unique_edges
 from .linalg import row_norm

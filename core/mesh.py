@@ -135,7 +135,7 @@ def orient_consistently(T, edges, tri_edge, he):
     t = np.repeat(np.arange(m), 3)
     fwd = (he[:, 0] < he[:, 1])  # direction of half-edge relative to sorted edge
     order = np.argsort(e, kind="stable")
-    e_s, t_s, f_s = e[order], t[order], fwd[order]
+    t_s, f_s = t[order], fwd[order]
     # every edge has exactly 2 half-edges here (manifold checked before)
     t1, t2 = t_s[0::2], t_s[1::2]
     same = f_s[0::2] == f_s[1::2]  # same direction -> the two triangles disagree

@@ -13,7 +13,6 @@ solution by O(eps) where the truss is well posed.
 """
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 REGULARIZATION = 1e-6
 
