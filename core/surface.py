@@ -544,6 +544,12 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
     tic = time.perf_counter()
     window = HIER_WINDOW if route == "hierarchical" else 1
     paper_only = route != "hierarchical" and relax_area is None
+    # issue 8's area target: a plateau of the energy with the map still worse is no convergence,
+    # unless the start met it (the start is then kept)
+    fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
+    p95_start = quality.area_p95(P, T, Ar)
+    start_fair = p95_start <= FAIR_AREA_P95
+    P_start = P
     soft, good, floor, soft_min = None, None, [None], 0.0
     if relax_time is None:     # an explicit relax_time is the user's: no early stop
         spent = time.perf_counter() - t_start
@@ -565,12 +571,6 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
             # map hands back to the area term instead
             return p <= (FAIR_AREA_P95 if late else GOOD_AREA_P95) or (
                 start_fair and not paper_only and p > p95_start)
-    # issue 8's area target: a plateau of the energy with the map still worse is no convergence,
-    # unless the start met it (the start is then kept)
-    fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
-    p95_start = quality.area_p95(P, T, Ar)
-    start_fair = p95_start <= FAIR_AREA_P95
-    P_start = P
     if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
         # the start is good enough and even the relaxation's set-up and first step would end
         # past the budget: the start is the map

@@ -208,7 +208,7 @@ def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
     m = map_surface(V, T)
     rel = m.report["relax"]
     assert m.report["path"] == "paper" and rel["area_term_from"] == 0, rel
-    assert m.report["area_distortion_p95"] <= 1.5
+    assert rel["stopped"] in ("soft budget", "converged") and m.report["area_distortion_p95"] <= 1.5
     assert_valid_map(m, V)
     monkeypatch.setattr(surface, "_elongated_tube", lambda *a: False)
     m = map_surface(V, T)
