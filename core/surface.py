@@ -437,8 +437,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     stops decreasing with the area distortion p95 at most FAIR_AREA_P95 (issue 8's target: a
     plateau with the map still worse goes on). None: the budget follows the time rule of issue 8
     (RULE_FLOORS floors + RULE_SLACK s): past it the relaxation stops at the first step whose area
-    p95 is at most GOOD_AREA_P95 (past RULE_LATE times the rule, FAIR_AREA_P95), a start that good
-    is not relaxed when less than FIRST_STEP_FLOORS floors are left, and a map still worse relaxes
+    p95 is at most GOOD_AREA_P95 (FAIR_AREA_P95 past RULE_LATE times the rule, or when the start
+    has left less than FIRST_STEP_FLOORS floors; a start that good is then the map), and a map still worse relaxes
     on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
@@ -550,7 +550,7 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
     p95_start = quality.area_p95(P, T, Ar)
     start_fair = p95_start <= FAIR_AREA_P95
     P_start = P
-    soft, good, floor, soft_min = None, None, [None], 0.0
+    soft, good, floor, soft_min, late_start = None, None, [None], 0.0, [False]
     if relax_time is None:     # an explicit relax_time is the user's: no early stop
         spent = time.perf_counter() - t_start
 
@@ -562,18 +562,23 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
         # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
         soft_min = RULE_SHARE * RULE_SLACK - spent
 
-        def good(X):           # late: past RULE_LATE times the rule (known once its floor is)
-            late = floor[0] is not None and (time.perf_counter() - t_start
-                                             > RULE_LATE * (RULE_FLOORS * floor[0] + RULE_SLACK))
+        def good(X):           # late: past RULE_LATE times the rule (known once its floor is),
+            # or the start has left no budget for a step (late_start)
+            late = late_start[0] or floor[0] is not None and (
+                time.perf_counter() - t_start > RULE_LATE * (RULE_FLOORS * floor[0] + RULE_SLACK))
             p = quality.area_p95(X, T, Ar)
             # from a start within the target, a relaxation that has made the area worse stops
             # at the budget (the start is kept below if the map is now past the target); a paper
             # map hands back to the area term instead
             return p <= (FAIR_AREA_P95 if late else GOOD_AREA_P95) or (
                 start_fair and not paper_only and p > p95_start)
-    if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
-        # the start is good enough and even the relaxation's set-up and first step would end
-        # past the budget: the start is the map
+    # even the relaxation's set-up and first step would end past the budget: the start has used
+    # it, and only issue 8's area target is left for the relaxation to meet (FAIR_AREA_P95, not
+    # GOOD_AREA_P95's margin). Centipede (30k, start 1.6 s of the rule's 1.8): its start at area
+    # p95 1.55 reaches 1.49 in one step (0.22 s) and 1.25 in six (0.69 s)
+    late_start[0] = soft is not None and soft_min < 0 and soft() < FIRST_STEP_FLOORS * floor[0]
+    if late_start[0] and good(P):
+        # the start is good enough: it is the map
         info = dict(steps=0, stopped="soft budget", soft_budget=soft(), seconds=time.perf_counter() - tic)
     else:
         run = lambda X, k, **kw: membrane.newton_sphere(

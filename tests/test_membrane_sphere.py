@@ -117,8 +117,8 @@ def test_map_surface_soft_budget_only_by_default():
 
 def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
     """With the rule's budget used up (a rule of 0 floors + 0 s), a start that is good enough is
-    the map: no relaxation step, and still fold-free with coverage 1; one that is not good enough
-    is relaxed all the same."""
+    the map: no relaxation step, and still fold-free with coverage 1; one that is not within the
+    area target is relaxed until it is (the target, not GOOD_AREA_P95's margin)."""
     from core import map_surface, surface
     from test_embedding import _creature
     from test_surface import assert_valid_map
@@ -131,10 +131,15 @@ def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
     assert m.report["path"] == "hierarchical"
     assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["rule_floor"] > 0
     assert_valid_map(m, V)
+    p0 = map_surface(V, T, relax=False).report["area_distortion_p95"]
     monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
+    monkeypatch.setattr(surface, "FAIR_AREA_P95", 0.8 * p0)
     monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
-    rel = map_surface(V, T).report["relax"]
-    assert rel["steps"] > 0 and rel["stopped"] != "soft budget"
+    m = map_surface(V, T)
+    rel = m.report["relax"]
+    assert rel["steps"] > 0 and rel["stopped"] == "soft budget"
+    assert m.report["area_distortion_p95"] <= 0.8 * p0
+    assert_valid_map(m, V)
 
 
 def test_soft_budget_function_is_called_once_and_only_when_reachable():
@@ -228,6 +233,9 @@ def test_late_map_stops_at_the_area_target(monkeypatch):
     monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
     monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
+    # the start never counts as having used the budget (late_start), so that only RULE_LATE
+    # turns the gate into the target
+    monkeypatch.setattr(surface, "FIRST_STEP_FLOORS", -np.inf)
     rel = map_surface(V, T).report["relax"]
     assert rel["steps"] == 1 and rel["stopped"] == "soft budget", rel
     monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
