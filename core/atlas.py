@@ -18,6 +18,7 @@ import scipy.sparse.linalg as spla
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .linalg import spd_solver
 from .quality import chord_orientation, solid_angles, unit_solid_angles
 
 TWO_PI = 2 * np.pi
@@ -62,6 +63,51 @@ def corner_uv(T, theta, phi, side, south, north):
 def chart_areas(uv):
     e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def untwist_theta(T, phi, theta, south, north, B, area):
+    """The chart's longitudes made free of twist along a tube: theta + g, g the least-squares
+    correction of the chart's longitude 1-form (per-triangle differences of theta, wrapped) towards
+    its harmonic representative, in the sphere's metric (weight sin^2 phi): minimise
+    sum_t area_t sin^2(phi_t) |grad(theta + g)|^2 over the band, with g = 0 on the south cap's
+    vertices and one common shift on the north cap's (the caps turn rigidly, so stay as they were).
+    B, area: membrane.rest_shapes of the mesh (sliver-safe rest gradients). south / north: the caps'
+    vertex masks. Why: the seam (theta = 0) is a shortest path, which on a coil winds round the
+    tube (round its inner side) relative to the mesh's own columns, and the band's longitudes follow
+    it: the chart's rings turn ~0.04 rad per ring against each other. On the sphere a triangle
+    with two corners on one ring (a wide, thin chord triangle) and its third corner off their chord's
+    end then folds, as the great circle between the two sags towards the pole by more than the ring
+    spacing (whole rings of folds at phi ~ 0.74 on the thin coils); an untwisted (aligned) triangle
+    has its third corner at the chord's end, where there is no sag. The seam's own vertices move
+    off theta = 0 too, so this is for the sphere start only: the atlas stays the paper's chart.
+    One sparse SPD solve. Returns theta + g in [0, 2 pi)."""
+    n = len(theta)
+    fixed = south
+    pos = np.full(n, -1)
+    band = ~(south | north)
+    nb = int(band.sum())
+    pos[band] = np.arange(nb)
+    pos[north & ~south] = nb                       # the north cap's common shift
+    live = (pos[T] >= 0).any(axis=1)
+    Tl, Bl = T[live], B[live]
+    d = np.angle(np.exp(1j * (theta[Tl[:, 1:]] - theta[Tl[:, :1]])))     # wrapped differences
+    loc = np.concatenate([np.zeros((len(Tl), 1)), d], axis=1)            # (0, d1, d2) per triangle
+    w = area[live] * np.sin(phi[Tl].mean(axis=1)) ** 2
+    Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
+    K = w[:, None, None] * (Dm.T @ (Bl @ Bl.transpose(0, 2, 1)) @ Dm)    # element Dirichlet stiffness
+    rhs_t = np.einsum("tab,tb->ta", K, loc)
+    p = pos[Tl]
+    r, c = np.repeat(p, 3, axis=1).ravel(), np.tile(p, (1, 3)).ravel()
+    ok = (r >= 0) & (c >= 0)
+    L = sp.coo_matrix((K.ravel()[ok], (r[ok], c[ok])), shape=(nb + 1, nb + 1)).tocsr()
+    rhs = np.bincount(p[p >= 0], rhs_t[p >= 0], minlength=nb + 1)
+    dl = L.diagonal()
+    L = L + sp.diags(1e-12 * max(float(dl.mean()), 1e-300) * np.ones(nb + 1))
+    g = np.zeros(n)
+    sol = spd_solver(L)(-rhs)
+    g[pos >= 0] = sol[pos[pos >= 0]]
+    g[fixed] = 0.0
+    return np.mod(theta + g, TWO_PI)
 
 
 # ---- local repair of a chart that folds in a few places (the paper route's cheap fallback)

@@ -240,7 +240,8 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     theta[orig[free]] = 2 * np.pi * X[free, 0] / W
     phi[orig[free]] = phS + X[free, 1] / H * (phN - phS)
     return dict(path=path, phi=phi, theta=theta, side=side, labels=labels, frame=frame,
-                layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg)
+                layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg,
+                caps=(dS <= KS, dN <= KN))
 
 
 def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
@@ -424,6 +425,8 @@ RULE_LATE = 1.5
 # 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71; at 8,
 # spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5)
 FIRST_STEP_FLOORS = 12.0
+# a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
+TUBE_AREA_PER_STRETCH = 0.5
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -465,23 +468,27 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     chart, why, crushed, retried = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph,
                                                 retry)
     tic = time.perf_counter()
+    area_total = float(triangle_areas(V, T).sum())
+    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
+    # a tube's chart: from the crush retry, or of an elongated tube
+    tube = chart is not None and (retried or _elongated_tube(
+        graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total))
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
-    start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0])
+    start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0],
+                          untwist=(B, Ar) if tube else None)
     P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
 
-    area_total = float(triangle_areas(V, T).sum())
-    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
     relax_info = dict(steps=0, stopped="relax=False")
     if relax:
         tic = time.perf_counter()
+        if tube and relax_area is None and start["route"] != "hierarchical":
+            kappa = _tube_area_weight(P, T, B, Ar, material, kappa)
         # the area term from the first step on the hierarchical route, on a chart from the crush
         # retry and on an elongated tube's (the membrane alone trades their area for angle)
         area = relax_area if relax_area is not None else (
-            kappa if start["route"] == "hierarchical" or retried
-            or _elongated_tube(graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total)
-            else None)
+            kappa if start["route"] == "hierarchical" or tube else None)
         P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
                                t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog)
         secs["relax"] = time.perf_counter() - tic
@@ -503,7 +510,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rest = quality.rest_measures(V_in, T)
     q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
     rep.update(q)
-    # 'paper' (the paper's chart), 'paper+repair' (it, with its few folds repaired locally: _repair)
+    # 'paper' (the paper's chart), 'paper+repair' (it, with its few folds repaired locally: _repair),
+    # 'paper+untwist' (a tube's chart whose twist made it fold, untwisted: atlas.untwist_theta)
     # or 'hierarchical' (core.embedding)
     rep["path"] = start["route"]
     rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest)
@@ -632,7 +640,21 @@ def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None
     return (C10, C01), cap_layers
 
 
-def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
+def _tube_area_weight(P, T, B, Ar, material, kappa):
+    """The relaxation's area weight on a tube's chart: at least TUBE_AREA_PER_STRETCH times the
+    start's median stretch s = |F|^2 (per C10). The membrane's pull on a triangle's area grows
+    like s (scaling a triangle's area by J scales s by J), the area term's like kappa log J, so at
+    a fixed kappa a thin tube, whose rings are stretched ~20-50x round the sphere (s ~ 100-2500),
+    is drawn into the poles where the rings are short: from the untwisted start of the thinnest
+    coils (s ~ 480) the relaxation at kappa 64 ran 72-128 steps to its time budget while raising
+    the area p95 from 1.65-1.75 to 1.8-2.1; at 256 it converged in 4-5 steps at 0.67-0.88, mean
+    angle 59 -> 55 deg. Tubes with s <= 128 (the bench coil, cigars up to 200:1) keep kappa."""
+    keep = {}
+    membrane._sphere_terms(P, T, B, Ar, material[0], material[1], keep=keep)
+    return max(kappa, TUBE_AREA_PER_STRETCH * float(np.median(keep["s"])))
+
+
+def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
     det > VALID_DET; if a few fold, the chart repaired locally (_repair: the folded patch's Floater
     map, else kernel moves; milliseconds) when that leaves the sphere and an atlas fold-free;
@@ -649,7 +671,19 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
         if out["folded"] == 0:
             out["P"] = out["paper_P"]
         else:
-            _repair(out, T, chart)
+            base = out["paper_P"]
+            if untwist is not None:
+                # a tube's chart folds where its rings twist (atlas.untwist_theta): untwisted
+                th = atlas.untwist_theta(T, chart["phi"], chart["theta"], *chart["caps"], *untwist)
+                P_u = atlas.to_sphere(chart["phi"], th, chart["frame"], np.zeros(3), 1.0)
+                det_u = quality.chord_orientation(P_u, T)
+                out["untwisted_folded"] = int((~(det_u > VALID_DET)).sum())
+                if out["untwisted_folded"] == 0:
+                    out.update(P=P_u, route="paper+untwist")
+                elif out["untwisted_folded"] < out["folded"]:
+                    base = P_u
+            if out["P"] is None:
+                _repair(out, T, chart, base, untwisted=base is not out["paper_P"])
         out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
     else:
         s, nn = pairs[0]
@@ -663,7 +697,7 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0):
     return out
 
 
-def _repair(out, T, chart):
+def _repair(out, T, chart, base, untwisted=False):
     """Try the local repair of a folded chart; on success set out's P, phi, theta and route.
     First a Floater map of the folded patch in its gnomonic chart (atlas.untangle_gnomonic: the
     oblong's inverted patch, 7 ms instead of 0.18 s for the fold-free start); if it cannot, kernel
@@ -674,19 +708,19 @@ def _repair(out, T, chart):
     atlas is the lat-long of the repaired sphere if that is fold-free, else the paper's chart
     itself; the repair is kept only if one of them is fold-free."""
     path = chart["path"]
-    P = atlas.untangle_gnomonic(out["paper_P"], T, path, VALID_DET)
+    P = atlas.untangle_gnomonic(base, T, path, VALID_DET)
     if P is None:
-        P = atlas.repair_folds(out["paper_P"], T, path, VALID_DET)
+        P = atlas.repair_folds(base, T, path, VALID_DET)
     if P is None:
         return
     # the Floater correction also moves vertices away from the folds by round-off only
-    moved = np.flatnonzero(np.linalg.norm(P - out["paper_P"], axis=1) > 1e-9)
+    moved = np.flatnonzero(np.linalg.norm(P - base, axis=1) > 1e-9)
     local = P[moved] @ chart["frame"].T
     phi, theta = chart["phi"].copy(), chart["theta"].copy()
     phi[moved] = np.arccos(np.clip(-local[:, 2], -1.0, 1.0))
     theta[moved] = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
     uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
-    if (atlas.chart_areas(uv) <= 0).any():
+    if untwisted or (atlas.chart_areas(uv) <= 0).any():
         # lat-long of the moved vertices folds the atlas (long chart triangles: measured on
         # jittered oblongs, 1-8 UV triangles): the atlas stays the paper's chart, as it does for
         # every vertex once the relaxation has moved them; it must be fold-free itself
@@ -694,7 +728,8 @@ def _repair(out, T, chart):
         uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
         if (atlas.chart_areas(uv) <= 0).any():
             return
-    out.update(P=P, phi=phi, theta=theta, route="paper+repair", repaired=int(moved.size))
+    out.update(P=P, phi=phi, theta=theta, route="paper+untwist" if untwisted else "paper+repair",
+               repaired=int(moved.size))
 
 
 def _parts_and_atlas(P, T, chart, start, south, north, frame, graph, cap_layers):
@@ -720,6 +755,8 @@ def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
     ok = start["route"] == "paper"
     fail = (f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
             f"{start['inverted']} of them inverted)")
+    if "untwisted_folded" in start:
+        fail += f"; {start['untwisted_folded']} once untwisted"
     if start["repaired"]:
         fail += f"; repaired locally by moving {start['repaired']} vertices"
     rep.update({
