@@ -647,18 +647,16 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
     active = np.ones(n, dtype=bool)
     gain = np.zeros(n) if tol is not None else None
     for sweep in range(sweeps):
-        for j, cls in enumerate(classes):
-            sub = cls[active[cls]]
-            if sub.size == cls.size:
+        if sweep == 0 or tol is None:      # every vertex moves: the colour classes in order
+            for j in range(len(classes)):
                 r = tuple(x[cuts[j]:cuts[j + 1]] for x in rows)
-            elif sub.size:
+                P = _membrane_move(P, r, material, iters, gain, kappa)
+        else:
+            for sub in _stages(A, classes, active):
                 cnt = count[sub]
                 off = np.cumsum(cnt) - cnt
                 idx = np.arange(cnt.sum()) + np.repeat(first[sub] - off, cnt)
-                r = tuple(_take(x, idx) for x in rows)
-            else:
-                continue
-            P = _membrane_move(P, r, material, iters, gain, kappa)
+                P = _membrane_move(P, tuple(_take(x, idx) for x in rows), material, iters, gain, kappa)
         if tol is None or sweep == sweeps - 1:
             continue
         moved = gain > tol
@@ -670,6 +668,36 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
         if not active[verts].any():
             break
     return P
+
+
+def _stages(A, classes, active):
+    """The active vertices of the colour classes, regrouped into as few independent sets as the
+    sweep's order allows: a vertex goes into the stage after the latest of its active neighbours
+    of earlier colours. Each vertex then sees exactly the neighbour positions it sees colour by
+    colour (earlier colours moved, later ones not), so the sweep is the same to the bit, in fewer
+    calls: the later sweeps move a few scattered vertices per colour (centipede, 8k-triangle
+    level, 5th sweep: 23, 29, 19, 14, 9, 7, 1 vertices in 7 calls), and a call costs ~0.3 ms of
+    fixed overhead whatever its size."""
+    stage = np.full(A.shape[0], -1, dtype=np.int64)
+    ptr, ind = A.indptr, A.indices
+    subs = []
+    for cls in classes:
+        sub = cls[active[cls]]
+        if sub.size == 0:
+            continue
+        cnt = ptr[sub + 1] - ptr[sub]
+        off = np.cumsum(cnt) - cnt
+        nb = ind[np.arange(cnt.sum()) + np.repeat(ptr[sub] - off, cnt)]
+        stage[sub] = np.maximum.reduceat(stage[nb], off) + 1   # later colours: still -1
+        subs.append(sub)
+    if not subs:
+        return []
+    allv = np.concatenate(subs)
+    st = stage[allv]
+    o = np.argsort(st, kind="stable")
+    allv, st = allv[o], st[o]
+    cut = np.flatnonzero(np.concatenate(([True], st[1:] != st[:-1], [True])))
+    return [allv[a:b] for a, b in zip(cut[:-1], cut[1:])]
 
 
 def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None, kappa=0.0):
