@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import membrane
-from .linalg import cross as _cross, triangle_areas
+from .linalg import cross as _cross, row_norm, triangle_areas
 
 
 class EmbeddingError(RuntimeError):
@@ -298,6 +298,20 @@ def _stars(T, weight, centre_ok):
     return c[o], a[o], b[o], w[o]
 
 
+def _tangent_frames(p):
+    """Orthonormal tangent frames (q1, q2) at the unit vectors p: q1 = p x e normalised, with
+    e = (1, 0, 0) where |p_x| < 0.9, else (0, 1, 0); q2 = p x q1. The cross with e written out
+    (the same numbers as the general cross product and norm, in half the time)."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    m = np.abs(x) < 0.9
+    q1 = np.empty_like(p)
+    q1[:, 0] = np.where(m, 0.0, -z)
+    q1[:, 1] = np.where(m, z, 0.0)
+    q1[:, 2] = np.where(m, -y, x)
+    q1 /= row_norm(q1)[:, None]
+    return q1, _cross(p, q1)
+
+
 def _centre(P, c, a, b, w, iters=3):
     """Move each vertex c (an independent set; its ring fixed) toward the weighted analytic centre
     of its ring's kernel, argmax sum_i w_i log det[p, a_i, b_i] (w = rest areas, so the star's chord
@@ -316,9 +330,7 @@ def _centre(P, c, a, b, w, iters=3):
         d = np.einsum("ij,ij->i", _take(p, k), N)
         if (d <= 0).any():      # never: every accepted step keeps d > 0
             break
-        e = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-        q1 = _cross(p, e); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
-        q2 = _cross(p, q1)
+        q1, q2 = _tangent_frames(p)
         n1 = np.einsum("ij,ij->i", N, _take(q1, k)) / d     # gradient of log d_i in the tangent plane
         n2 = np.einsum("ij,ij->i", N, _take(q2, k)) / d
         g1, g2 = seg(-w * n1), seg(-w * n2)
@@ -492,6 +504,32 @@ def _corner_rows(Tk, B, Ar, centre_ok):
     return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], _take(tab.reshape(3 * m, 6), j * m + t)
 
 
+def _star_energy(s, J, A, start, C10, C01, kappa):
+    """Per vertex (rows sorted by it, `start` its first rows): its star's membrane energy from the
+    rows' |F|^2 = s and J, plus _membrane_move's area term; inf if a J <= 0. (In-place updates of
+    fresh temporaries, in the order of W = (C10 + C01 J^-2) s + C10 (J^-2 - 3) + C01 (J^2 - 3)
+    + kappa (J + 1/J - 2): the same numbers with fewer allocations.)"""
+    pos = J > 0
+    Js = np.where(pos, J, 1.0)
+    Js2 = Js * Js
+    Jm2 = 1.0 / Js2
+    W = C01 * Jm2
+    W += C10
+    W *= s
+    W += C10 * (Jm2 - 3)
+    Js2 -= 3
+    Js2 *= C01
+    W += Js2
+    if kappa:
+        Jk = 1.0 / Js
+        Jk += Js
+        Jk -= 2.0
+        Jk *= kappa
+        W += Jk
+    W *= A
+    return np.add.reduceat(np.where(pos, W, np.inf), start)
+
+
 def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     """Move each vertex c (an independent set: no triangle holds two of them) toward the minimum of
     the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
@@ -508,55 +546,85 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     C10, C01 = material
     start = _run_starts(c)
     verts = c[start]
-    k = np.repeat(np.arange(start.size), np.diff(np.append(start, c.size)))
+    nv = start.size
+    k = np.repeat(np.arange(nv), np.diff(np.append(start, c.size)))
     # row gathers by np.take and per-vertex sums by a sparse product: ~5x and ~4x faster here
-    # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26)
-    S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.append(start, c.size)),
-                      shape=(start.size, c.size))
-    seg = lambda x: S @ x
+    # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26). Below ~800
+    # vertices a bincount per column instead: the same sums (both add each vertex's rows in
+    # order), without the ~0.1 ms of building the matrix (scipy's index checks), 1/6 of a small
+    # call's time
+    if nv > 800:
+        S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.append(start, c.size)),
+                          shape=(nv, c.size))
+        seg = lambda x: S @ x
+    else:
+        def seg(x):
+            out = np.empty((nv, x.shape[1]))
+            for j in range(x.shape[1]):
+                out[:, j] = np.bincount(k, x[:, j], minlength=nv)
+            return out
     dot = lambda x, y: np.einsum("ij,ij->i", x, y)
-    pa, pb = _take(P, a), _take(P, b)
-    N = _cross(pa, pb) / (2 * A)[:, None]                   # dJ/dp
+    pa, pb = P.take(a, axis=0), P.take(b, axis=0)
+    A2 = 2 * A
+    N = _cross(pa, pb)
+    N /= A2[:, None]                                        # dJ/dp
     gg = gp[:, 0]
-    Rg = pa * gp[:, 1:2] + pb * gp[:, 2:3]                   # R g, R = p_a g_a' + p_b g_b'
-    RRg = gp[:, 3] + gp[:, 4] + 2 * dot(pa, pb) * gp[:, 5] + gg    # |R|^2 + |g|^2 (unit p_a, p_b)
+    Rg = pa * gp[:, 1:2]
+    Rg += pb * gp[:, 2:3]                                   # R g, R = p_a g_a' + p_b g_b'
+    RRg = 2 * dot(pa, pb)
+    RRg *= gp[:, 5]
+    RRg += gp[:, 3] + gp[:, 4]
+    RRg += gg                                               # |R|^2 + |g|^2 (unit p_a, p_b)
+    # (in-place updates of fresh temporaries, in the order the expressions were written: the
+    # same numbers with fewer allocations)
 
-    def energy(s, J, A, start):      # per vertex: the star's energy from the rows' |F|^2 and J
-        Js = np.where(J > 0, J, 1.0)
-        Jm2 = 1.0 / (Js * Js)
-        W = (C10 + C01 * Jm2) * s + C10 * (Jm2 - 3) + C01 * (Js * Js - 3)
-        if kappa:
-            W = W + kappa * (Js + 1.0 / Js - 2.0)
-        return np.add.reduceat(np.where(J > 0, A * W, np.inf), start)
+    energy = lambda s, J, A, start: _star_energy(s, J, A, start, C10, C01, kappa)
 
     p = P[verts].copy()
-    pk = _take(p, k)
-    s, J = RRg + 2 * dot(Rg, pk), dot(N, pk)           # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+    pk = p.take(k, axis=0)
+    s = 2 * dot(Rg, pk)
+    s += RRg                                           # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
+    J = dot(N, pk)
     e = energy(s, J, A, start)
     e0 = e.copy()
     for it in range(iters):
         ok = np.isfinite(e)
         if it:
-            pk = _take(p, k)
-        Js = np.where(ok[k], J, 1.0)
+            pk = p.take(k, axis=0)
+        Js = J if ok.all() else np.where(ok[k], J, 1.0)
         Jm2 = 1.0 / (Js * Js)
         Jm3 = Jm2 / Js
-        Ws = C10 + C01 * Jm2
-        WJ = -2 * C10 * Jm3 + C01 * (2 * Js - 2 * s * Jm3)
-        WJJ = (6 * C10 * Jm2 * Jm2 + C01 * (2 + 6 * s * Jm2 * Jm2)) * np.where(Js < 1, 1 / 3, 1.0)
+        Ws = C01 * Jm2
+        Ws += C10
+        WJ = 2 * Js
+        WJ -= 2 * s * Jm3
+        WJ *= C01
+        WJ += -2 * C10 * Jm3
+        WJJ = 6 * s * Jm2
+        WJJ *= Jm2
+        WJJ += 2
+        WJJ *= C01
+        WJJ += 6 * C10 * Jm2 * Jm2
+        WJJ *= np.where(Js < 1, 1 / 3, 1.0)
         # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
         if kappa:
-            WJ, WJJ = WJ + kappa * (1.0 - Jm2), WJJ + 2.0 * kappa * Jm3
-        e1 = np.where(np.abs(p[:, [0]]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-        q1 = _cross(p, e1); q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
-        q2 = _cross(p, q1)
-        n1, n2 = dot(N, _take(q1, k)), dot(N, _take(q2, k))
-        AWs2 = 2 * A * Ws
-        gvec = AWs2[:, None] * (Rg + gg[:, None] * pk) + (A * WJ)[:, None] * N
-        aw = A * WJJ
+            WJ += kappa * (1.0 - Jm2)
+            WJJ += 2.0 * kappa * Jm3
+        q1, q2 = _tangent_frames(p)
+        n1, n2 = dot(N, q1.take(k, axis=0)), dot(N, q2.take(k, axis=0))
+        AWs2 = A2 * Ws
         cols = np.empty((c.size, 7))     # row-major: the sparse product reads it 3x faster
-        cols[:, :3] = gvec
-        cols[:, 3], cols[:, 4], cols[:, 5], cols[:, 6] = AWs2 * gg, aw * n1 * n1, aw * n2 * n2, aw * n1 * n2
+        gv = gg[:, None] * pk
+        gv += Rg
+        gv *= AWs2[:, None]
+        np.add(gv, (A * WJ)[:, None] * N, out=cols[:, :3])
+        aw = A * WJJ
+        np.multiply(AWs2, gg, out=cols[:, 3])
+        an1 = aw * n1
+        np.multiply(an1, n1, out=cols[:, 4])
+        aw *= n2
+        np.multiply(aw, n2, out=cols[:, 5])
+        np.multiply(an1, n2, out=cols[:, 6])
         sums = seg(cols)
         grad, iso = sums[:, :3], sums[:, 3]
         h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
@@ -570,42 +638,55 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         step = x1[:, None] * q1 + x2[:, None] * q2
         # the trial x = (p + t d) / sqrt(1 + t^2 |d|^2) (d tangent): J and |F|^2 along it in
         # closed form from per-row scalars, so a trial costs no gathers of 3-vectors
-        stepk = _take(step, k)
-        rate, rgs = dot(stepk, N), dot(stepk, Rg)
+        stepk = step.take(k, axis=0)
+        rate, rgs2 = dot(stepk, N), 2 * dot(stepk, Rg)
         dd = x1 * x1 + x2 * x2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = np.where(rate < 0, -J / rate, np.inf)
+        # (np.divide's `where` instead of np.errstate, whose context costs ~10 us a call)
+        tt = np.divide(-J, rate, out=np.full(c.size, np.inf), where=rate < 0)
         tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
         todo = good & (dec < 0)
-        took = np.zeros(verts.size)
+        took = np.zeros(nv)
+        ds = s - RRg         # s moves only where a vertex is placed, and then it leaves `todo`
         for _ls in range(6):
             if not todo.any():
                 break
+            # the normalisation per vertex, then per row (the same numbers as per row)
+            nr = (1.0 / np.sqrt(1.0 + tau * tau * dd))
             if _ls == 0:
-                vi, ri, kk, st = np.arange(verts.size), slice(None), k, start
+                vi, ri, kk, st = slice(None), slice(None), k, start
             else:     # only the rows of the vertices still to place
                 vi = np.flatnonzero(todo)
                 ri = np.flatnonzero(todo[k])
                 kk = k[ri]
                 st = _run_starts(kk)
-            tk = tau[kk]
-            nr = 1.0 / np.sqrt(1.0 + tk * tk * dd[kk])
-            Jn = (J[ri] + tk * rate[ri]) * nr
-            sn = RRg[ri] + (s[ri] - RRg[ri] + 2 * tk * rgs[ri]) * nr
+            tk, nr = tau.take(kk), nr.take(kk)
+            Jn = tk * rate[ri]
+            Jn += J[ri]
+            Jn *= nr
+            sn = tk * rgs2[ri]
+            sn += ds[ri]
+            sn *= nr
+            sn += RRg[ri]
             en = energy(sn, Jn, A[ri], st)
             acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
-            av = vi[acc]
-            e[av], took[av] = en[acc], tau[av]
-            mark = np.zeros(verts.size, dtype=bool); mark[av] = True
-            r = mark[kk]
             if _ls == 0:
+                e[acc], took[acc] = en[acc], tau[acc]
+                r = acc.take(k)
                 s[r], J[r] = sn[r], Jn[r]
+                todo[acc] = False
             else:
+                av = vi[acc]
+                e[av], took[av] = en[acc], tau[av]
+                mark = np.zeros(nv, dtype=bool); mark[av] = True
+                r = mark[kk]
                 s[ri[r]], J[ri[r]] = sn[r], Jn[r]
-            todo[av] = False
+                todo[av] = False
             tau *= 0.5
         mv = took > 0
-        p[mv] = (p[mv] + took[mv, None] * step[mv]) / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None]
+        if mv.all():     # (usually: the same formula without the masks)
+            p = (p + took[:, None] * step) / np.sqrt(1.0 + took ** 2 * dd)[:, None]
+        else:
+            p[mv] = (p[mv] + took[mv, None] * step[mv]) / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None]
     P[verts] = p
     if gain is not None:
         gain[verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
