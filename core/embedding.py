@@ -544,10 +544,13 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     if c.size == 0:
         return P
     C10, C01 = material
-    start = _run_starts(c)
+    head = np.empty(c.size, dtype=bool)
+    head[0] = True
+    np.not_equal(c[1:], c[:-1], out=head[1:])
+    start = np.flatnonzero(head)
     verts = c[start]
     nv = start.size
-    k = np.repeat(np.arange(nv), np.diff(np.append(start, c.size)))
+    k = np.cumsum(head) - 1          # each row's vertex, 0 .. nv - 1
     # row gathers by np.take and per-vertex sums by a sparse product: ~5x and ~4x faster here
     # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26). Below ~800
     # vertices a bincount per column instead: the same sums (both add each vertex's rows in
