@@ -59,9 +59,15 @@ def _run_starts(c):
     return np.flatnonzero(np.concatenate(([True], c[1:] != c[:-1])))
 
 
-def _adjacency(n, T):
+def _adjacency(n, T, oriented=False):
+    """Vertex adjacency (n, n) of the triangles T (CSR, sorted indices, entries 1.0). `oriented`:
+    T is known to use every edge exactly once each way (a closed oriented manifold, as every level
+    of simplify is), so its half-edges alone are the symmetric pattern: no transpose and sum
+    (a third of simplify's adjacency cost)."""
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    if oriented:
+        return A
     A = ((A + A.T) > 0).astype(np.float64)
     return A.tocsr()
 
@@ -171,9 +177,10 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     jitter = rng.random(n)
     Q = None if V is None else _quadrics(V, T, n)
     M = None if V is None else _monomials(V)
+    oriented = bool(_edge_counts_ok(T, n).all())    # then so is every level (checked below)
     while alive.sum() > 4:
-        A = _adjacency(n, T)
-        deg = np.asarray(A.sum(axis=1)).ravel()
+        A = _adjacency(n, T, oriented)
+        deg = np.diff(A.indptr).astype(np.float64)
         # link condition per half-edge (v, u): exactly two common neighbours
         common = (A @ A).multiply(A).tocsr()
         Ac = A.tocoo()
