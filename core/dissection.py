@@ -20,8 +20,9 @@ class DissectionError(RuntimeError):
     """The chosen poles / cap layers do not give a valid dissection (caller retries)."""
 
 
-def adjacency(n, T, V=None):
-    e = unique_edges(T)
+def adjacency(n, T, V=None, edges=None):
+    """(edge-length adjacency, unique edges) of T; `edges`: unique_edges(T), if known."""
+    e = unique_edges(T) if edges is None else edges
     w = np.ones(len(e)) if V is None else row_norm(V[e[:, 0]] - V[e[:, 1]])
     A = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     return A.tocsr(), e
@@ -209,23 +210,40 @@ def path_sides(T, path):
     return side
 
 
-def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50):
+def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50, table=None):
     """Move shell triangles into the peel until the shell is one disc: keep the largest component
-    and release triangles at pinched (non-manifold) vertices (DESIGN step 6)."""
+    and release triangles at pinched (non-manifold) vertices (DESIGN step 6). `table`: (edges,
+    tri_edge, edge_tris) of the whole closed mesh T (mesh.edge_triangles), if known: a round then
+    counts the shell's edges per mesh edge instead of sorting its half-edges (the same labels;
+    centipede, 30k triangles: 17 -> 4 ms a round, one to three rounds a call)."""
     from .mesh import _vertex_fan_count, edge_table
+    nv = int(T.max()) + 1 if table is not None else 0
     for _ in range(max_rounds):
         idx = np.flatnonzero(labels == shell_label)
         if idx.size == 0:
             return labels
         sub = T[idx]
-        vs, inv = np.unique(sub, return_inverse=True)
-        subl = inv.reshape(-1, 3)
-        edges, tri_edge, counts, _ = edge_table(subl)
-        # edge-connected components of the shell triangles
-        te = tri_edge.ravel(); tt = np.repeat(np.arange(len(subl)), 3)
-        o = np.argsort(te, kind="stable"); s_e, s_t = te[o], tt[o]
-        same = s_e[1:] == s_e[:-1]
-        G = sp.coo_matrix((np.ones(int(same.sum())), (s_t[:-1][same], s_t[1:][same])), shape=(len(subl),) * 2)
+        if table is None:
+            vs, inv = np.unique(sub, return_inverse=True)
+            sub = inv.reshape(-1, 3)
+            edges, tri_edge, counts, _ = edge_table(sub)
+            # edge-connected components of the shell triangles
+            te = tri_edge.ravel(); tt = np.repeat(np.arange(len(sub)), 3)
+            o = np.argsort(te, kind="stable"); s_e, s_t = te[o], tt[o]
+            same = s_e[1:] == s_e[:-1]
+            pairs = s_t[:-1][same], s_t[1:][same]
+            n_verts, n_edges, nv = vs.size, len(edges), vs.size
+        else:
+            edges, te_all, edge_tris = table
+            tri_edge = te_all[idx]
+            counts = np.bincount(tri_edge.ravel(), minlength=len(edges))
+            # an edge with both its triangles in the shell joins them (local indices)
+            local = np.full(len(T), -1); local[idx] = np.arange(idx.size)
+            both = edge_tris[counts == 2]
+            pairs = local[both[:, 0]], local[both[:, 1]]
+            used = np.zeros(nv, dtype=bool); used[sub] = True
+            n_verts, n_edges = int(used.sum()), int(np.count_nonzero(counts))
+        G = sp.coo_matrix((np.ones(pairs[0].size), pairs), shape=(len(sub),) * 2)
         nc, lab = connected_components(G, directed=False)
         changed = False
         if nc > 1:
@@ -236,13 +254,13 @@ def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50):
             # a pinch is on the shell's boundary (inside, every edge has both triangles): only
             # the triangles there are searched (octopus_fine's shell: 0.15 -> 0.01 s)
             b = np.unique(edges[counts == 1])
-            near = np.isin(subl, b).any(axis=1)
-            fans = _vertex_fan_count(vs.size, subl[near], tri_edge[near])
+            near = np.isin(sub, b).any(axis=1)
+            fans = _vertex_fan_count(nv, sub[near], tri_edge[near])
             pinched = b[fans[b] > 1]
             if pinched.size:
-                labels[idx[np.isin(subl, pinched).any(axis=1)]] = peel_label
+                labels[idx[np.isin(sub, pinched).any(axis=1)]] = peel_label
                 changed = True
-            elif vs.size - len(edges) + len(subl) != 1:
+            elif n_verts - n_edges + len(sub) != 1:
                 raise DissectionError("shell is not a disc")
         if not changed:
             return labels

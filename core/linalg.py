@@ -120,22 +120,51 @@ def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     return x
 
 
+def _pattern_from_edges(T, n, edges, tri_edge):
+    """(sorted keys row * n + col of the vertex pairs, the pair of each triangle corner pair
+    9 t + 3 a + c) of a mesh whose every vertex is in T: np.unique of the 9 m corner pair keys
+    from the n + 2 e keys of the diagonal and the edges (edges sorted, tri_edge[t, a] the edge
+    T[t, a] -> T[t, a + 1])."""
+    e = len(edges)
+    keys = np.r_[np.arange(n, dtype=np.int64) * (n + 1), edges[:, 0] * n + edges[:, 1],
+                 edges[:, 1] * n + edges[:, 0]]
+    o = np.argsort(keys)
+    rank = np.empty(keys.size, dtype=np.int64); rank[o] = np.arange(keys.size)
+    inv = np.empty((len(T), 3, 3), dtype=np.int64)
+    for a in range(3):
+        b = (a + 1) % 3
+        inv[:, a, a] = rank[T[:, a]]
+        fwd = T[:, a] < T[:, b]          # the edge's sorted direction is a -> b
+        eid = tri_edge[:, a]
+        inv[:, a, b] = rank[np.where(fwd, n + eid, n + e + eid)]
+        inv[:, b, a] = rank[np.where(fwd, n + e + eid, n + eid)]
+    return keys[o], inv.ravel()
+
+
 class ElementAssembly:
     """Sum of per-triangle (m, 3b, 3b) matrices, rows/columns ordered (corner, component), into a
     CSR matrix of (b, b) vertex blocks; vertices with keep False are eliminated. The pattern
     is built once at the vertex level (9 blocks per triangle, not 9 b^2 entries)."""
 
-    def __init__(self, T, n, b, keep=None):
-        pos = np.arange(n)
-        if keep is not None:
-            pos = np.full(n, -1)
-            pos[np.flatnonzero(keep)] = np.arange(int(np.count_nonzero(keep)))
-            n = int(np.count_nonzero(keep))
-        r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
-        c = np.tile(pos[T], (1, 3)).ravel()
-        ok = (r >= 0) & (c >= 0)
-        key = r[ok].astype(np.int64) * n + c[ok]
-        uk, inv = np.unique(key, return_inverse=True)
+    def __init__(self, T, n, b, keep=None, table=None):
+        """`table`: (edges, tri_edge) of T (mesh.edge_table's), if known and keep is None: the
+        vertex pairs are then the diagonal and the edges both ways, and each triangle's nine
+        blocks are found from its edge ids, without sorting its 9 m corner pairs (the same
+        pattern; 30k triangles: 16 -> 5 ms)."""
+        if keep is None and table is not None:
+            uk, inv = _pattern_from_edges(T, n, *table)
+            ok = np.ones(inv.size, dtype=bool)
+        else:
+            pos = np.arange(n)
+            if keep is not None:
+                pos = np.full(n, -1)
+                pos[np.flatnonzero(keep)] = np.arange(int(np.count_nonzero(keep)))
+                n = int(np.count_nonzero(keep))
+            r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
+            c = np.tile(pos[T], (1, 3)).ravel()
+            ok = (r >= 0) & (c >= 0)
+            key = r[ok].astype(np.int64) * n + c[ok]
+            uk, inv = np.unique(key, return_inverse=True)
         bcol = uk % n
         brow_ptr = np.searchsorted(uk // n, np.arange(n + 1))
         # scalar CSR (its matvec measured 1.4x faster than scipy's BSR here): block k = (i, j) holds

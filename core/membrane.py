@@ -515,11 +515,11 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=N
     return None
 
 
-def sphere_preconditioner(n, T, P):
+def sphere_preconditioner(n, T, P, edges=None):
     """Factorised graph Laplacian (1/edge-length weights, small shift), the relaxation's CG
     preconditioner: the membrane's stiffness is Laplacian-like, so this removes most of the
-    mesh-size dependence of the iteration count."""
-    e = unique_edges(T)
+    mesh-size dependence of the iteration count. `edges`: unique_edges(T), if known."""
+    e = unique_edges(T) if edges is None else edges
     w = 1.0 / np.maximum(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1), 1e-12)
     W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsc()
     d = np.asarray(W.sum(axis=1)).ravel()
@@ -596,7 +596,7 @@ REWEIGHT_WORTH = 3.0
 def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
                   precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
                   window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None,
-                  converged_if=None, hand_back=False):
+                  converged_if=None, hand_back=False, table=None):
     """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
     keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
     WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
@@ -644,7 +644,11 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     predicted (by the quadratic model, at the accepted t) energy decrease. Measured on the coil
     (bench/relax.py --trace): the Newton step would fold a triangle at t ~ 0.2-0.5 (a different
     one each step), the accepted t is the power of 2 below that, and actual / predicted is
-    0.8-1.0 there; an exact solve instead of 30 CG iterations takes as many steps."""
+    0.8-1.0 there; an exact solve instead of 30 CG iterations takes as many steps.
+
+    `table`: (edges, tri_edge) of T (mesh.edge_table's), if known: the set-up's assembly pattern
+    and preconditioner then need no sort of T's corner pairs and edges (map_surface passes its
+    mesh.edge_triangles)."""
     C10, C01 = material
     t0 = time.perf_counter()
     n, m = P.shape[0], T.shape[0]
@@ -658,7 +662,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     if not np.isfinite(e):
         return P, info, J
     if precond is None:
-        precond = sphere_preconditioner(n, T, P)
+        precond = sphere_preconditioner(n, T, P, None if table is None else table[0])
     setup = time.perf_counter() - t0
     if time_budget is None:
         time_budget = 30.0 * setup + 3.0
@@ -671,7 +675,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     info["soft_budget"] = None if soft == np.inf else float(soft)
     Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
     K3 = Dm.T @ (B @ B.transpose(0, 2, 1)) @ Dm                 # (m,3,3); einsum: 2.6x the time
-    assemble = ElementAssembly(T, n, 2)
+    assemble = ElementAssembly(T, n, 2, table=None if table is None else table[:2])
     br, bc = assemble.block_rows, assemble.block_cols
     # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
     up = np.flatnonzero(br <= bc)

@@ -107,6 +107,17 @@ def edge_table(T):
     return edges, inv.reshape(-1, 3), counts, he
 
 
+def edge_triangles(T):
+    """(edges, tri_edge, edge_tris) of a closed manifold mesh, whose every edge has exactly two
+    triangles: edge_table's edges and tri_edge, and edge_tris (e, 2) the two triangles of each
+    edge. map_surface builds it once for the passes that need the mesh's edge structure
+    (dissection.make_shell_disc, linalg.ElementAssembly, the relaxation's preconditioner), which
+    each sorted the 3m half-edges (or the 9m corner pairs) again."""
+    edges, tri_edge, _, _ = edge_table(T)
+    o = np.argsort(tri_edge.ravel(), kind="stable")
+    return edges, tri_edge, (o // 3).reshape(-1, 2)
+
+
 def components(n, T, edges=None):
     """(count, vertex labels) of the edge-connected components of T; `edges` (unique_edges(T))
     if known: the graph of the edges, not the product of the triangle-vertex incidence with its

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from .mesh import MeshError, check_closed_genus0
+from .mesh import MeshError, check_closed_genus0, edge_triangles
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
@@ -122,9 +122,10 @@ def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
 
 def _chart(V, T, south, north, cap_layers, material, prog, graph):
     """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError.
-    graph = (edge-length adjacency, edges) of the mesh, shared by every pole pair."""
+    graph = (edge-length adjacency, edges, edge_triangles table) of the mesh, shared by every pole
+    pair."""
     n = V.shape[0]
-    A_len, edges = graph
+    A_len, edges, table = graph
     tri_area = triangle_areas(V, T)
     dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
@@ -176,7 +177,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     labels = np.where(capS, SOUTH_CAP, np.where(capN, NORTH_CAP, SHELL))
     on_path = np.zeros(n, dtype=bool); on_path[path] = True
     labels[band & on_path[T].any(axis=1)] = PEEL
-    labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
+    labels = dis.make_shell_disc(T, labels, SHELL, PEEL, table=table)
 
     # ---- the band, cut open along the path, on the plane of stretch (the paper's rectangle)
     pm = path[KS:len(path) - KN]
@@ -348,12 +349,13 @@ def _south_down(P, south, frame):
     return P, int(np.argmax(P @ frame[2]))
 
 
-def _seam_labels(T, south, north, path, A, cap_layers):
+def _seam_labels(T, south, north, path, A, cap_layers, table=None):
     """Parts of a map the paper's chart did not make, named as the paper's dissection names them:
     the caps are the triangles within min(cap_layers, a little under half the pole distance) rings
     of S and N, the path peel the other triangles at an inner vertex of the atlas seam, the shell
     the rest, made a disc (the poles' stars alone, the old parts, left an annulus that was not a
-    disc: every triangle but one became peel). A = the mesh's edge adjacency."""
+    disc: every triangle but one became peel). A = the mesh's edge adjacency, table = its
+    mesh.edge_triangles."""
     dS, dN = dis.bfs_distance(A, south), dis.bfs_distance(A, north)
     k = max(1, min(cap_layers, (int(dS[north]) - 1) // 2))
     cap_s = (dS[T] <= k).all(axis=1)
@@ -363,7 +365,7 @@ def _seam_labels(T, south, north, path, A, cap_layers):
     labels[(labels == SHELL) & inner[T].any(axis=1)] = PEEL
     if (labels == SHELL).any():
         try:
-            labels = dis.make_shell_disc(T, labels, SHELL, PEEL)
+            labels = dis.make_shell_disc(T, labels, SHELL, PEEL, table=table)
         except DissectionError:  # keep one shell triangle, a disc
             sh = np.flatnonzero(labels == SHELL)
             labels[sh[1:]] = PEEL
@@ -460,7 +462,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
-    graph = dis.adjacency(len(V), T, V)     # (edge-length adjacency, edges): built once
+    # (edge-length adjacency, edges, mesh.edge_triangles): built once
+    table = edge_triangles(T)
+    graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table,)
     pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
     secs["check"] = time.perf_counter() - tic
 
@@ -490,7 +494,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         area = relax_area if relax_area is not None else (
             kappa if start["route"] == "hierarchical" or tube else None)
         P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
-                               t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog)
+                               t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog,
+                               table)
         secs["relax"] = time.perf_counter() - tic
 
 
@@ -538,9 +543,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       frame=frame, report=rep, vertex_map=vertex_map)
 
 
-def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start, time_floor, prog):
+def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start, time_floor, prog,
+           table=None):
     """The flip-free relaxation on the sphere (membrane.newton_sphere) with its budget and gates:
-    returns (P, report['relax'])."""
+    returns (P, report['relax']). table: the mesh's mesh.edge_triangles, if known."""
     prog("relaxing on the sphere", 0.0)
     # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
     # made its interior map solvable), so it stops on the energy, within a time budget. The
@@ -592,7 +598,7 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
         run = lambda X, k, **kw: membrane.newton_sphere(
             X, T, B, Ar, material, reweight=RELAX_REWEIGHT, window=window, area=k * material[0],
             good_enough=good, converged_if=lambda X: start_fair or fair(X),
-            progress=lambda f: prog("relaxing on the sphere", f), **kw)
+            progress=lambda f: prog("relaxing on the sphere", f), table=table, **kw)
         P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=relax_time, soft_budget=soft,
                          soft_min=soft_min, hand_back=paper_only and good is not None)
         info["area_term_from"] = None if paper_only or kappa == 0 else 0
@@ -736,14 +742,14 @@ def _parts_and_atlas(P, T, chart, start, south, north, frame, graph, cap_layers)
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
     (repaired or not) made the map; otherwise a lat-long atlas of the sphere itself with its poles
     at S and N and its seam on mesh edges (atlas.sphere_atlas), and parts around those poles and
-    that seam (_seam_labels). graph = (edge adjacency, edges)."""
-    A, edges = graph
+    that seam (_seam_labels). graph = (edge adjacency, edges, edge_triangles table)."""
+    A, edges, table = graph
     if start["route"] != "hierarchical":
         phi, theta = start["phi"], start["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
         return chart["labels"], chart["path"], phi, theta, uv, {}
     path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dis.path_sides)
-    return _seam_labels(T, south, north, path, A, cap_layers), path, phi, theta, uv, info
+    return _seam_labels(T, south, north, path, A, cap_layers, table), path, phi, theta, uv, info
 
 
 def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
