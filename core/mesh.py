@@ -138,14 +138,15 @@ def _boundary_loops(edges, counts):
     return np.unique(lab[used]).size
 
 
-def orient_consistently(T, edges, tri_edge, he):
+def orient_consistently(T, edges, tri_edge, he, order=None):
     """Flip triangles so every interior edge is traversed once each way. Returns (T, n_flipped) or
-    raises MeshError if the surface is not orientable."""
+    raises MeshError if the surface is not orientable. `order`: np.argsort(tri_edge.ravel(),
+    kind="stable"), if known."""
     m = T.shape[0]
     e = tri_edge.ravel()
     t = np.repeat(np.arange(m), 3)
     fwd = (he[:, 0] < he[:, 1])  # direction of half-edge relative to sorted edge
-    order = np.argsort(e, kind="stable")
+    order = np.argsort(e, kind="stable") if order is None else order
     t_s, f_s = t[order], fwd[order]
     # every edge has exactly 2 half-edges here (manifold checked before)
     t1, t2 = t_s[0::2], t_s[1::2]
@@ -171,8 +172,9 @@ def signed_volume(V, T):
     return float(np.einsum("ij,ij->i", a, cross(b, c)).sum() / 6.0)
 
 
-def check_closed_genus0(vertices, triangles):
-    """Validate and repair. Returns (V, T, info) where info lists the repairs made."""
+def check_closed_genus0(vertices, triangles, with_table=False):
+    """Validate and repair. Returns (V, T, info) where info lists the repairs made; with `with_table`,
+    (V, T, info, edge_triangles(T)) for the returned T, from the check's own edge table."""
     V, T = validate_arrays(vertices, triangles)
     info = {"welded_vertices": 0, "reoriented_triangles": 0, "degenerate_input_triangles": 0}
     scale = float(np.ptp(V, axis=0).max())
@@ -226,7 +228,9 @@ def check_closed_genus0(vertices, triangles):
         sizes = np.bincount(lab)
         raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part")
     # non-manifold vertices: the triangle fan around a vertex must be one cycle
-    nv_fan = _vertex_fan_count(n, T, tri_edge)
+    # one sort of the half-edges by edge for the fans, the orientation and the returned table
+    order = np.argsort(tri_edge.ravel(), kind="stable")
+    nv_fan = np.bincount(_vertex_fans(n, T, tri_edge, order)[1], minlength=n)
     if (nv_fan > 1).any():
         bad = np.flatnonzero(nv_fan > 1)
         raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)})")
@@ -235,18 +239,27 @@ def check_closed_genus0(vertices, triangles):
         g = (2 - chi) / 2
         gs = f"{int(g)}" if g == int(g) else f"{g}"
         raise MeshError(f"genus {gs}, needs genus 0 (Euler characteristic {chi}: V={n}, E={edges.shape[0]}, F={T.shape[0]})")
-    T, nf = orient_consistently(T, edges, tri_edge, he)
+    T0 = T
+    T, nf = orient_consistently(T, edges, tri_edge, he, order)
+    flipped = T[:, 0] != T0[:, 0]
     if signed_volume(V, T) < 0:
         T = T[:, ::-1].copy()
         nf = T.shape[0] - nf
+        flipped = ~flipped
     info["reoriented_triangles"] = int(nf)
     info["degenerate_input_triangles"] = int(zero_area(V, T, scale).sum())
-    return V, T, info
+    if not with_table:
+        return V, T, info
+    # a reversed triangle (c, b, a) has the sides (c, b), (b, a), (a, c): the ids of the
+    # original's sides 1, 0, 2; each edge keeps its two triangles
+    tri_edge = np.where(flipped[:, None], tri_edge[:, [1, 0, 2]], tri_edge)
+    return V, T, info, (edges, tri_edge, (order // 3).reshape(-1, 2))
 
 
-def zero_area(V, T, scale):
-    """Triangles of zero area up to round-off (scale = the mesh's largest extent)."""
-    return 2 * triangle_areas(V, T) <= 1e-14 * scale * scale
+def zero_area(V, T, scale, area=None):
+    """Triangles of zero area up to round-off (scale = the mesh's largest extent); `area`:
+    triangle_areas(V, T), if known."""
+    return 2 * (triangle_areas(V, T) if area is None else area) <= 1e-14 * scale * scale
 
 
 def _unweld_pinches(V, T, tri_edge, T_in, vmap):
@@ -287,15 +300,16 @@ def _vertex_fan_count(n, T, tri_edge):
     return np.bincount(_vertex_fans(n, T, tri_edge)[1], minlength=n)
 
 
-def _vertex_fans(n, T, tri_edge):
+def _vertex_fans(n, T, tri_edge, order=None):
     """(fan label of each corner 3t+c, vertex of each fan): the edge-connected triangle fans
     around each vertex of T, a mesh whose edges have at most two triangles each (every caller's:
     the closed manifold input, or part of it). The two half-edges of an edge join the corners at
-    its two ends pairwise, found by one sort of the 3m half-edges."""
+    its two ends pairwise, found by one sort of the 3m half-edges (`order`, if known:
+    np.argsort(tri_edge.ravel(), kind="stable"))."""
     m = T.shape[0]
     corner_v = T.ravel()
     e = tri_edge.ravel()
-    o = np.argsort(e, kind="stable")
+    o = np.argsort(e, kind="stable") if order is None else order
     pair = e[o[1:]] == e[o[:-1]]
     if (pair[1:] & pair[:-1]).any():
         raise ValueError("_vertex_fans needs every edge in at most two triangles")

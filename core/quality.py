@@ -7,7 +7,7 @@ covered once), angle distortion (|delta angle| in degrees) and area distortion (
 """
 import numpy as np
 
-from .linalg import triangle_areas
+from .linalg import cross, row_norm, triangle_areas
 from .mesh import zero_area
 
 
@@ -15,22 +15,23 @@ def chord_orientation(P, T, center=None):
     """det[p0-c, p1-c, p2-c] per triangle: > 0 when the chord triangle faces outward."""
     c = np.zeros(3) if center is None else center
     a, b, d = P[T[:, 0]] - c, P[T[:, 1]] - c, P[T[:, 2]] - c
-    return np.einsum("ij,ij->i", a, np.cross(b, d))
+    return np.einsum("ij,ij->i", a, cross(b, d))
 
 
 def solid_angles(P, T, center=None):
     """Signed solid angle of every triangle seen from the centre (Van Oosterom & Strackee 1983)."""
     c = np.zeros(3) if center is None else center
     a, b, d = (P[T[:, i]] - c for i in range(3))
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    # linalg.cross and row_norm: np.cross's and np.linalg.norm's numbers in less time
+    a = a / row_norm(a)[:, None]
+    b = b / row_norm(b)[:, None]
+    d = d / row_norm(d)[:, None]
     return unit_solid_angles(a, b, d)
 
 
 def unit_solid_angles(a, b, c):
     """Signed solid angles of the triangles of unit vectors (a, b, c), arrays of any shape (..., 3)."""
-    num = np.einsum("...j,...j->...", a, np.cross(b, c))
+    num = np.einsum("...j,...j->...", a, cross(b, c))
     den = (1 + np.einsum("...j,...j->...", a, b) + np.einsum("...j,...j->...", b, c)
            + np.einsum("...j,...j->...", c, a))
     return 2 * np.arctan2(num, den)
@@ -41,19 +42,20 @@ def _angles(P, T):
     out = []
     for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
         e1, e2 = v - u, w - u
-        cr = np.linalg.norm(np.cross(e1, e2), axis=1)
+        cr = row_norm(cross(e1, e2))
         out.append(np.arctan2(cr, np.einsum("ij,ij->i", e1, e2)))
     return np.stack(out, axis=1)
 
 
-def rest_measures(V, T):
+def rest_measures(V, T, area=None):
     """(corner angles, areas) of the input triangles: the reference of sphere_quality, computed
     once when several maps of the same mesh are scored (map_surface scores the paper's and the
     relaxed map). A triangle the mesh check counts as zero-area (degenerate_input_triangles) gets
     rest area 0, so no area ratio and no angle change: a U-tube whose bend collapses its inner side
-    to a point has 36 of 624 at 1e-18 of the total area, and its area p95 read 34 for a map at 0.2."""
-    area = triangle_areas(V, T)
-    area[zero_area(V, T, float(np.ptp(V, axis=0).max()))] = 0.0
+    to a point has 36 of 624 at 1e-18 of the total area, and its area p95 read 34 for a map at 0.2.
+    `area`: triangle_areas(V, T), if known (map_surface's, for the sphere's radius)."""
+    area = triangle_areas(V, T) if area is None else area.copy()
+    area[zero_area(V, T, float(np.ptp(V, axis=0).max()), area)] = 0.0
     return _angles(V, T), area
 
 

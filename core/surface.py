@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from .mesh import MeshError, check_closed_genus0, edge_triangles
+from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
@@ -457,13 +457,12 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     prog = (lambda s, f: progress(s, float(f))) if progress else (lambda s, f: None)
     tic = time.perf_counter()
     prog("checking mesh", 0.0)
-    V_in, T, info = check_closed_genus0(vertices, triangles)
+    V_in, T, info, table = check_closed_genus0(vertices, triangles, with_table=True)
     material, cap_layers = _check_options(area_ratio, material, relax_time, cap_layers, relax_area)
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
-    # (edge-length adjacency, edges, mesh.edge_triangles): built once
-    table = edge_triangles(T)
+    # (edge-length adjacency, edges, mesh.edge_triangles from the check): built once
     graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table,)
     pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
     secs["check"] = time.perf_counter() - tic
@@ -512,7 +511,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
                                                                 graph, cap_layers)
     rep = dict(info)
-    rest = quality.rest_measures(V_in, T)
+    rest = quality.rest_measures(V_in, T, aw)
     q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
     rep.update(q)
     # 'paper' (the paper's chart), 'paper+repair' (it, with its few folds repaired locally: _repair),

@@ -42,6 +42,22 @@ def test_element_assembly_matches_coo():
     assert abs(got - ref[kd][:, kd]).max() < 1e-12
 
 
+def test_element_assembly_from_the_edge_table_is_the_same_pattern():
+    # newton_sphere's pattern from map_surface's edge table (mesh.edge_triangles) must be the one
+    # the corner-pair sort gives, block for block, on a mesh with shuffled vertex numbers
+    V, T = icosphere_with_faces(500)
+    n = len(V)
+    perm = np.random.default_rng(3).permutation(n)
+    T = perm[T]
+    edges, tri_edge, _ = core.mesh.edge_triangles(T)
+    a, b = linalg.ElementAssembly(T, n, 2), linalg.ElementAssembly(T, n, 2, table=(edges, tri_edge))
+    for k in ("perm", "indices", "indptr", "block_rows", "block_cols"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    assert (a.S != b.S).nnz == 0
+    H = np.random.default_rng(4).normal(size=(len(T), 6, 6))
+    assert abs(a(H) - b(H)).max() == 0
+
+
 def test_element_assembly_refills_in_place():
     # newton_sphere refills one matrix per step (from_blocks(out=...)): the refilled matrix must
     # equal a freshly assembled one, with nothing left over from the previous values

@@ -5,7 +5,8 @@ import pytest
 
 import core
 from core.io import read_mesh
-from core.mesh import check_closed_genus0
+from core import dissection
+from core.mesh import check_closed_genus0, edge_triangles
 from demo_scenes import domains
 from test_surface import MESHES, assert_valid_map
 
@@ -114,3 +115,50 @@ def test_glued_tips_stay_refused_when_a_seam_is_welded_elsewhere():
     T2[t] = len(V) + np.arange(3)
     with pytest.raises(core.MeshError, match=r"non-manifold: 1 vertices where separate sheets touch"):
         check_closed_genus0(V2, T2)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_checks_edge_table_is_that_of_the_oriented_mesh(flip):
+    """map_surface takes the mesh's edge table from the check (with_table): after re-orienting a
+    shuffled winding (and an inward one) it must be the table of the triangles returned."""
+    V, T = read_mesh(MESHES / "good" / "blobby_shuffled_orientation.off")
+    if flip:
+        T = T[:, ::-1]
+    Vc, Tc, info, table = check_closed_genus0(V, T, with_table=True)
+    assert info["reoriented_triangles"] > 0
+    for got, ref in zip(table, edge_triangles(Tc)):
+        assert np.array_equal(got, ref)
+    edges, tri_edge, edge_tris = table
+    # each edge's two triangles both hold it, at the side the table names
+    for side in range(3):
+        e = edges[tri_edge[:, side]]
+        ab = np.sort(Tc[:, [side, (side + 1) % 3]], axis=1)
+        assert np.array_equal(e, ab)
+    assert (np.sort(Tc[edge_tris[:, 0]], axis=1)[:, :, None] == edges[:, None, :]).any(axis=1).all()
+    assert (edge_tris[:, 0] < edge_tris[:, 1]).all()
+
+
+def test_shell_disc_from_the_edge_table_releases_the_same_triangles():
+    """make_shell_disc with the mesh's edge table (no sort per round) gives the labels of the
+    sorting version, or the same refusal: on shells cut out of a sphere by a noisy plane (pieces,
+    pinched vertices, holes)."""
+    V, T = domains.icosphere(3)
+    _, T, _, table = check_closed_genus0(V, T, with_table=True)
+    released = refused = 0
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        f = V @ rng.normal(size=3) + 0.25 * rng.normal(size=len(V))
+        labels = np.where((f[T] > 0).all(axis=1), 3, 2)
+        out = []
+        for tb in (None, table):
+            try:
+                out.append(dissection.make_shell_disc(T, labels.copy(), 3, 2, table=tb))
+            except dissection.DissectionError as e:
+                out.append(str(e))
+        if isinstance(out[0], str):
+            assert out[1] == out[0]
+            refused += 1
+        else:
+            assert np.array_equal(out[0], out[1])
+            released += int((out[0] == 3).sum() < (labels == 3).sum())
+    assert released >= 2 and refused >= 2
