@@ -22,7 +22,8 @@ from .linalg import spd_solver
 from .quality import chord_orientation, solid_angles, unit_solid_angles
 
 TWO_PI = 2 * np.pi
-SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097     # rad of latitude; samples of the seam's longitude curve
+SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097
+COLUMN_TIE = 1e-2     # rad of latitude; samples of the seam's longitude curve
 
 
 def ring_theta(V, loop, start, reverse):
@@ -65,7 +66,7 @@ def chart_areas(uv):
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
 
 
-def untwist_theta(T, phi, theta, south, north, B, area):
+def untwist_theta(T, phi, theta, south, north, B, area, columns=False):
     """The chart's longitudes made free of twist along a tube: theta + g, g the least-squares
     correction of the chart's longitude 1-form (per-triangle differences of theta, wrapped) towards
     its harmonic representative, in the sphere's metric (weight sin^2 phi): minimise
@@ -101,6 +102,32 @@ def untwist_theta(T, phi, theta, south, north, B, area):
     ok = (r >= 0) & (c >= 0)
     L = sp.coo_matrix((K.ravel()[ok], (r[ok], c[ok])), shape=(nb + 1, nb + 1)).tocsr()
     rhs = np.bincount(p[p >= 0], rhs_t[p >= 0], minlength=nb + 1)
+    if columns:
+        # each triangle's widest edge in longitude is its ring edge; of its other two edges the
+        # one nearer in longitude joins the apex to its column partner. Those column edges made
+        # vertical (least squares, the harmonic energy as a COLUMN_TIE share ties the rest)
+        k = np.argmax(np.abs(np.concatenate([d, (d[:, 1] - d[:, 0])[:, None]], axis=1)), axis=1)
+        # corners (0, 1, 2); edge 0 = (0,1), 1 = (0,2), 2 = (1,2); the apex opposite edge k
+        apex = np.array([2, 1, 0])[k]
+        ends = np.array([[0, 1], [0, 2], [1, 2]])[k]
+        th = np.stack([np.zeros(len(Tl)), d[:, 0], d[:, 1]], axis=1)
+        rows = np.arange(len(Tl))
+        da = th[rows, ends[:, 0]] - th[rows, apex]
+        db = th[rows, ends[:, 1]] - th[rows, apex]
+        near = np.where(np.abs(da) <= np.abs(db), ends[:, 0], ends[:, 1])
+        u, v = Tl[rows, apex], Tl[rows, near]
+        dd = np.where(np.abs(da) <= np.abs(db), da, db)       # theta_v - theta_u
+        we = np.sin(0.5 * (phi[u] + phi[v])) ** 2
+        pu, pv = pos[u], pos[v]
+        ents = [(pv, pv, we), (pu, pu, we), (pu, pv, -we), (pv, pu, -we)]
+        rr = np.concatenate([a for a, b, x in ents]); cc = np.concatenate([b for a, b, x in ents])
+        vv = np.concatenate([x for a, b, x in ents])
+        ok = (rr >= 0) & (cc >= 0)
+        Lc = sp.coo_matrix((vv[ok], (rr[ok], cc[ok])), shape=(nb + 1, nb + 1)).tocsr()
+        rc = np.bincount(pv[pv >= 0], we[pv >= 0] * dd[pv >= 0], minlength=nb + 1) \
+            - np.bincount(pu[pu >= 0], we[pu >= 0] * dd[pu >= 0], minlength=nb + 1)
+        tie = COLUMN_TIE * Lc.diagonal().sum() / max(L.diagonal().sum(), 1e-300)
+        L, rhs = Lc + tie * L, rc + tie * rhs
     dl = L.diagonal()
     L = L + sp.diags(1e-12 * max(float(dl.mean()), 1e-300) * np.ones(nb + 1))
     g = np.zeros(n)

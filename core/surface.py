@@ -429,6 +429,13 @@ RULE_LATE = 1.5
 FIRST_STEP_FLOORS = 12.0
 # a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
 TUBE_AREA_PER_STRETCH = 0.5
+# atlas.untwist_theta's modes, in the order tried (columns=False, then True). The harmonic one
+# follows the tube's own geometry (the probe's coils, swept with parallel-transport frames: 0
+# folds on 9 of 13 where the chart folded 86-2157); the columns one follows the mesh's columns,
+# which is what a coil swept with Frenet frames needs (a Screw-modifier-like helix, 8 around,
+# 300 rings: chart 56 folds, harmonic 20, columns 10, repaired locally), while on the probe's
+# coils it leaves 8-10 folds where the harmonic one leaves 0-2
+UNTWIST_MODES = (False, True)
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
@@ -478,9 +485,21 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total))
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
+    def retry_chart():      # a tube whose first chart folds (not crushes): its diameter's chart
+        if retry is None or retried or set(retry) == {int(chart["path"][0]), int(chart["path"][-1])}:
+            return None
+        try:
+            return _chart(V, T, *retry, cap_layers, material, prog, graph)
+        except DissectionError as e:
+            why.append(str(e))
+            return None
     start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0],
-                          untwist=(B, Ar) if tube else None)
+                          untwist=(B, Ar) if tube else None, retry_chart=retry_chart if tube else None)
     P = start["P"]
+    if start.get("chart") is not None and start["chart"] is not chart:
+        why.append(f"the chart folds {start['retried_after']} triangles on the sphere, also once "
+                   "untwisted and repaired")
+        chart, retried = start["chart"], True
     secs["sphere"] = time.perf_counter() - tic
 
     relax_info = dict(steps=0, stopped="relax=False")
@@ -659,37 +678,28 @@ def _tube_area_weight(P, T, B, Ar, material, kappa):
     return max(kappa, TUBE_AREA_PER_STRETCH * float(np.median(keep["s"])))
 
 
-def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None):
+def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None, retry_chart=None):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
     det > VALID_DET; if a few fold, the chart repaired locally (_repair: the folded patch's Floater
     map, else kernel moves; milliseconds) when that leaves the sphere and an atlas fold-free;
     else (many folds, crushed, or no chart) the fold-free start of core.embedding, once: no
     untangling per pole pair, no subdivided retries. `area`: the weight of the area term
-    in its whole-level membrane steps (embedding.embed's kappa)."""
+    in its whole-level membrane steps (embedding.embed's kappa). A tube's chart (`untwist` = the
+    rest shapes (B, area)) that folds is untwisted first (atlas.untwist_theta); if that and the
+    repair leave it folded, `retry_chart()` (a tube's chart at its graph diameter's ends, or None)
+    gets the same tries before the fold-free start. out["chart"] is the chart that made the map."""
     out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
-        out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
-        out.update(phi=chart["phi"], theta=chart["theta"])
-        det = quality.chord_orientation(out["paper_P"], T)
-        # a NaN determinant (a non-finite chart) counts as folded and inverted, never as valid
-        out["folded"], out["inverted"] = int((~(det > VALID_DET)).sum()), int((~(det > 0)).sum())
-        if out["folded"] == 0:
-            out["P"] = out["paper_P"]
-        else:
-            base = out["paper_P"]
-            if untwist is not None:
-                # a tube's chart folds where its rings twist (atlas.untwist_theta): untwisted
-                th = atlas.untwist_theta(T, chart["phi"], chart["theta"], *chart["caps"], *untwist)
-                P_u = atlas.to_sphere(chart["phi"], th, chart["frame"], np.zeros(3), 1.0)
-                det_u = quality.chord_orientation(P_u, T)
-                out["untwisted_folded"] = int((~(det_u > VALID_DET)).sum())
-                if out["untwisted_folded"] == 0:
-                    out.update(P=P_u, route="paper+untwist")
-                elif out["untwisted_folded"] < out["folded"]:
-                    base = P_u
-            if out["P"] is None:
-                _repair(out, T, chart, base, untwisted=base is not out["paper_P"])
-        out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
+        _chart_start(out, T, chart, untwist)
+        if out["P"] is None and retry_chart is not None:
+            other = retry_chart()
+            if other is not None:
+                again = dict(out, P=None, repaired=0)
+                again.pop("untwisted_folded", None)
+                _chart_start(again, T, other, untwist)
+                if again["P"] is not None:
+                    again["retried_after"] = out["folded"]
+                    out = again
     else:
         s, nn = pairs[0]
         out.update(south=s, north=nn, frame=_frame(V, s, nn, np.array([s, nn])))
@@ -700,6 +710,38 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None):
                                               progress=lambda f: prog("fold-free start", f))
         out["P"] = _face_like_object(P, V)
     return out
+
+
+def _chart_start(out, T, chart, untwist):
+    """The chart's sphere with its fold check, untwist (tubes) and local repair, into `out`
+    (P stays None if all of them leave folds)."""
+    out["chart"] = chart
+    out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
+    out.update(phi=chart["phi"], theta=chart["theta"])
+    det = quality.chord_orientation(out["paper_P"], T)
+    # a NaN determinant (a non-finite chart) counts as folded and inverted, never as valid
+    out["folded"], out["inverted"] = int((~(det > VALID_DET)).sum()), int((~(det > 0)).sum())
+    out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
+    if out["folded"] == 0:
+        out["P"] = out["paper_P"]
+        return
+    base = out["paper_P"]
+    if untwist is not None:
+        # a tube's chart folds where its rings twist (atlas.untwist_theta): untwisted, in the
+        # sphere's harmonic way first, then with the mesh's columns made meridians
+        best = out["folded"]
+        for columns in UNTWIST_MODES:
+            th = atlas.untwist_theta(T, chart["phi"], chart["theta"], *chart["caps"], *untwist,
+                                     columns=columns)
+            P_u = atlas.to_sphere(chart["phi"], th, chart["frame"], np.zeros(3), 1.0)
+            folded = int((~(quality.chord_orientation(P_u, T) > VALID_DET)).sum())
+            out.setdefault("untwisted_folded", []).append(folded)
+            if folded < best:
+                base, best = P_u, folded
+            if folded == 0:
+                out.update(P=P_u, route="paper+untwist")
+                return
+    _repair(out, T, chart, base, untwisted=base is not out["paper_P"])
 
 
 def _repair(out, T, chart, base, untwisted=False):
@@ -713,9 +755,11 @@ def _repair(out, T, chart, base, untwisted=False):
     atlas is the lat-long of the repaired sphere if that is fold-free, else the paper's chart
     itself; the repair is kept only if one of them is fold-free."""
     path = chart["path"]
-    P = atlas.untangle_gnomonic(base, T, path, VALID_DET)
+    # an untwisted start's atlas is the chart, whatever moves: only the poles are kept
+    fixed = path[[0, -1]] if untwisted else path
+    P = atlas.untangle_gnomonic(base, T, fixed, VALID_DET)
     if P is None:
-        P = atlas.repair_folds(base, T, path, VALID_DET)
+        P = atlas.repair_folds(base, T, fixed, VALID_DET)
     if P is None:
         return
     # the Floater correction also moves vertices away from the folds by round-off only
