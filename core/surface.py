@@ -545,6 +545,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["relax"] = relax_info
     # the chart is from the ends of a graph diameter (CRUSH_RETRY): why the first pair was not used
     rep["crush_retry"] = why[-1] if retried else None
+    # a tube's folded chart untwisted (atlas.untwist_theta): its folds per mode tried, else None
+    rep["untwisted_folded"] = start.get("untwisted_folded")
     rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
     # the old untangle-per-pole-pair and subdivision retries are gone (issue 8): kept, always 0
     rep["untangled_triangles"] = 0
@@ -805,7 +807,7 @@ def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
     fail = (f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
             f"{start['inverted']} of them inverted)")
     if "untwisted_folded" in start:
-        fail += f"; {start['untwisted_folded']} once untwisted"
+        fail += f"; {' then '.join(map(str, start['untwisted_folded']))} once untwisted"
     if start["repaired"]:
         fail += f"; repaired locally by moving {start['repaired']} vertices"
     rep.update({

@@ -53,3 +53,39 @@ def test_atlas_is_fold_free_and_no_wider_than_lat_long(name):
     assert np.allclose(uv[:, :, 0][side > 0], 1) and np.allclose(uv[:, :, 0][side < 0], 0)
     assert np.allclose(uv[:, :, 1], phi[T] / np.pi)
     assert info["seam_phi_monotone"] and 0 <= info["lat_long_share"] <= 1
+
+
+def _twisted_cylinder(k=10, rings=60, twist=0.04):
+    """A straight open cylinder of `rings` k-gon rings (quads split one way), its chart: phi by
+    ring, theta = the column's angle plus `twist` rad per ring, as the paper's chart has it when
+    its seam winds round a coil. Returns (T, phi, theta, the column angles, ring index)."""
+    a = 2 * np.pi * np.arange(k) / k
+    z = np.linspace(0.0, 3.0, rings)
+    V = np.stack([np.tile(np.cos(a), rings), np.tile(np.sin(a), rings), np.repeat(z, k)], 1)
+    i, j = np.arange(rings - 1)[:, None] * k, np.arange(k)[None, :]
+    a0, a1 = i + j, i + (j + 1) % k
+    T = np.vstack([np.stack([a0, a1, a1 + k], -1).reshape(-1, 3),
+                   np.stack([a0, a1 + k, a0 + k], -1).reshape(-1, 3)])
+    ring = np.repeat(np.arange(rings), k)
+    col = np.tile(a, rings)
+    phi = 0.3 + 2.5 * ring / (rings - 1)
+    return V, T, phi, np.mod(col + twist * ring, 2 * np.pi), col, ring
+
+
+@pytest.mark.parametrize("columns", [False, True])
+def test_untwist_theta_takes_the_twist_out_of_a_tube_chart(columns):
+    """atlas.untwist_theta (issue 8, thin coils): the chart's rings turned 0.04 rad per ring
+    against the mesh's columns come back to their columns,
+    the first ring (the south cap's) staying where it was."""
+    from core import membrane
+    V, T, phi, theta, col, ring = _twisted_cylinder()
+    B, area, _ = membrane.rest_shapes(V, T)
+    south, north = ring == 0, ring == ring.max()
+    th = atlas.untwist_theta(T, phi, theta, south, north, B, area, columns=columns)
+    off = np.angle(np.exp(1j * (th - col)))          # each vertex's turn off its column
+    assert np.allclose(off[south], 0.0)
+    per_ring = np.array([off[ring == r].mean() for r in range(ring.max() + 1)])
+    spread = np.array([np.ptp(off[ring == r]) for r in range(ring.max() + 1)])
+    assert np.abs(per_ring).max() < 1e-6 and spread.max() < 1e-6, (per_ring, spread)
+    # the chart it started from was twisted by 0.04 rad a ring: 2.4 rad at the north end
+    assert np.angle(np.exp(1j * (theta - col)))[north].mean() > 2.0

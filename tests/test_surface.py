@@ -583,3 +583,62 @@ def test_elongated_tube_is_a_long_tube_not_a_round_shape_or_a_creature():
     assert elongated(*domains.helix(turns=3, n_along=300, radius=0.06, n_around=10))
     with np.load(Path(__file__).parent / "data" / "creatures" / "quadruped_small.npz") as z:
         assert not elongated(z["vertices"], z["triangles"])
+
+
+def _swept_tube(C, r, k):
+    """A closed tube of k-gon rings round the centre line C, swept with parallel-transport frames
+    (the rings' vertex j stays on one column that does not turn round the tube), a one-vertex tip
+    at r beyond each end; outward-facing."""
+    tg = np.gradient(C, axis=0)
+    tg /= np.linalg.norm(tg, axis=1, keepdims=True)
+    n = [np.cross(tg[0], np.eye(3)[np.argmin(np.abs(tg[0]))])]
+    for t in tg[1:]:
+        v = n[-1] - (n[-1] @ t) * t
+        n.append(v / np.linalg.norm(v))
+    n = np.array(n)
+    n[0] /= np.linalg.norm(n[0])
+    b = np.cross(tg, n)
+    a = 2 * np.pi * np.arange(k) / k
+    rings = C[:, None] + r * (np.cos(a)[None, :, None] * n[:, None] + np.sin(a)[None, :, None] * b[:, None])
+    V = np.vstack([rings.reshape(-1, 3), C[0] - r * tg[0], C[-1] + r * tg[-1]])
+    i, j = np.arange(len(C) - 1)[:, None] * k, np.arange(k)[None, :]
+    a0, a1 = i + j, i + (j + 1) % k
+    T = np.vstack([np.stack([a0, a1, a1 + k], -1).reshape(-1, 3),
+                   np.stack([a0, a1 + k, a0 + k], -1).reshape(-1, 3)])
+    j, last = j[0], (len(C) - 1) * k
+    T = np.vstack([T, np.stack([np.full(k, len(V) - 2), (j + 1) % k, j], 1),
+                   np.stack([np.full(k, len(V) - 1), last + j, last + (j + 1) % k], 1)])
+    vol = np.einsum("ij,ij->i", V[T[:, 0]], np.cross(V[T[:, 1]], V[T[:, 2]])).sum()
+    return V, (T if vol > 0 else T[:, ::-1].copy())
+
+
+def test_thin_coil_chart_that_folds_from_its_twist_is_untwisted():
+    """A thin coil (3 turns, tube radius 0.01, 12 around, 300 rings; issue 8): the paper's chart
+    folds on the sphere (its seam winds round the tube, so its rings twist against each other and
+    wide chord triangles fold where the great circles sag). Untwisted (atlas.untwist_theta) the
+    start has no fold, and it relaxes, with the area weight following the tube's stretch, to area
+    p95 <= 1 (measured 0.84 in 4 steps; the local repair of the twisted chart gave 1.16 in 21)."""
+    t = np.linspace(0, 6 * np.pi, 300)
+    V, T = _swept_tube(np.stack([np.cos(t), np.sin(t), 0.35 * t / (2 * np.pi)], 1), 0.01, 12)
+    m = core.map_surface(V, T)
+    r = m.report
+    assert r["paper_map"]["folded_or_crushed"] > 0 and r["untwisted_folded"][0] == 0, r["paper_map"]
+    assert r["path"] == "paper+untwist" and r["relax"]["stopped"] == "converged", r["relax"]
+    assert r["area_distortion_p95"] <= 1.0
+    assert_valid_map(m, V)
+
+
+def test_frenet_swept_coil_is_untwisted_along_its_columns():
+    """A coil swept with Frenet frames (demo_scenes.domains.helix, like Blender's Screw modifier: its
+    columns turn round the tube relative to parallel transport), 4 turns, radius 0.02, 8 around:
+    the chart folds; the harmonic untwist follows the tube's geometry, not the columns, and leaves
+    more folds than the columns mode, whose few are repaired locally. Before: the fold-free start,
+    135 steps to the time budget and area p95 2.2."""
+    V, T = domains.helix(turns=4, n_along=300, radius=0.02, n_around=8)
+    m = core.map_surface(V, T)
+    r = m.report
+    harmonic, columns = r["untwisted_folded"]
+    assert 0 < columns < harmonic, r["untwisted_folded"]
+    assert r["path"] == "paper+untwist" and r["paper_map"]["repaired_vertices"] > 0
+    assert r["area_distortion_p95"] <= core.surface.FAIR_AREA_P95
+    assert_valid_map(m, V)
