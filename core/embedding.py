@@ -292,19 +292,6 @@ def _wedge_start(P, c, a, b, N, v, u, slot):
     return p / np.linalg.norm(p, axis=1, keepdims=True)
 
 
-def _stars(T, weight, centre_ok):
-    """Star rows (c, a, b, w) of every triangle corner whose vertex c passes `centre_ok`, with the
-    triangle's winding kept (det[p_c, p_a, p_b] > 0 in a valid embedding), sorted by c."""
-    c = T.T.ravel()
-    a = T[:, [1, 2, 0]].T.ravel()
-    b = T[:, [2, 0, 1]].T.ravel()
-    w = np.tile(weight, 3)
-    keep = centre_ok[c]
-    c, a, b, w = c[keep], a[keep], b[keep], w[keep]
-    o = np.argsort(c, kind="stable")
-    return c[o], a[o], b[o], w[o]
-
-
 def _tangent_frames(p):
     """Orthonormal tangent frames (q1, q2) at the unit vectors p: q1 = p x e normalised, with
     e = (1, 0, 0) where |p_x| < 0.9, else (0, 1, 0); q2 = p x q1. The cross with e written out
@@ -491,15 +478,20 @@ def _level_rest(V, Tk, mass):
     return B, target
 
 
-def _corner_rows(Tk, B, Ar, centre_ok):
-    """Corner rows of the triangles around the vertices c passing `centre_ok`, sorted by c:
-    (c, a, b) keeps the winding; with F = [p1-p0, p2-p0] B = p_c g' + p_a g_a' + p_b g_b' (rows
-    of [-(B0+B1); B0; B1]), the row also holds A and the products of g, g_a, g_b that
-    _membrane_move needs (so |F|^2 is a quadratic in p_c without forming F)."""
+def _corner_rows(Tk, B, Ar, centre_ok, colour=None):
+    """Corner rows of the triangles around the vertices c passing `centre_ok`, sorted by c (with
+    `colour`, a per-vertex colour: by colour, then by c, as _smooth takes them; one sort instead
+    of two): (c, a, b) keeps the winding (det[p_c, p_a, p_b] > 0 in a valid embedding); with
+    F = [p1-p0, p2-p0] B = p_c g' + p_a g_a' + p_b g_b' (rows of [-(B0+B1); B0; B1]), the row also
+    holds A and the products of g, g_a, g_b that _membrane_move needs (so |F|^2 is a quadratic in
+    p_c without forming F). Each vertex's rows are contiguous, in the order of its corners."""
     m = len(Tk)
     c = Tk.T.ravel()
     keep = np.flatnonzero(centre_ok[c])
-    keep = keep[np.argsort(c[keep], kind="stable")]
+    ck = c[keep]
+    if colour is not None:
+        ck = colour[ck] * np.int64(len(centre_ok)) + ck
+    keep = keep[np.argsort(ck, kind="stable")]
     t, j = keep % m, keep // m
     G = [-(B[:, 0] + B[:, 1]), B[:, 0], B[:, 1]]            # g of each corner, (m, 2) each
     dot = lambda x, y: x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
@@ -727,9 +719,12 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
         colour[cls] = j
     if rows is None:
         rows = _corner_rows(Tk, B, Ar, colour >= 0)
-    o = np.argsort(colour[rows[0]], kind="stable")     # by colour, then (stable) by vertex
-    rows = tuple(_take(r, o) for r in rows)
-    cuts = np.searchsorted(colour[rows[0]], np.arange(len(classes) + 1))
+    cr = colour[rows[0]]
+    if (cr[1:] < cr[:-1]).any():     # by colour, then (stable) by vertex (embed's come so)
+        o = np.argsort(cr, kind="stable")
+        rows = tuple(_take(r, o) for r in rows)
+        cr = cr[o]
+    cuts = np.searchsorted(cr, np.arange(len(classes) + 1))
     first = np.zeros(n, dtype=np.int64)
     count = np.bincount(rows[0], minlength=n)
     c = rows[0]
@@ -796,19 +791,20 @@ def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None, kappa=0.0):
     kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
     stars' membrane energy (2 iterations each: 4 gave the same start energy, 84 / 227 / 445 on the
     quadruped / octopus / 168k spider, for 10-25% more time). `rows`: _corner_rows of all of Tk's
-    vertices, of which v's are taken (sorted by vertex, so the selection stays sorted). `kappa`:
-    _membrane_move's area term."""
+    vertices, of which v's are taken (each vertex's rows stay contiguous). `kappa`:
+    _membrane_move's area term. The stars (c, a, b, rest area) are the corner rows' first four
+    columns (each vertex's rows contiguous, which is all the moves need)."""
     n = P.shape[0]
     mark = np.zeros(n, dtype=bool); mark[v] = True
-    c, a, b, w = _stars(Tk, Ar, mark)
-    slot = np.full(n, -1); slot[v] = np.arange(v.size)
-    P[v] = _wedge_start(P, c, a, b, _cross(_take(P, a), _take(P, b)), v, u, slot)
-    P = _centre(P, c, a, b, w, iters)
     if rows is None:
         rows = _corner_rows(Tk, B, Ar, mark)
     else:
         sel = np.flatnonzero(mark[rows[0]])
         rows = tuple(_take(r, sel) for r in rows)
+    c, a, b, w = rows[:4]
+    slot = np.full(n, -1); slot[v] = np.arange(v.size)
+    P[v] = _wedge_start(P, c, a, b, _cross(_take(P, a), _take(P, b)), v, u, slot)
+    P = _centre(P, c, a, b, w, iters)
     return _membrane_move(P, rows, material, iters, kappa=kappa)
 
 
@@ -934,7 +930,7 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
         smooth = sw and len(Tk) >= min_sweep
         # one set of corner rows per level for the insertion and the sweeps (a third of the
         # rows' cost is the per-triangle table, which does not depend on the vertices chosen)
-        rows = _corner_rows(Tk, B, Ar, alive) if smooth else None
+        rows = _corner_rows(Tk, B, Ar, alive, colour) if smooth else None
         P = _insert(P, Tk, B, Ar, v, u, material, rows=rows, kappa=kappa)
         # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
         # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
