@@ -491,8 +491,10 @@ def _corner_rows(Tk, B, Ar, centre_ok, colour=None):
     ck = c[keep]
     if colour is not None:
         ck = colour[ck] * np.int64(len(centre_ok)) + ck
-    keep = keep[np.argsort(ck, kind="stable")]
-    t, j = keep % m, keep // m
+    # made unique by the position, so the default sort gives the stable order (in a quarter of
+    # a stable sort's time)
+    keep = keep[np.argsort(ck * np.int64(keep.size) + np.arange(keep.size))]
+    t = keep % m
     G = [-(B[:, 0] + B[:, 1]), B[:, 0], B[:, 1]]            # g of each corner, (m, 2) each
     dot = lambda x, y: x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
     sq = [dot(g, g) for g in G]
@@ -500,7 +502,10 @@ def _corner_rows(Tk, B, Ar, centre_ok, colour=None):
     # per corner j: |g|^2, g.g_a, g.g_b, |g_a|^2, |g_b|^2, g_a.g_b with a = j+1, b = j+2
     tab = np.stack([np.stack([sq[i], pr[(i + 2) % 3], pr[(i + 1) % 3], sq[(i + 1) % 3],
                               sq[(i + 2) % 3], pr[i]], axis=1) for i in range(3)])   # (3, m, 6)
-    return c[keep], Tk[t, (j + 1) % 3], Tk[t, (j + 2) % 3], Ar[t], _take(tab.reshape(3 * m, 6), j * m + t)
+    # corner j * m + t of triangle t: its c, and a, b the next two corners of t
+    nxt = np.concatenate([Tk[:, 1], Tk[:, 2], Tk[:, 0]])
+    nxt2 = np.concatenate([Tk[:, 2], Tk[:, 0], Tk[:, 1]])
+    return c[keep], nxt.take(keep), nxt2.take(keep), Ar.take(t), _take(tab.reshape(3 * m, 6), keep)
 
 
 def _star_energy(s, J, A, start, C10, C01, kappa):
