@@ -72,13 +72,11 @@ def _adjacency(n, T, oriented=False):
     return A.tocsr()
 
 
-def _row_min(A, values, empty=np.inf):
-    """min over each row's neighbours of `values` (CSR pattern of A)."""
-    out = np.full(A.shape[0], empty)
-    nz = np.diff(A.indptr) > 0
-    if nz.any():
-        out[nz] = np.minimum.reduceat(np.take(values, A.indices), A.indptr[:-1][nz])
-    return out
+def _neighbours(A, rows):
+    """The CSR pattern of A on `rows`: (column indices, each row's offset into them, counts)."""
+    cnt = A.indptr[rows + 1] - A.indptr[rows]
+    off = np.cumsum(cnt) - cnt
+    return A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[rows] - off, cnt)], off, cnt
 
 
 def _edge_counts_ok(T, n):
@@ -218,12 +216,21 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         chosen = np.zeros(n, dtype=bool)
         blocked = ~collapsible
         for _ in range(rounds):
+            # only the rows still open (after the first round a few): the minimum over their
+            # neighbours, then the winners' neighbours blocked
             p = np.where(blocked, np.inf, prio)
-            win = ~blocked & (p < _row_min(A, p))
-            if not win.any():
+            cand = np.flatnonzero(~blocked)
+            nb, off, cnt = _neighbours(A, cand)
+            nbmin = np.full(cand.size, np.inf)
+            has = cnt > 0
+            if has.any():
+                nbmin[has] = np.minimum.reduceat(p[nb], off[has])
+            w = cand[p[cand] < nbmin]
+            if not w.size:
                 break
-            chosen |= win
-            blocked |= win | (A @ win.astype(np.float64) > 0)
+            chosen[w] = True
+            blocked[w] = True
+            blocked[_neighbours(A, w)[0]] = True
         room = int(alive.sum()) - 4
         if chosen.sum() > room:
             keep = np.flatnonzero(chosen)[np.argsort(prio[chosen], kind="stable")[:room]]
@@ -419,9 +426,7 @@ def _colour_inserted(A, colour, v, spare):
     vertices, so a colouring of the coarser level stays proper on the finer one: each level's
     colouring is the last one plus its inserted vertices, one pass over their rows instead of a
     colouring of the whole level (_colour_classes: 0.38 s over the 168k spider's 29 levels)."""
-    cnt = np.diff(A.indptr)[v]
-    off = np.cumsum(cnt) - cnt
-    nb = A.indices[np.arange(cnt.sum()) + np.repeat(A.indptr[v] - off, cnt)]
+    nb, off, _ = _neighbours(A, v)
     cn = colour[nb]
     bit = np.where((cn >= 0) & (cn < 64), np.left_shift(np.uint64(1), np.clip(cn, 0, 63).astype(np.uint64)),
                    np.uint64(0))
@@ -770,15 +775,12 @@ def _stages(A, classes, active):
     level, 5th sweep: 23, 29, 19, 14, 9, 7, 1 vertices in 7 calls), and a call costs ~0.3 ms of
     fixed overhead whatever its size."""
     stage = np.full(A.shape[0], -1, dtype=np.int64)
-    ptr, ind = A.indptr, A.indices
     subs = []
     for cls in classes:
         sub = cls[active[cls]]
         if sub.size == 0:
             continue
-        cnt = ptr[sub + 1] - ptr[sub]
-        off = np.cumsum(cnt) - cnt
-        nb = ind[np.arange(cnt.sum()) + np.repeat(ptr[sub] - off, cnt)]
+        nb, off, _ = _neighbours(A, sub)      # (every vertex of a closed mesh has some)
         stage[sub] = np.maximum.reduceat(stage[nb], off) + 1   # later colours: still -1
         subs.append(sub)
     if not subs:
