@@ -519,13 +519,17 @@ def _star_energy(s, J, A, start, C10, C01, kappa):
     fresh temporaries, in the order of W = (C10 + C01 J^-2) s + C10 (J^-2 - 3) + C01 (J^2 - 3)
     + kappa (J + 1/J - 2): the same numbers with fewer allocations.)"""
     pos = J > 0
-    Js = np.where(pos, J, 1.0)
+    valid = pos.all()          # (usually: then no masks)
+    Js = J if valid else np.where(pos, J, 1.0)
     Js2 = Js * Js
     Jm2 = 1.0 / Js2
     W = C01 * Jm2
     W += C10
     W *= s
-    W += C10 * (Jm2 - 3)
+    t = Jm2 - 3
+    if C10 != 1.0:             # (a product with 1.0 is exact)
+        t *= C10
+    W += t
     Js2 -= 3
     Js2 *= C01
     W += Js2
@@ -536,7 +540,7 @@ def _star_energy(s, J, A, start, C10, C01, kappa):
         Jk *= kappa
         W += Jk
     W *= A
-    return np.add.reduceat(np.where(pos, W, np.inf), start)
+    return np.add.reduceat(W if valid else np.where(pos, W, np.inf), start)
 
 
 def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
@@ -629,7 +633,8 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         gv = gg[:, None] * pk
         gv += Rg
         gv *= AWs2[:, None]
-        np.add(gv, (A * WJ)[:, None] * N, out=cols[:, :3])
+        np.multiply(N, (A * WJ)[:, None], out=cols[:, :3])
+        cols[:, :3] += gv
         aw = A * WJJ
         np.multiply(AWs2, gg, out=cols[:, 3])
         an1 = aw * n1
