@@ -140,8 +140,8 @@ def _boundary_loops(edges, counts):
 
 def orient_consistently(T, edges, tri_edge, he, order=None):
     """Flip triangles so every interior edge is traversed once each way. Returns (T, n_flipped) or
-    raises MeshError if the surface is not orientable. `order`: np.argsort(tri_edge.ravel(),
-    kind="stable"), if known."""
+    raises MeshError if the surface is not orientable. T must be connected (check_closed_genus0
+    checks that first). `order`: np.argsort(tri_edge.ravel(), kind="stable"), if known."""
     m = T.shape[0]
     e = tri_edge.ravel()
     t = np.repeat(np.arange(m), 3)
@@ -151,6 +151,10 @@ def orient_consistently(T, edges, tri_edge, he, order=None):
     # every edge has exactly 2 half-edges here (manifold checked before)
     t1, t2 = t_s[0::2], t_s[1::2]
     same = f_s[0::2] == f_s[1::2]  # same direction -> the two triangles disagree
+    if not same.any():
+        # consistent already (the usual input): on a connected mesh the 2-colouring below keeps
+        # every triangle, so it is skipped (centipede, 30k triangles: 4 ms)
+        return T.copy(), 0
     # Orientation as a 2-colouring: triangle t in state s (0 kept, 1 flipped) is node 2t+s. A pair of
     # triangles that disagree on a shared edge must take opposite states, otherwise equal ones.
     s = same.astype(np.int64)
