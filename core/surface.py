@@ -475,14 +475,20 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     secs["check"] = time.perf_counter() - tic
 
     retry = pairs[-1] if axis is None and poles is None else None
+    area_total = float(triangle_areas(V, T).sum())
+    elongated = _elongated_tube(graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total)
+    if elongated and retry is not None:
+        # an elongated tube's poles: its graph diameter's ends (the extremes along its own axis)
+        # first. The principal axis's extremes sit on a coil's end rings, off its tips, and their
+        # chart folds more: coil_25t 5.8 s (10 steps, area p95 1.06) against 2.5 s (3 steps,
+        # 1.02), the fat 3-turn coil 2.0 s (p95 1.43, repaired) against 0.7 s (0.18, fold-free)
+        pairs = [retry] + [p for p in pairs if set(p) != set(retry)]
     chart, why, crushed, retried = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph,
                                                 retry)
     tic = time.perf_counter()
-    area_total = float(triangle_areas(V, T).sum())
     B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
     # a tube's chart: from the crush retry, or of an elongated tube
-    tube = chart is not None and (retried or _elongated_tube(
-        graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total))
+    tube = chart is not None and (retried or elongated)
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
     def retry_chart():      # a tube whose first chart folds (not crushes): its diameter's chart

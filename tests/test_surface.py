@@ -459,10 +459,25 @@ def test_slivers_get_an_equilateral_rest_shape_and_the_map_converges():
     assert_valid_map(m, V2)
 
 
-def test_chart_crushed_off_the_ends_is_retried_at_a_graph_diameter():
-    """A thin helix (issue 8): the paper's first pole pair lies off the tube's ends and its Tutte
-    start crushes a few per cent of the triangles (CRUSH_RETRY); at the ends of a graph diameter
-    the chart does not crush, and relaxed with the area term it is the map."""
+def test_elongated_tube_is_charted_at_its_graph_diameter_first():
+    """A thin helix (issue 8), an elongated tube: its poles are the ends of a graph diameter from
+    the start (the principal axis's extremes lie off the tube's ends), where the chart does not
+    crush, and relaxed with the area term it is the map."""
+    V, T = domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)
+    m = core.map_surface(V, T)
+    r = m.report
+    assert r["path"] == "paper" and r["crush_retry"] is None, r["crush_retry"]
+    assert {m.south, m.north} == set(core.surface._pole_pairs(
+        m.vertices, m.triangles, None, None, dissection.adjacency(len(V), T, V)[0])[-1])
+    assert r["area_distortion_p95"] <= core.surface.FAIR_AREA_P95
+    assert_valid_map(m, V)
+
+
+def test_chart_crushed_off_the_ends_is_retried_at_a_graph_diameter(monkeypatch):
+    """The same helix taken for a shape that is not elongated (surface.ELONGATED out of reach): the
+    paper's first pole pair lies off the tube's ends and its Tutte start crushes a few per cent of
+    the triangles (CRUSH_RETRY); the retry at the ends of a graph diameter makes the map."""
+    monkeypatch.setattr(core.surface, "ELONGATED", 1e12)
     V, T = domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)
     m = core.map_surface(V, T)
     r = m.report
@@ -630,12 +645,15 @@ def test_thin_coil_chart_that_folds_from_its_twist_is_untwisted():
 
 def test_frenet_swept_coil_is_untwisted_along_its_columns():
     """A coil swept with Frenet frames (demo_scenes.domains.helix, like Blender's Screw modifier: its
-    columns turn round the tube relative to parallel transport), 4 turns, radius 0.02, 8 around:
-    the chart folds; the harmonic untwist follows the tube's geometry, not the columns, and leaves
-    more folds than the columns mode, whose few are repaired locally. Before: the fold-free start,
-    135 steps to the time budget and area p95 2.2."""
+    columns turn round the tube relative to parallel transport), 4 turns, radius 0.02, 8 around,
+    with the user's poles on its end rings (the principal axis's extremes): the chart folds; the
+    harmonic untwist follows the tube's geometry, not the columns, and leaves more folds than the
+    columns mode, whose few are repaired locally. Before: the fold-free start, 135 steps to the
+    time budget and area p95 2.2. (At its graph diameter's ends, map_surface's own poles for an
+    elongated tube, the seam runs along a column and the chart does not fold.)"""
     V, T = domains.helix(turns=4, n_along=300, radius=0.02, n_around=8)
-    m = core.map_surface(V, T)
+    poles = core.surface._pole_pairs(V, T, None, None, dissection.adjacency(len(V), T, V)[0])[0]
+    m = core.map_surface(V, T, poles=poles)
     r = m.report
     harmonic, columns = r["untwisted_folded"]
     assert 0 < columns < harmonic, r["untwisted_folded"]
