@@ -122,11 +122,10 @@ def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
 
 def _chart(V, T, south, north, cap_layers, material, prog, graph):
     """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError.
-    graph = (edge-length adjacency, edges, edge_triangles table) of the mesh, shared by every pole
-    pair."""
+    graph = (edge-length adjacency, edges, edge_triangles table, triangle areas) of the mesh,
+    shared by every pole pair."""
     n = V.shape[0]
-    A_len, edges, table = graph
-    tri_area = triangle_areas(V, T)
+    A_len, edges, table, tri_area = graph
     dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
     rings = {}
@@ -469,13 +468,13 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
-    # (edge-length adjacency, edges, mesh.edge_triangles from the check): built once
-    graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table,)
+    # (edge-length adjacency, edges, mesh.edge_triangles from the check, triangle areas): built once
+    graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table, triangle_areas(V, T))
     pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
     secs["check"] = time.perf_counter() - tic
 
     retry = pairs[-1] if axis is None and poles is None else None
-    area_total = float(triangle_areas(V, T).sum())
+    area_total = float(graph[3].sum())
     elongated = _elongated_tube(graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total)
     if elongated and retry is not None:
         # an elongated tube's poles: its graph diameter's ends (the extremes along its own axis)
@@ -793,8 +792,8 @@ def _parts_and_atlas(P, T, chart, start, south, north, frame, graph, cap_layers)
     """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
     (repaired or not) made the map; otherwise a lat-long atlas of the sphere itself with its poles
     at S and N and its seam on mesh edges (atlas.sphere_atlas), and parts around those poles and
-    that seam (_seam_labels). graph = (edge adjacency, edges, edge_triangles table)."""
-    A, edges, table = graph
+    that seam (_seam_labels). graph = (edge adjacency, edges, edge_triangles table, areas)."""
+    A, edges, table, _ = graph
     if start["route"] != "hierarchical":
         phi, theta = start["phi"], start["theta"]
         uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
