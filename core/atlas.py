@@ -8,6 +8,9 @@ band between the caps, cut open along the path, fills the rectangle [0, 2 pi] x 
 The sphere is r (sin phi cos theta, sin phi sin theta, -cos phi) in the pole frame, with
 4 pi r^2 = lambda A (eq. 1). The UV atlas is u = theta / 2 pi, v = phi / pi per triangle corner.
 
+A tube's chart that folds on the sphere because its rings twist along it gets its longitudes
+untwisted for the sphere start (`untwist_theta`); the atlas stays the chart.
+
 When the map comes from the fold-free start instead (core.embedding), `sphere_atlas` makes the same
 kind of atlas from the sphere image itself: poles at the S and N vertices, seam on mesh edges, and
 a Floater repair where lat-long would fold (README, method step 8).
@@ -68,23 +71,28 @@ def chart_areas(uv):
 
 
 def untwist_theta(T, phi, theta, south, north, B, area, columns=False):
-    """The chart's longitudes made free of twist along a tube: theta + g, g the least-squares
-    correction of the chart's longitude 1-form (per-triangle differences of theta, wrapped) towards
-    its harmonic representative, in the sphere's metric (weight sin^2 phi): minimise
-    sum_t area_t sin^2(phi_t) |grad(theta + g)|^2 over the band, with g = 0 on the south cap's
-    vertices and one common shift on the north cap's (the caps turn rigidly, so stay as they were).
-    B, area: membrane.rest_shapes of the mesh (sliver-safe rest gradients). south / north: the caps'
-    vertex masks. Why: the seam (theta = 0) is a shortest path, which on a coil winds round the
-    tube (round its inner side) relative to the mesh's own columns, and the band's longitudes follow
-    it: the chart's rings turn ~0.04 rad per ring against each other. On the sphere a triangle
-    with two corners on one ring (a wide, thin chord triangle) and its third corner off their chord's
-    end then folds, as the great circle between the two sags towards the pole by more than the ring
-    spacing (whole rings of folds at phi ~ 0.74 on the thin coils); an untwisted (aligned) triangle
-    has its third corner at the chord's end, where there is no sag. The seam's own vertices move
-    off theta = 0 too, so this is for the sphere start only: the atlas stays the paper's chart.
-    One sparse SPD solve. Returns theta + g in [0, 2 pi)."""
+    """The chart's longitudes made free of twist along a tube (issue 8's thin coils): theta + g,
+    g a least-squares correction of the chart's longitude 1-form (per-triangle differences of
+    theta, wrapped), with g = 0 on the south cap's vertices and one common shift on the north
+    cap's (the caps turn rigidly, so stay as they were); phi is kept. B, area: membrane.rest_shapes
+    of the mesh (sliver-safe rest gradients); south / north: the caps' vertex masks.
+    - columns=False: the harmonic representative in the sphere's metric, minimising
+      sum_t area_t sin^2(phi_t) |grad(theta + g)|^2 over the band: follows the tube's own geometry
+      (a tube swept with parallel-transport frames comes back to its columns exactly);
+    - columns=True: each triangle's edge from its apex (the corner opposite its widest edge in
+      longitude, its ring edge) to the nearer end of that edge made a meridian, in least squares,
+      the harmonic energy at a COLUMN_TIE share tying the rest: follows the mesh's columns (a
+      coil swept with Frenet frames, whose columns turn against parallel transport).
+    Why: the seam (theta = 0) is a shortest path, which on a coil winds round the tube (round its
+    inner side) against the tube's columns, and the band's longitudes follow it: the chart's rings
+    turn ~0.04 rad per ring against each other. On the sphere a triangle with two corners on one
+    ring (a wide, thin chord triangle) and its third corner off their chord's end then folds, as the
+    great circle between the two sags towards the pole by more than the ring spacing (whole rings
+    of folds at phi ~ 0.74); an aligned triangle has its third corner at the chord's end, where
+    there is no sag. The seam's own vertices move off theta = 0 too, so this is for the sphere
+    start only: the atlas stays the paper's chart. One sparse SPD solve; returns theta + g in
+    [0, 2 pi)."""
     n = len(theta)
-    fixed = south
     pos = np.full(n, -1)
     band = ~(south | north)
     nb = int(band.sum())
@@ -129,12 +137,10 @@ def untwist_theta(T, phi, theta, south, north, B, area, columns=False):
             - np.bincount(pu[pu >= 0], we[pu >= 0] * dd[pu >= 0], minlength=nb + 1)
         tie = COLUMN_TIE * Lc.diagonal().sum() / max(L.diagonal().sum(), 1e-300)
         L, rhs = Lc + tie * L, rc + tie * rhs
-    dl = L.diagonal()
-    L = L + sp.diags(1e-12 * max(float(dl.mean()), 1e-300) * np.ones(nb + 1))
+    # definite through the south cap's fixed values; the shift only guards round-off
+    L = L + sp.diags(np.full(nb + 1, 1e-12 * max(float(L.diagonal().mean()), 1e-300)))
     g = np.zeros(n)
-    sol = spd_solver(L)(-rhs)
-    g[pos >= 0] = sol[pos[pos >= 0]]
-    g[fixed] = 0.0
+    g[pos >= 0] = spd_solver(L)(-rhs)[pos[pos >= 0]]
     return np.mod(theta + g, TWO_PI)
 
 

@@ -2,7 +2,8 @@
 
 `map_surface` runs: mesh checks -> paper chart (dissection into caps, path, peel, shell; atlas
 values for caps and path; Mooney-Rivlin membrane on the shell in the plane of stretch) -> sphere
-(eq. 1) with a fold check -> if the chart folds or is crushed, a start that is fold-free by
+(eq. 1) with a fold check (a tube's folded chart untwisted: atlas.untwist_theta; a few folds
+repaired locally) -> if the chart still folds or is crushed, a start that is fold-free by
 construction (core.embedding) -> optional flip-free relaxation on the sphere -> checks and report.
 """
 import operator
