@@ -660,3 +660,26 @@ def test_frenet_swept_coil_is_untwisted_along_its_columns():
     assert r["path"] == "paper+untwist" and r["paper_map"]["repaired_vertices"] > 0
     assert r["area_distortion_p95"] <= core.surface.FAIR_AREA_P95
     assert_valid_map(m, V)
+
+
+def test_coil_with_jittered_rings_is_untwisted_along_its_columns():
+    """A thin coil (4 turns, radius 0.03, 12 around, 400 rings) whose vertices are moved round the
+    tube by up to 0.3 of a ring edge: the rings are no longer aligned, the harmonic untwist folds
+    thousands of triangles, the columns mode a few, which are repaired locally; the map then meets
+    issue 8's area target (before: the fold-free start, 133 steps to the time budget, p95 2.1)."""
+    t = np.linspace(0, 8 * np.pi, 400)
+    C = np.stack([np.cos(t), np.sin(t), 0.35 * t / (2 * np.pi)], 1)
+    V, T = _swept_tube(C, 0.03, 12)
+    tg = np.gradient(C, axis=0)
+    tg /= np.linalg.norm(tg, axis=1, keepdims=True)
+    ring = np.arange(len(V) - 2) // 12
+    side = np.cross(tg[ring], V[:-2] - C[ring])
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    jitter = np.random.default_rng(1).uniform(-1, 1, len(V) - 2) * 0.3 * (2 * np.pi * 0.03 / 12)
+    V[:-2] += jitter[:, None] * side
+    m = core.map_surface(V, T)
+    r = m.report
+    harmonic, columns = r["untwisted_folded"]
+    assert columns < harmonic, r["untwisted_folded"]
+    assert r["path"] == "paper+untwist" and r["area_distortion_p95"] <= 1.0
+    assert_valid_map(m, V)
