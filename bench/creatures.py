@@ -1,7 +1,7 @@
 """Awkward closed genus-0 test meshes nobody here designed by hand (issue 8, part 5).
 
 "Creatures" are Blender's Skin modifier on branching skeletons (legs, horns, fingers, tentacles),
-smoothed by a Subdivision Surface modifier and triangulated; plus a thin coil and a noisy sphere.
+smoothed by a Subdivision Surface modifier and triangulated; plus two thin coils and a noisy sphere.
 Also real meshes at sizes the shared set lacks (issue 8 asks for real meshes of 20k-60k
 triangles): the Stanford bunny scan decimated by Blender's Decimate modifier to ~30k triangles,
 and the fandisk CAD model with every triangle split in four (~52k, the same surface).
@@ -234,12 +234,19 @@ def split_pinched(V, T):
     return V[uniq[:, 0]], inv.reshape(m, 3)
 
 
-def coil(turns=6, n_around=16, n_along=600, R=1.0, r=0.08, pitch=0.35):
-    """A closed thin helical tube (capped ends), a long limb that winds round."""
+def coil(turns=6, n_around=16, n_along=600, R=1.0, r=0.08, pitch=0.35, transport=False):
+    """A closed thin helical tube (capped ends), a long limb that winds round. Its rings' frames
+    keep Z up (Blender's curve twist mode "Z-Up"), or with `transport` are carried along by
+    parallel transport (its "Minimum" twist mode): then the rings' columns turn round the tube
+    against its shortest path, and the paper's chart twists and folds (atlas.untwist_theta)."""
     t = np.linspace(0, 2 * np.pi * turns, n_along)
     C = np.stack([R * np.cos(t), R * np.sin(t), pitch * t / (2 * np.pi)], 1)
     Tg = np.gradient(C, axis=0); Tg /= np.linalg.norm(Tg, axis=1, keepdims=True)
     Nn = np.cross(Tg, [0, 0, 1.0]); Nn /= np.linalg.norm(Nn, axis=1, keepdims=True)
+    if transport:
+        for k in range(1, n_along):      # carry the first frame along: no twist round the tangent
+            v = Nn[k - 1] - (Nn[k - 1] @ Tg[k]) * Tg[k]
+            Nn[k] = v / np.linalg.norm(v)
     Bn = np.cross(Tg, Nn)
     a = 2 * np.pi * np.arange(n_around) / n_around
     ring = C[:, None] + r * (np.cos(a)[None, :, None] * Nn[:, None] + np.sin(a)[None, :, None] * Bn[:, None])
@@ -299,6 +306,9 @@ def main():
         print(fname, len(V), len(T))
     V, T = coil()
     save(os.path.join(out, "coil.npz"), V, T); print("coil", len(V), len(T))
+    # the probe's thin coils (issue 8): 12 around, tube radius 0.05, parallel-transported rings
+    V, T = coil(n_around=12, r=0.05, transport=True)
+    save(os.path.join(out, "thin_coil.npz"), V, T); print("thin_coil", len(V), len(T))
     V, T = noisy_sphere()
     save(os.path.join(out, "noisy_sphere.npz"), V, T); print("noisy_sphere", len(V), len(T))
     for fname, V, T in real_variants():
