@@ -393,8 +393,9 @@ def _area_dW(Jc, kappa):
 
 def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kappa=0.0):
     """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P (with
-    kappa > 0 plus the area term, _area_dW). With `grad`, `keep` (a dict) receives s and the
-    corners' cross products for the Hessian (newton_sphere)."""
+    kappa > 0 plus the area term, _area_dW). With `grad`, `keep` (a dict) receives s, the
+    corners' cross products and the derivatives the Hessian needs (Ws, WJJ; with the area term
+    Jc, its gradients and curvature), so newton_sphere does not evaluate them again."""
     p0, p1, p2 = _corners(P, T)
     e1, e2 = p1 - p0, p2 - p0
     # F = [e1 e2] B column by column (a batched (m,3,2)@(m,2,2) matmul was 3x slower)
@@ -406,7 +407,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     J = det / (2 * A)
     if (J <= 0).any():
         return np.inf, None, J
-    W, Ws, WJ, _, _ = _dW(s, J, C10, C01)
+    W, Ws, WJ, _, WJJ = _dW(s, J, C10, C01)
     if kappa:
         # the area term on the chord area |e1 x e2|, not on J: det[p0,p1,p2] is the chord area
         # times the chord plane's distance from the centre, so a sliver along a great circle
@@ -415,7 +416,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
         cn = _cross(e1, e2)
         ca = np.sqrt((cn * cn).sum(axis=1))
         Jc = ca / (2 * A)
-        Wa, WaJ, _ = _area_dW(Jc, kappa)
+        Wa, WaJ, WaJJ = _area_dW(Jc, kappa)
         W = W + Wa
     energy = float((A * W).sum())
     if not grad:
@@ -430,7 +431,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     g2 = gs * d2 + gj * c01
     g0 = -gs * (d1 + d2) + gj * c12
     if keep is not None:
-        keep.update(s=s, c=(c12, c20, c01))
+        keep.update(s=s, c=(c12, c20, c01), Ws=Ws, WJJ=WJJ)
     if kappa:
         nrm = cn / ca[:, None]
         h1, h2 = _cross(e2, nrm), _cross(nrm, e1)      # d|e1 x e2| / d p1, d p2
@@ -438,7 +439,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
         ga = (0.5 * WaJ)[:, None]
         g0, g1, g2 = g0 + ga * gc[0], g1 + ga * gc[1], g2 + ga * gc[2]
         if keep is not None:
-            keep.update(Jc=Jc, gc=gc)
+            keep.update(Jc=Jc, gc=gc, WaJJ=WaJJ)
     n = P.shape[0]
     if scatter is None:
         scatter = _scatter(n, T)
@@ -708,7 +709,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
     recent = []
     it, stopped = 0, "step limit"
     for it in range(1, max_steps + 1):
-        _, Ws, _, _, WJJ = _dW(keep["s"], J, C10, C01)
+        Ws, WJJ = keep["Ws"], keep["WJJ"]          # _dW at the accepted point (_sphere_terms)
         # the barrier's exact curvature (6 C10 J^-4 for J^-2) lets a Newton step grow a crushed
         # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
         # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
@@ -722,7 +723,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         Qt = (_corners(Q0, T), _corners(Q1, T))
         qJ = _in_frames(Qt, keep["c"], np.sqrt(A * WJJ) / (2 * A))
         if area:     # the area term's part A WcJJ dJc dJc', a second rank-1 term per triangle
-            qC = _in_frames(Qt, keep["gc"], np.sqrt(A * _area_dW(keep["Jc"], area)[2]) / (2 * A))
+            qC = _in_frames(Qt, keep["gc"], np.sqrt(A * keep["WaJJ"]) / (2 * A))
         for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
             for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
