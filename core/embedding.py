@@ -49,8 +49,8 @@ class EmbeddingError(RuntimeError):
 
 
 def _take(X, i):
-    """X[i] along the first axis (np.take: 5x faster than fancy indexing on (r, 3) arrays)."""
-    return np.take(X, i, axis=0)
+    """X[i] along the first axis (take: 5x faster than fancy indexing on (r, 3) arrays)."""
+    return X.take(i, axis=0)
 
 
 def _run_starts(c):
@@ -596,13 +596,13 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
 
     energy = lambda s, J, A, start: _star_energy(s, J, A, start, C10, C01, kappa)
 
-    p = P[verts].copy()
+    p = P.take(verts, axis=0)
     pk = p.take(k, axis=0)
     s = 2 * dot(Rg, pk)
     s += RRg                                           # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
     J = dot(N, pk)
     e = energy(s, J, A, start)
-    e0 = e.copy()
+    e0 = e.copy() if gain is not None else None
     for it in range(iters):
         ok = np.isfinite(e)
         if it:
