@@ -181,6 +181,44 @@ def test_local_membrane_moves_lower_the_energy_and_never_fold():
     assert all(b < a for a, b in zip(energies, energies[1:])), energies
 
 
+def test_stages_move_the_vertices_exactly_as_colour_by_colour():
+    """A later sweep moves a scattered subset of each colour; embedding._stages regroups them
+    into fewer independent sets. Each vertex must still see its neighbours as the colour order
+    leaves them, so the moves are the same to the bit as one call per colour."""
+    V, T = _creature("quadruped_small")
+    V, T, _ = check_closed_genus0(V, T)
+    n = len(V)
+    P, _ = embedding.embed(T, n, None)
+    ar = np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1) / 2
+    B, Ar = embedding._level_rest(V, T, ar)
+    A = embedding._adjacency(n, T)
+    classes = embedding._colour_classes(A, np.arange(n))
+    rows = embedding._corner_rows(T, B, Ar, np.ones(n, dtype=bool))
+
+    def rows_of(verts):
+        mark = np.zeros(n, dtype=bool); mark[verts] = True
+        sel = np.flatnonzero(mark[rows[0]])
+        return tuple(r[sel] for r in rows)
+    active = np.random.default_rng(3).random(n) < 0.2
+    by_colour = P.copy()
+    calls = 0
+    for cls in classes:
+        sub = cls[active[cls]]
+        if sub.size:
+            by_colour = embedding._membrane_move(by_colour, rows_of(sub), (1.0, 0.1), 1, kappa=64.0)
+            calls += 1
+    stages = embedding._stages(A, classes, active)
+    assert np.array_equal(np.sort(np.concatenate(stages)), np.flatnonzero(active))
+    assert len(stages) < calls, (len(stages), calls)
+    staged = P.copy()
+    for sub in stages:
+        x = np.zeros(n); x[sub] = 1
+        assert (A @ x)[sub].max() == 0, "two vertices of one stage are neighbours"
+        staged = embedding._membrane_move(staged, rows_of(sub), (1.0, 0.1), 1, kappa=64.0)
+    assert not np.array_equal(staged, P)
+    assert np.array_equal(staged, by_colour)
+
+
 def test_colour_classes_are_independent_sets_covering_the_vertices():
     """The local moves are flip-free only if no triangle holds two moving vertices."""
     V, T = _creature("octopus_small")
