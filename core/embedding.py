@@ -570,8 +570,8 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     # order), without the ~0.1 ms of building the matrix (scipy's index checks), 1/6 of a small
     # call's time
     if nv > 800:
-        S = sp.csr_matrix((np.ones(c.size), np.arange(c.size), np.append(start, c.size)),
-                          shape=(nv, c.size))
+        S = sp.csr_matrix((np.ones(c.size), np.arange(c.size, dtype=np.int32),     # (int32: no
+                           np.append(start, c.size).astype(np.int32)), shape=(nv, c.size))  # copies)
         seg = lambda x: S @ x
     else:
         def seg(x):
