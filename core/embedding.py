@@ -777,8 +777,8 @@ def _stages(A, classes, active):
     of earlier colours. Each vertex then sees exactly the neighbour positions it sees colour by
     colour (earlier colours moved, later ones not), so the sweep is the same to the bit, in fewer
     calls: the later sweeps move a few scattered vertices per colour (centipede, 8k-triangle
-    level, 5th sweep: 23, 29, 19, 14, 9, 7, 1 vertices in 7 calls), and a call costs ~0.3 ms of
-    fixed overhead whatever its size."""
+    level, 5th sweep: 23, 29, 19, 14, 9, 7, 1 vertices in 7 calls), and a call costs 0.2-0.3 ms
+    of fixed overhead whatever its size (centipede: 684 calls of _membrane_move -> 559)."""
     stage = np.full(A.shape[0], -1, dtype=np.int64)
     subs = []
     for cls in classes:
