@@ -118,13 +118,18 @@ def _monomials(V):
 _DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
 
 
-def _collapse_cost(Q, M, V, v, u):
+def _vertex_terms(Q, M, idx=slice(None)):
+    """Per vertex (of idx): its own quadric error x' Q x and the area its quadric carries."""
+    Qi = Q[idx]
+    return np.einsum("ij,ij->i", Qi, M[idx]), Qi[:, _DIAG3].sum(axis=1)
+
+
+def _collapse_cost(Q, M, V, v, u, own, area):
     """Per half-edge v -> u: the area-weighted RMS distance of u from the planes v and u stand
     for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before).
-    u's own terms (its error u' Q_u u and area) are per vertex: only v's quadric is gathered per
-    half-edge (half the (r, 10) gathers; 168k spider: 0.38 -> 0.2 s over its 29 levels)."""
-    own = np.einsum("ij,ij->i", Q, M)
-    area = Q[:, _DIAG3].sum(axis=1)
+    u's own terms (its error u' Q_u u and area: `own`, `area`, _vertex_terms) are per vertex:
+    only v's quadric is gathered per half-edge (half the (r, 10) gathers; 168k spider: 0.38 ->
+    0.2 s over its 29 levels)."""
     err = np.einsum("ij,ij->i", _take(Q, v), _take(M, u)) + own[u]
     d = _take(V, v) - _take(V, u)
     return (np.sqrt(np.maximum(err, 0) / np.maximum(area[v] + area[u], 1e-300))
@@ -175,6 +180,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     jitter = rng.random(n)
     Q = None if V is None else _quadrics(V, T, n)
     M = None if V is None else _monomials(V)
+    if Q is not None:     # kept up to date where a collapse changes a quadric (its u's)
+        own, stands = _vertex_terms(Q, M)
     oriented = bool(_edge_counts_ok(T, n).all())    # then so is every level (checked below)
     while alive.sum() > 4:
         A = _adjacency(n, T, oriented)
@@ -191,7 +198,6 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
         collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
         if area_cap and Q is not None:
-            stands = Q[:, _DIAG3].sum(axis=1)
             cap = area_cap * (1 + 0.5 * alive.sum() / n_live) * np.median(stands[alive])
             small = collapsible & (stands <= cap)
             if small.any():      # else every collapsible vertex is large: the level takes them
@@ -206,7 +212,7 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         if V is None:
             prio = np.where(collapsible, deg + jitter, np.inf)
         else:   # degree first (keeps the levels' valences even), then the cheapest collapse
-            cost = _collapse_cost(Q, M, V, v_he, u_he)
+            cost = _collapse_cost(Q, M, V, v_he, u_he, own, stands)
             short = np.full(n, np.inf)     # v_he is sorted (A's row order): runs, not ufunc.at
             if v_he.size:
                 st = _run_starts(v_he)
@@ -238,10 +244,16 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         # target u: the cheapest valid neighbour (without V: the one of lowest degree)
         sel = chosen[v_he]
         vv, uu = v_he[sel], u_he[sel]
-        o = np.lexsort((deg[uu] + jitter[uu] if V is None else cost[sel], vv))
-        vv, uu = vv[o], uu[o]
-        first = np.r_[True, vv[1:] != vv[:-1]]
-        vv, uu = vv[first], uu[first]
+        if vv.size:    # per v (vv is sorted: runs) its first half-edge of least key, as a
+            key = deg[uu] + jitter[uu] if V is None else cost[sel]     # stable sort would pick
+            head = np.empty(vv.size, dtype=bool)
+            head[0] = True
+            np.not_equal(vv[1:], vv[:-1], out=head[1:])
+            st = np.flatnonzero(head)
+            run = np.cumsum(head) - 1
+            hit = np.flatnonzero(key == np.minimum.reduceat(key, st)[run])
+            pick = hit[_run_starts(run[hit])]
+            vv, uu = vv[pick], uu[pick]
         # apply; a collapse that clashes with another (a doubled edge) waits for the next level
         src = np.full(n, -1); src[vv] = np.arange(vv.size)
         tri_src = src[T].max(axis=1)
@@ -268,6 +280,8 @@ def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
         alive[vv[act]] = False
         if Q is not None:      # u now stands for v's triangles too
             np.add.at(Q, uu[act], Q[vv[act]])
+            changed = np.unique(uu[act])
+            own[changed], stands[changed] = _vertex_terms(Q, M, changed)
         T = T2
     return levels, T
 
