@@ -635,7 +635,7 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         WJJ += 2
         WJJ *= C01
         WJJ += 6 * C10 * Jm2 * Jm2
-        WJJ *= np.where(Js < 1, 1 / 3, 1.0)
+        np.multiply(WJJ, 1 / 3, out=WJJ, where=Js < 1)
         # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
         if kappa:
             WJ += kappa * (1.0 - Jm2)
@@ -702,8 +702,11 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
             acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
             if _ls == 0:
                 e[acc], took[acc] = en[acc], tau[acc]
-                r = acc.take(k)
-                s[r], J[r] = sn[r], Jn[r]
+                if acc.all():     # (often: no masked copies)
+                    s, J = sn, Jn
+                else:
+                    r = acc.take(k)
+                    s[r], J[r] = sn[r], Jn[r]
                 todo[acc] = False
             else:
                 av = vi[acc]
