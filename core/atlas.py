@@ -96,6 +96,8 @@ def untwist_theta(T, phi, theta, south, north, B, area, columns=False):
     pos = np.full(n, -1)
     band = ~(south | north)
     nb = int(band.sum())
+    if nb == 0:
+        return theta
     pos[band] = np.arange(nb)
     pos[north & ~south] = nb                       # the north cap's common shift
     live = (pos[T] >= 0).any(axis=1)
