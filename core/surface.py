@@ -491,21 +491,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     tube = chart is not None and (retried or elongated)
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
-    def retry_chart():      # a tube whose first chart folds (not crushes): its diameter's chart
-        if retry is None or retried or set(retry) == {int(chart["path"][0]), int(chart["path"][-1])}:
-            return None
-        try:
-            return _chart(V, T, *retry, cap_layers, material, prog, graph)
-        except DissectionError as e:
-            why.append(str(e))
-            return None
     start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0],
-                          untwist=(B, Ar) if tube else None, retry_chart=retry_chart if tube else None)
+                          untwist=(B, Ar) if tube else None)
     P = start["P"]
-    if start.get("chart") is not None and start["chart"] is not chart:
-        why.append(f"the chart folds {start['retried_after']} triangles on the sphere, also once "
-                   "untwisted and repaired")
-        chart, retried = start["chart"], True
     secs["sphere"] = time.perf_counter() - tic
 
     relax_info = dict(steps=0, stopped="relax=False")
@@ -686,28 +674,17 @@ def _tube_area_weight(P, T, B, Ar, material, kappa):
     return max(kappa, TUBE_AREA_PER_STRETCH * float(np.median(keep["s"])))
 
 
-def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None, retry_chart=None):
+def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
     det > VALID_DET; if a few fold, the chart repaired locally (_repair: the folded patch's Floater
     map, else kernel moves; milliseconds) when that leaves the sphere and an atlas fold-free;
     else (many folds, crushed, or no chart) the fold-free start of core.embedding, once: no
     untangling per pole pair, no subdivided retries. `area`: the weight of the area term
     in its whole-level membrane steps (embedding.embed's kappa). A tube's chart (`untwist` = the
-    rest shapes (B, area)) that folds is untwisted first (atlas.untwist_theta); if that and the
-    repair leave it folded, `retry_chart()` (a tube's chart at its graph diameter's ends, or None)
-    gets the same tries before the fold-free start. out["chart"] is the chart that made the map."""
+    rest shapes (B, area)) that folds is untwisted before the repair (atlas.untwist_theta)."""
     out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
     if chart is not None:
         _chart_start(out, T, chart, untwist)
-        if out["P"] is None and retry_chart is not None:
-            other = retry_chart()
-            if other is not None:
-                again = dict(out, P=None, repaired=0)
-                again.pop("untwisted_folded", None)
-                _chart_start(again, T, other, untwist)
-                if again["P"] is not None:
-                    again["retried_after"] = out["folded"]
-                    out = again
     else:
         s, nn = pairs[0]
         out.update(south=s, north=nn, frame=_frame(V, s, nn, np.array([s, nn])))
@@ -723,7 +700,6 @@ def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None, re
 def _chart_start(out, T, chart, untwist):
     """The chart's sphere with its fold check, untwist (tubes) and local repair, into `out`
     (P stays None if all of them leave folds)."""
-    out["chart"] = chart
     out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
     out.update(phi=chart["phi"], theta=chart["theta"])
     det = quality.chord_orientation(out["paper_P"], T)
