@@ -442,6 +442,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                 material=(1.0, 0.1), relax=True, relax_time=None, relax_area=None, progress=None):
     """Map a closed genus-0 triangle mesh onto a sphere without folds.
 
+    axis, poles: the pole pair (DESIGN Stage 1 step 2); with neither, the principal axis's
+    extremes, except on an elongated tube (_elongated_tube), whose poles are its graph diameter's
+    ends, the extremes along its own axis.
     material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
@@ -455,9 +458,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
-    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), on the paper route 0 up
-    to the budget, then RELAX_AREA for a map still worse than GOOD_AREA_P95 (_relax); 0 turns it
-    off.
+    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), on a tube's chart from
+    the first step and at least TUBE_AREA_PER_STRETCH times its median stretch
+    (_tube_area_weight), on the paper route 0 up to the budget, then RELAX_AREA for a map still
+    worse than GOOD_AREA_P95 (_relax); 0 turns it off.
     """
     t_start = time.perf_counter()
     secs = {}

@@ -513,18 +513,8 @@ def _planar_tube(C, r, k):
     at radius r beyond each end (the last two vertices; each end ring fans to its tip)."""
     tg = np.gradient(C, axis=0)
     tg /= np.linalg.norm(tg, axis=1, keepdims=True)
-    side = np.cross(tg, [0.0, 0.0, 1.0])
-    a = 2 * np.pi * np.arange(k) / k
-    rings = C[:, None] + r * (np.cos(a)[None, :, None] * side[:, None] + np.sin(a)[None, :, None] * [0, 0, 1.0])
-    V = np.vstack([rings.reshape(-1, 3), C[0] - r * tg[0], C[-1] + r * tg[-1]])
-    i, j = np.arange(len(C) - 1)[:, None] * k, np.arange(k)[None, :]
-    a0, a1 = i + j, i + (j + 1) % k
-    T = np.vstack([np.stack([a0, a1, a1 + k], -1).reshape(-1, 3),
-                   np.stack([a0, a1 + k, a0 + k], -1).reshape(-1, 3)])
-    j, last = j[0], (len(C) - 1) * k
-    T = np.vstack([T, np.stack([np.full(k, len(V) - 2), (j + 1) % k, j], 1),
-                   np.stack([np.full(k, len(V) - 1), last + j, last + (j + 1) % k], 1)])
-    return V, T
+    up = np.broadcast_to([0.0, 0.0, 1.0], C.shape)
+    return _swept_tube(C, r, k, frames=(np.cross(tg, up), up))
 
 
 def test_poles_at_one_position_map():
@@ -600,19 +590,23 @@ def test_elongated_tube_is_a_long_tube_not_a_round_shape_or_a_creature():
         assert not elongated(z["vertices"], z["triangles"])
 
 
-def _swept_tube(C, r, k):
-    """A closed tube of k-gon rings round the centre line C, swept with parallel-transport frames
-    (the rings' vertex j stays on one column that does not turn round the tube), a one-vertex tip
-    at r beyond each end; outward-facing."""
+def _swept_tube(C, r, k, frames=None):
+    """A closed tube of k-gon rings round the centre line C, a one-vertex tip at r beyond each end
+    (the last two vertices; each end ring fans to its tip). The rings' vertex j sits at angle
+    2 pi j / k in the ring's frame (n, b): `frames`, else parallel-transport frames (vertex j then
+    stays on one column that does not turn round the tube; then outward-facing)."""
     tg = np.gradient(C, axis=0)
     tg /= np.linalg.norm(tg, axis=1, keepdims=True)
-    n = [np.cross(tg[0], np.eye(3)[np.argmin(np.abs(tg[0]))])]
-    for t in tg[1:]:
-        v = n[-1] - (n[-1] @ t) * t
-        n.append(v / np.linalg.norm(v))
-    n = np.array(n)
-    n[0] /= np.linalg.norm(n[0])
-    b = np.cross(tg, n)
+    own = frames is None
+    if own:
+        n = [np.cross(tg[0], np.eye(3)[np.argmin(np.abs(tg[0]))])]
+        for t in tg[1:]:
+            v = n[-1] - (n[-1] @ t) * t
+            n.append(v / np.linalg.norm(v))
+        n = np.array(n)
+        n[0] /= np.linalg.norm(n[0])
+        frames = (n, np.cross(tg, n))
+    n, b = frames
     a = 2 * np.pi * np.arange(k) / k
     rings = C[:, None] + r * (np.cos(a)[None, :, None] * n[:, None] + np.sin(a)[None, :, None] * b[:, None])
     V = np.vstack([rings.reshape(-1, 3), C[0] - r * tg[0], C[-1] + r * tg[-1]])
@@ -623,8 +617,10 @@ def _swept_tube(C, r, k):
     j, last = j[0], (len(C) - 1) * k
     T = np.vstack([T, np.stack([np.full(k, len(V) - 2), (j + 1) % k, j], 1),
                    np.stack([np.full(k, len(V) - 1), last + j, last + (j + 1) % k], 1)])
-    vol = np.einsum("ij,ij->i", V[T[:, 0]], np.cross(V[T[:, 1]], V[T[:, 2]])).sum()
-    return V, (T if vol > 0 else T[:, ::-1].copy())
+    if own:      # outward-facing
+        vol = np.einsum("ij,ij->i", V[T[:, 0]], np.cross(V[T[:, 1]], V[T[:, 2]])).sum()
+        T = T if vol > 0 else T[:, ::-1].copy()
+    return V, T
 
 
 def test_thin_coil_chart_that_folds_from_its_twist_is_untwisted():
