@@ -714,7 +714,7 @@ def _chart_start(out, T, chart, untwist):
         out["P"] = out["paper_P"]
         return
     base = out["paper_P"]
-    if untwist is not None:
+    if untwist is not None and np.isfinite(chart["phi"]).all() and np.isfinite(chart["theta"]).all():
         # a tube's chart folds where its rings twist (atlas.untwist_theta): untwisted, in the
         # sphere's harmonic way first, then with the mesh's columns made meridians
         best = out["folded"]
