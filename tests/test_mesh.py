@@ -117,15 +117,22 @@ def test_glued_tips_stay_refused_when_a_seam_is_welded_elsewhere():
         check_closed_genus0(V2, T2)
 
 
-@pytest.mark.parametrize("flip", [False, True])
-def test_checks_edge_table_is_that_of_the_oriented_mesh(flip):
+@pytest.mark.parametrize("case", ["shuffled", "inward", "soup"])
+def test_checks_edge_table_is_that_of_the_oriented_mesh(case):
     """map_surface takes the mesh's edge table from the check (with_table): after re-orienting a
-    shuffled winding (and an inward one) it must be the table of the triangles returned."""
+    shuffled winding (and an inward one), and after welding a soup and splitting its touching
+    point again, it must be the table of the triangles returned."""
     V, T = read_mesh(MESHES / "good" / "blobby_shuffled_orientation.off")
-    if flip:
+    if case == "inward":
         T = T[:, ::-1]
+    if case == "soup":
+        W, U, _, _ = kissing_c(2)
+        V, T = W[U.ravel()], np.arange(3 * len(U)).reshape(-1, 3)
+        T[::2] = T[::2, ::-1]                     # and every other triangle wound the wrong way
     Vc, Tc, info, table = check_closed_genus0(V, T, with_table=True)
     assert info["reoriented_triangles"] > 0
+    if case == "soup":
+        assert info["welded_vertices"] > 0 and len(Vc) == len(W)
     for got, ref in zip(table, edge_triangles(Tc)):
         assert np.array_equal(got, ref)
     edges, tri_edge, edge_tris = table
