@@ -519,8 +519,11 @@ def _corner_rows(Tk, B, Ar, centre_ok, colour=None):
     sq = [dot(g, g) for g in G]
     pr = [dot(G[1], G[2]), dot(G[2], G[0]), dot(G[0], G[1])]  # pr[i]: the two corners other than i
     # per corner j: |g|^2, g.g_a, g.g_b, |g_a|^2, |g_b|^2, g_a.g_b with a = j+1, b = j+2
-    tab = np.stack([np.stack([sq[i], pr[(i + 2) % 3], pr[(i + 1) % 3], sq[(i + 1) % 3],
-                              sq[(i + 2) % 3], pr[i]], axis=1) for i in range(3)])   # (3, m, 6)
+    tab = np.empty((3, m, 6))
+    for i in range(3):
+        for col, x in enumerate((sq[i], pr[(i + 2) % 3], pr[(i + 1) % 3], sq[(i + 1) % 3],
+                                 sq[(i + 2) % 3], pr[i])):
+            tab[i, :, col] = x
     # corner j * m + t of triangle t: its c, and a, b the next two corners of t
     nxt = np.concatenate([Tk[:, 1], Tk[:, 2], Tk[:, 0]])
     nxt2 = np.concatenate([Tk[:, 2], Tk[:, 0], Tk[:, 1]])
