@@ -298,8 +298,10 @@ def _wedge_start(P, c, a, b, N, v, u, slot):
     pu = P[u]
     on_u = (a == u[k]) | (b == u[k])
     Nn = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
-    d = np.zeros((v.size, 3))
-    np.add.at(d, k[on_u], Nn[on_u])
+    d = np.empty((v.size, 3))
+    ku, Nu = k[on_u], Nn[on_u]
+    for j in range(3):          # (bincount: the sums of np.add.at, in a fraction of its time)
+        d[:, j] = np.bincount(ku, Nu[:, j], minlength=v.size)
     d -= pu * np.einsum("ij,ij->i", d, pu)[:, None]
     base = np.where(on_u, 0.0, np.einsum("ij,ij->i", _take(pu, k), N))
     rate = np.einsum("ij,ij->i", _take(d, k), N)
@@ -307,7 +309,8 @@ def _wedge_start(P, c, a, b, N, v, u, slot):
         tt = np.where(rate < 0, -base / rate, np.inf)
     tt = np.where(on_u & ~(rate > 0), 0.0, tt)       # a wedge that does not open: no step
     tmax = np.full(v.size, np.inf)
-    np.minimum.at(tmax, k, tt)
+    st = _run_starts(k)         # each vertex's rows are contiguous
+    tmax[k[st]] = np.minimum.reduceat(tt, st)
     tmax = np.minimum(tmax, 1.0 / np.maximum(np.linalg.norm(d, axis=1), 1e-300))
     p = pu + 0.5 * tmax[:, None] * d
     return p / np.linalg.norm(p, axis=1, keepdims=True)
