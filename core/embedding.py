@@ -305,8 +305,7 @@ def _wedge_start(P, c, a, b, N, v, u, slot):
     d -= pu * np.einsum("ij,ij->i", d, pu)[:, None]
     base = np.where(on_u, 0.0, np.einsum("ij,ij->i", _take(pu, k), N))
     rate = np.einsum("ij,ij->i", _take(d, k), N)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tt = np.where(rate < 0, -base / rate, np.inf)
+    tt = np.divide(-base, rate, out=np.full(rate.size, np.inf), where=rate < 0)
     tt = np.where(on_u & ~(rate > 0), 0.0, tt)       # a wedge that does not open: no step
     tmax = np.full(v.size, np.inf)
     st = _run_starts(k)         # each vertex's rows are contiguous
@@ -334,7 +333,8 @@ def _centre(P, c, a, b, w, iters=3):
     """Move each vertex c (an independent set; its ring fixed) toward the weighted analytic centre
     of its ring's kernel, argmax sum_i w_i log det[p, a_i, b_i] (w = rest areas, so the star's chord
     areas follow the surface's). Damped Newton in the tangent plane; det_i is linear along each
-    straight step, so the step is capped exactly before any det reaches 0. Rows sorted by c."""
+    straight step, so the step is capped exactly before any det reaches 0. Each c's rows are
+    contiguous."""
     if c.size == 0:
         return P
     start = _run_starts(c)
@@ -361,8 +361,7 @@ def _centre(P, c, a, b, w, iters=3):
         lam = np.sqrt(np.maximum(-(g1 * x1 + g2 * x2), 0.0))      # Newton decrement
         step = x1[:, None] * q1 + x2[:, None] * q2
         rate = np.einsum("ij,ij->i", _take(step, k), N)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = np.where(rate < 0, -d / rate, np.inf)
+        tt = np.divide(-d, rate, out=np.full(rate.size, np.inf), where=rate < 0)
         tmax = np.minimum.reduceat(tt, start)
         tau = np.minimum(1.0 / (1.0 + lam), 0.5 * tmax)
         p = p + tau[:, None] * step
