@@ -119,9 +119,12 @@ _DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
 
 
 def _vertex_terms(Q, M, idx=slice(None)):
-    """Per vertex (of idx): its own quadric error x' Q x and the area its quadric carries."""
+    """Per vertex (of idx): its own quadric error x' Q x and the area its quadric carries. M's
+    rows taken in M's own (column-major) layout: einsum's summation order follows the operands'
+    layout, and a row-major copy gave other last bits (66k of the 168k spider's vertices), so the
+    updates would not be the numbers a full evaluation gives."""
     Qi = Q[idx]
-    return np.einsum("ij,ij->i", Qi, M[idx]), Qi[:, _DIAG3].sum(axis=1)
+    return np.einsum("ij,ij->i", Qi, np.asfortranarray(M[idx])), Qi[:, _DIAG3].sum(axis=1)
 
 
 def _collapse_cost(Q, M, V, v, u, own, area):
