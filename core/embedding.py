@@ -924,7 +924,16 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     relaxation's area term in the local moves too (before simplify's area cap; to the membrane
     energy, not to an area target) 11.3 (not reached) / 1.48 / 3.06 / 4.91; 99k
     octopus with the large level's steps capped at 30: 9.17 instead of 9.24. A cheaper start is
-    paid back in relaxation steps."""
+    paid back in relaxation steps.
+    The same start bit for bit, for less (a later sweep's vertices regrouped into stages, segment
+    sums by bincount on small calls, one sort of a level's corner rows, the independent set's
+    rounds on the open rows only, per-vertex quadric terms updated where collapses change them):
+    CPU s of embed, best of 3 alternating in one process (loaded machine, +-10% run to run),
+    before -> after: centipede 1.15 -> 0.97, quadruped 0.64 -> 0.53, octopus 1.06 -> 0.87, spider
+    1.77 -> 1.40, hand creature 0.47 -> 0.34, octopus_fine 4.0 -> 3.5, spider_fine 5.0 -> 4.1.
+    Left (centipede): the whole-level steps ~30% (its 2504-triangle level takes all 40 steps, CG
+    at its 30-iteration cap, ~6 ms a step), the local moves ~30%, simplify ~17% (the link
+    condition's A @ A a fifth of it), the insertions ~10%."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
     adjacency = []          # each level's, for its sweeps (built once, by the simplification)
