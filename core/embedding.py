@@ -931,8 +931,8 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     CPU s of embed, best of 3 alternating in one process (loaded machine, +-10% run to run),
     before -> after: centipede 1.15 -> 0.97, quadruped 0.64 -> 0.53, octopus 1.06 -> 0.87, spider
     1.77 -> 1.40, hand creature 0.47 -> 0.34, octopus_fine 4.0 -> 3.5, spider_fine 5.0 -> 4.1.
-    Left (centipede): the whole-level steps ~30% (its 2504-triangle level takes all 40 steps, CG
-    at its 30-iteration cap, ~6 ms a step), the local moves ~30%, simplify ~17% (the link
+    Left (centipede): the whole-level steps a third (its 2504-triangle level takes all 40 steps, CG
+    at its 30-iteration cap, ~6 ms a step), the local moves a third, simplify ~17% (the link
     condition's A @ A a fifth of it), the insertions ~10%."""
     t0 = time.perf_counter()
     T = np.asarray(T, dtype=np.int64)
