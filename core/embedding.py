@@ -592,8 +592,9 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     # order), without the ~0.1 ms of building the matrix (scipy's index checks), 1/6 of a small
     # call's time
     if nv > 800:
-        S = sp.csr_matrix((np.ones(c.size), np.arange(c.size, dtype=np.int32),     # (int32: no
-                           np.append(start, c.size).astype(np.int32)), shape=(nv, c.size))  # copies)
+        ind = np.arange(c.size, dtype=np.int32)       # (int32: scipy copies no indices)
+        S = sp.csr_matrix((np.ones(c.size), ind, np.append(start, c.size).astype(np.int32)),
+                          shape=(nv, c.size))
         seg = lambda x: S @ x
     else:
         def seg(x):
@@ -728,7 +729,8 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
         if mv.all():     # (usually: the same formula without the masks)
             p = (p + took[:, None] * step) / np.sqrt(1.0 + took ** 2 * dd)[:, None]
         else:
-            p[mv] = (p[mv] + took[mv, None] * step[mv]) / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None]
+            p[mv] = ((p[mv] + took[mv, None] * step[mv])
+                     / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None])
     P[verts] = p
     if gain is not None:
         gain[verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
@@ -782,7 +784,8 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
                 cnt = count[sub]
                 off = np.cumsum(cnt) - cnt
                 idx = np.arange(cnt.sum()) + np.repeat(first[sub] - off, cnt)
-                P = _membrane_move(P, tuple(_take(x, idx) for x in rows), material, iters, gain, kappa)
+                r = tuple(_take(x, idx) for x in rows)
+                P = _membrane_move(P, r, material, iters, gain, kappa)
         if tol is None or sweep == sweeps - 1:
             continue
         moved = gain > tol
