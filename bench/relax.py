@@ -77,7 +77,9 @@ if seed is not None:        # the start moved by rounding-sized noise (1e-12 rel
 from core import quality, surface
 for gate, bound in (("good_enough", "GOOD_AREA_P95"), ("converged_if", "FAIR_AREA_P95")):
     if kw.get(gate):
-        kw[gate] = lambda X, b=getattr(surface, bound, None): quality.area_p95(X, T, A) <= b
+        # GOOD_AREA_P95 (a margin below the target) was dropped: its gate is the target now
+        kw[gate] = lambda X, b=getattr(surface, bound, getattr(surface, "FAIR_AREA_P95", None)): (
+            quality.area_p95(X, T, A) <= b)
     elif gate in kw and bound not in vars(surface):
         kw.pop(gate)         # a revision before the gate
 hist = []

@@ -400,27 +400,23 @@ HIER_WINDOW = 3
 # the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
 # the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine
 # 0.54 s, spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
-# ratio|) is at most GOOD_AREA_P95, or before a step that would end past it; a map still worse
-# than that keeps relaxing (past RULE_LATE times the rule the gate is FAIR_AREA_P95; on the paper
-# route with the area term, _relax) to the hard budget (newton_sphere: 30 factorisations + 3 s of
-# relaxation alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
+# ratio|) meets issue 8's target, FAIR_AREA_P95, or before a step that would end past it; a map
+# still worse than that keeps relaxing (on the paper route with the area term, _relax) to the
+# hard budget (newton_sphere: 30 factorisations + 3 s of relaxation alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
 # build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
 # (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
-# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s; the coil at the rule is at p95 1.84
-# and keeps going (then 43 steps, 1.37; it now stops past RULE_LATE, below)
+# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s.
 # RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
 # bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
 RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
-# GOOD_AREA_P95: issue 8's target is 1.5; 1.25 keeps a margin. Measured on the spider (42k, loaded
-# machine): at 1.0 three steps past the budget (2.62 s, p95 0.98, 40.5 deg), at 1.25 its start is
-# the map (2.43 s, 1.15, 41.2 deg; allowed 2.71 s)
-GOOD_AREA_P95 = 1.25
-# a relaxation stops as converged only with area p95 at most this (issue 8's target): the coil's
-# energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90 (membrane.newton_sphere)
+# Issue 8's area target: a relaxation stops as converged only with area p95 at most this (the
+# coil's energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90), and past the budget
+# at the first step that meets it. Before, the gate past the budget was 1.25 (a margin), and the
+# target itself only past 1.5x the rule: the centipede (30k, its start 1.6 s of the rule's 1.8)
+# hands off at p95 1.55, one step (0.22 s) takes it to 1.50 and six more (0.5 s) to 1.25, past
+# the rule; the spider at a gate of 1.0 took three steps past the budget (2.62 s, p95 0.98, 40.5
+# deg), at 1.25 its start was the map (2.43 s, 1.15, 41.2 deg; allowed 2.71 s)
 FAIR_AREA_P95 = 1.5
-# past RULE_LATE times the rule the gate is the target itself, FAIR_AREA_P95: the coil (the rule
-# 1.5 s) relaxed 61 steps to 4.7 s for p95 1.30, and reaches 1.5 at about step 28
-RULE_LATE = 1.5
 # the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
 # first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
 # and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
@@ -452,8 +448,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     stops decreasing with the area distortion p95 at most FAIR_AREA_P95 (issue 8's target: a
     plateau with the map still worse goes on). None: the budget follows the time rule of issue 8
     (RULE_FLOORS floors + RULE_SLACK s): past it the relaxation stops at the first step whose area
-    p95 is at most GOOD_AREA_P95 (FAIR_AREA_P95 past RULE_LATE times the rule, or when the start
-    has left less than FIRST_STEP_FLOORS floors; a start that good is then the map), and a map still worse relaxes
+    p95 is at most FAIR_AREA_P95, a start that good is the map when less than FIRST_STEP_FLOORS
+    floors are left, and a map still worse relaxes
     on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
@@ -461,7 +457,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), on a tube's chart from
     the first step and at least TUBE_AREA_PER_STRETCH times its median stretch
     (_tube_area_weight), on the paper route 0 up to the budget, then RELAX_AREA for a map still
-    worse than GOOD_AREA_P95 (_relax); 0 turns it off.
+    worse than FAIR_AREA_P95 (_relax); 0 turns it off.
     """
     t_start = time.perf_counter()
     secs = {}
@@ -579,10 +575,9 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
     # issue 8's area target: a plateau of the energy with the map still worse is no convergence,
     # unless the start met it (the start is then kept)
     fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
-    p95_start = quality.area_p95(P, T, Ar)
-    start_fair = p95_start <= FAIR_AREA_P95
+    start_fair = fair(P)
     P_start = P
-    soft, good, floor, soft_min, late_start = None, None, [None], 0.0, [False]
+    soft, good, floor, soft_min = None, None, [None], 0.0
     if relax_time is None:     # an explicit relax_time is the user's: no early stop
         spent = time.perf_counter() - t_start
 
@@ -594,23 +589,14 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
         # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
         soft_min = RULE_SHARE * RULE_SLACK - spent
 
-        def good(X):           # late: past RULE_LATE times the rule (known once its floor is),
-            # or the start has left no budget for a step (late_start)
-            late = late_start[0] or floor[0] is not None and (
-                time.perf_counter() - t_start > RULE_LATE * (RULE_FLOORS * floor[0] + RULE_SLACK))
-            p = quality.area_p95(X, T, Ar)
-            # from a start within the target, a relaxation that has made the area worse stops
-            # at the budget (the start is kept below if the map is now past the target); a paper
-            # map hands back to the area term instead
-            return p <= (FAIR_AREA_P95 if late else GOOD_AREA_P95) or (
-                start_fair and not paper_only and p > p95_start)
-    # even the relaxation's set-up and first step would end past the budget: the start has used
-    # it, and only issue 8's area target is left for the relaxation to meet (FAIR_AREA_P95, not
-    # GOOD_AREA_P95's margin). Centipede (30k, start 1.6 s of the rule's 1.8): its start at area
-    # p95 1.55 reaches 1.49 in one step (0.22 s) and 1.25 in six (0.69 s)
-    late_start[0] = soft is not None and soft_min < 0 and soft() < FIRST_STEP_FLOORS * floor[0]
-    if late_start[0] and good(P):
-        # the start is good enough: it is the map
+        def good(X):
+            # from a start within the target, a relaxation stops at the budget whatever it has
+            # made of the area (the start is kept below if the map is now past the target); a
+            # paper map hands back to the area term instead
+            return start_fair and not paper_only or fair(X)
+    if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
+        # the start meets the target and even the relaxation's set-up and first step would end
+        # past the budget: the start is the map
         info = dict(steps=0, stopped="soft budget", soft_budget=soft(), seconds=time.perf_counter() - tic)
     else:
         run = lambda X, k, **kw: membrane.newton_sphere(

@@ -116,25 +116,23 @@ def test_map_surface_soft_budget_only_by_default():
 
 
 def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
-    """With the rule's budget used up (a rule of 0 floors + 0 s), a start that is good enough is
-    the map: no relaxation step, and still fold-free with coverage 1; one that is not within the
-    area target is relaxed until it is (the target, not GOOD_AREA_P95's margin)."""
+    """With the rule's budget used up (a rule of 0 floors + 0 s), a start within the area target
+    is the map: no relaxation step, and still fold-free with coverage 1; one that is not within
+    it is relaxed until it is, and no further."""
     from core import map_surface, surface
     from test_embedding import _creature
     from test_surface import assert_valid_map
     V, T = _creature("quadruped_small")
     monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
     monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
-    monkeypatch.setattr(surface, "GOOD_AREA_P95", 50.0)
+    monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
     m = map_surface(V, T)
     rel = m.report["relax"]
     assert m.report["path"] == "hierarchical"
     assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["rule_floor"] > 0
     assert_valid_map(m, V)
     p0 = map_surface(V, T, relax=False).report["area_distortion_p95"]
-    monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 0.8 * p0)
-    monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
     m = map_surface(V, T)
     rel = m.report["relax"]
     assert rel["steps"] > 0 and rel["stopped"] == "soft budget"
@@ -223,21 +221,18 @@ def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
     assert_valid_map(m, V)
 
 
-def test_late_map_stops_at_the_area_target(monkeypatch):
-    """Past RULE_LATE times the rule (here a rule of 0 s) the relaxation's gate is issue 8's target
-    (FAIR_AREA_P95) instead of the stricter GOOD_AREA_P95 (here never met)."""
+def test_relaxation_past_the_budget_stops_at_the_area_target(monkeypatch):
+    """A relaxation that runs past the rule's budget (here a rule of 0 s, and the start made to
+    look as if it had left time for a step) stops at its first step within the area target; with
+    the user's relax_time it goes on to convergence."""
     from core import map_surface, surface
     from test_embedding import _creature
     V, T = _creature("quadruped_small")
     monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
     monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
-    monkeypatch.setattr(surface, "GOOD_AREA_P95", 0.0)
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
-    # the start never counts as having used the budget (late_start), so that only RULE_LATE
-    # turns the gate into the target
     monkeypatch.setattr(surface, "FIRST_STEP_FLOORS", -np.inf)
     rel = map_surface(V, T).report["relax"]
     assert rel["steps"] == 1 and rel["stopped"] == "soft budget", rel
-    monkeypatch.setattr(surface, "RULE_LATE", float("inf"))   # never late (inf x a 0 s rule is nan)
-    rel = map_surface(V, T).report["relax"]
+    rel = map_surface(V, T, relax_time=60.0).report["relax"]
     assert rel["steps"] > 1 and rel["stopped"] != "soft budget", rel
