@@ -51,8 +51,11 @@ STAGES = ["check", "dissection+shell", "sphere", "relax", "atlas+report", "total
 QUICK_MAX = 15000          # --quick keeps rows with at most this many triangles
 ROW_TIMEOUT = 900          # seconds per row subprocess
 # a row whose first map takes less than REPEAT_BELOW seconds is timed as the median of REPEATS
-# runs, ours and FLASH alike: at 10-100 ms one run's wall time varies 2x from run to run here
-REPEAT_BELOW, REPEATS = 1.0, 5
+# runs, ours and FLASH alike: at 10-100 ms one run's wall time varies 2x from run to run here,
+# and the machine's speed drifts by 30-70% over seconds (the centipede's start, the same work
+# each time: 0.98-1.73 s CPU in one process). Its floor is timed (best of 3) after each of our
+# runs and the row's floor is their median, so that both sides sample the same stretch of time
+REPEAT_BELOW, REPEATS = 3.0, 5
 
 # targets (issue 2 section 5, issue 8 section 2)
 T_SECONDS_PER_100K = 10.0
@@ -175,12 +178,14 @@ def run_row(kind, arg):
     T = np.asarray(T, dtype=np.int64)
     res = {"triangles": int(T.shape[0]), "vertices": int(V.shape[0])}
     flash = []          # FLASH runs interleaved with ours on the short rows: (seconds, P) or an error
+    floors = []         # the floor after each of our runs (REPEAT_BELOW)
     try:
         runs = []       # (total, wall, SurfaceMap): more than one on the short rows (REPEAT_BELOW)
         while True:
             t0 = time.perf_counter()
             sm = core.map_surface(V, T)
             runs.append((float(sm.report["seconds"]["total"]), time.perf_counter() - t0, sm))
+            floors.append(laplacian_floor(np.asarray(sm.triangles), len(sm.vertices), repeats=3))
             if runs[0][0] >= REPEAT_BELOW:
                 break
             # alternate with FLASH: the machine's speed drifts by ~30% over tens of seconds here
@@ -215,7 +220,8 @@ def run_row(kind, arg):
         A = 0.5 * np.linalg.norm(np.cross(Vc[Tc[:, 1]] - Vc[Tc[:, 0]], Vc[Tc[:, 2]] - Vc[Tc[:, 0]]), axis=1)
         radius = float(np.sqrt(A.sum() / (4 * np.pi)))
 
-    res["floor"] = laplacian_floor(np.asarray(Tc), len(Vc), repeats=3)   # best of 3
+    res["floor"] = (float(np.median(floors)) if floors   # each best of 3
+                    else laplacian_floor(np.asarray(Tc), len(Vc), repeats=3))
 
     # FLASH (lapy)
     catcher = _LogCatcher()
@@ -369,7 +375,8 @@ def footnote(quick):
         f"lapy {lapy.__version__}; {now}{' (--quick)' if quick else ''}. Other processes share "
         "the machine, so timings are noisy. Each row ran in a fresh subprocess; a row whose first map "
         f"took under {REPEAT_BELOW:g} s shows the median of {REPEATS} runs, ours and FLASH alike, "
-        "alternating in the same process (all but our first run warm).",
+        "alternating in the same process (all but our first run warm), and the median of the floors "
+        "timed (best of 3) after each of our runs.",
         "",
         "Columns: stage times are `report['seconds']` of `core.map_surface(V, T)` (defaults, "
         "relax=True); *paper* = `report['paper_map']` (the paper's pipeline before relaxation), "

@@ -406,9 +406,11 @@ HIER_WINDOW = 3
 # build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
 # (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
 # 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s.
-# RULE_SHARE: aim at 90% of the rule, as the floor is timed once and run-to-run timings on the
-# bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it)
-RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.9
+# RULE_SHARE: aim at 80% of the rule, as the floor is timed once and run-to-run timings on the
+# bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it; at
+# 90%, a quiet bench run timed the octopus's floor at 0.034 s and its map at 2.26 s against 2.02
+# allowed, 6 relaxation steps to its soft budget: the same floor timed 0.052 s in another process)
+RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.8
 # Issue 8's area target: a relaxation stops as converged only with area p95 at most this (the
 # coil's energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90), and past the budget
 # at the first step that meets it. Before, the gate past the budget was 1.25 (a margin), and the
