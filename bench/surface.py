@@ -399,7 +399,8 @@ def footnote(quick):
         f"mean |Δangle| <= {T_ANGLE_MEAN:.0f}°. Only the returned map is judged: *paper* shows the "
         "paper's chart (it may fold; then *route* says what made the map: paper+repair = the "
         "chart with its few folds repaired locally (vertices moved into their 1-ring kernels, or an "
-        "inverted patch untangled by a Floater map in its gnomonic chart), hierarchical "
+        "inverted patch untangled by a Floater map in its gnomonic chart), paper+untwist = a tube's "
+        "chart whose twisted rings fold, untwisted (atlas.untwist_theta) and relaxed, hierarchical "
         "= the fold-free start of core.embedding). *relax steps (stop)*: steps of the relaxation on the sphere and why it "
         "stopped (converged: energy decrease per step below its tolerance; time budget).",
     ]

@@ -411,6 +411,10 @@ HIER_WINDOW = 3
 # 90%, a quiet bench run timed the octopus's floor at 0.034 s and its map at 2.26 s against 2.02
 # allowed, 6 relaxation steps to its soft budget: the same floor timed 0.052 s in another process)
 RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.8
+# issue 8's other time target, 10 s per 100k triangles (10 s at least): the rule allows more
+# where a mesh's floor is slow, and the demo's fine C-tube (98k triangles, floor 0.36 s, rule
+# 11.7 s) relaxed 16 steps to 11.2 s
+RULE_PER_100K = 10.0
 # Issue 8's area target: a relaxation stops as converged only with area p95 at most this (the
 # coil's energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90), and past the budget
 # at the first step that meets it. Before, the gate past the budget was 1.25 (a margin), and the
@@ -423,7 +427,10 @@ FAIR_AREA_P95 = 1.5
 # first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
 # and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
 # 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71; at 8,
-# spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5)
+# spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5; at 8
+# with RULE_SHARE 0.8, octopus_fine took 3 steps and ended at 5.89 s of 5.83). Its cost: meshes
+# whose floor is slow skip the relaxation sooner (bunny 75k, floor 0.22 s: its chart is the map,
+# area p95 0.72, mean angle 21.6 deg instead of 19.0; the demo's fine C-tube 46.5 instead of 37.3)
 FIRST_STEP_FLOORS = 12.0
 # a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
 TUBE_AREA_PER_STRETCH = 0.5
@@ -586,9 +593,10 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
         def soft():            # timed only if a step could reach the budget
             if floor[0] is None:
                 floor[0] = time_floor()
-            return ((RULE_SHARE * RULE_FLOORS - ATLAS_FLOORS) * floor[0]
-                    + RULE_SHARE * RULE_SLACK - spent)
-        # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS)
+            rule = min(RULE_FLOORS * floor[0] + RULE_SLACK, RULE_PER_100K * max(1.0, len(T) / 1e5))
+            return RULE_SHARE * rule - ATLAS_FLOORS * floor[0] - spent
+        # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS; and
+        # where the 100k target binds, its floor is far below RULE_PER_100K / ATLAS_FLOORS)
         soft_min = RULE_SHARE * RULE_SLACK - spent
 
         def good(X):
