@@ -429,9 +429,11 @@ FAIR_AREA_P95 = 1.5
 # 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71; at 8,
 # spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5; at 8
 # with RULE_SHARE 0.8, octopus_fine took 3 steps and ended at 5.89 s of 5.83). Its cost: meshes
-# whose floor is slow skip the relaxation sooner (bunny 75k, floor 0.22 s: its chart is the map,
-# area p95 0.72, mean angle 21.6 deg instead of 19.0; the demo's fine C-tube 46.5 instead of 37.3)
-FIRST_STEP_FLOORS = 12.0
+# On the paper route a step costs ~1-1.5 floors, set-up included (bunny 11 steps in 3.0 s, floor
+# 0.22 s; maze fine 4 in 1.85 s, floor 0.36 s; the demo's fine C-tube 16 in 7.6 s, floor 0.36 s):
+# there FIRST_STEP_FLOORS_PAPER. At 12 there, the 100k rows under RULE_PER_100K and the bunny
+# skipped their relaxation (maze fine mean angle 10.7 -> 12.0 deg, the bunny 19.0 -> 21.6)
+FIRST_STEP_FLOORS, FIRST_STEP_FLOORS_PAPER = 12.0, 4.0
 # a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
 TUBE_AREA_PER_STRETCH = 0.5
 # atlas.untwist_theta's modes, in the order tried (columns=False, then True). The harmonic one
@@ -456,10 +458,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
     stops decreasing with the area distortion p95 at most FAIR_AREA_P95 (issue 8's target: a
     plateau with the map still worse goes on). None: the budget follows the time rule of issue 8
-    (RULE_FLOORS floors + RULE_SLACK s): past it the relaxation stops at the first step whose area
-    p95 is at most FAIR_AREA_P95, a start that good is the map when less than FIRST_STEP_FLOORS
-    floors are left, and a map still worse relaxes
-    on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
+    (RULE_FLOORS floors + RULE_SLACK s, or RULE_PER_100K s per 100k triangles if less): past it
+    the relaxation stops at the first step whose area p95 is at most FAIR_AREA_P95, a start that
+    good is the map when less than FIRST_STEP_FLOORS floors are left (FIRST_STEP_FLOORS_PAPER on
+    the paper route), and a map still worse relaxes on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
@@ -604,7 +606,8 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start,
             # made of the area (the start is kept below if the map is now past the target); a
             # paper map hands back to the area term instead
             return start_fair and not paper_only or fair(X)
-    if soft is not None and soft_min < 0 and good(P) and soft() < FIRST_STEP_FLOORS * floor[0]:
+    first = FIRST_STEP_FLOORS if route == "hierarchical" else FIRST_STEP_FLOORS_PAPER
+    if soft is not None and soft_min < 0 and good(P) and soft() < first * floor[0]:
         # the start meets the target and even the relaxation's set-up and first step would end
         # past the budget: the start is the map
         info = dict(steps=0, stopped="soft budget", soft_budget=soft(), seconds=time.perf_counter() - tic)
