@@ -396,8 +396,9 @@ RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
 HIER_WINDOW = 3
 # The default relaxation budget follows issue 8's time rule, total <= RULE_FLOORS floors + RULE_SLACK
 # seconds, a floor being one splu + solve of the mesh's graph Laplacian (linalg.laplacian_floor,
-# timed here once, and only when a relaxation step could reach the budget: ~1/30 of it; 2-5% of
-# the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
+# timed here once (best of two: one timing ran 10-50% high in a slow moment, and the map then
+# overran the rule by 9%, a 41k dissolved dome), and only when a relaxation step could reach the
+# budget: ~1/15 of it; 2-5% of the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
 # the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine
 # 0.54 s, spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
 # ratio|) meets issue 8's target, FAIR_AREA_P95, or before a step that would end past it; a map
@@ -517,8 +518,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         area = relax_area if relax_area is not None else (
             kappa if start["route"] == "hierarchical" or tube else None)
         P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
-                               t_start, lambda: laplacian_floor(T, len(V), edges=graph[1]), prog,
-                               table)
+                               t_start, lambda: laplacian_floor(T, len(V), repeats=2, edges=graph[1]),
+                               prog, table)
         secs["relax"] = time.perf_counter() - tic
 
 
