@@ -407,7 +407,7 @@ HIER_WINDOW = 3
 # build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
 # (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
 # 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s.
-# RULE_SHARE: aim at 80% of the rule, as the floor is timed once and run-to-run timings on the
+# RULE_SHARE: aim at 80% of the rule, as the floor is timed at one moment and run-to-run timings on the
 # bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it; at
 # 90%, a quiet bench run timed the octopus's floor at 0.034 s and its map at 2.26 s against 2.02
 # allowed, 6 relaxation steps to its soft budget: the same floor timed 0.052 s in another process)
