@@ -280,24 +280,25 @@ def _diameter(A, start):
     return int(np.argmax(dis.bfs_distance(A, far))), far
 
 
-def _elongated_tube(A, pair, area):
-    """A tube (one branch tip seen from the diameter's end pair[1]: dissection.branch_tips) whose
+def _elongated_tube(A, pair, area, tips=None):
+    """A tube (one branch tip seen from the diameter's end pair[1]: dissection.branch_tips, or
+    `tips` if already counted) whose
     geodesic length D between the diameter's ends is long for its area, D^2 / area > ELONGATED:
     cigars and coils 6-65, round shapes (ico-spheres, the paper domains, a noisy sphere) 0.5-1.0.
     The diameter is one of hops, which follows the geometry on an evenly sampled mesh (not on a
     stretched ico-sphere: such a mesh keeps the membrane alone, and the hand-back of _relax)."""
-    if dis.branch_tips(A, pair[1]) != 1:
+    if (dis.branch_tips(A, pair[1]) if tips is None else tips) != 1:
         return False
     D = float(dijkstra(A, indices=pair[1])[pair[0]])
     return D * D > ELONGATED * area
 
 
-def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None):
+def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None, tube=False):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
     milliseconds and moves on to the next pair. A crushed chart stops: another pair crushes the
     same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles, or one of
-    a tube (a single branch tip seen from the diameter's end: dissection.branch_tips), gets one
-    more try, at `retry` (the ends of a graph diameter). Returns (chart or None, reasons, crushed
+    a tube (`tube`: a single branch tip seen from the diameter's end, dissection.branch_tips),
+    gets one more try, at `retry` (the ends of a graph diameter). Returns (chart or None, reasons, crushed
     triangle count, whether the chart is the retry's)."""
     why = []
     tic = time.perf_counter()
@@ -310,7 +311,7 @@ def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=Non
             why.append(str(e))
             crushed = e.count
             if retry is not None and {s, nn} != set(retry) and (
-                    e.count < CRUSH_RETRY * len(T) or dis.branch_tips(graph[0], retry[1]) == 1):
+                    e.count < CRUSH_RETRY * len(T) or tube):
                 try:
                     chart = _chart(V, T, *retry, cap_layers, material, prog, graph)
                     retried = True
@@ -488,7 +489,9 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
 
     retry = pairs[-1] if axis is None and poles is None else None
     area_total = float(graph[3].sum())
-    elongated = _elongated_tube(graph[0], retry or _diameter(graph[0], pairs[0][0]), area_total)
+    diam = retry or _diameter(graph[0], pairs[0][0])
+    tips = dis.branch_tips(graph[0], diam[1])      # 1: a tube, seen from the diameter's end
+    elongated = _elongated_tube(graph[0], diam, area_total, tips)
     if elongated and retry is not None:
         # an elongated tube's poles: its graph diameter's ends (the extremes along its own axis)
         # first. The principal axis's extremes sit on a coil's end rings, off its tips, and their
@@ -496,7 +499,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         # 1.02), the fat 3-turn coil 2.0 s (p95 1.43, repaired) against 0.7 s (0.18, fold-free)
         pairs = [retry] + [p for p in pairs if set(p) != set(retry)]
     chart, why, crushed, retried = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph,
-                                                retry)
+                                                retry, tube=tips == 1)
     tic = time.perf_counter()
     B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
     # a tube's chart: from the crush retry, or of an elongated tube
