@@ -21,13 +21,12 @@ import scipy.sparse.linalg as spla
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .linalg import spd_solver
-from .linalg import row_norm
+from .linalg import row_norm, spd_solver
 from .quality import chord_orientation, solid_angles, unit_solid_angles
 
 TWO_PI = 2 * np.pi
-SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097
-COLUMN_TIE = 1e-2     # rad of latitude; samples of the seam's longitude curve
+SHEAR_SIGMA, SHEAR_GRID = 0.1, 4097     # rad of latitude; samples of the seam's longitude curve
+COLUMN_TIE = 1e-2     # untwist_theta(columns=True): the harmonic energy's share that ties the rest
 
 
 def ring_theta(V, loop, start, reverse):
