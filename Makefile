@@ -29,6 +29,7 @@ bench: venv
 	$(VPY) bench/domain.py
 	$(VPY) bench/overlay.py
 	$(VPY) bench/atlas.py
+	$(VPY) bench/results.py
 
 extension: venv
 	$(VPY) addon/build_extension.py

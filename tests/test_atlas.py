@@ -1,6 +1,6 @@
 """The hierarchical route's lat-long atlas (core.atlas.sphere_atlas) on a sphere map whose pole
 sits on a crushed limb tip: the seam must not wind round the pole, and no UV triangle may be
-stretched across the atlas (README method step 8)."""
+stretched across the atlas (docs/method.md, step 8)."""
 from pathlib import Path
 
 import numpy as np
