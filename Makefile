@@ -4,7 +4,7 @@ VENV    := .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed-$(shell cat requirements.txt | md5sum | cut -c1-8)
 
-.PHONY: venv test demo bench extension clean
+.PHONY: venv test test-blender42 demo bench extension clean
 
 venv: $(STAMP)
 
@@ -18,6 +18,22 @@ $(STAMP): requirements.txt
 
 test: venv
 	$(VPY) -m pytest -q tests
+
+# The add-on tests on Blender 4.2 LTS (the manifest's minimum), in a venv of their own.
+VENV42  := .venv42
+VPY42   := $(VENV42)/bin/python
+STAMP42 := $(VENV42)/.installed-$(shell cat requirements.txt | md5sum | cut -c1-8)
+
+$(STAMP42): requirements.txt
+	test -x $(VPY42) || $(PY) -m venv $(VENV42)
+	$(VPY42) -m pip install -q --upgrade pip
+	grep -v '^bpy' requirements.txt > $(VENV42)/requirements42.txt
+	$(VPY42) -m pip install -q bpy==4.2.23 -r $(VENV42)/requirements42.txt
+	rm -f $(VENV42)/.installed-*
+	touch $(STAMP42)
+
+test-blender42: $(STAMP42)
+	$(VPY42) -m pytest -q tests/test_addon*.py
 
 demo: venv
 	$(VPY) -m pip install -q -r bench/requirements.txt
@@ -35,4 +51,4 @@ extension: venv
 	$(VPY) addon/build_extension.py
 
 clean:
-	rm -rf $(VENV) dist demo_scenes/out
+	rm -rf $(VENV) $(VENV42) dist demo_scenes/out

@@ -227,6 +227,46 @@ def path_edge_mask(arrays, sm):
     return np.isin(ew[:, 0] * n + ew[:, 1], pe[:, 0] * n + pe[:, 1])
 
 
+def _next_loops(me):
+    """The next loop around its polygon, for every loop."""
+    P = len(me.polygons)
+    start = np.empty(P, dtype=np.int64)
+    total = np.empty(P, dtype=np.int64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", total)
+    k = np.arange(int(total.sum())) - np.repeat(np.cumsum(total) - total, total)
+    loops = np.repeat(start, total) + k
+    nxt = np.empty(len(me.loops), dtype=np.int64)
+    nxt[loops] = np.repeat(start, total) + (k + 1) % np.repeat(total, total)
+    return nxt
+
+
+def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6):
+    """Edge mask of the atlas' breaks: edges whose faces disagree in `loop_uv` at an end that is
+    not a pole (the path, and on quads and n-gons the polygon borders where the atlas jumps). At
+    a pole the longitude is undefined and every face keeps its own, so a pole end never counts."""
+    vm = vertex_map(sm, arrays)
+    nxt = _next_loops(me)
+    uv = np.asarray(loop_uv, dtype=np.float32)
+    a, b = vm[arrays.loop_vertices], vm[arrays.loop_vertices[nxt]]
+    lo_first = a < b
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    uv_lo = np.where(lo_first[:, None], uv, uv[nxt])
+    uv_hi = np.where(lo_first[:, None], uv[nxt], uv)
+    n = int(vm.max()) + 1
+    keys, first, inv = np.unique(lo * n + hi, return_index=True, return_inverse=True)
+    pole = np.zeros(n, dtype=bool)
+    pole[[int(sm.south), int(sm.north)]] = True
+    dev = np.maximum(np.where(pole[lo], 0.0, np.abs(uv_lo - uv_lo[first[inv]]).max(axis=1)),
+                     np.where(pole[hi], 0.0, np.abs(uv_hi - uv_hi[first[inv]]).max(axis=1)))
+    brk = np.zeros(len(keys))
+    np.maximum.at(brk, inv, dev)
+    ew = np.sort(vm[arrays.edges], axis=1)
+    ek = ew[:, 0] * n + ew[:, 1]
+    pos = np.minimum(np.searchsorted(keys, ek), len(keys) - 1)
+    return (keys[pos] == ek) & (brk[pos] > tol)
+
+
 def ensure_basis(obj):
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
@@ -242,6 +282,7 @@ def write_shape_key(obj, name, co):
     kb = obj.data.shape_keys.key_blocks.get(name)
     if kb is None:
         kb = obj.shape_key_add(name=name, from_mix=False)
+        kb.value = 0.0        # Blender 5 starts a new key at 1; 4.2 at 0: the mesh keeps its look
     kb.relative_key = basis
     kb.data.foreach_set("co", co.ravel())
     obj.data.update()
@@ -262,7 +303,7 @@ def write_map_outputs(obj, arrays, result):
     if not np.isfinite(loop_uv).all():
         raise MapError("core returned invalid atlas coordinates")
     labels = polygon_labels(arrays, sm)
-    seams = path_edge_mask(arrays, sm)
+    seams = atlas_break_edges(me, arrays, sm, loop_uv)
     if me.uv_layers.get(UV_NAME) is None and len(me.uv_layers) >= 8:
         raise MapError("the mesh already has 8 UV maps (Blender's limit); remove one for 'DM Atlas'")
     if len(me.vertices) != len(arrays.vertices):
@@ -385,6 +426,11 @@ def _key_value(key, kb, frames_values):
 
 def atlas_segments(obj):
     """Triangle edges of the 'DM Atlas' layout as (k,2,2) uv segments and their part (k,)."""
+    with _ObjectMode(obj):            # in Edit Mode the mesh's UV layers read as empty
+        return _atlas_segments(obj)
+
+
+def _atlas_segments(obj):
     me = obj.data
     uvl = me.uv_layers.get(UV_NAME)
     if uvl is None:
