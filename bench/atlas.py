@@ -1,4 +1,4 @@
-"""The hierarchical route's UV atlas (core.atlas.sphere_atlas, README method step 8, issue 8) on
+"""The hierarchical route's UV atlas (core.atlas.sphere_atlas, docs/method.md step 8) on
 the creature rows: its time and quality on each creature's own fold-free sphere map.
 
     .venv/bin/python bench/atlas.py [--skip-fine]
@@ -9,7 +9,7 @@ sphere map. Columns: UV flips; the widest UV triangle (u-extent, a fraction of t
 much wider a UV triangle is than the wrapped longitude span of its own corners (what the seam and
 the Floater repair add to lat-long); triangles wider than a quarter of the atlas; the share of
 triangles the repair left within 1e-3 of lat-long; the largest longitude step between consecutive
-seam vertices.
+seam vertices. The table is saved with bench/results.py (bench/out/atlas.json).
 """
 import glob
 import os
@@ -23,6 +23,10 @@ sys.path.insert(0, ROOT)
 
 import core  # noqa: E402
 from core import atlas, dissection  # noqa: E402
+from results import write  # noqa: E402
+
+COLUMNS = ["creature", "triangles", "route", "atlas s", "UV flips", "widest", "lat-long widest",
+           "excess", "> 1/4", "lat-long share", "seam step rad"]
 
 
 def quality(P, T, south, north, frame, edges):
@@ -53,9 +57,9 @@ def main():
         files = [f for f in files if "_fine" not in f]
     if not files:
         sys.exit("no creatures: run bench/creatures.py (and bench/creatures.py --tests)")
-    print("| creature | triangles | route | atlas s | UV flips | widest | lat-long widest | "
-          "excess | > 1/4 | lat-long share | seam step rad |")
+    print("| " + " | ".join(COLUMNS) + " |")
     print("|---|--:|:--|--:|--:|--:|--:|--:|--:|--:|--:|")
+    cells = []
     for f in files:
         with np.load(f) as z:
             V, T = np.asarray(z["vertices"], float), np.asarray(z["triangles"], np.int64)
@@ -63,14 +67,19 @@ def main():
         m = core.map_surface(V, T)
         route = m.report["path"]
         if route != "hierarchical":     # the paper route's atlas is the paper's chart, not this one
-            print(f"| {name} | {len(T)} | {route} | - | {m.report['uv_flipped']} | - | - | - | - | - | - |", flush=True)
+            cells.append([name, len(T), route, "-", m.report["uv_flipped"]] + ["-"] * 6)
+            print("| " + " | ".join(map(str, cells[-1])) + " |", flush=True)
             continue
         P = (m.sphere - m.center) / m.radius
         Tm = np.asarray(m.triangles, np.int64)
         q = quality(P, Tm, m.south, m.north, m.frame, dissection.adjacency(len(P), Tm, P)[1])
-        print(f"| {name} | {len(Tm)} | {route} | {q['seconds']:.3f} | {q['flips']} | {q['width']:.3f} | "
-              f"{q['lat_long_width']:.3f} | {q['excess']:+.3f} | {q['wide']} | {q['share']:.3f} | "
-              f"{q['step']:.2f} |", flush=True)
+        cells.append([name, len(Tm), route, f"{q['seconds']:.3f}", q["flips"], f"{q['width']:.3f}",
+                      f"{q['lat_long_width']:.3f}", f"{q['excess']:+.3f}", q["wide"],
+                      f"{q['share']:.3f}", f"{q['step']:.2f}"])
+        print("| " + " | ".join(map(str, cells[-1])) + " |", flush=True)
+    if "--skip-fine" not in sys.argv or "--save" in sys.argv:
+        write("atlas", cells, COLUMNS, title="UV atlas of the hierarchical route (`bench/atlas.py`)",
+              text=[__doc__.split("\n\n")[2].replace("\n", " ")])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
-"""Benchmark of the inside mapping (solid -> ball), issue 10.
+"""Benchmark of the inside mapping (solid -> ball).
 
-1. The issue's table for the current defaults: shape, tets, surface, fTetWild, repair, total
+1. The main table for the current defaults: shape, tets, surface, fTetWild, repair, total
    (plus the truss's inverted count, the final one and the minimum volume ratio) on the
    paper-style maze (7 blind holes), the quadruped and octopus creatures of bench/creatures.py
    and an ico-sphere with 60 % radial noise.
@@ -13,14 +13,14 @@
 6. Fresh fTetWild draws of maze7 at coarse densities (tet_edge_length 0.15 and 0.16, ~5k tets),
    where the repair is tightest: how many end valid (0 inverted), and what the last resorts did.
 
-Each case runs in its own subprocess (ru_maxrss is that case's peak).
+Each case runs in its own subprocess (ru_maxrss is that case's peak). The tables are saved with
+bench/results.py (bench/out/domain.json, domain_knobs.json) for docs/results.md.
 
     python bench/domain.py            # everything (about 5-8 min on 2 quiet cores)
-    python bench/domain.py --quick    # the issue's table and the path only
+    python bench/domain.py --quick    # the main table and the path only
     python bench/domain.py --shape octopus [--shape maze7 ...]   # only these rows of the table
 """
 import argparse
-import glob
 import json
 import os
 import resource
@@ -31,8 +31,11 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if __name__ == "__main__":
     sys.path.insert(0, ROOT)  # bench script, not part of the add-on
+
+from results import markdown_table, write  # noqa: E402
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
 SHAPES = ["maze7", "quadruped", "octopus", "noisy_sphere"]
+SUMMARY = ["maze7", "octopus"]      # the rows that go to the README's summary
 TARGETS = "targets: repair <= 10 s for <= 20k tets; total <= 20 s; min volume ratio >= 1e-3; 0 inverted"
 
 
@@ -208,20 +211,39 @@ def _run(args):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+COLUMNS = ["tets", "surface s", "fTetWild s", "repair s", "total s", "inv truss", "inv final",
+           "min vol ratio"]
+
+
 def _table(rows, knobs=False):
-    hdr = (f"| {'shape':14s} | {'options':34s} | " if knobs else f"| {'shape':14s} | ") + \
-          "tets | surface s | fTetWild s | repair s | total s | inv truss | inv final | min vol ratio |"
-    print(hdr)
-    print("|" + "|".join("---" if i < (2 if knobs else 1) else "--:" for i in range(hdr.count("|") - 1)) + "|")
+    """Print the markdown table of `rows` and return (header, rows of cells)."""
+    head = ["shape"] + (["options"] if knobs else []) + COLUMNS
+    cells = []
     for r in rows:
-        opt = json.dumps(r.get("options", {})).replace('"', "") if knobs else None
+        lead = [r["shape"]] + ([json.dumps(r.get("options", {})).replace('"', "")] if knobs else [])
         if "error" in r:
-            print(f"| {r['shape']:14s} | " + (f"{opt:34s} | " if knobs else "") + f"ERROR: {r['error']} |")
+            cells.append(lead + [f"ERROR: {r['error']}"] + [""] * (len(COLUMNS) - 1))
             continue
-        print(f"| {r['shape']:14s} | " + (f"{opt:34s} | " if knobs else "")
-              + f"{r['tets']} | {r.get('surface', float('nan')):.1f} | {r.get('tetrahedralize', float('nan')):.1f} | "
-              f"{r['repair']:.1f} | {r['total']:.1f} | {r['inverted_truss']} | {r['inverted_final']} | "
-              f"{r['min_vr']:.3g} |")
+        cells.append(lead + [str(r["tets"]), f"{r.get('surface', float('nan')):.1f}",
+                             f"{r.get('tetrahedralize', float('nan')):.1f}", f"{r['repair']:.1f}",
+                             f"{r['total']:.1f}", str(r["inverted_truss"]), str(r["inverted_final"]),
+                             f"{r['min_vr']:.3g}"])
+    print("\n".join(markdown_table(head, cells)))
+    return head, cells
+
+
+def _summary(rows):
+    """The README's summary rows (SUMMARY's shapes) against the targets."""
+    out = []
+    for r in rows:
+        if r["shape"] not in SUMMARY or "error" in r:
+            continue
+        ok = r["inverted_final"] == 0 and r["min_vr"] >= 1e-3 and r["total"] <= 20
+        out.append({"map": "ball", "input": r["shape"], "size": f"{r['tets']} tets",
+                    "seconds": f"{r['total']:.1f}", "folds": f"{r['inverted_final']} inverted",
+                    "coverage": "-", "distortion": f"min volume ratio {r['min_vr']:.3g}",
+                    "targets": "PASS" if ok else "FAIL"})
+    return out
 
 
 def main():
@@ -229,7 +251,8 @@ def main():
     ap.add_argument("--case")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--shape", action="append", choices=SHAPES + ["revolution"],
-                    help="only the issue table's row for this shape (repeatable)")
+                    help="only the main table's row for this shape (repeatable)")
+    ap.add_argument("--save", action="store_true", help="save a --quick or --shape run's tables too")
     a = ap.parse_args()
     if a.case:
         c = json.loads(a.case)
@@ -238,13 +261,19 @@ def main():
                "ftw_repeat": case_ftw_repeat, "draws": case_draws}[kind](**c)
         print(json.dumps(res))
         return
-    print("Inside mapping benchmark (issue 10), default options of map_domain "
+    text = []               # the paragraphs under the main table
+
+    def say(line):
+        print(line)
+        text.append(line.strip())
+
+    print("Inside mapping benchmark, default options of map_domain "
           f"({os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '1')})\n")
     rows = [_run({"kind": "map", "shape": s}) for s in (a.shape or SHAPES)]
-    _table(rows)
+    head, cells = _table(rows)
     for r in rows:
         if "error" not in r:
-            print(f"  {r['shape']}: {r['triangles']} triangles, truss min volume ratio "
+            say(f"{r['shape']}: {r['triangles']} triangles, truss min volume ratio "
                   f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
                   f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
                   f"steps, {r['repair'] / max(r['newton_steps'] + r['polish_steps'], 1):.3f} s "
@@ -256,11 +285,27 @@ def main():
                   f"p95 {r['boundary_slide_p95']:.3g} R; to_ball of the input vertices vs the "
                   f"surface map: max {r['surface_map_deviation']:.3g} R, p95 "
                   f"{r['surface_map_deviation_p95']:.3g} R")
-    print(TARGETS)
-    if a.shape:
-        return
+    say(TARGETS)
+    knobs, more = _more(a) if not a.shape else (None, [])
+    if not (a.shape or a.quick) or a.save:
+        write("domain", cells, head, title="Inside map (`bench/domain.py`)", text=text,
+              summary=_summary(rows))
+        if knobs:
+            write("domain_knobs", knobs[1], knobs[0], title="Inside map: fTetWild's options "
+                  "(`bench/domain.py`)", text=["\n".join("    " + x for x in more)])
+
+
+def _more(a):
+    """The knobs table, reproducibility, fresh draws, the grid and the path: ((header, cells) of
+    the knobs table or None, the lines printed)."""
+    more, knobs = [], None
+
+    def say(*parts):
+        line = " ".join(str(x) for x in parts)
+        print(line)
+        more.append(line.strip("\n"))
     if not a.quick:
-        print("\nfTetWild's knobs (maze7 and the paper's surface of revolution): tets, fTetWild "
+        say("\nfTetWild's knobs (maze7 and the paper's surface of revolution): tets, fTetWild "
               "time, and the repair they cause (defaults: stop_energy 10, num_opt_iter 80, no "
               "coarsen, no simplify, envelope 3e-3, edge 0.05)")
         knob_sets = [{}, {"stop_energy": 20.0}, {"stop_energy": 50.0}, {"num_opt_iter": 20},
@@ -269,53 +314,55 @@ def main():
                      {"tet_edge_length": 0.035}]
         krows = [_run({"kind": "map", "shape": s, "options": k}) for s in ("maze7", "revolution")
                  for k in knob_sets]
-        _table(krows, knobs=True)
-        print("\nReproducibility: fTetWild alone, twice on the same input, all cores "
+        knobs = _table(krows, knobs=True)
+        say("\nReproducibility: fTetWild alone, twice on the same input, all cores "
               "(num_threads=0) vs one thread (the default)")
         for s in ("maze7", "revolution"):
             for nt in (0, 1):
                 r = _run({"kind": "ftw_repeat", "shape": s, "num_threads": nt})
                 if "error" in r:
-                    print(f"  {s} num_threads={nt}: ERROR {r['error']}"); continue
-                print(f"  {s:10s} num_threads={nt}: {r['seconds'][0]:.1f} s / {r['seconds'][1]:.1f} s, "
+                    say(f"  {s} num_threads={nt}: ERROR {r['error']}"); continue
+                say(f"  {s:10s} num_threads={nt}: {r['seconds'][0]:.1f} s / {r['seconds'][1]:.1f} s, "
                       f"tets {r['tets'][0]} / {r['tets'][1]}, identical: {r['identical']}")
-        print("  map_domain keeps fTetWild's tets by input and options (memory, tet_cache_dir), "
+        say("  map_domain keeps fTetWild's tets by input and options (memory, tet_cache_dir), "
               "so a second map of the same input is identical by construction (tests check it)")
         d = _run({"kind": "draws", "shape": "maze7", "edges": [0.15, 0.16], "n": 6})
-        print("\nFresh fTetWild draws of maze7 at coarse densities (no tet cache, one surface map):")
+        say("\nFresh fTetWild draws of maze7 at coarse densities (no tet cache, one surface map):")
         if "error" in d:
-            print("  ERROR", d["error"])
+            say("  ERROR", d["error"])
         else:
             ds = d["draws"]
             for e in sorted({x["edge"] for x in ds}):
                 x = [y for y in ds if y["edge"] == e]
-                print(f"  tet_edge_length {e}: {sum(y['valid'] for y in x)} of {len(x)} valid, "
+                say(f"  tet_edge_length {e}: {sum(y['valid'] for y in x)} of {len(x)} valid, "
                       f"{min(y['tets'] for y in x)}-{max(y['tets'] for y in x)} tets, "
                       f"{min(y['seconds'] for y in x):.1f}-{max(y['seconds'] for y in x):.1f} s, "
                       f"min volume ratio {min(y['min_vr'] for y in x):.2g}; last resorts used: "
                       f"{sum(y['rescaled'] > 0 for y in x)} rescaled untangles, "
                       f"{sum(y['flips'] > 0 for y in x)} edge removals")
         g = _run({"kind": "grid", "n": 26})
-        print("\nRepair without fTetWild (twisted grid, the truss inverts its core):")
+        say("\nRepair without fTetWild (twisted grid, the truss inverts its core):")
         if "error" in g:
-            print("  ERROR", g["error"])
+            say("  ERROR", g["error"])
         else:
-            print(f"  {g['shape']}: {g['tets']} tets, truss {g['truss']:.1f} s, repair {g['repair']:.1f} s, "
+            say(f"  {g['shape']}: {g['tets']} tets, truss {g['truss']:.1f} s, repair {g['repair']:.1f} s, "
                   f"inverted {g['inverted_truss']} -> {g['inverted_final']}, min volume ratio "
                   f"{g['min_vr']:.3g}, peak RSS {g['rss_mb']:.0f} MB")
     p = _run({"kind": "path"})
     if "error" in p:
-        print("path: ERROR", p["error"]); return
-    print(f"\nPath through maze7 ({p['tets']} tets), paper Fig. 4(d): planned in {p['seconds']:.2f} s, "
+        say("path: ERROR", p["error"])
+        return knobs, more
+    say(f"\nPath through maze7 ({p['tets']} tets), paper Fig. 4(d): planned in {p['seconds']:.2f} s, "
           f"inward bend {p['bend']}")
-    print(f"  raw path (PL image of the ball segment): length {p['raw_length']:.4f}, max curvature "
+    say(f"  raw path (PL image of the ball segment): length {p['raw_length']:.4f}, max curvature "
           f"{p['raw_max_curv']:.3g}, min clearance {p['raw_min_clr']:.4f}")
-    print(f"  smooth path (default): length {p['length']:.4f}, max curvature {p['max_curv']:.3g}, "
+    say(f"  smooth path (default): length {p['length']:.4f}, max curvature {p['max_curv']:.3g}, "
           f"min clearance {p['min_clr']:.4f}, blended back to raw on {100 * p['fallback']:.0f}% of it")
     print(f"{'sample':>6s} {'clearance':>10s} {'curv smooth':>12s} {'curv raw':>10s}")
     for i in range(0, len(p["clearance"]), 20):
         print(f"{i:6d} {p['clearance'][i]:10.5f} {p['curvature'][i]:12.3f} {p['raw_curvature'][i]:10.3f}")
     print("plot:", p["plot"])
+    return knobs, more
 
 
 if __name__ == "__main__":

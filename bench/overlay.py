@@ -1,4 +1,4 @@
-"""Overlay benchmark (issue 9): size, time and peak memory of core.overlay at ~10k+10k and ~50k+50k
+"""Overlay benchmark: size, time and peak memory of core.overlay at ~10k+10k and ~50k+50k
 triangles, next to the sampling morph core.morph.morph_targets on the same pair.
 
     .venv/bin/python bench/overlay.py            # both rows
@@ -7,8 +7,8 @@ triangles, next to the sampling morph core.morph.morph_targets on the same pair.
 Pairs: the paper's revolution (bottle) and maze domains (demo_scenes/domains.py) at two
 resolutions.  The sphere maps are built first (core.map_surface, not timed here: bench/surface.py
 times them) and pickled; the overlay then runs in a fresh subprocess that only loads the maps, so
-its peak RSS is the overlay's (the loaded maps are the 'base' column).  Prints one markdown table
-and writes it to bench/out/overlay.md.
+its peak RSS is the overlay's (the maps alone are the 'base' column).  Prints one markdown table
+and saves it with bench/results.py (bench/out/overlay.json) for docs/results.md.
 """
 import argparse
 import os
@@ -23,7 +23,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-OUT = os.path.join(ROOT, "bench", "out", "overlay.md")
+from results import markdown_table, write  # noqa: E402
+
+COLUMNS = ["pair", "A tris", "B tris", "overlay verts", "overlay tris", "crossings", "overlay s",
+           "peak RSS MB (base)", "morph_targets s"]
+SUMMARY = "50k+50k"         # the row that goes to the README's summary
+TARGET_S, TARGET_MB = 10.0, 2048.0
 ROWS = [  # (label, A builder, B builder)
     ("10k+10k", ("revolution", (96, 52)), ("maze", (24,))),
     ("50k+50k", ("revolution", (160, 160)), ("maze", (60,))),
@@ -61,6 +66,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--child")
+    ap.add_argument("--save", action="store_true", help="save a --quick run's table too")
     a = ap.parse_args()
     if a.child:
         _child(a.child)
@@ -68,8 +74,7 @@ def main():
     import core
     from demo_scenes import domains as D
     rows = ROWS[:1] if a.quick else ROWS
-    lines = ["| pair | A tris | B tris | overlay verts | overlay tris | crossings | overlay s | "
-             "peak RSS MB (base) | morph_targets s |", "|---|---|---|---|---|---|---|---|---|"]
+    cells, summary = [], []
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     for label, (na, aa), (nb, ab) in rows:
         t = time.perf_counter()
@@ -84,20 +89,28 @@ def main():
         finally:
             os.remove(f.name)
         if p.returncode:
-            lines.append(f"| {label} | | | error: {p.stderr.strip().splitlines()[-1]} | | | | | |")
+            cells.append([label, "", "", "error: " + p.stderr.strip().splitlines()[-1]] + [""] * 5)
             continue
         r = eval(p.stdout.strip().splitlines()[-1])
         st = ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
         print(f"{label}: {na}{aa} x {nb}{ab}: maps {tmap:.1f} s; overlay stages: {st}; "
               f"tiny rotations tried {r['tries']}; checks ok {r['ok']}", file=sys.stderr)
-        lines.append(f"| {label} ({na} x {nb}) | {r['nA']} | {r['nB']} | {r['vertices']} | "
-                     f"{r['triangles']} | {r['crossings']} | {r['t']:.2f} | "
-                     f"{r['peak']:.0f} ({r['base']:.0f}) | {r['morph']:.2f} |")
-    table = "\n".join(lines)
-    print(table)
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        f.write(table + "\n")
+        cells.append([f"{label} ({na} x {nb})", r["nA"], r["nB"], r["vertices"], r["triangles"],
+                      r["crossings"], f"{r['t']:.2f}", f"{r['peak']:.0f} ({r['base']:.0f})",
+                      f"{r['morph']:.2f}"])
+        if label == SUMMARY:
+            ok = r["ok"] and r["t"] <= TARGET_S and r["peak"] <= TARGET_MB
+            summary.append({"map": "overlay", "input": f"{na} x {nb}",
+                            "size": f"{r['triangles']} triangles", "seconds": f"{r['t']:.2f}",
+                            "folds": 0 if r["ok"] else "checks failed", "coverage": "-",
+                            "distortion": "-", "targets": "PASS" if ok else "FAIL"})
+    print("\n".join(markdown_table(COLUMNS, [[str(x) for x in c] for c in cells])))
+    if not a.quick or a.save:
+        write("overlay", cells, COLUMNS, title="Exact morph: overlay of two sphere maps "
+              "(`bench/overlay.py`)", summary=summary,
+              text=["The sphere maps are built first and not timed here; peak RSS of the overlay's "
+                    "own process (the two maps alone in brackets). Target: 50k + 50k triangles in "
+                    f"<= {TARGET_S:g} s and <= {TARGET_MB / 1024:g} GB."])
 
 
 if __name__ == "__main__":

@@ -56,7 +56,7 @@ def _machine():
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def write(name, rows, columns, *, title=None, text=(), summary=(), commit=None):
+def write(name, rows, columns, *, title=None, text=(), summary=(), commit=None, out_dir=OUT_DIR):
     """Save one bench table as bench/out/<name>.json.
 
     Parameters
@@ -74,6 +74,8 @@ def write(name, rows, columns, *, title=None, text=(), summary=(), commit=None):
         Rows for the README's summary, keyed by SUMMARY_COLUMNS.
     commit : str, optional
         The commit the figures come from (default: the checkout's HEAD).
+    out_dir : str
+        Where the JSON goes (bench/out).
 
     Returns
     -------
@@ -86,8 +88,8 @@ def write(name, rows, columns, *, title=None, text=(), summary=(), commit=None):
                "text": list(text), "commit": commit or _commit(), "machine": _machine(),
                "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                "summary": [{c: _cell(s.get(c)) for c in SUMMARY_COLUMNS} for s in summary]}
-    os.makedirs(OUT_DIR, exist_ok=True)
-    path = os.path.join(OUT_DIR, name + ".json")
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, name + ".json")
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, ensure_ascii=False)
     return path
@@ -160,12 +162,12 @@ def collect(out_dir=OUT_DIR, results_path=RESULTS_MD, readme_path=README):
     tables = load(out_dir)
     if not tables:
         return 0
+    with open(readme_path) as f:
+        readme = replace_block(f.read(), summary_block(tables))
     with open(results_path, "w") as f:
         f.write(results_md(tables))
-    with open(readme_path) as f:
-        text = f.read()
     with open(readme_path, "w") as f:
-        f.write(replace_block(text, summary_block(tables)))
+        f.write(readme)
     return len(tables)
 
 

@@ -1,9 +1,10 @@
-"""Surface benchmark (issues 2 and 8): our sphere map against FLASH (lapy) and radial projection.
+"""Surface benchmark: our sphere map against FLASH (lapy) and radial projection.
 
     .venv/bin/python bench/surface.py            # every row (a few minutes on 2 cores)
     .venv/bin/python bench/surface.py --quick    # only the small rows
 
-Prints ONE markdown table (for the README) and writes it to bench/out/surface.md.
+Prints one markdown table and saves it with bench/results.py (bench/out/surface.json), from which
+`make bench` writes docs/results.md and the README's summary.
 
 Every mesh runs in a fresh subprocess (memory isolation, no warm caches shared between rows, and a
 timeout). In that subprocess, on the same mesh:
@@ -15,7 +16,7 @@ timeout). In that subprocess, on the same mesh:
   * radial: P = c + r (V - c)/|V - c| from the vertex centroid c (Blender's Cast / To Sphere).
   * floor:  one scipy `splu` factorisation + one solve of the mesh's own graph Laplacian (uniform
             weights, diagonal shifted by 1e-3 so it is non-singular), best of 3, in the same
-            subprocess; issue 8 asks for total <= 30 x floor + 1 s (FLASH costs about 2 floors).
+            subprocess; the time rule is total <= 30 x floor + 1 s (FLASH costs about 2 floors).
 Rows: ico-spheres, the paper's domains (coarse and ~100k-triangle fine versions), the shared real
 meshes in tests/data/meshes/good, the creatures/coil/noisy sphere of bench/creatures.py and its real
 meshes at 20k-60k triangles (read from bench/out/creatures/ and bench/out/real/; generated first if
@@ -41,9 +42,9 @@ if ROOT not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from core.linalg import laplacian_floor  # noqa: E402  (issue 8's cost unit)
+from core.linalg import laplacian_floor  # noqa: E402  (the time rule's cost unit)
+from results import markdown_table, write  # noqa: E402
 
-OUT = os.path.join(ROOT, "bench", "out", "surface.md")
 MESH_DIR = os.path.join(ROOT, "tests", "data", "meshes", "good")
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
 REAL_DIR = os.path.join(ROOT, "bench", "out", "real")      # real meshes at 20k-60k triangles
@@ -51,13 +52,13 @@ STAGES = ["check", "dissection+shell", "sphere", "relax", "atlas+report", "total
 QUICK_MAX = 15000          # --quick keeps rows with at most this many triangles
 ROW_TIMEOUT = 900          # seconds per row subprocess
 # a row whose first map takes less than REPEAT_BELOW seconds is timed as the median of REPEATS
-# runs, ours and FLASH alike: at 10-100 ms one run's wall time varies 2x from run to run here,
-# and the machine's speed drifts by 30-70% over seconds (the centipede's start, the same work
-# each time: 0.98-1.73 s CPU in one process). Its floor is timed (best of 3) after each of our
-# runs and the row's floor is their median, so that both sides sample the same stretch of time
+# runs, ours and FLASH alike, each followed by its floor (best of 3; the row's floor is their
+# median), so that both sides sample the same stretch of a noisy machine's time
 REPEAT_BELOW, REPEATS = 3.0, 5
+# the rows that go to the README's summary
+SUMMARY = ["ico-sphere 100k", "spot.ply", "bunny.off", "thin_coil", "octopus_fine", "spider_fine"]
 
-# targets (issue 2 section 5, issue 8 section 2)
+# targets
 T_SECONDS_PER_100K = 10.0
 T_FLASH_RATIO = 10.0
 T_FLOOR_RATIO, T_FLOOR_PLUS = 30.0, 1.0   # total <= 30 x (LU + solve of the graph Laplacian) + 1 s
@@ -311,12 +312,13 @@ HEAD = (["mesh", "tris"] + [f"t {s} (s)" for s in STAGES]
 
 
 def table(results):
-    lines = ["| " + " | ".join(HEAD) + " |", "|" + "|".join(["---"] + ["--:"] * (len(HEAD) - 2) + [":--"]) + "|"]
+    """(rows of cells in HEAD's order, notes) of the results."""
+    lines = []
     notes = []
     for label, res in results:
         if "crash" in res:
             cells = [label, str(res.get("triangles", "?")), res["crash"]] + [""] * (len(HEAD) - 3)
-            lines.append("| " + " | ".join(cells) + " |")
+            lines.append(cells)
             notes.append(f"{label}: row subprocess failed: {res.get('message', '')}")
             continue
         o, fl, ra = res["ours"], res["flash"], res["radial"]
@@ -349,8 +351,25 @@ def table(results):
         else:
             cells.append("-")
         cells.append(verdict(res)[0])
-        lines.append("| " + " | ".join(cells) + " |")
+        lines.append(cells)
     return lines, notes
+
+
+def summary(results):
+    """The README's summary rows: SUMMARY's meshes, in its order."""
+    out = []
+    for label, res in sorted(results, key=lambda lr: SUMMARY.index(lr[0]) if lr[0] in SUMMARY else 0):
+        o = res.get("ours", {})
+        if label not in SUMMARY or "relaxed" not in o:
+            continue
+        r = o["relaxed"]
+        out.append({"map": "sphere", "input": label, "size": f"{res['triangles']} triangles",
+                    "seconds": _f(o["seconds"]["total"]), "folds": r["flipped"],
+                    "coverage": _f(r["coverage"], 3),
+                    "distortion": f"area p95 {_f(r['area_distortion_p95'])}, "
+                                  f"angle {_f(r['angle_distortion_mean_deg'], 1)}°",
+                    "targets": verdict(res)[0]})
+    return out
 
 
 def cpu_name():
@@ -411,6 +430,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help=f"only rows with <= {QUICK_MAX} triangles")
     ap.add_argument("--row", help=argparse.SUPPRESS)       # worker mode: JSON [kind, arg]
     ap.add_argument("--only", help="only rows whose label contains this text")
+    ap.add_argument("--save", action="store_true", help="save a --quick or --only run's table too")
     args = ap.parse_args()
     if args.row:
         kind, arg = json.loads(args.row)
@@ -437,17 +457,16 @@ def main():
         print(f"[bench]   done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
         results.append((label, res))
 
-    lines, notes = table(results)
-    text = lines + footnote(args.quick)
-    if notes:
-        text += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    cells, notes = table(results)
     n_fail = sum(1 for _, r in results if "crash" in r or verdict(r)[1])
-    text += ["", f"Ours meets every target on {len(results) - n_fail} of {len(results)} rows."]
-    out = "\n".join(text) + "\n"
-    print(out)
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        f.write(out)
+    text = [p for p in footnote(args.quick) if p]
+    text += ["Notes:\n\n" + "\n".join(f"- {n}" for n in notes)] if notes else []
+    text += [f"Ours meets every target on {len(results) - n_fail} of {len(results)} rows."]
+    print("\n".join(markdown_table(HEAD, cells) + [""] + text))
+    if (args.quick or args.only) and not args.save:
+        return 0        # a partial run does not replace the saved table
+    write("surface", cells, HEAD, title="Surface map (`bench/surface.py`)", text=text,
+          summary=summary(results))
     return 0
 
 
