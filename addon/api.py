@@ -8,6 +8,7 @@ shape keys 'DM Sphere' / 'DM Morph:<target>', the UV map 'DM Atlas', the face at
 'dm_part', the seams it set itself, and the curve object '<object> DM Path'.
 Mesh <-> arrays and the writers live in mesh_data.py, the mapping cache in cache.py.
 """
+import copy
 import os
 
 import bpy
@@ -15,13 +16,32 @@ import numpy as np
 
 from .. import core
 from . import atlas_export, worker
-# names the operators, panel and tests reach through api (the add-on's one public surface)
-from .cache import (_MEMORY, cache_dir, compute_map, core_surface_options, get_mapping,  # noqa: F401
-                    job_args, normalize_options, report_of, store_mapping)
+# names the operators, panel and scripts reach through api besides the actions in __all__
+from .cache import (cache_dir, changed_since, clear, compute_map, core_surface_options,  # noqa: F401
+                    get_mapping, job_args, mesh_users, normalize_options, record_mesh, report_of,
+                    store_mapping)
 from .mesh_data import (MORPH_PREFIX, PATH_SUFFIX, SPHERE_KEY, SPHERE_SUFFIX, UV_NAME,  # noqa: F401
-                        MapError, MeshArrays, _key_value, _ObjectMode, atlas_segments, corner_uvs,
-                        landmark_pairs, path_edge_mask, vertex_map, world_to_object, write_map_outputs,
-                        write_overlay_object, write_path_curve, write_shape_key)
+                        MapError, MeshArrays, ObjectMode, atlas_segments, clear_own_keyframes,
+                        corner_uvs, key_value, landmark_pairs, path_edge_mask, vertex_map,
+                        world_to_object, write_map_outputs, write_overlay_object, write_path_curve,
+                        write_shape_key)
+
+__all__ = ["map_object", "write_map", "plan_path", "animate_morph", "morph_to_target",
+           "morph_exact", "carry_objects", "export_atlas", "MapTask", "ExactTask", "MapError"]
+
+# ends of a path closer than this fraction of the object's size are one point
+COINCIDENT_ENDS = 1e-4
+# a smooth path longer than the raw one by more than this factor is an excursion: the raw is kept
+SMOOTH_LENGTH_FACTOR = 1.25
+
+
+def check_unchanged(obj):
+    """MapError when obj's mesh changed since its outputs were written (they no longer fit)."""
+    if obj.mode == 'EDIT':
+        obj.update_from_editmode()
+    msg = changed_since(obj)
+    if msg:
+        raise MapError(f"{obj.name!r}: {msg}")
 
 
 def write_map(obj, arrays, result, options):
@@ -82,7 +102,7 @@ class MapTask(_WorkerTask):
     """
 
     def __init__(self, obj, options=None):
-        self.obj_name = obj.name
+        self.obj_name, self.uid = obj.name, object_uid(obj)
         self.options = normalize_options(options)
         self.arrays, args = job_args(obj, self.options)
         self.digest = self.arrays.digest()
@@ -92,28 +112,61 @@ class MapTask(_WorkerTask):
 
     def finish(self):
         payload = self._result()
-        obj = bpy.data.objects.get(self.obj_name)
+        obj = find_object(self.uid, self.obj_name)
         if obj is None or obj.type != 'MESH' or MeshArrays(obj).digest() != self.digest:
             raise MapError("the mesh changed while mapping; nothing was written. Run Map again")
         return obj, write_map(obj, self.arrays, payload, self.options)
+
+
+def object_uid(obj):
+    """An id of obj that survives a rename (its name while session_uid is unknown)."""
+    return getattr(obj, "session_uid", None) or obj.name
+
+
+def find_object(uid, name):
+    """The object of object_uid() `uid` (renamed or not), else the one called `name`."""
+    for o in bpy.data.objects:
+        if object_uid(o) == uid:
+            return o
+    return bpy.data.objects.get(name)
 
 
 # -- path planning ----------------------------------------------------------------------------
 
 def plan_path(obj, start, end, samples=200, progress=None, smooth=True):
     """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space)
-    from core DomainMap.plan_path (smooth by default). start/end are in obj's object space."""
+    from core DomainMap.plan_path (smooth by default). start/end are in obj's object space.
+    Ends that coincide, or lie outside the solid, are an error quoting their world position; a
+    smooth path that would be much longer than the raw one (an excursion) gives way to the raw."""
+    check_unchanged(obj)
+    start, end = (np.asarray(p, dtype=np.float64).reshape(3) for p in (start, end))
+    box = np.array(obj.bound_box, dtype=np.float64)
+    if np.linalg.norm(end - start) <= COINCIDENT_ENDS * np.linalg.norm(box.max(0) - box.min(0)):
+        raise MapError(f"the path's start and end coincide at {_world(obj, start)}: set the "
+                       "panel's Start and End Empties (with neither, both ends are the 3D cursor)")
     arrays, res = get_mapping(obj, need_domain=True, progress=progress)
     dm = res["domain"]
+    for name, p in (("start", start), ("end", end)):
+        if not np.isfinite(dm.to_ball(p[None])).all():
+            raise MapError(f"the path's {name} {_world(obj, p)} is outside {obj.name!r} (not "
+                           "inside its solid)")
     try:
-        path = dm.plan_path(np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64),
-                            samples=int(samples), smooth=bool(smooth))
+        path = dm.plan_path(start, end, samples=int(samples), smooth=bool(smooth))
+        if path.smooth and path.length > SMOOTH_LENGTH_FACTOR * path.raw_length:
+            path = dm.plan_path(start, end, samples=int(samples), smooth=False)
     except (core.MeshError, ValueError, RuntimeError) as e:
         raise MapError(f"path planning failed: {e}") from None
     pts = np.asarray(path.points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2 or not np.isfinite(pts).all():
         raise MapError("path planning returned no usable points")
     return write_path_curve(obj, path, start, end)
+
+
+def _world(obj, p):
+    """Object-space point p as the user sees it: world coordinates, as text."""
+    from mathutils import Vector
+    w = obj.matrix_world @ Vector(tuple(float(x) for x in p))
+    return "(" + ", ".join(f"{round(x, 6) + 0.0:.4g}" for x in w) + ") in world space"
 
 
 # -- animation --------------------------------------------------------------------------------
@@ -124,6 +177,7 @@ def animate_morph(obj, frame_start=1, frame_end=100, target="", two_step=False, 
     key = obj.data.shape_keys if obj.type == 'MESH' else None
     if key is None:
         raise MapError(f"{obj.name!r} has no shape keys; run Map first")
+    check_unchanged(obj)
     kbs = key.key_blocks
     s, e = int(frame_start), int(frame_end)
     if e <= s:
@@ -135,26 +189,26 @@ def animate_morph(obj, frame_start=1, frame_end=100, target="", two_step=False, 
         raise MapError(f"no shape key {MORPH_PREFIX + target!r}; run Morph to Target first")
     if not target and sph is None:
         raise MapError(f"no shape key {SPHERE_KEY!r}; run Map first")
+    mid_kb = (kbs.get(MORPH_PREFIX + target + SPHERE_SUFFIX) if target else None) or sph
+    if two_step and (mid_kb is None or mk is None):
+        raise MapError("the two-step morph needs a target and its keys; run Morph to Target "
+                       "with 'Two-step' first")
+    clear_own_keyframes(key)            # the last animation made replaces the one before
     if two_step:
-        mid_kb = kbs.get(MORPH_PREFIX + target + SPHERE_SUFFIX) if target else None
-        mid_kb = mid_kb or sph
-        if mid_kb is None or mk is None:
-            raise MapError("the two-step morph needs a target and its keys; run Morph to Target "
-                           "with 'Two-step' first")
         q1, q3 = s + (mid - s) // 2, mid + (e - mid) // 2
         # A -> sphere -> B -> sphere -> A
-        _key_value(key, mid_kb, [(s, 0.0), (q1, 1.0), (mid, 0.0), (q3, 1.0), (e, 0.0)])
-        _key_value(key, mk, [(s, 0.0), (q1, 0.0), (mid, 1.0), (q3, 0.0), (e, 0.0)])
+        key_value(key, mid_kb, [(s, 0.0), (q1, 1.0), (mid, 0.0), (q3, 1.0), (e, 0.0)])
+        key_value(key, mk, [(s, 0.0), (q1, 0.0), (mid, 1.0), (q3, 0.0), (e, 0.0)])
     else:
         kb = mk if target else sph
-        _key_value(key, kb, [(s, 0.0), (mid, 1.0), (e, 0.0)])
+        key_value(key, kb, [(s, 0.0), (mid, 1.0), (e, 0.0)])
     done = [obj.name]
     if carried and not target:
         for o in bpy.data.objects:
             if o.get("dm_carried_by") == obj.name and o.type == 'MESH' and o.data.shape_keys:
                 ckb = o.data.shape_keys.key_blocks.get(SPHERE_KEY)
                 if ckb is not None:
-                    _key_value(o.data.shape_keys, ckb, [(s, 0.0), (mid, 1.0), (e, 0.0)])
+                    key_value(o.data.shape_keys, ckb, [(s, 0.0), (mid, 1.0), (e, 0.0)])
                     done.append(o.name)
     return done
 
@@ -174,6 +228,7 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
         (A -> sphere is a pure radial puff-up of A).
     The alignment rotation between the spheres only decides which point of B each vertex goes
     to, and shows in the in-between frames of sphere -> B; it never turns the end shape."""
+    check_unchanged(obj)             # its other outputs would no longer fit the new key
     sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
     try:
         from ..core import morph as core_morph
@@ -187,11 +242,24 @@ def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJE
     for arr in (co, mid):
         if arr is not None and (arr.shape != sa.vertices.shape or not np.isfinite(arr).all()):
             raise MapError("core returned invalid morph targets")
-    with _ObjectMode(obj):
+    with ObjectMode(obj):
         kb = write_shape_key(obj, MORPH_PREFIX + target.name, co)
         if mid is not None:
             write_shape_key(obj, MORPH_PREFIX + target.name + SPHERE_SUFFIX, mid)
+    obj["dm_last_morph"] = target.name       # what the panel's Animate Morph button animates
+    if "dm_mesh" not in obj:
+        record_mesh(obj, "Morph to Target")
     return kb
+
+
+def last_morph(obj):
+    """(target name, two-step keys present) of the last Morph to Target whose key is still on
+    obj, else None."""
+    key = obj.data.shape_keys if obj is not None and obj.type == 'MESH' else None
+    name = obj.get("dm_last_morph") if key is not None else None
+    if not name or key.key_blocks.get(MORPH_PREFIX + name) is None:
+        return None
+    return name, key.key_blocks.get(MORPH_PREFIX + name + SPHERE_SUFFIX) is not None
 
 
 def _two_maps(obj, target, use_landmarks, space, progress):
@@ -212,6 +280,8 @@ def _two_maps(obj, target, use_landmarks, space, progress):
     except MapError as e:
         raise MapError(f"target {target.name!r}: {e}") from None
     A, B = ra["surface"], rb["surface"]
+    if _target_transform(obj, target, space)[2]:
+        B = _mirrored(B)
     lm = landmark_pairs(obj, target) if use_landmarks else None
     if lm:
         vma, vmb = vertex_map(A, sa), vertex_map(B, sb)
@@ -219,14 +289,42 @@ def _two_maps(obj, target, use_landmarks, space, progress):
     return sa, A, sb, B, lm or None
 
 
+MIRROR = np.diag([-1.0, 1.0, 1.0])
+
+
+def _target_transform(obj, target, space):
+    """(3x3 linear part, translation, mirrored) from the target's object space to obj's key
+    space. Where the target stands mirrored relative to obj ('WORLD'), the morph lands on the
+    target's mirror image (see _mirrored), which this transform turns back: orientation kept."""
+    if space != 'WORLD':
+        return np.eye(3), np.zeros(3), False
+    M = np.array(obj.matrix_world.inverted() @ target.matrix_world)
+    L, t = M[:3, :3], M[:3, 3]
+    if np.linalg.det(L) < 0:
+        return L @ MIRROR, t, True
+    return L, t, False
+
+
+def _mirrored(sm):
+    """The surface map of sm's mirror image (x -> -x): its sphere image mirrored too, its
+    triangles re-wound so that they face outward."""
+    m = copy.copy(sm)
+    m.vertices = np.asarray(sm.vertices, dtype=np.float64) @ MIRROR
+    m.sphere = np.asarray(sm.sphere, dtype=np.float64) @ MIRROR
+    m.center = np.asarray(sm.center, dtype=np.float64) @ MIRROR
+    m.triangles = np.asarray(sm.triangles)[:, [0, 2, 1]]
+    m.uv = np.asarray(sm.uv)[:, [0, 2, 1]]
+    m.theta = np.mod(-np.asarray(sm.theta, dtype=np.float64), 2 * np.pi)
+    m.frame = np.asarray(sm.frame, dtype=np.float64) @ MIRROR
+    return m
+
+
 def _target_space(obj, target, P, space):
-    """Points P in the target's object space, as obj-space key coordinates: unchanged ('OBJECT',
-    B as modelled) or where the target stands ('WORLD')."""
-    P = np.asarray(P, dtype=np.float64)
-    if space == 'WORLD':
-        M = np.array(obj.matrix_world.inverted() @ target.matrix_world)
-        P = P @ M[:3, :3].T + M[:3, 3]
-    return P
+    """Points P in the target's object space (or its mirror image's, see _target_transform), as
+    obj-space key coordinates: unchanged ('OBJECT', B as modelled) or where the target stands
+    ('WORLD')."""
+    L, t, _ = _target_transform(obj, target, space)
+    return np.asarray(P, dtype=np.float64) @ L.T + t
 
 
 def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT', progress=None):
@@ -262,6 +360,7 @@ class ExactTask(_WorkerTask):
     def __init__(self, obj, target, two_step=False, use_landmarks=True, space='OBJECT'):
         self.sa, self.A, self.sb, self.B, lm = _two_maps(obj, target, use_landmarks, space, None)
         self.names = (obj.name, target.name)
+        self.uids = (object_uid(obj), object_uid(target))
         self.digests = (self.sa.digest(), self.sb.digest())
         self.two_step, self.space = two_step, space
         self._start("overlay", {"map_a": worker.pack(self.A), "map_b": worker.pack(self.B),
@@ -271,7 +370,7 @@ class ExactTask(_WorkerTask):
 
     def finish(self):
         self._result()
-        objs = [bpy.data.objects.get(n) for n in self.names]
+        objs = [find_object(u, n) for u, n in zip(self.uids, self.names)]
         if any(o is None or o.type != 'MESH' for o in objs) or \
                 tuple(MeshArrays(o).digest() for o in objs) != self.digests:
             raise MapError("a mesh changed during the exact morph; nothing was made. Run it again")
@@ -306,7 +405,7 @@ def carry_objects(domain_obj, objects):
         Mi = np.linalg.inv(M)
         todo.append((o, Q @ Mi[:3, :3].T + Mi[:3, 3]))
     for o, co in todo:
-        with _ObjectMode(o):
+        with ObjectMode(o):
             write_shape_key(o, SPHERE_KEY, co)
         o["dm_carried_by"] = domain_obj.name
     return [o.name for o, _ in todo]
@@ -316,12 +415,18 @@ def carry_objects(domain_obj, objects):
 
 def export_atlas(obj, filepath, size=1024):
     """Write the phi-theta atlas (u = theta/2pi horizontal, v = phi/pi up) as SVG or PNG,
-    triangle edges colored by part (south cap, north cap, path peel, shell)."""
-    seg, slab, tri_uv, tlab = atlas_segments(obj)
-    filepath = bpy.path.abspath(filepath)
+    triangle edges colored by part (south cap, north cap, path peel, shell). A path starting
+    with '//' is relative to the .blend file (an error while the file is not saved). Returns the
+    absolute path written."""
+    check_unchanged(obj)
+    if filepath.startswith("//") and not bpy.data.filepath:
+        raise MapError(f"the atlas path {filepath!r} is relative to the .blend file, which is not "
+                       "saved yet: save the file or give an absolute path")
+    filepath = os.path.abspath(bpy.path.abspath(filepath))
     ext = os.path.splitext(filepath)[1].lower()
     if ext not in (".svg", ".png"):
         raise MapError(f"atlas file must end in .svg or .png, got {filepath!r}")
+    seg, slab, tri_uv, tlab = atlas_segments(obj)
     d = os.path.dirname(filepath)
     if d:
         os.makedirs(d, exist_ok=True)

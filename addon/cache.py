@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import core
 from . import worker
-from .mesh_data import MapError, MeshArrays, pole_vertices
+from .mesh_data import MapError, MeshArrays, mesh_fingerprint, pole_vertices
 
 ROOT_PACKAGE = __name__.rsplit(".", 2)[0]     # "bl_ext.<repo>.domain_mapper" when installed
 
@@ -21,6 +21,11 @@ DEFAULT_OPTIONS = {"axis": "AUTO", "pole_source": "AUTO", "pole_group": "", "cap
 
 _MEMORY = {}          # cache key -> result dict (this session)
 _MEMORY_MAX = 8
+
+
+def clear():
+    """Forget the mappings held in memory (the .npz files in the cache folder stay)."""
+    _MEMORY.clear()
 
 
 def normalize_options(options=None):
@@ -159,10 +164,39 @@ def store_mapping(obj, arrays, result, options):
            "seconds": float(result.get("seconds", 0.0)),
            "uv_clamped_loops": int(result.get("uv_clamped_loops", 0)),
            "vertices": int(len(arrays.vertices)), "triangles": int(len(arrays.triangles))}
-    obj["dm_options"] = json.dumps(o)
-    obj["dm_cache_key"] = key
-    obj["dm_report"] = json.dumps(rep)
+    for user in mesh_users(obj):            # linked duplicates show the same outputs
+        user["dm_options"] = json.dumps(o)
+        user["dm_cache_key"] = key
+        user["dm_report"] = json.dumps(rep)
+    record_mesh(obj, "Map")
     return key
+
+
+def mesh_users(obj):
+    """obj and the other objects that share its mesh data."""
+    return [obj] + [o for o in bpy.data.objects if o.data == obj.data and o != obj]
+
+
+def record_mesh(obj, by):
+    """Remember the mesh the outputs were written for (on every object sharing it)."""
+    rec = json.dumps({"fingerprint": mesh_fingerprint(obj.data), "vertices": len(obj.data.vertices),
+                      "by": by})
+    for user in mesh_users(obj):
+        user["dm_mesh"] = rec
+
+
+def changed_since(obj):
+    """None while obj's mesh is the one its outputs were written for; else what changed, as a
+    sentence for the user."""
+    try:
+        rec = json.loads(obj.get("dm_mesh", "null"))
+    except (TypeError, ValueError):
+        rec = None
+    if not rec or mesh_fingerprint(obj.data) == rec.get("fingerprint"):
+        return None
+    by = rec.get("by", "Map")
+    return (f"the mesh changed since {by} ({rec.get('vertices', '?')} -> "
+            f"{len(obj.data.vertices)} vertices); run {by} again")
 
 
 def _prune_cache(d, keep=64):

@@ -15,6 +15,7 @@ UV_NAME = "DM Atlas"
 PART_ATTR = "dm_part"
 PATH_SUFFIX = " DM Path"
 LANDMARK_GROUP = "DM Landmark"
+OWN_LAYERS = "dm_layers"    # mesh property: the layers Map wrote (a user's of that name is kept)
 
 
 class MapError(Exception):
@@ -64,6 +65,21 @@ class MeshArrays:
         for a in (self.vertices.astype(np.float32), self.loop_vertices, self.tri_polygon):
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()
+
+
+def mesh_fingerprint(me):
+    """A digest of the mesh's geometry and connectivity: vertex positions, the vertex of every
+    loop and the size of every polygon (not its name, layers or selection)."""
+    h = hashlib.sha1()
+    co = np.empty(3 * len(me.vertices), dtype=np.float32)
+    me.vertices.foreach_get("co", co)
+    lv = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", lv)
+    pt = np.empty(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get("loop_total", pt)
+    for a in (co, lv, pt):
+        h.update(a.tobytes())
+    return h.hexdigest()[:20]
 
 
 def pole_vertices(obj, options, arrays):
@@ -127,7 +143,7 @@ def world_to_object(obj, p):
 
 # -- writers ----------------------------------------------------------------------------------
 
-class _ObjectMode:
+class ObjectMode:
     """Leave Edit Mode while writing mesh data (edit-mesh data would overwrite it)."""
 
     def __init__(self, obj):
@@ -310,8 +326,9 @@ def write_map_outputs(obj, arrays, result):
         raise MapError("the mesh changed while mapping; run Map again")
     if me.shape_keys is not None and me.shape_keys.reference_key.name == SPHERE_KEY:
         raise MapError(f"the reference (basis) shape key is named {SPHERE_KEY!r}; rename it first")
+    _check_own_layers(me)
     # write
-    with _ObjectMode(obj):
+    with ObjectMode(obj):
         write_shape_key(obj, SPHERE_KEY, sphere)
         active = me.uv_layers.active_index if len(me.uv_layers) else -1
         uvl = me.uv_layers.get(UV_NAME) or me.uv_layers.new(name=UV_NAME, do_init=False)
@@ -334,7 +351,19 @@ def write_map_outputs(obj, arrays, result):
         cur |= seams
         me.edges.foreach_set("use_seam", cur)
         me["dm_seams"] = [int(i) for i in np.flatnonzero(new)]
+        me[OWN_LAYERS] = [UV_NAME, PART_ATTR]
         me.update()
+
+
+def _check_own_layers(me):
+    """A layer named like one of ours that Map did not write is the user's: refuse to touch it."""
+    # meshes mapped before the layers were recorded have 'dm_seams'
+    own = set(me.get(OWN_LAYERS, [UV_NAME, PART_ATTR] if "dm_seams" in me else []))
+    for what, name, layer in (("UV map", UV_NAME, me.uv_layers.get(UV_NAME)),
+                              ("attribute", PART_ATTR, me.attributes.get(PART_ATTR))):
+        if layer is not None and name not in own:
+            raise MapError(f"the mesh {me.name!r} has a {what} {name!r} that Domain Mapper did not "
+                           f"make; rename it (Map writes its own under that name)")
 
 
 def write_path_curve(obj, path, start, end):
@@ -396,7 +425,7 @@ def write_path_curve(obj, path, start, end):
 def _remove_fcurves(id_data, data_path):
     ad = id_data.animation_data
     if ad is None or ad.action is None:
-        return
+        return 0
     bags = []
     try:
         from bpy_extras import anim_utils
@@ -409,24 +438,43 @@ def _remove_fcurves(id_data, data_path):
         pass
     if not bags and hasattr(ad.action, "fcurves"):
         bags.append(ad.action.fcurves)
+    removed = 0
     for fcs in bags:
         for fc in [f for f in fcs if f.data_path == data_path]:
             fcs.remove(fc)
+            removed += 1
+    return removed
 
 
-def _key_value(key, kb, frames_values):
-    dp = f'key_blocks["{kb.name}"].value'
-    _remove_fcurves(key, dp)
+def _value_path(kb):
+    return f'key_blocks["{kb.name}"].value'
+
+
+def key_value(key, kb, frames_values):
+    """Replace the keyframes of shape key kb's value by (frame, value) pairs."""
+    _remove_fcurves(key, _value_path(kb))
     for f, v in frames_values:
         kb.value = v
         kb.keyframe_insert("value", frame=f)
+
+
+def clear_own_keyframes(key):
+    """Remove the keyframes of the add-on's own keys ('DM Sphere', 'DM Morph:...'), which then
+    rest at 0; the user's keys keep theirs."""
+    ad = key.animation_data
+    if ad is None or ad.action is None:
+        return
+    for kb in key.key_blocks:
+        if kb.name == SPHERE_KEY or kb.name.startswith(MORPH_PREFIX):
+            if _remove_fcurves(key, _value_path(kb)):
+                kb.value = 0.0
 
 
 # -- atlas layout -----------------------------------------------------------------------------
 
 def atlas_segments(obj):
     """Triangle edges of the 'DM Atlas' layout as (k,2,2) uv segments and their part (k,)."""
-    with _ObjectMode(obj):            # in Edit Mode the mesh's UV layers read as empty
+    with ObjectMode(obj):            # in Edit Mode the mesh's UV layers read as empty
         return _atlas_segments(obj)
 
 

@@ -1,6 +1,7 @@
 """Operators: thin wrappers over api.py. execute() runs synchronously (headless scripts);
 invoke() of Map runs the core in a worker process with progress in the status bar, Esc cancels."""
 import json
+import os
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, StringProperty
@@ -11,15 +12,47 @@ from . import api, jobs, props
 RUNNING = {}   # object name -> {"stage", "fraction"} for the panel
 
 
+def _selected_meshes(context):
+    return [o for o in (getattr(context, "selected_objects", None) or ()) if o.type == 'MESH']
+
+
 def _active_mesh(context):
+    """The active object if it is a mesh, else the one selected mesh (an Empty or a camera may
+    be active while the mesh is selected), else None."""
     obj = context.active_object
-    return obj if obj is not None and obj.type == 'MESH' else None
+    if obj is not None and obj.type == 'MESH':
+        return obj
+    sel = _selected_meshes(context)
+    return sel[0] if len(sel) == 1 else None
+
+
+def _no_mesh_message(context):
+    act, sel = context.active_object, _selected_meshes(context)
+    if act is None:
+        return "Select a mesh object"
+    if sel:
+        return (f"The active object {act.name!r} is not a mesh; make one of the {len(sel)} "
+                "selected meshes active")
+    return f"The active object {act.name!r} is not a mesh; select a mesh object"
+
+
+def _plural(n, one, many):
+    return f"{n} {one if n == 1 else many}"
+
+
+def _modifier_note(obj):
+    """'2 modifiers not applied (...)' for the modifiers shown in the viewport, or ''."""
+    mods = [m.name for m in obj.modifiers if m.show_viewport]
+    if not mods:
+        return ""
+    return (_plural(len(mods), "modifier", "modifiers") + " not applied ("
+            + ", ".join(repr(m) for m in mods) + ")")
 
 
 def _poll_mesh(cls, context):
     obj = _active_mesh(context)
     if obj is None:
-        cls.poll_message_set("Select a mesh object")
+        cls.poll_message_set(_no_mesh_message(context))
         return False
     if len(obj.data.vertices) == 0:
         cls.poll_message_set("The mesh is empty")
@@ -109,7 +142,7 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
     def poll(cls, context):
         if not _poll_mesh(cls, context):
             return False
-        if context.active_object.name in RUNNING:
+        if api.object_uid(_active_mesh(context)) in RUNNING:
             cls.poll_message_set("A map of this object is already running")
             return False
         return True
@@ -126,28 +159,48 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
                f"{(rep or {}).get('seconds', 0):.2f} s")
         if carried:
             msg += f"; carried {len(carried)} objects"
-        self.report({'INFO'}, msg)
+        self.report({'INFO'}, "; ".join([msg] + self._notes(context, obj)))
         return {'FINISHED'}
 
+    def _notes(self, context, obj):
+        """What the user might not expect: modifiers, other selected meshes, shared mesh data."""
+        notes = []
+        mods = _modifier_note(obj)
+        if mods:
+            notes.append(f"mapped the cage; {mods}")
+        others = [o for o in _selected_meshes(context) if o != obj]
+        if others:
+            notes.append(_plural(len(others), "other selected mesh was", "other selected meshes were")
+                         + " not mapped (Map works on the active object)")
+        twins = api.mesh_users(obj)[1:]
+        if twins:
+            notes.append(f"mesh {obj.data.name!r} is shared with "
+                         + ", ".join(repr(o.name) for o in twins) + ": it shows the same outputs")
+        return notes
+
+    def _error(self, obj, e):
+        mods = _modifier_note(obj) if obj is not None else ""
+        self.report({'ERROR'}, f"{e} ({mods}: Map uses the mesh without them)" if mods else str(e))
+        return {'CANCELLED'}
+
     def execute(self, context):
-        obj = context.active_object
+        obj = _active_mesh(context)
         try:
             arrays, res = api.compute_map(obj, self._options())
             rep = api.write_map(obj, arrays, res, self._options())
             return self._after_write(context, obj, rep)
         except api.MapError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+            return self._error(obj, e)
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
+        obj = _active_mesh(context)
         try:
-            self._task = api.MapTask(context.active_object, self._options())
+            self._task = api.MapTask(obj, self._options())
         except (api.MapError, core.MeshError) as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        RUNNING[self._task.obj_name] = {"stage": "starting", "fraction": 0.0}
+            return self._error(obj, e)
+        RUNNING[self._task.uid] = {"stage": "starting", "fraction": 0.0}
         return self._start_modal(context, self._task)
 
     _cancelled = "Domain mapping cancelled; the object is unchanged"
@@ -158,16 +211,19 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
                 area.tag_redraw()
 
     def _on_step(self, context, stage, frac):
-        RUNNING[self._task.obj_name] = {"stage": stage, "fraction": frac}
+        RUNNING[self._task.uid] = {"stage": stage, "fraction": frac}
         self._redraw(context)
 
     def _cleanup(self, context):
         _WorkerModal._cleanup(self, context)
-        RUNNING.pop(self._task.obj_name, None)
+        RUNNING.pop(self._task.uid, None)
         self._redraw(context)
 
     def _finish(self, context, task):
-        obj, rep = task.finish()
+        try:
+            obj, rep = task.finish()
+        except api.MapError as e:
+            return self._error(api.find_object(task.uid, task.obj_name), e)
         return self._after_write(context, obj, rep)
 
 
@@ -199,7 +255,7 @@ class DMAP_OT_plan_path(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        obj = context.active_object
+        obj = _active_mesh(context)
         if not jobs.worker.has_pytetwild():
             self.report({'ERROR'}, "Path planning needs the interior map, which needs pytetwild; "
                                    "it is not available on this platform")
@@ -244,7 +300,7 @@ class DMAP_OT_animate_morph(bpy.types.Operator):
     def poll(cls, context):
         obj = _active_mesh(context)
         if obj is None:
-            cls.poll_message_set("Select a mesh object")
+            cls.poll_message_set(_no_mesh_message(context))
             return False
         sk = obj.data.shape_keys
         if sk is None or not any(k.name == api.SPHERE_KEY or k.name.startswith(api.MORPH_PREFIX)
@@ -255,7 +311,7 @@ class DMAP_OT_animate_morph(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            done = api.animate_morph(context.active_object, self.frame_start, self.frame_end,
+            done = api.animate_morph(_active_mesh(context), self.frame_start, self.frame_end,
                                      target=self.target, two_step=self.two_step, carried=self.carried)
         except api.MapError as e:
             self.report({'ERROR'}, str(e))
@@ -278,7 +334,7 @@ class DMAP_OT_morph_to_target(bpy.types.Operator):
         return _poll_mesh(cls, context)
 
     def execute(self, context):
-        obj = context.active_object
+        obj = _active_mesh(context)
         tgt = _target(self)
         if tgt is None:
             return {'CANCELLED'}
@@ -307,13 +363,13 @@ class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
     def poll(cls, context):
         if not _poll_mesh(cls, context):
             return False
-        if context.active_object.mode != 'OBJECT':
+        if _active_mesh(context).mode != 'OBJECT':
             cls.poll_message_set("Switch to Object Mode")
             return False
         return True
 
     def execute(self, context):
-        obj = context.active_object
+        obj = _active_mesh(context)
         tgt = _target(self)
         if tgt is None:
             return {'CANCELLED'}
@@ -342,7 +398,7 @@ class DMAP_OT_morph_exact(_WorkerModal, bpy.types.Operator):
         if tgt is None:
             return {'CANCELLED'}
         try:
-            self._task = api.ExactTask(context.active_object, tgt, two_step=self.two_step,
+            self._task = api.ExactTask(_active_mesh(context), tgt, two_step=self.two_step,
                                        use_landmarks=self.use_landmarks, space=self.space)
         except (api.MapError, core.MeshError) as e:
             self.report({'ERROR'}, str(e))
@@ -361,7 +417,8 @@ class DMAP_OT_export_atlas(bpy.types.Operator):
     bl_label = "Export Atlas"
     bl_options = {'REGISTER', 'UNDO'}
 
-    filepath: StringProperty(name="File", subtype='FILE_PATH', default="//atlas.svg")
+    filepath: StringProperty(name="File", subtype='FILE_PATH', default="//atlas.svg",
+                             options=props.BLEND_RELATIVE)
     size: IntProperty(name="Width", default=1024, min=64, max=16384)
     filter_glob: StringProperty(default="*.svg;*.png", options={'HIDDEN'})
 
@@ -374,14 +431,17 @@ class DMAP_OT_export_atlas(bpy.types.Operator):
         return True
 
     def invoke(self, context, event):
-        if not self.filepath:
+        """Ask for a file (as Blender's exporters do) when none is given, or when it is relative
+        to a .blend file that is not saved yet."""
+        if not self.filepath or (self.filepath.startswith("//") and not bpy.data.filepath):
+            self.filepath = os.path.basename(self.filepath) or "atlas.svg"
             context.window_manager.fileselect_add(self)
             return {'RUNNING_MODAL'}
         return self.execute(context)
 
     def execute(self, context):
         try:
-            path = api.export_atlas(context.active_object, self.filepath, size=self.size)
+            path = api.export_atlas(_active_mesh(context), self.filepath, size=self.size)
         except (api.MapError, OSError, RuntimeError) as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}

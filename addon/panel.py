@@ -12,7 +12,7 @@ _HINTS = {
     "boundary_flipped": "flipped boundary faces on the sphere: try a smaller Tet Size",
     "uv_flipped": "flipped atlas triangles: try more cap layers",
 }
-# area p95 above issue 8's target (core.surface.FAIR_AREA_P95): the automatic budget stops the
+# area p95 above the fair target (core.surface.FAIR_AREA_P95): the automatic budget stops the
 # relaxation anywhere up to it, so only past it is a longer Relax Time worth a try
 _LIMITS = {"area_distortion_p95": (core.surface.FAIR_AREA_P95,
                                    "high area distortion: try a longer Relax Time or other poles"),
@@ -54,6 +54,20 @@ def _report_rows(rep):
     return rows
 
 
+def animated_morph(obj, s):
+    """(target, two_step) of the morph the Animate Morph button animates: the picked target's
+    if obj has its key, else the last Morph to Target made; ('', False) is the sphere alone."""
+    key = obj.data.shape_keys if obj is not None else None
+    if key is None:
+        return "", False
+    kbs = key.key_blocks
+    if s.target is not None and kbs.get(api.MORPH_PREFIX + s.target.name) is not None:
+        return s.target.name, bool(s.two_step and kbs.get(api.MORPH_PREFIX + s.target.name
+                                                         + api.SPHERE_SUFFIX) is not None)
+    last = api.last_morph(obj)
+    return last if last else ("", False)
+
+
 class DMAP_PT_panel(bpy.types.Panel):
     bl_label = "Domain Map"
     bl_idname = "DMAP_PT_panel"
@@ -68,13 +82,13 @@ class DMAP_PT_panel(bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         s = context.scene.dmap
-        obj = context.active_object
-        if obj is None or obj.type != 'MESH':
+        obj = operators._active_mesh(context)
+        if obj is None:
             layout.label(text="Select a closed mesh", icon='INFO')
         col = layout.column(align=True)
         col.prop(s, "axis")
         col.prop(s, "pole_source")
-        if s.pole_source == "GROUP" and obj is not None and obj.type == 'MESH':
+        if s.pole_source == "GROUP" and obj is not None:
             col.prop_search(s, "pole_group", obj, "vertex_groups")
         col.prop(s, "cap_layers")
         col.prop(s, "area_ratio")
@@ -93,7 +107,7 @@ class DMAP_PT_panel(bpy.types.Panel):
         if not worker.has_pytetwild():
             col.label(text="Interior needs pytetwild (not on this platform)", icon='ERROR')
         col.label(text="Uses the mesh data; modifiers are not applied", icon='MODIFIER')
-        run = operators.RUNNING.get(obj.name) if obj is not None else None
+        run = operators.RUNNING.get(api.object_uid(obj)) if obj is not None else None
         if run:
             layout.label(text=f"{run['stage']}: {100 * run['fraction']:.0f}%  (Esc cancels)", icon='TIME')
         else:
@@ -131,6 +145,7 @@ class DMAP_PT_panel(bpy.types.Panel):
         row.prop(s, "frame_end")
         op = box.operator("dmap.animate_morph", text="Animate Morph", icon='ANIM')
         op.frame_start, op.frame_end = s.frame_start, s.frame_end
+        op.target, op.two_step = animated_morph(obj, s)
 
         box = layout.box()
         box.prop(s, "atlas_path")
@@ -139,7 +154,12 @@ class DMAP_PT_panel(bpy.types.Panel):
         op.filepath, op.size = s.atlas_path, s.atlas_size
 
         rep = api.report_of(obj) if obj is not None else None
-        if rep:
+        changed = api.changed_since(obj) if obj is not None else None
+        if changed:
+            box = layout.box()
+            box.label(text="mesh changed since Map: outputs no longer fit", icon='ERROR')
+            box.label(text=changed)
+        elif rep:
             box = layout.box()
             box.label(text="Last report")
             for label, value, hint in _report_rows(rep):

@@ -15,6 +15,11 @@ CARRY_ITEMS = (("NONE", "None", "Only the domain itself"),
                ("COLLECTION", "Collection", "Meshes of a collection inside the domain follow its volumetric map"))
 
 
+# Blender 5 warns about a '//' path unless the property says it is relative to the .blend file
+BLEND_RELATIVE = ({'PATH_SUPPORTS_BLEND_RELATIVE'}
+                  if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else set())
+
+
 def map_option_props():
     """Annotations shared by DMAP_OT_map_domain and the scene settings."""
     return {
@@ -109,7 +114,9 @@ class DMAP_PG_settings(bpy.types.PropertyGroup):
         "use_landmarks": BoolProperty(name="Landmarks", default=True,
                                       description="Align with 'DM Landmark' vertex groups on both objects, paired by order"),
         "atlas_path": StringProperty(name="Atlas File", subtype='FILE_PATH', default="//atlas.svg",
-                                     description="Where Export Atlas writes (.svg or .png)"),
+                                     options=BLEND_RELATIVE,
+                                     description="Where Export Atlas writes (.svg or .png); '//' is "
+                                                 "the folder of the saved .blend file"),
         "atlas_size": IntProperty(name="Size", default=1024, min=64, max=16384,
                                   description="Atlas width in pixels (height is half)"),
     })

@@ -44,7 +44,7 @@ def clean():
     """Each test of a module that imports this fixture starts from an empty scene, an empty
     mapping cache and a registered add-on."""
     reset()
-    load_addon().addon.api._MEMORY.clear()
+    load_addon().addon.cache.clear()
     yield
 
 

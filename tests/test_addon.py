@@ -407,14 +407,14 @@ def test_mapping_survives_save_and_reload(tmp_path):
     key, name = obj["dm_cache_key"], obj.name
     f = tmp_path / "scene.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(f))
-    api._MEMORY.clear()
+    DM.addon.cache.clear()
     bpy.ops.wm.open_mainfile(filepath=str(f))
     obj = bpy.data.objects[name]
     arrays, res = api.get_mapping(obj)
     assert os.path.exists(os.path.join(api.cache_dir(), key + ".npz"))
     assert res["surface"].report["layers"] is not None
     # cache file missing: recomputed transparently with the stored options
-    api._MEMORY.clear()
+    DM.addon.cache.clear()
     os.remove(os.path.join(api.cache_dir(), key + ".npz"))
     arrays, res2 = api.get_mapping(obj)
     np.testing.assert_allclose(res2["surface"].sphere, res["surface"].sphere, atol=1e-9)

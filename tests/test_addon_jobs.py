@@ -104,7 +104,7 @@ def test_worker_module_does_not_import_bpy():
 def _fresh():
     import bpy
     H.reset()
-    DM.addon.api._MEMORY.clear()
+    DM.addon.cache.clear()
     H.load_addon()
     bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3)
     return bpy.context.active_object
@@ -162,7 +162,7 @@ def test_map_task_cancel_and_changed_mesh_leave_object_untouched():
 def _modal_harness(task):
     import bpy
     return H.modal_harness(bpy.types.DMAP_OT_map_domain, task,
-                           ("_after_write", "_cleanup", "_on_step", "_redraw", "_finish"),
+                           ("_after_write", "_notes", "_error", "_cleanup", "_on_step", "_redraw", "_finish"),
                            carry="NONE", carry_collection="")
 
 
@@ -178,11 +178,11 @@ def test_modal_operator_loop_without_window():
         r = cls.modal(op, ctx, timer)
         if r != {'RUNNING_MODAL'}:
             break
-        assert obj.name in ops_mod.RUNNING
+        assert api.object_uid(obj) in ops_mod.RUNNING
         assert time.perf_counter() - t0 < 120
         time.sleep(0.05)
     assert r == {'FINISHED'}, op.reports
-    assert obj.name not in ops_mod.RUNNING
+    assert api.object_uid(obj) not in ops_mod.RUNNING
     assert any(c[0] == "status_text_set" and c[1][0] and "Domain Mapper" in c[1][0] for c in ctx.workspace.calls)
     assert ("status_text_set", (None,)) in ctx.workspace.calls
     assert any(c[0] == "progress_update" for c in ctx.window_manager.calls)
