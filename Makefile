@@ -32,8 +32,11 @@ $(STAMP42): requirements.txt
 	rm -f $(VENV42)/.installed-*
 	touch $(STAMP42)
 
+# bpy 4.2 as a module crashes at interpreter exit once a PointerProperty with a poll callback
+# was registered (Blender 4.2 itself quits cleanly): leave through os._exit with pytest's code.
 test-blender42: $(STAMP42)
-	$(VPY42) -m pytest -q tests/test_addon*.py
+	$(VPY42) -c "import os, sys, pytest; rc = pytest.main(['-q', *sys.argv[1:]]); \
+	sys.stdout.flush(); sys.stderr.flush(); os._exit(int(rc))" tests/test_addon*.py
 
 demo: venv
 	$(VPY) -m pip install -q -r bench/requirements.txt
