@@ -2,7 +2,8 @@
 
     python addon/build_extension.py [--platform linux-x64 ...] [--dist DIR] [--wheels DIR]
 
-For each platform it downloads the scipy, pytetwild==0.2.3 and cholespy==2.2.0 wheels for cp311 (Blender 4.2-5.0)
+For each platform it downloads the scipy, pytetwild==0.2.3, cholespy==2.2.0 and meshio (with its
+pure-Python dependencies) wheels for cp311 (Blender 4.2-5.0)
 and cp313 (Blender 5.1+), wherever they exist, with
 `pip download --only-binary=:all: --no-deps --platform <tag> --python-version <v> --implementation cp`
 into wheels/ (never numpy: Blender ships it), writes a manifest listing only that platform's
@@ -31,8 +32,12 @@ PYTHONS = ("3.11", "3.13")
 # scipy for cp311 stays on the version tested with Blender's numpy 1.26 (Blender 4.2-5.0).
 # cholespy (sparse Cholesky for the membrane solvers; core falls back to SuperLU without it):
 # cp311 wheels and cp312-abi3 wheels (used for cp313) exist for all three platforms.
-REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3", "cholespy==2.2.0"],
-                "3.13": ["scipy", "pytetwild==0.2.3", "cholespy==2.2.0"]}
+# meshio (tet mesh files, core.io) is pure Python; it imports rich, which needs markdown-it-py,
+# mdurl and pygments: one wheel each for every platform.
+PURE = ["meshio==5.3.5", "rich==15.0.0", "markdown-it-py==4.4.0", "mdurl==0.1.2",
+        "pygments==2.21.1"]
+REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE,
+                "3.13": ["scipy", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE}
 EXCLUDE = ["__pycache__", "*.pyc", "build_extension.py"]
 
 
@@ -46,6 +51,8 @@ def _wheel_matches(name, platform, py):
     plat = name[:-4].split("-")[-1]
     pyt = name[:-4].split("-")[-3]
     abi = name[:-4].split("-")[-2]
+    if plat == "any":                   # a pure-Python wheel fits every platform
+        return "py3" in pyt.split(".")
     cp = "cp" + py.replace(".", "")
     ok_py = pyt == cp or (abi == "abi3" and pyt.startswith("cp3") and int(pyt[3:]) <= int(cp[3:]))
     if platform == "macos-arm64":
@@ -61,7 +68,7 @@ def download(platform, wheel_dir, log=print):
     found, missing = [], []
     for py in PYTHONS:
         for req in REQUIREMENTS[py]:
-            pkg = req.split("==")[0]
+            pkg = req.split("==")[0].lower().replace("-", "_")   # as in wheel names
             have = [w for w in os.listdir(wheel_dir) if w.endswith(".whl") and
                     w.lower().startswith(pkg + "-") and _wheel_matches(w, platform, py) and
                     ("==" not in req or w.split("-")[1] == req.split("==")[1])]

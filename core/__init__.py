@@ -10,7 +10,8 @@ from .domain import DomainMap, Path, map_domain
 from .volume import TimeBudgetExceeded
 from .morph import morph_targets
 from .overlay import Overlay, overlay
+from .tetmesh import map_tet_mesh
 
 __all__ = ["MeshError", "SurfaceMap", "map_surface", "SOUTH_CAP", "NORTH_CAP", "PEEL", "SHELL",
            "PART_NAMES", "DomainMap", "Path", "map_domain", "TimeBudgetExceeded", "morph_targets",
-           "overlay", "Overlay"]
+           "overlay", "Overlay", "map_tet_mesh"]
