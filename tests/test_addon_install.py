@@ -141,7 +141,8 @@ def test_install_built_zip_and_run(tmp_path):
     assert any(w.startswith("scipy-") and "cp311" in w for w in wheels)
     assert any(w.startswith("pytetwild-0.2.3-") for w in wheels)
     assert any(w.startswith("cholespy-2.2.0-") for w in wheels)
-    assert all("linux" in w for w in wheels)
+    assert any(w.startswith("meshio-5.3.5-") for w in wheels)
+    assert all("linux" in w or w.endswith("-none-any.whl") for w in wheels)   # or pure Python
     home = tmp_path / "home"
     home.mkdir()
     script = tmp_path / "install_and_run.py"
