@@ -48,6 +48,7 @@ bench: venv
 	$(VPY) bench/domain.py
 	$(VPY) bench/overlay.py
 	$(VPY) bench/atlas.py
+	$(VPY) bench/tetmesh.py
 	$(VPY) bench/results.py
 
 extension: venv

@@ -22,6 +22,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 from core import MeshError, map_tet_mesh                                    # noqa: E402
 from core.io import read_mesh, read_tet_mesh, write_ball, write_tet_mesh   # noqa: E402
@@ -120,20 +121,22 @@ def _gmsh_arrays(V, T, tets, tmp):
 
 
 def table(rows):
-    print("| shape | mesher | file | tets | boundary faces | read s | checks s | surface s | "
-          "interior s | map s (CPU) | write s | inverted | min vol ratio | boundary dev | "
-          "user nodes first | split tets (new nodes) |")
-    print("|---|---|---|" + "--:|" * 13)
+    """The markdown lines of the table."""
+    out = ["| shape | mesher | file | tets | boundary faces | read s | checks s | surface s | "
+           "interior s | map s (CPU) | write s | inverted | min vol ratio | boundary dev | "
+           "user nodes first | split tets (new nodes) |",
+           "|---|---|---|" + "--:|" * 13]
     for r in rows:
         if "error" in r:
-            print(f"| {r['shape']} | {r['mesher']} | {r['file']} | ERROR: {r['error']} |")
+            out.append(f"| {r['shape']} | {r['mesher']} | {r['file']} | ERROR: {r['error']} |")
             continue
         s = r["sec"]
-        print(f"| {r['shape']} | {r['mesher']} | {r['file']} | {r['tets']} | {r['faces']} | "
+        out.append(f"| {r['shape']} | {r['mesher']} | {r['file']} | {r['tets']} | {r['faces']} | "
               f"{r['read']:.2f} | {s['check']:.2f} | {s['surface']:.2f} | {s['interior']:.2f} | "
               f"{r['map']:.2f} ({r['cpu']:.2f}) | {r['write']:.2f} | {r['inverted']} | "
               f"{r['ratio']:.2e} | {r['dev']:.1e} | {'yes' if r['first'] else 'NO'} | "
               f"{r['split']} ({r['new_nodes']}) |")
+    return out
 
 
 def main():
@@ -157,12 +160,34 @@ def main():
             print(f"  {case[0]} {case[1]} {case[2]}: done", file=sys.stderr, flush=True)
     print("Tet mesh input (map_tet_mesh): the user's tets mapped onto the ball, the boundary "
           "fixed at the sphere map")
-    table(rows)
-    big = [r for r in rows if r["shape"] == BIG[0] and "error" not in r]
-    for r in big:
-        per100k = r["map"] * 100_000 / r["tets"]
-        print(f"  {r['shape']} {r['mesher']} {r['file']}: {per100k:.2f} s per 100k tets "
-              f"(target {TARGET_SECONDS:.0f} s: {'met' if per100k <= TARGET_SECONDS else 'MISSED'})")
+    lines = table(rows)
+    print("\n".join(lines))
+    notes = []
+    for r in rows:
+        if r["shape"] == BIG[0] and "error" not in r:
+            per100k = r["map"] * 100_000 / r["tets"]
+            notes.append(f"{r['shape']} {r['mesher']} {r['file']}: {per100k:.2f} s per 100k tets "
+                         f"(target {TARGET_SECONDS:.0f} s: "
+                         f"{'met' if per100k <= TARGET_SECONDS else 'MISSED'})")
+            print("  " + notes[-1])
+    _save(rows, lines, notes)
+
+
+def _save(rows, lines, notes):
+    """bench/out/tetmesh.json for docs/results.md (bench/results.py)."""
+    from results import write
+    columns = [c.strip() for c in lines[0].strip("|").split("|")]
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]]
+    cells = [c + ["-"] * (len(columns) - len(c)) for c in cells]
+    ok = [r for r in rows if r["shape"] == BIG[0] and "error" not in r]
+    summary = [{"map": "tet mesh -> ball", "input": f"{r['shape']}, {r['mesher']} {r['file']}",
+                "size": f"{r['tets']} tets", "seconds": r["map"], "folds": r["inverted"],
+                "distortion": f"min vol ratio {r['ratio']:.2g}",
+                "targets": f"<= {TARGET_SECONDS:.0f} s per 100k tets"} for r in ok[:1]]
+    write("tetmesh", cells, columns, title="Tet mesh input (map_tet_mesh)",
+          text=["Times in seconds, wall clock; map s in brackets: CPU. boundary dev: the largest "
+                "distance of a boundary node from its sphere-map position over the radius."]
+          + notes, summary=summary)
 
 
 if __name__ == "__main__":

@@ -19,16 +19,25 @@ ZERO_VOLUME = 1e-12   # |6 vol| / (longest edge)^3 at or below this counts as ze
 
 
 def _row_groups(A):
-    """Equal rows of A by one lexsort: (first, inverse, counts), `first` True on each group's
-    first row in A's order (np.unique(axis=0) sorts a structured view, several times slower)."""
-    o = np.lexsort(A.T[::-1])
-    As = A[o]
-    new = np.r_[True, (As[1:] != As[:-1]).any(axis=1)]
+    """Equal rows of A by one stable sort: (first, inverse, counts), `first` True on each group's
+    first row in A's order. Rows of small non-negative ints sort as one int64 key (np.unique's
+    axis=0 sorts a structured view, several times slower)."""
+    base = int(A.max()) + 1 if A.dtype.kind in "iu" and A.min() >= 0 else 0
+    if 0 < base and base ** A.shape[1] < 2 ** 63:
+        key = np.zeros(len(A), np.int64)
+        for j in range(A.shape[1]):
+            key = key * base + A[:, j]
+        o = np.argsort(key, kind="stable")
+        new = np.r_[True, key[o[1:]] != key[o[:-1]]]
+    else:
+        o = np.lexsort(A.T[::-1])
+        As = A[o]
+        new = np.r_[True, (As[1:] != As[:-1]).any(axis=1)]
     gid = np.cumsum(new) - 1
     inv = np.empty(len(A), np.int64)
     inv[o] = gid
     first = np.zeros(len(A), bool)
-    first[o[new]] = True         # lexsort is stable: a group's first sorted row is its first
+    first[o[new]] = True         # a stable sort: a group's first sorted row is its first in A
     return first, inv, np.bincount(gid)
 
 
