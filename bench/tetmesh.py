@@ -10,7 +10,9 @@ nodes, and the split tets. Times are wall clock (perf_counter) and, for the whol
 (process_time) on a shared machine.
 
     python bench/tetmesh.py            # the 100k-tet rows and the held-out shapes
-    python bench/tetmesh.py --quick    # the 100k-tet TetGen row only
+    python bench/tetmesh.py --quick    # the 100k-tet TetGen row only (saved with --save)
+
+The table is saved as bench/out/tetmesh.json for docs/results.md (bench/results.py).
 """
 import argparse
 import os
@@ -142,6 +144,7 @@ def table(rows):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--save", action="store_true", help="save a --quick run's table too")
     a = ap.parse_args()
     try:
         import gmsh  # noqa: F401
@@ -170,7 +173,8 @@ def main():
                          f"(target {TARGET_SECONDS:.0f} s: "
                          f"{'met' if per100k <= TARGET_SECONDS else 'MISSED'})")
             print("  " + notes[-1])
-    _save(rows, lines, notes)
+    if not a.quick or a.save:
+        _save(rows, lines, notes)
 
 
 def _save(rows, lines, notes):
