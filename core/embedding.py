@@ -36,6 +36,7 @@ remeshing"; Schmidt, Pieper & Kobbelt 2023, "Surface maps via adaptive triangula
 The result goes to the flip-free membrane relaxation on the sphere (membrane.newton_sphere).
 """
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -49,21 +50,20 @@ class EmbeddingError(RuntimeError):
 
 
 def _take(X, i):
-    """X[i] along the first axis (take: 5x faster than fancy indexing on (r, 3) arrays)."""
+    """X[i] along the first axis (np.take is much faster than fancy indexing on (r, 3) arrays)."""
     return X.take(i, axis=0)
 
 
 def _run_starts(c):
-    """Where the runs of equal values of the non-empty sorted c start (np.r_ costs ~15 us a call,
-    a tenth of a small colour class's local move)."""
+    """Where the runs of equal values of the non-empty sorted c start (without np.r_, whose
+    fixed cost shows on the small calls of a colour class)."""
     return np.flatnonzero(np.concatenate(([True], c[1:] != c[:-1])))
 
 
 def _adjacency(n, T, oriented=False):
     """Vertex adjacency (n, n) of the triangles T (CSR, sorted indices, entries 1.0). `oriented`:
     T is known to use every edge exactly once each way (a closed oriented manifold, as every level
-    of simplify is), so its half-edges alone are the symmetric pattern: no transpose and sum
-    (a third of simplify's adjacency cost)."""
+    of simplify is), so its half-edges alone are the symmetric pattern: no transpose and sum."""
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
     if oriented:
@@ -119,174 +119,208 @@ _DIAG3 = [int(np.flatnonzero((_QI == k) & (_QJ == k))[0]) for k in range(3)]
 
 
 def _vertex_terms(Q, M, idx=slice(None)):
-    """Per vertex (of idx): its own quadric error x' Q x and the area its quadric carries. M's
-    rows taken in M's own (column-major) layout: einsum's summation order follows the operands'
-    layout, and a row-major copy gave other last bits (66k of the 168k spider's vertices), so the
-    updates would not be the numbers a full evaluation gives."""
+    """Per vertex (of idx): its quadric error x' Q x and the area its quadric carries. M is read
+    in its own column-major layout, so an update gives the bits of a full evaluation."""
     Qi = Q[idx]
     return np.einsum("ij,ij->i", Qi, np.asfortranarray(M[idx])), Qi[:, _DIAG3].sum(axis=1)
 
 
 def _collapse_cost(Q, M, V, v, u, own, area):
     """Per half-edge v -> u: the area-weighted RMS distance of u from the planes v and u stand
-    for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge, as before).
-    u's own terms (its error u' Q_u u and area: `own`, `area`, _vertex_terms) are per vertex:
-    only v's quadric is gathered per half-edge (half the (r, 10) gathers; 168k spider: 0.38 ->
-    0.2 s over its 29 levels)."""
+    for, plus 1e-3 x the edge length (ties on flat parts go to the shorter edge). u's own
+    terms (its error u' Q_u u and area: `own`, `area`, _vertex_terms) are per vertex: only v's
+    quadric is gathered per half-edge."""
     err = np.einsum("ij,ij->i", _take(Q, v), _take(M, u)) + own[u]
     d = _take(V, v) - _take(V, u)
     return (np.sqrt(np.maximum(err, 0) / np.maximum(area[v] + area[u], 1e-300))
             + 1e-3 * np.sqrt(np.einsum("ij,ij->i", d, d)))
 
 
+@dataclass
+class _Quadrics:
+    """The quadrics of simplify's vertices: Q (n, 10) upper entries, M the monomials of the
+    positions V, and per vertex its own error and the area its quadric stands for."""
+    V: np.ndarray
+    Q: np.ndarray
+    M: np.ndarray
+    own: np.ndarray
+    stands: np.ndarray
+
+    @classmethod
+    def of(cls, V, T, n):
+        Q, M = _quadrics(V, T, n), _monomials(V)
+        return cls(V, Q, M, *_vertex_terms(Q, M))
+
+    def merge(self, v, u):
+        """u now stands for v's triangles too."""
+        np.add.at(self.Q, u, self.Q[v])
+        changed = np.unique(u)
+        self.own[changed], self.stands[changed] = _vertex_terms(self.Q, self.M, changed)
+
+
 def simplify(T, n, seed=0, V=None, rounds=6, adjacency=None, area_cap=1.5):
     """Collapse the closed genus-0 triangulation (T, n vertices) to a tetrahedron.
 
-    With the 3D vertices V, each vertex goes into the valid neighbour of least quadric error
-    (Garland & Heckbert 1997: the area-weighted RMS distance of the neighbour from the planes of
-    the triangles the two vertices stand for; ties by edge length), and cheap collapses go first
-    among vertices of equal degree: the coarse levels then keep the surface's shape. The nearest
-    neighbour instead (the shortest edge) decimates a thin tube around before along (coil: 1
-    vertex per ring left at 1584 triangles), the coarse levels are a zig-zag strip, and their
-    embedding is a far worse basin (measured with the relaxation's area term in the levels,
-    final area p95 / relaxation steps, nearest -> quadric: coil 3.23 / 42 -> 1.23 / 43,
-    quadruped 0.38 / 45 -> 0.32 / 14, hand creature 0.21 / 59 -> 0.21 / 17, octopus 0.53 / 51
-    (time budget) -> 0.40 / 13). Collapsing into the lowest-degree neighbour instead (topology
-    only) made coarse triangles that fold in the converged map (793 of 9350 one level up on a
-    12.4k-triangle quadruped, 320 this way), so the coarse levels steered toward another map:
-    start energy 118 -> 77 (converged map: 55). Returns (levels, T4): levels[k] = (v, u, T_k)
-    from fine to coarse, where T_k are the triangles before the level's collapses v[i] -> u[i]; T4 is the
-    remaining tetrahedron. A list `adjacency` receives each level's vertex adjacency (of T_k).
+    Parameters
+    ----------
+    T : (m, 3) int array
+        Triangles of a closed genus-0 triangulation on n vertices.
+    n : int
+        Number of vertices.
+    seed : int
+        Seed of the tie-breaking jitter.
+    V : (n, 3) array, optional
+        Vertex positions. With them each vertex goes into the valid neighbour of least quadric
+        error (Garland & Heckbert 1997; ties by edge length) and cheap collapses go first among
+        vertices of equal degree, so the coarse levels keep the surface's shape. Without them,
+        into the neighbour of lowest degree (topology only).
+    rounds : int
+        Rounds of the independent-set selection per level.
+    adjacency : list, optional
+        Receives each level's vertex adjacency (of T_k).
+    area_cap : float
+        With V, a level collapses only vertices that stand for at most area_cap (1 + s / 2)
+        times the median area of the live vertices (s: the share of the input's vertices still
+        live), so the coarse levels spend their vertices on area, not on where the input was
+        finely cut. None or 0: no cap.
 
-    With V, a level collapses only vertices that stand for at most `area_cap` (1 + s / 2) times
-    the median area of the live vertices (the area their quadric carries; s the share of the
-    input's vertices still live: 2.25 times at the input, 1.5 on the coarse levels; None or 0: no
-    cap), so the coarse levels spend their vertices on the surface's area, not on where the input
-    was finely cut. A Skin creature's body has big faces and its thin limbs small ones: the centipede's body holds 45% of
-    the area with 5.5% of the vertices, and without the cap its coarse levels kept that share (73
-    body vertices of 1146 at 2288 triangles, 19 of 130 at 256), a strip too thin to carry its
-    area: the start gave the body's middle half the sphere (48% of it for 14% of the area) and
-    crushed the body's ends and the legs (area p95 2.25-2.32 at the hand-off). With the cap at
-    1.5: 287 body vertices of 1019 at 2034 triangles. A fixed cap of 1 / 1.5 / 2 times the median:
-    centipede hand-off p95 (with embed's area term in the local moves) 1.41 / 1.57 / 1.68, levels
-    34 / 30 / 26, 168k spider 40 / 31 / 32 levels (29 without): a tight cap holds half the
-    vertices back on every level, even on evenly cut meshes, and the levels' triangles summed
-    over the hierarchy (the start's work) rose from 3.6-3.8 to 4.4-4.5 times the input's. Loosened
-    on the fine levels as now: 4.2-4.3 (centipede, quadruped, 168k spider). The hand-off is
-    chaotic in these settings; over 3 centipedes x seeds (9 runs) its area p95 is 1.47-1.61 as
-    now, 1.47-1.62 with the fixed 1.5, 1.51-1.83 with 1.5 (1 + 2 s), 2.25-2.33 without a cap."""
+    Returns
+    -------
+    levels : list of (v, u, T_k)
+        From fine to coarse: T_k are the triangles before the level's collapses v[i] -> u[i].
+    T4 : (4, 3) int array
+        The remaining tetrahedron.
+    """
     rng = np.random.default_rng(seed)
     T = np.asarray(T, dtype=np.int64)
     levels = []
     alive = np.zeros(n, dtype=bool); alive[np.unique(T)] = True
     n_live = int(alive.sum())
     jitter = rng.random(n)
-    Q = None if V is None else _quadrics(V, T, n)
-    M = None if V is None else _monomials(V)
-    if Q is not None:     # kept up to date where a collapse changes a quadric (its u's)
-        own, stands = _vertex_terms(Q, M)
+    quad = None if V is None else _Quadrics.of(V, T, n)
     oriented = bool(_edge_counts_ok(T, n).all())    # then so is every level (checked below)
     while alive.sum() > 4:
         A = _adjacency(n, T, oriented)
         deg = np.diff(A.indptr).astype(np.float64)
-        # link condition per half-edge (v, u): exactly two common neighbours
-        common = (A @ A).multiply(A).tocsr()
-        Ac = A.tocoo()
-        common.sort_indices()
-        if common.nnz == A.nnz and A.has_sorted_indices:   # a subset of A's pattern, as large
-            cnt = common.data        # in A's order
-        else:
-            cnt = np.asarray(common[Ac.row, Ac.col]).ravel()
-        ok_he = cnt == 2
-        v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
-        collapsible = np.zeros(n, dtype=bool); collapsible[v_he] = True
-        if area_cap and Q is not None:
-            cap = area_cap * (1 + 0.5 * alive.sum() / n_live) * np.median(stands[alive])
-            small = collapsible & (stands <= cap)
-            if small.any():      # else every collapsible vertex is large: the level takes them
-                collapsible = small
-                ok_he &= small[Ac.row]
-                v_he, u_he = Ac.row[ok_he], Ac.col[ok_he]
+        cap = None
+        if area_cap and quad is not None:
+            cap = area_cap * (1 + 0.5 * alive.sum() / n_live) * np.median(quad.stands[alive])
+        v_he, u_he, collapsible = _collapsible(A, n, quad, cap)
         if not collapsible.any():
             raise EmbeddingError(f"no collapse keeps the link condition with {int(alive.sum())} vertices left")
-        # independent set: a collapsible vertex whose priority beats every collapsible neighbour;
-        # a few rounds, each excluding the chosen vertices and their neighbours (6 rounds: 26
-        # levels on a 25k-triangle octopus, 3 rounds with shortest-first priorities: 48)
-        if V is None:
-            prio = np.where(collapsible, deg + jitter, np.inf)
-        else:   # degree first (keeps the levels' valences even), then the cheapest collapse
-            cost = _collapse_cost(Q, M, V, v_he, u_he, own, stands)
-            short = np.full(n, np.inf)     # v_he is sorted (A's row order): runs, not ufunc.at
-            if v_he.size:
-                st = _run_starts(v_he)
-                short[v_he[st]] = np.minimum.reduceat(cost, st)
-            rel = np.minimum(short / max(np.median(cost), 1e-300), 3.0)
-            prio = np.where(collapsible, deg + rel + 1e-3 * jitter, np.inf)
-        chosen = np.zeros(n, dtype=bool)
-        blocked = ~collapsible
-        for _ in range(rounds):
-            # only the rows still open (after the first round a few): the minimum over their
-            # neighbours, then the winners' neighbours blocked
-            p = np.where(blocked, np.inf, prio)
-            cand = np.flatnonzero(~blocked)
-            nb, off, cnt = _neighbours(A, cand)
-            nbmin = np.full(cand.size, np.inf)
-            has = cnt > 0
-            if has.any():
-                nbmin[has] = np.minimum.reduceat(p[nb], off[has])
-            w = cand[p[cand] < nbmin]
-            if not w.size:
-                break
-            chosen[w] = True
-            blocked[w] = True
-            blocked[_neighbours(A, w)[0]] = True
-        room = int(alive.sum()) - 4
-        if chosen.sum() > room:
-            keep = np.flatnonzero(chosen)[np.argsort(prio[chosen], kind="stable")[:room]]
-            chosen[:] = False; chosen[keep] = True
-        # target u: the cheapest valid neighbour (without V: the one of lowest degree)
+        prio, key = _priorities(deg, jitter, collapsible, v_he, u_he, quad, n)
+        chosen = _independent_set(A, prio, collapsible, rounds, int(alive.sum()) - 4)
         sel = chosen[v_he]
-        vv, uu = v_he[sel], u_he[sel]
-        if vv.size:    # per v (vv is sorted: runs) its first half-edge of least key, as a
-            key = deg[uu] + jitter[uu] if V is None else cost[sel]     # stable sort would pick
-            head = np.empty(vv.size, dtype=bool)
-            head[0] = True
-            np.not_equal(vv[1:], vv[:-1], out=head[1:])
-            st = np.flatnonzero(head)
-            run = np.cumsum(head) - 1
-            hit = np.flatnonzero(key == np.minimum.reduceat(key, st)[run])
-            pick = hit[_run_starts(run[hit])]
-            vv, uu = vv[pick], uu[pick]
-        # apply; a collapse that clashes with another (a doubled edge) waits for the next level
-        src = np.full(n, -1); src[vv] = np.arange(vv.size)
-        tri_src = src[T].max(axis=1)
-        act = np.ones(vv.size, dtype=bool)
-        while True:
-            mp = np.arange(n); mp[vv[act]] = uu[act]
-            T2 = mp[T]
-            keep = (T2[:, 0] != T2[:, 1]) & (T2[:, 1] != T2[:, 2]) & (T2[:, 2] != T2[:, 0])
-            T2, ts = T2[keep], tri_src[keep]
-            ok = _edge_counts_ok(T2, n)
-            if ok.all():
-                break
-            bad = np.unique(ts[~ok & (ts >= 0)])
-            if bad.size == 0:
-                raise EmbeddingError("a level of collapses left a non-manifold edge")
-            act[bad[1:]] = False    # the first of the clashing collapses stays (alone it is valid)
-            if bad.size == 1:
-                act[bad] = False
+        vv, uu = _targets(v_he[sel], u_he[sel], key[sel])
+        act, T2 = _apply_collapses(T, vv, uu, n)
         if not act.any():
             raise EmbeddingError(f"no independent collapse left with {int(alive.sum())} vertices")
         levels.append((vv[act], uu[act], T))
         if adjacency is not None:
             adjacency.append(A)
         alive[vv[act]] = False
-        if Q is not None:      # u now stands for v's triangles too
-            np.add.at(Q, uu[act], Q[vv[act]])
-            changed = np.unique(uu[act])
-            own[changed], stands[changed] = _vertex_terms(Q, M, changed)
+        if quad is not None:
+            quad.merge(vv[act], uu[act])
         T = T2
     return levels, T
+
+
+def _collapsible(A, n, quad, cap):
+    """The half-edges v -> u that keep the link condition (u and v share exactly two
+    neighbours), only from vertices standing for at most `cap` area when any does; and the mask
+    of their v."""
+    common = (A @ A).multiply(A).tocsr()
+    Ac = A.tocoo()
+    common.sort_indices()
+    if common.nnz == A.nnz and A.has_sorted_indices:   # a subset of A's pattern, as large
+        cnt = common.data        # in A's order
+    else:
+        cnt = np.asarray(common[Ac.row, Ac.col]).ravel()
+    ok_he = cnt == 2
+    collapsible = np.zeros(n, dtype=bool); collapsible[Ac.row[ok_he]] = True
+    if cap is not None:
+        small = collapsible & (quad.stands <= cap)
+        if small.any():      # else every collapsible vertex is large: the level takes them
+            collapsible = small
+            ok_he &= small[Ac.row]
+    return Ac.row[ok_he], Ac.col[ok_he], collapsible
+
+
+def _priorities(deg, jitter, collapsible, v_he, u_he, quad, n):
+    """Per vertex its priority for the independent set (degree first, which keeps the levels'
+    valences even, then its cheapest collapse), and per half-edge the key of its target u (the
+    cheapest valid neighbour; without positions the one of lowest degree)."""
+    if quad is None:
+        return np.where(collapsible, deg + jitter, np.inf), deg[u_he] + jitter[u_he]
+    cost = _collapse_cost(quad.Q, quad.M, quad.V, v_he, u_he, quad.own, quad.stands)
+    short = np.full(n, np.inf)     # v_he is sorted (A's row order): runs, not ufunc.at
+    if v_he.size:
+        st = _run_starts(v_he)
+        short[v_he[st]] = np.minimum.reduceat(cost, st)
+    rel = np.minimum(short / max(np.median(cost), 1e-300), 3.0)
+    return np.where(collapsible, deg + rel + 1e-3 * jitter, np.inf), cost
+
+
+def _independent_set(A, prio, collapsible, rounds, room):
+    """Collapsible vertices whose priority beats every open neighbour's, in a few rounds, each
+    excluding the chosen vertices and their neighbours; at most `room` of them."""
+    chosen = np.zeros(len(prio), dtype=bool)
+    blocked = ~collapsible
+    for _ in range(rounds):
+        # only the rows still open (after the first round a few)
+        p = np.where(blocked, np.inf, prio)
+        cand = np.flatnonzero(~blocked)
+        nb, off, cnt = _neighbours(A, cand)
+        nbmin = np.full(cand.size, np.inf)
+        has = cnt > 0
+        if has.any():
+            nbmin[has] = np.minimum.reduceat(p[nb], off[has])
+        w = cand[p[cand] < nbmin]
+        if not w.size:
+            break
+        chosen[w] = True
+        blocked[w] = True
+        blocked[_neighbours(A, w)[0]] = True
+    if chosen.sum() > room:
+        keep = np.flatnonzero(chosen)[np.argsort(prio[chosen], kind="stable")[:room]]
+        chosen[:] = False; chosen[keep] = True
+    return chosen
+
+
+def _targets(vv, uu, key):
+    """Per v (vv sorted: runs) its first half-edge of least key, as a stable sort would pick."""
+    if not vv.size:
+        return vv, uu
+    head = np.empty(vv.size, dtype=bool)
+    head[0] = True
+    np.not_equal(vv[1:], vv[:-1], out=head[1:])
+    st = np.flatnonzero(head)
+    run = np.cumsum(head) - 1
+    hit = np.flatnonzero(key == np.minimum.reduceat(key, st)[run])
+    pick = hit[_run_starts(run[hit])]
+    return vv[pick], uu[pick]
+
+
+def _apply_collapses(T, vv, uu, n):
+    """Apply the collapses vv -> uu to T; one that clashes with another (a doubled edge) waits
+    for the next level. Returns (mask of the collapses applied, the new triangles)."""
+    src = np.full(n, -1); src[vv] = np.arange(vv.size)
+    tri_src = src[T].max(axis=1)
+    act = np.ones(vv.size, dtype=bool)
+    while True:
+        mp = np.arange(n); mp[vv[act]] = uu[act]
+        T2 = mp[T]
+        keep = (T2[:, 0] != T2[:, 1]) & (T2[:, 1] != T2[:, 2]) & (T2[:, 2] != T2[:, 0])
+        T2, ts = T2[keep], tri_src[keep]
+        ok = _edge_counts_ok(T2, n)
+        if ok.all():
+            return act, T2
+        bad = np.unique(ts[~ok & (ts >= 0)])
+        if bad.size == 0:
+            raise EmbeddingError("a level of collapses left a non-manifold edge")
+        act[bad[1:]] = False    # the first of the clashing collapses stays (alone it is valid)
+        if bad.size == 1:
+            act[bad] = False
 
 
 def _det(P, T):
@@ -379,10 +413,8 @@ def _colour_classes(A, verts, seed=0):
     """Partition `verts` into independent sets of the graph A: greedy colouring in parallel
     rounds (Jones & Plassmann 1993): each round, the uncoloured vertices whose random priority
     beats every uncoloured neighbour take the smallest colour no neighbour has (a bit mask per
-    vertex). Fewer, larger sets than one set per Luby round (25k-triangle octopus: 7 instead of
-    15, the last of those with 17, 5 and 1 vertices), so fewer passes of the local moves. Each
-    round works on the graph of the still uncoloured vertices, which shrinks geometrically
-    (99k-triangle octopus: 0.39 -> 0.1 s over its 30 levels)."""
+    vertex). Fewer, larger sets than one set per Luby round, so fewer passes of the local moves.
+    Each round works on the graph of the still uncoloured vertices, which shrinks geometrically."""
     n = A.shape[0]
     rng = np.random.default_rng(seed)
     prio_all = rng.random(n)
@@ -444,7 +476,7 @@ def _colour_inserted(A, colour, v, spare):
     independent, so they may share it). A collapse v -> u only adds edges between the surviving
     vertices, so a colouring of the coarser level stays proper on the finer one: each level's
     colouring is the last one plus its inserted vertices, one pass over their rows instead of a
-    colouring of the whole level (_colour_classes: 0.38 s over the 168k spider's 29 levels)."""
+    colouring of the whole level (_colour_classes)."""
     nb, off, _ = _neighbours(A, v)
     cn = colour[nb]
     bit = np.where((cn >= 0) & (cn < 64), np.left_shift(np.uint64(1), np.clip(cn, 0, 63).astype(np.uint64)),
@@ -489,8 +521,7 @@ def _level_rest(V, Tk, mass):
     4 pi (the unit sphere). Shapes come from the surviving vertices' 3D positions (equilateral
     without V); areas are the fine areas the triangles stand for (_level_masses). With their own
     3D area instead, a thin limb's coarse triangles are slivers of small area, the limb is crushed
-    on the coarse levels and every finer level inherits it (measured on an octopus: the
-    tentacles' area share in the start rose from 0.4-0.6 to 0.8-0.9 of the converged map's)."""
+    on the coarse levels and every finer level inherits it."""
     m = len(Tk)
     if V is None:
         B = np.broadcast_to(np.linalg.inv(_EQUILATERAL), (m, 2, 2)).copy()
@@ -565,6 +596,63 @@ def _star_energy(s, J, A, start, C10, C01, kappa):
     return np.add.reduceat(W if valid else np.where(pos, W, np.inf), start)
 
 
+@dataclass
+class _Stars:
+    """The stars of _membrane_move's vertices, per corner row: k its vertex (0 .. nv - 1), start
+    each vertex's first row, A the rest areas, N = dJ/dp, gg = |g|^2, Rg = R g and RRg = |R|^2 +
+    |g|^2 (R = p_a g_a' + p_b g_b'), so |F|^2 = RRg + 2 x.Rg for a unit x; seg sums rows per vertex."""
+    k: np.ndarray
+    start: np.ndarray
+    verts: np.ndarray
+    A: np.ndarray
+    A2: np.ndarray
+    N: np.ndarray
+    gg: np.ndarray
+    Rg: np.ndarray
+    RRg: np.ndarray
+    seg: object
+
+    @classmethod
+    def of(cls, P, rows):
+        c, a, b, A, gp = rows
+        head = np.empty(c.size, dtype=bool)
+        head[0] = True
+        np.not_equal(c[1:], c[:-1], out=head[1:])
+        start = np.flatnonzero(head)
+        k = np.cumsum(head) - 1
+        pa, pb = P.take(a, axis=0), P.take(b, axis=0)
+        A2 = 2 * A
+        N = _cross(pa, pb)
+        N /= A2[:, None]
+        Rg = pa * gp[:, 1:2]
+        Rg += pb * gp[:, 2:3]
+        RRg = 2 * np.einsum("ij,ij->i", pa, pb)
+        RRg *= gp[:, 5]
+        RRg += gp[:, 3] + gp[:, 4]
+        RRg += gp[:, 0]
+        # (in-place updates of fresh temporaries: the same numbers with fewer allocations)
+        return cls(k, start, c[start], A, A2, N, gp[:, 0], Rg, RRg, _row_sums(k, start, c.size))
+
+
+def _row_sums(k, start, rows):
+    """Per-vertex sums of (rows, w) arrays whose rows are grouped by vertex: a sparse product
+    (much faster than np.add.reduceat here), or below 800 vertices a bincount per column, the
+    same sums without the cost of building the matrix."""
+    nv = start.size
+    if nv > 800:
+        ind = np.arange(rows, dtype=np.int32)       # (int32: scipy copies no indices)
+        S = sp.csr_matrix((np.ones(rows), ind, np.append(start, rows).astype(np.int32)),
+                          shape=(nv, rows))
+        return lambda x: S @ x
+
+    def seg(x):
+        out = np.empty((nv, x.shape[1]))
+        for j in range(x.shape[1]):
+            out[:, j] = np.bincount(k, x[:, j], minlength=nv)
+        return out
+    return seg
+
+
 def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     """Move each vertex c (an independent set: no triangle holds two of them) toward the minimum of
     the membrane energy of its star, the others fixed: damped Gauss-Newton in the tangent plane
@@ -572,169 +660,138 @@ def _membrane_move(P, rows, material, iters, gain=None, kappa=0.0):
     is linear in p, so the step is capped exactly before any J reaches 0, and a trial is
     accepted only if the star's energy drops (Armijo): no triangle ever folds. `kappa` adds an
     area term kappa (J + 1/J - 2) = 2 kappa (cosh log J - 1), which is newton_sphere's kappa
-    (log J)^2 near J = 1 (on J rather than the chord area, which is not linear in p; the two
-    agree on small triangles), convex in J and free of logarithms (this energy is evaluated for
-    every corner row at every trial of the line search). Returns P."""
-    c, a, b, A, gp = rows
-    if c.size == 0:
+    (log J)^2 near J = 1, convex in J and free of logarithms. `gain` (per vertex, optional)
+    receives the relative energy decrease. Returns P."""
+    if rows[0].size == 0:
         return P
-    C10, C01 = material
-    head = np.empty(c.size, dtype=bool)
-    head[0] = True
-    np.not_equal(c[1:], c[:-1], out=head[1:])
-    start = np.flatnonzero(head)
-    verts = c[start]
-    nv = start.size
-    k = np.cumsum(head) - 1          # each row's vertex, 0 .. nv - 1
-    # row gathers by np.take and per-vertex sums by a sparse product: ~5x and ~4x faster here
-    # than X[i] on (r, 3) arrays and np.add.reduceat on (r, 7) ones (numpy 1.26). Below ~800
-    # vertices a bincount per column instead: the same sums (both add each vertex's rows in
-    # order), without the ~0.1 ms of building the matrix (scipy's index checks), 1/6 of a small
-    # call's time
-    if nv > 800:
-        ind = np.arange(c.size, dtype=np.int32)       # (int32: scipy copies no indices)
-        S = sp.csr_matrix((np.ones(c.size), ind, np.append(start, c.size).astype(np.int32)),
-                          shape=(nv, c.size))
-        seg = lambda x: S @ x
-    else:
-        def seg(x):
-            out = np.empty((nv, x.shape[1]))
-            for j in range(x.shape[1]):
-                out[:, j] = np.bincount(k, x[:, j], minlength=nv)
-            return out
-    dot = lambda x, y: np.einsum("ij,ij->i", x, y)
-    pa, pb = P.take(a, axis=0), P.take(b, axis=0)
-    A2 = 2 * A
-    N = _cross(pa, pb)
-    N /= A2[:, None]                                        # dJ/dp
-    gg = gp[:, 0]
-    Rg = pa * gp[:, 1:2]
-    Rg += pb * gp[:, 2:3]                                   # R g, R = p_a g_a' + p_b g_b'
-    RRg = 2 * dot(pa, pb)
-    RRg *= gp[:, 5]
-    RRg += gp[:, 3] + gp[:, 4]
-    RRg += gg                                               # |R|^2 + |g|^2 (unit p_a, p_b)
-    # (in-place updates of fresh temporaries, in the order the expressions were written: the
-    # same numbers with fewer allocations)
-
-    energy = lambda s, J, A, start: _star_energy(s, J, A, start, C10, C01, kappa)
-
-    p = P.take(verts, axis=0)
-    pk = p.take(k, axis=0)
-    s = 2 * dot(Rg, pk)
-    s += RRg                                           # x unit: |F|^2 = |R|^2 + 2 x.Rg + |g|^2
-    J = dot(N, pk)
-    e = energy(s, J, A, start)
+    st = _Stars.of(P, rows)
+    p = P.take(st.verts, axis=0)
+    pk = p.take(st.k, axis=0)
+    s = 2 * np.einsum("ij,ij->i", st.Rg, pk)
+    s += st.RRg                                           # |F|^2
+    J = np.einsum("ij,ij->i", st.N, pk)
+    e = _star_energy(s, J, st.A, st.start, *material, kappa)
     e0 = e.copy() if gain is not None else None
     for it in range(iters):
-        ok = np.isfinite(e)
         if it:
-            pk = p.take(k, axis=0)
-        Js = J if ok.all() else np.where(ok[k], J, 1.0)
-        Jm2 = 1.0 / (Js * Js)
-        Jm3 = Jm2 / Js
-        Ws = C01 * Jm2
-        Ws += C10
-        WJ = 2 * Js
-        WJ -= 2 * s * Jm3
-        WJ *= C01
-        WJ += -2 * C10 * Jm3
-        WJJ = 6 * s * Jm2
-        WJJ *= Jm2
-        WJJ += 2
-        WJJ *= C01
-        WJJ += 6 * C10 * Jm2 * Jm2
-        np.multiply(WJJ, 1 / 3, out=WJJ, where=Js < 1)
-        # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
-        if kappa:
-            WJ += kappa * (1.0 - Jm2)
-            WJJ += 2.0 * kappa * Jm3
-        q1, q2 = _tangent_frames(p)
-        n1, n2 = dot(N, q1.take(k, axis=0)), dot(N, q2.take(k, axis=0))
-        AWs2 = A2 * Ws
-        cols = np.empty((c.size, 7))     # row-major: the sparse product reads it 3x faster
-        gv = gg[:, None] * pk
-        gv += Rg
-        gv *= AWs2[:, None]
-        np.multiply(N, (A * WJ)[:, None], out=cols[:, :3])
-        cols[:, :3] += gv
-        aw = A * WJJ
-        np.multiply(AWs2, gg, out=cols[:, 3])
-        an1 = aw * n1
-        np.multiply(an1, n1, out=cols[:, 4])
-        aw *= n2
-        np.multiply(aw, n2, out=cols[:, 5])
-        np.multiply(an1, n2, out=cols[:, 6])
-        sums = seg(cols)
-        grad, iso = sums[:, :3], sums[:, 3]
-        h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
-        g1, g2 = dot(grad, q1), dot(grad, q2)
-        det2 = h11 * h22 - h12 * h12
-        good = ok & (det2 > 1e-300)
-        det2 = np.where(good, det2, 1.0)
-        x1 = np.where(good, -(h22 * g1 - h12 * g2) / det2, 0.0)
-        x2 = np.where(good, -(-h12 * g1 + h11 * g2) / det2, 0.0)
-        dec = g1 * x1 + g2 * x2
-        step = x1[:, None] * q1 + x2[:, None] * q2
-        # the trial x = (p + t d) / sqrt(1 + t^2 |d|^2) (d tangent): J and |F|^2 along it in
-        # closed form from per-row scalars, so a trial costs no gathers of 3-vectors
-        stepk = step.take(k, axis=0)
-        rate, rgs2 = dot(stepk, N), 2 * dot(stepk, Rg)
-        dd = x1 * x1 + x2 * x2
-        # (np.divide's `where` instead of np.errstate, whose context costs ~10 us a call)
-        tt = np.divide(-J, rate, out=np.full(c.size, np.inf), where=rate < 0)
-        tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
-        todo = good & (dec < 0)
-        took = np.zeros(nv)
-        ds = s - RRg         # s moves only where a vertex is placed, and then it leaves `todo`
-        for _ls in range(6):
-            if not todo.any():
-                break
-            # the normalisation per vertex, then per row (the same numbers as per row)
-            nr = (1.0 / np.sqrt(1.0 + tau * tau * dd))
-            if _ls == 0:
-                vi, ri, kk, st = slice(None), slice(None), k, start
-            else:     # only the rows of the vertices still to place
-                vi = np.flatnonzero(todo)
-                ri = np.flatnonzero(todo[k])
-                kk = k[ri]
-                st = _run_starts(kk)
-            tk, nr = tau.take(kk), nr.take(kk)
-            Jn = tk * rate[ri]
-            Jn += J[ri]
-            Jn *= nr
-            sn = tk * rgs2[ri]
-            sn += ds[ri]
-            sn *= nr
-            sn += RRg[ri]
-            en = energy(sn, Jn, A[ri], st)
-            acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
-            if _ls == 0:
-                e[acc], took[acc] = en[acc], tau[acc]
-                if acc.all():     # (often: no masked copies)
-                    s, J = sn, Jn
-                else:
-                    r = acc.take(k)
-                    s[r], J[r] = sn[r], Jn[r]
-                todo[acc] = False
-            else:
-                av = vi[acc]
-                e[av], took[av] = en[acc], tau[av]
-                mark = np.zeros(nv, dtype=bool); mark[av] = True
-                r = mark[kk]
-                s[ri[r]], J[ri[r]] = sn[r], Jn[r]
-                todo[av] = False
-            tau *= 0.5
+            pk = p.take(st.k, axis=0)
+        step, dd, dec, good = _move_direction(st, p, pk, s, J, np.isfinite(e), material, kappa)
+        took = _move_search(st, step, dd, dec, good, s, J, e, material, kappa)
         mv = took > 0
         if mv.all():     # (usually: the same formula without the masks)
             p = (p + took[:, None] * step) / np.sqrt(1.0 + took ** 2 * dd)[:, None]
         else:
             p[mv] = ((p[mv] + took[mv, None] * step[mv])
                      / np.sqrt(1.0 + took[mv] ** 2 * dd[mv])[:, None])
-    P[verts] = p
+    P[st.verts] = p
     if gain is not None:
-        gain[verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
+        gain[st.verts] = 1.0 - e / np.where(e0 > 0, e0, 1.0)
     return P
+
+
+def _move_direction(st, p, pk, s, J, ok, material, kappa):
+    """The Gauss-Newton step of each vertex in its tangent plane: (step (nv, 3), its squared
+    length, the decrement g.x, where it is usable)."""
+    C10, C01 = material
+    k = st.k
+    Js = J if ok.all() else np.where(ok[k], J, 1.0)
+    Jm2 = 1.0 / (Js * Js)
+    Jm3 = Jm2 / Js
+    Ws = C01 * Jm2
+    Ws += C10
+    WJ = 2 * Js
+    WJ -= 2 * s * Jm3
+    WJ *= C01
+    WJ += -2 * C10 * Jm3
+    WJJ = 6 * s * Jm2
+    WJJ *= Jm2
+    WJJ += 2
+    WJJ *= C01
+    WJJ += 6 * C10 * Jm2 * Jm2
+    np.multiply(WJJ, 1 / 3, out=WJJ, where=Js < 1)
+    # as newton_sphere: a third of the barrier's curvature lets a crushed J double per step
+    if kappa:
+        WJ += kappa * (1.0 - Jm2)
+        WJJ += 2.0 * kappa * Jm3
+    q1, q2 = _tangent_frames(p)
+    N, A = st.N, st.A
+    n1, n2 = np.einsum("ij,ij->i", N, q1.take(k, axis=0)), np.einsum("ij,ij->i", N, q2.take(k, axis=0))
+    AWs2 = st.A2 * Ws
+    cols = np.empty((k.size, 7))     # row-major: the sparse product reads it faster
+    gv = st.gg[:, None] * pk
+    gv += st.Rg
+    gv *= AWs2[:, None]
+    np.multiply(N, (A * WJ)[:, None], out=cols[:, :3])
+    cols[:, :3] += gv
+    aw = A * WJJ
+    np.multiply(AWs2, st.gg, out=cols[:, 3])
+    an1 = aw * n1
+    np.multiply(an1, n1, out=cols[:, 4])
+    aw *= n2
+    np.multiply(aw, n2, out=cols[:, 5])
+    np.multiply(an1, n2, out=cols[:, 6])
+    sums = st.seg(cols)
+    grad, iso = sums[:, :3], sums[:, 3]
+    h11, h22, h12 = iso + sums[:, 4], iso + sums[:, 5], sums[:, 6]
+    g1, g2 = np.einsum("ij,ij->i", grad, q1), np.einsum("ij,ij->i", grad, q2)
+    det2 = h11 * h22 - h12 * h12
+    good = ok & (det2 > 1e-300)
+    det2 = np.where(good, det2, 1.0)
+    x1 = np.where(good, -(h22 * g1 - h12 * g2) / det2, 0.0)
+    x2 = np.where(good, -(-h12 * g1 + h11 * g2) / det2, 0.0)
+    step = x1[:, None] * q1 + x2[:, None] * q2
+    return step, x1 * x1 + x2 * x2, g1 * x1 + g2 * x2, good
+
+
+def _move_search(st, step, dd, dec, good, s, J, e, material, kappa):
+    """Armijo backtracking of every vertex along its step from the largest flip-free one; the
+    trial x = (p + t d) / sqrt(1 + t^2 |d|^2) gives J and |F|^2 in closed form from per-row
+    scalars. Updates s, J and e in place where a trial is taken; returns each vertex's step."""
+    k, start, A, RRg = st.k, st.start, st.A, st.RRg
+    nv = start.size
+    stepk = step.take(k, axis=0)
+    rate, rgs2 = np.einsum("ij,ij->i", stepk, st.N), 2 * np.einsum("ij,ij->i", stepk, st.Rg)
+    # (np.divide's `where` instead of np.errstate, whose context costs a call's time)
+    tt = np.divide(-J, rate, out=np.full(k.size, np.inf), where=rate < 0)
+    tau = np.minimum(1.0, 0.9 * np.minimum.reduceat(tt, start))
+    todo = good & (dec < 0)
+    took = np.zeros(nv)
+    ds = s - RRg         # s moves only where a vertex is placed, and then it leaves `todo`
+    for ls in range(6):
+        if not todo.any():
+            break
+        nr = (1.0 / np.sqrt(1.0 + tau * tau * dd))     # per vertex, then per row
+        if ls == 0:
+            vi, ri, kk, sti = slice(None), slice(None), k, start
+        else:     # only the rows of the vertices still to place
+            vi = np.flatnonzero(todo)
+            ri = np.flatnonzero(todo[k])
+            kk = k[ri]
+            sti = _run_starts(kk)
+        tk, nr = tau.take(kk), nr.take(kk)
+        Jn = tk * rate[ri]
+        Jn += J[ri]
+        Jn *= nr
+        sn = tk * rgs2[ri]
+        sn += ds[ri]
+        sn *= nr
+        sn += RRg[ri]
+        en = _star_energy(sn, Jn, A[ri], sti, *material, kappa)
+        acc = todo[vi] & (en <= e[vi] + 1e-4 * tau[vi] * dec[vi])
+        if ls == 0:
+            e[acc], took[acc] = en[acc], tau[acc]
+            r = acc.take(k)
+            s[r], J[r] = sn[r], Jn[r]
+            todo[acc] = False
+        else:
+            av = vi[acc]
+            e[av], took[av] = en[acc], tau[av]
+            mark = np.zeros(nv, dtype=bool); mark[av] = True
+            r = mark[kk]
+            s[ri[r]], J[ri[r]] = sn[r], Jn[r]
+            todo[av] = False
+        tau *= 0.5
+    return took
 
 
 def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=None, colour=None,
@@ -789,9 +846,8 @@ def _smooth(P, Tk, B, Ar, A, verts, material, sweeps, iters=1, tol=None, rows=No
         if tol is None or sweep == sweeps - 1:
             continue
         moved = gain > tol
-        # only the vertices that still gained: adding their neighbours kept 95% of them active
-        # (octopus, 25k triangles: half the vertices gain > 1% in a fine level's first sweep;
-        # gains are spread, not concentrated where the excess is)
+        # only the vertices that still gained: gains are spread, not concentrated where the
+        # excess is, so adding their neighbours would keep nearly all of them active
         active = moved
         gain[:] = 0.0
         if not active[verts].any():
@@ -804,9 +860,8 @@ def _stages(A, classes, active):
     sweep's order allows: a vertex goes into the stage after the latest of its active neighbours
     of earlier colours. Each vertex then sees exactly the neighbour positions it sees colour by
     colour (earlier colours moved, later ones not), so the sweep is the same to the bit, in fewer
-    calls: the later sweeps move a few scattered vertices per colour (centipede, 8k-triangle
-    level, 5th sweep: 23, 29, 19, 14, 9, 7, 1 vertices in 7 calls), and a call costs 0.2-0.3 ms
-    of fixed overhead whatever its size (centipede: 684 calls of _membrane_move -> 559)."""
+    calls: the later sweeps move a few scattered vertices per colour, and a call has a fixed
+    overhead whatever its size."""
     stage = np.full(A.shape[0], -1, dtype=np.int64)
     subs = []
     for cls in classes:
@@ -829,11 +884,10 @@ def _stages(A, classes, active):
 def _insert(P, Tk, B, Ar, v, u, material, iters=2, rows=None, kappa=0.0):
     """Place the vertices v (independent, rings already placed): off u into the kernel, to the
     kernel's analytic centre weighted by rest areas (well inside it), then to the minimum of their
-    stars' membrane energy (2 iterations each: 4 gave the same start energy, 84 / 227 / 445 on the
-    quadruped / octopus / 168k spider, for 10-25% more time). `rows`: _corner_rows of all of Tk's
+    stars' membrane energy (`iters` iterations each). `rows`: _corner_rows of all of Tk's
     vertices, of which v's are taken (each vertex's rows stay contiguous). `kappa`:
     _membrane_move's area term. The stars (c, a, b, rest area) are the corner rows' first four
-    columns (each vertex's rows contiguous, which is all the moves need)."""
+    columns."""
     n = P.shape[0]
     mark = np.zeros(n, dtype=bool); mark[v] = True
     if rows is None:
@@ -861,137 +915,97 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1
     return P, info["steps"]
 
 
-def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol=1e-2, grow=4.0,
-          relax_share=0.1, relax_floor=400, relax_max=10000, relax_steps=40, min_relax=64, min_sweep=64,
-          time_budget=None, progress=None, seed=0, kappa=0.0, relax_tol=(1e-3, 5e-3), relax_big=4000,
-          area_cap=1.5):
-    """Fold-free embedding of the closed genus-0 triangulation (T, n vertices) on the unit sphere:
-    (n,3) positions with det[p0, p1, p2] > 0 for every triangle. Returns (P, info).
+@dataclass(frozen=True)
+class EmbedOptions:
+    """The tuning of `embed` (docs/tuning.md gives the measurements behind each value)."""
+    sweeps: int = 5               # Gauss-Seidel sweeps per level below 30% of the input's triangles
+    fine_sweeps: int = 3          # ... and above it, where a sweep costs the most
+    smooth_tol: float = 1e-2      # after the first sweep, move only vertices whose star gained more
+    min_sweep: int = 64           # no sweeps on levels with fewer triangles
+    relax_share: float = 0.1      # the largest level with whole-level steps: this share of the input,
+    relax_floor: int = 400        # ... or at least this many triangles,
+    relax_max: int = 10000        # ... and at most this many
+    grow: float = 4.0             # each further relaxed level at most 1/grow of the last
+    min_relax: int = 64           # no whole-level steps below this many triangles
+    relax_steps: int = 40         # membrane steps per relaxed level at most
+    relax_tol: tuple = (1e-3, 5e-3)   # their stop (relative decrease), below / above relax_big
+    relax_big: int = 4000         # triangles
+    area_cap: float = 1.5         # simplify's area cap
+    seed: int = 0                 # simplify's tie-breaking jitter
 
-    Every level is undone with its own membrane energy (_level_rest): insertion, then `sweeps`
-    Gauss-Seidel sweeps of local energy minima (after the first, only on the vertices whose star
-    energy still fell by more than `smooth_tol`; `fine_sweeps` above 30% of the triangles; none
-    below `min_sweep` triangles). Some levels also get up to `relax_steps` membrane steps
-    (newton_sphere) on the whole level: the largest with at most max(relax_share of the input's
-    triangles, relax_floor) and at most relax_max triangles, then going coarser, each at most
-    1/grow of the last, down to `min_relax` triangles. Measured start energy (converged map in
-    brackets), before -> after the whole-level steps: 12.4k-triangle quadruped 330 -> 84 (55), 25k
-    octopus 709 -> 226 (121), 2.4k hand 23 -> 5.7 (5.4). Whole-level steps up to 40% of the
-    triangles: 79 and 194, but the start then cost 1.1 instead of 0.8 s and 4.1 instead of 1.5 s.
-    The whole-level steps stop when the energy falls by less than relax_tol[0] (relative, on
-    average over 3 steps), relax_tol[1] on levels above `relax_big` triangles, where a step costs
-    20-30 ms and the tail gains little (99k octopus: 438 -> 267 in 8 steps, 257 after 46). At
-    most 40 steps a level (60 before): the 42k spider's 3136-triangle level took all 60 with its
-    energy still falling, yet the finer levels' sweeps end at the same hand-off energy after 40
-    (549.0 -> 548.2, area p95 1.13 both; embed CPU 1.51 -> 1.31 s); hand-off energy with 40
-    instead of 60 on the other creatures: -0.1% (168k spider) to +1.2% (25k octopus), area p95
-    within 0.02.
-    Measured with smooth_tol 1e-2 instead of 3e-3 and the colours carried between levels (CPU s
-    of embed, best of 3, loaded machine, hand-off energy / area p95; before -> after): 42k spider
-    1.93 -> 1.60 (530 / 1.15 -> 549 / 1.13), 99k octopus 3.78 -> 3.04 (237 / 0.74 -> 241 /
-    0.71), 168k spider 5.51 -> 4.67 (445 / 0.92 -> 447 / 0.90).
-    `kappa`: weight of the area term in the whole-level steps (newton_sphere's `area`; 0: the
-    membrane alone) and in the local moves (_membrane_move). Without it in the local moves the
-    sweeps undo what the whole-level steps gained: with simplify's area cap (at 1x the median)
-    the centipede's largest relaxed level (2728 triangles) ends at area p95 0.97, and the sweeps
-    of the next level alone raised it to 1.72 (1.96 at the hand-off); with it 1.15 (1.30-1.41
-    at the hand-off).
-    Hand-off area p95 before -> with both (simplify's cap and this): centipede 2.25 -> 1.55,
-    quadruped 0.92 -> 0.48, hand creature 0.87 -> 0.49, octopus_fine 0.72 -> 0.54, spider_fine
-    0.90 -> 0.80. map_surface, loaded machine (+-20% run to run; each row alternating in one
-    session), total s / relaxation steps / final area p95, before -> after: centipede 2.91 / 13 /
-    1.46 -> 2.75 / 8 / 1.24 (allowed 2.05-2.15), probe centipedes of other seeds 3.11 / 2.89 ->
-    2.44 / 2.27 (allowed 1.83-2.15), spider 2.55 -> 2.13 (0 steps both; p95 1.13 -> 0.91),
-    octopus 2.14 / 4 -> 1.87 / 0, quadruped 1.46 / 11 -> 1.32 / 15 (a probe quadruped 1.04 ->
-    1.31), hand creature 0.78 / 12 -> 1.24 / 17 (converged both; a probe hand 0.72 -> 0.87),
-    octopus_fine 4.05 -> 4.81 and spider_fine 6.60 -> 7.27 (0 steps both: the start's ~15% more
-    work). Mean angle distortion +0-5 deg where the relaxation took fewer steps. `area_cap`:
-    simplify's. `time_budget` (seconds, None: no limit) bounds the whole-level steps; the local
-    moves cost a few passes per level.
-    Measured (loaded machine, CPU s, bench/start.py --start-only) with the relaxed levels chosen
-    from the finest down, no sweeps below 64 triangles and the vectorised line search, start
-    energy / CPU, before -> after: cube 56 / 0.022 -> 95 / 0.004 (the final relaxation ends at
-    53.4 from both), hand 5.97 / 0.31 -> 5.79 / 0.21, 3.1k quadruped 102 / 0.42 -> 98 / 0.29,
-    12.4k quadruped 87.6 / 0.62 -> 83.5 / 0.71 (noisy), coil 2779 / 1.09 -> 2783 / 0.99, 99k
-    octopus 183 / 5.5 -> 183 / 5.1 (alternating runs), 168k spider 442 / 6.6 -> 439 / 6.6. With
-    no sweeps or whole-level steps below 200 triangles the coil's 370-triangle level started at
-    energy 22800 and its start ended at 3290: the small levels matter on a helix. Fewer sweeps
-    on the fine levels cost more in the relaxation than they save (25k octopus without them:
-    start 0.76 instead of 1.46 s, but energy 158 instead of 144 after 40 relaxation steps of
-    ~85 ms): the local moves are the cheapest energy per second here.
-    With the quadric collapses, CPU seconds of start + relaxation (map_surface's) until the energy
-    of these defaults' final map (bench/start.py --to-energy, loaded machine), hand creature /
-    quadruped / octopus / coil: these defaults 0.67 / 1.03 / 1.91 / 3.29; 1 sweep below 30% of the
-    triangles 0.62 / 0.98 / 1.88 / 3.62, none 0.61 / 1.28 / 2.34 / 4.28; relax_share 0.05 0.88 /
-    1.01 / 2.02 / 3.43, 0.2 0.71 / 1.09 / 1.97 / 3.99; grow 8 0.61 / 1.12 / 2.09 / 3.64; the
-    relaxation's area term in the local moves too (before simplify's area cap; to the membrane
-    energy, not to an area target) 11.3 (not reached) / 1.48 / 3.06 / 4.91; 99k
-    octopus with the large level's steps capped at 30: 9.17 instead of 9.24. A cheaper start is
-    paid back in relaxation steps.
-    The same start bit for bit, for less (a later sweep's vertices regrouped into stages, segment
-    sums by bincount on small calls, one sort of a level's corner rows, the independent set's
-    rounds on the open rows only, per-vertex quadric terms updated where collapses change them):
-    CPU s of embed, best of 3 alternating in one process (loaded machine, +-10% run to run),
-    before -> after: centipede 1.15 -> 0.97, quadruped 0.64 -> 0.53, octopus 1.06 -> 0.87, spider
-    1.77 -> 1.40, hand creature 0.47 -> 0.34, octopus_fine 4.0 -> 3.5, spider_fine 5.0 -> 4.1.
-    Left (centipede): the whole-level steps a third (its 2504-triangle level takes all 40 steps, CG
-    at its 30-iteration cap, ~6 ms a step), the local moves a third, simplify ~17% (the link
-    condition's A @ A a fifth of it), the insertions ~10%."""
+
+def embed(T, n, V=None, material=(1.0, 0.1), kappa=0.0, options=EmbedOptions(), time_budget=None,
+          progress=None):
+    """Fold-free embedding of a closed genus-0 triangulation on the unit sphere.
+
+    Every level of `simplify` is undone with its own membrane energy (_level_rest): insertion,
+    Gauss-Seidel sweeps of local energy minima, and on a few levels (the largest allowed, then
+    each at most 1/grow of the last) membrane steps on the whole level (newton_sphere), which move
+    area between parts.
+
+    Parameters
+    ----------
+    T : (m, 3) int array
+        Triangles of a closed genus-0 triangulation.
+    n : int
+        Number of vertices.
+    V : (n, 3) array, optional
+        Vertex positions (rest shapes and collapse costs); None: topology only.
+    material : (C10, C01)
+        The membrane's Mooney-Rivlin constants.
+    kappa : float
+        Weight of the area term in the whole-level steps (newton_sphere's `area`) and in the
+        local moves; 0: the membrane alone.
+    options : EmbedOptions
+        The tuning.
+    time_budget : float, optional
+        Seconds for the whole-level steps (None: no limit).
+    progress : callable, optional
+        progress(fraction).
+
+    Returns
+    -------
+    P : (n, 3) array
+        Unit vectors with det[p0, p1, p2] > 0 for every triangle.
+    info : dict
+        levels, min_det, folded, relaxed_levels, relax_steps.
+    """
     t0 = time.perf_counter()
+    o = options
     T = np.asarray(T, dtype=np.int64)
     adjacency = []          # each level's, for its sweeps (built once, by the simplification)
-    levels, T4 = simplify(T, n, seed, V, adjacency=adjacency, area_cap=area_cap)
+    levels, T4 = simplify(T, n, o.seed, V, adjacency=adjacency, area_cap=o.area_cap)
     if progress:
-        progress(0.1)    # simplification costs about a tenth of the whole (measured at 12k-99k)
+        progress(0.1)    # simplification costs about a tenth of the whole
     if V is None:
         area = np.ones(len(T))
     else:
         area = triangle_areas(V, T)
         area = np.maximum(area, 1e-3 * area.mean() if area.any() else 1.0)  # zero-area ones get a share
     masses = _level_masses(T, levels, area)
-    P = np.zeros((n, 3))
-    vs = np.unique(T4)
-    P[vs] = _TET
-    if (_det(P, T4) <= 0).any():      # mirror: swap two corners
-        P[vs[[0, 1]]] = P[vs[[1, 0]]]
-    if (_det(P, T4) <= 0).any():
-        raise EmbeddingError("the coarsest mesh is not a tetrahedron")
-    alive = np.zeros(n, dtype=bool); alive[vs] = True
-    colour = np.full(n, -1, dtype=np.int64); colour[vs] = np.arange(4)
-    work = np.cumsum([len(Tk) for _, _, Tk in reversed(levels)], dtype=np.float64)
-    # the levels that get whole-level membrane steps, chosen from the finest allowed one down,
-    # each at most 1/grow of the one above (chosen bottom-up, which level came last depended on
-    # the level sizes: the 12.4k quadruped's largest relaxed level had 352 triangles of the 1240
-    # allowed; now 932: start energy 87.6 -> 83.1). At most relax_max triangles: a step there
-    # costs ~30 ms, and the 168k spider's 12.4k-triangle level cost 2.8 s for energy 442 -> 439
+    P = _tetrahedron(n, T4)
+    alive = np.zeros(n, dtype=bool); alive[np.unique(T4)] = True
+    colour = np.full(n, -1, dtype=np.int64); colour[np.unique(T4)] = np.arange(4)
     sizes = [len(Tk) for _, _, Tk in reversed(levels)]
-    chosen, cap = set(), min(max(relax_share * len(T), relax_floor), relax_max)
-    for j in range(len(sizes) - 1, -1, -1):
-        if min_relax <= sizes[j] <= cap:
-            chosen.add(j)
-            cap = sizes[j] / grow
+    work = np.cumsum(sizes, dtype=np.float64)
+    chosen = _relaxed_levels(sizes, len(T), o)
     relaxed, steps = [], 0
     for i, (v, u, Tk) in enumerate(reversed(levels)):
         B, Ar = _level_rest(V, Tk, masses[-1 - i])
         alive[v] = True      # Tk's vertices: all of them from here on
         colour = _colour_inserted(adjacency[-1 - i], colour, v, 64 + i)
-        sw = sweeps if len(Tk) < 0.3 * len(T) else fine_sweeps
-        smooth = sw and len(Tk) >= min_sweep
-        # one set of corner rows per level for the insertion and the sweeps (a third of the
-        # rows' cost is the per-triangle table, which does not depend on the vertices chosen)
+        sw = o.sweeps if len(Tk) < 0.3 * len(T) else o.fine_sweeps
+        smooth = sw and len(Tk) >= o.min_sweep
+        # one set of corner rows per level for the insertion and the sweeps
         rows = _corner_rows(Tk, B, Ar, alive, colour) if smooth else None
         P = _insert(P, Tk, B, Ar, v, u, material, rows=rows, kappa=kappa)
-        # fewer sweeps on the finest levels, which cost the most (99k-triangle octopus: sphere
-        # stage 10.2 -> 8.0 s, start energy 171 -> 181); none below min_sweep triangles, where
-        # a sweep is a few dozen tiny calls and the next whole-level relaxation (or the final
-        # one) does the job for less (cube: 22 -> 4 ms)
         if smooth:
             P = _smooth(P, Tk, B, Ar, adjacency[-1 - i], np.flatnonzero(alive), material, sw,
-                        tol=smooth_tol, rows=rows, colour=colour, kappa=kappa)
+                        tol=o.smooth_tol, rows=rows, colour=colour, kappa=kappa)
         left = None if time_budget is None else time_budget - (time.perf_counter() - t0)
         if i in chosen and (left is None or left > 0):
-            P, k = _relax_level(P, Tk, B, Ar, material, relax_steps, left, kappa,
-                                relax_tol[len(Tk) > relax_big])
+            P, k = _relax_level(P, Tk, B, Ar, material, o.relax_steps, left, kappa,
+                                o.relax_tol[len(Tk) > o.relax_big])
             relaxed.append(len(Tk)); steps += k
         if progress:
             progress(min(1.0, 0.1 + 0.9 * work[i] / work[-1]))
@@ -999,3 +1013,28 @@ def embed(T, n, V=None, material=(1.0, 0.1), sweeps=5, fine_sweeps=3, smooth_tol
     info = {"levels": len(levels), "min_det": float(d.min()) if d.size else 0.0,
             "folded": int((d <= 0).sum()), "relaxed_levels": relaxed, "relax_steps": steps}
     return P, info
+
+
+def _tetrahedron(n, T4):
+    """(n, 3) positions with the tetrahedron T4's vertices on the unit sphere, positively
+    oriented (the others zero)."""
+    P = np.zeros((n, 3))
+    vs = np.unique(T4)
+    P[vs] = _TET
+    if (_det(P, T4) <= 0).any():      # mirror: swap two corners
+        P[vs[[0, 1]]] = P[vs[[1, 0]]]
+    if (_det(P, T4) <= 0).any():
+        raise EmbeddingError("the coarsest mesh is not a tetrahedron")
+    return P
+
+
+def _relaxed_levels(sizes, m, o):
+    """The levels (indices into `sizes`, coarse to fine) that get whole-level membrane steps:
+    from the finest allowed one down (at most max(relax_share m, relax_floor) and relax_max
+    triangles), each at most 1/grow of the one above, down to min_relax triangles."""
+    chosen, cap = set(), min(max(o.relax_share * m, o.relax_floor), o.relax_max)
+    for j in range(len(sizes) - 1, -1, -1):
+        if o.min_relax <= sizes[j] <= cap:
+            chosen.add(j)
+            cap = sizes[j] / o.grow
+    return chosen
