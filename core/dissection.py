@@ -1,4 +1,4 @@
-"""Dissection of the surface (paper Sec. 2.1, DESIGN Stage 1 steps 2-6).
+"""Dissection of the surface (paper Sec. 2.1; docs/method.md steps 1-4).
 
 Poles S and N at the extremes of an axis; caps = BFS rings 0..K around each pole; a shortest path
 S -> N (Dijkstra, edge-length weights) that becomes the meridian theta = 0; the path peel (triangles
@@ -36,9 +36,8 @@ def bfs_distance(A, src):
 def branch_tips(A, src):
     """Number of tips the surface has seen from vertex `src`: connected plateaus of local maxima
     of the hop distance from it (vertices no neighbour of which is farther). A tube, however bent
-    or coiled, has one (its other end); a shape with limbs has one per limb at least. Measured
-    from a graph diameter's end: 1 on every coil, cigar, U- and S-tube, spiral and snake tried
-    (and on round shapes), 20-2800 on the creatures, trees and scans."""
+    or coiled, has one (its other end), and so has a round shape; a shape with limbs has one per
+    limb at least."""
     A = A.tocsr()
     d = bfs_distance(A, src)
     has = np.diff(A.indptr) > 0
@@ -212,11 +211,10 @@ def path_sides(T, path):
 
 def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50, table=None):
     """Move shell triangles into the peel until the shell is one disc: keep the largest component
-    and release triangles at pinched (non-manifold) vertices (DESIGN step 6). `table`: (edges,
-    tri_edge, edge_tris) of the whole closed mesh T (mesh.edge_triangles), if known: a round then
-    counts the shell's edges per mesh edge instead of sorting its half-edges (the same labels;
-    centipede, 30k triangles: 17 -> 4 ms a round, one to three rounds a call)."""
-    from .mesh import _vertex_fan_count, edge_table
+    and release triangles at pinched (non-manifold) vertices. `table`: (edges, tri_edge,
+    edge_tris) of the whole closed mesh T (mesh.edge_triangles), if known: a round then counts the
+    shell's edges per mesh edge instead of sorting its half-edges (the same labels, faster)."""
+    from .mesh import edge_table, vertex_fan_count
     nv = int(T.max()) + 1 if table is not None else 0
     for _ in range(max_rounds):
         idx = np.flatnonzero(labels == shell_label)
@@ -252,10 +250,10 @@ def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50, table=Non
             changed = True
         else:
             # a pinch is on the shell's boundary (inside, every edge has both triangles): only
-            # the triangles there are searched (octopus_fine's shell: 0.15 -> 0.01 s)
+            # the triangles there are searched
             b = np.unique(edges[counts == 1])
             near = np.isin(sub, b).any(axis=1)
-            fans = _vertex_fan_count(nv, sub[near], tri_edge[near])
+            fans = vertex_fan_count(nv, sub[near], tri_edge[near])
             pinched = b[fans[b] > 1]
             if pinched.size:
                 labels[idx[np.isin(sub, pinched).any(axis=1)]] = peel_label

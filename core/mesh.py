@@ -299,7 +299,7 @@ def _unweld_pinches(V, T, tri_edge, T_in, vmap):
     return np.vstack([V, V[fan_vertex[extra]]]), T, vmap, int(extra.size)
 
 
-def _vertex_fan_count(n, T, tri_edge):
+def vertex_fan_count(n, T, tri_edge):
     """Number of edge-connected triangle fans around each vertex (1 for a manifold vertex)."""
     return np.bincount(_vertex_fans(n, T, tri_edge)[1], minlength=n)
 

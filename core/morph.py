@@ -2,8 +2,7 @@
 
 The paper (Patro, Voruganti, Dasgupta, Basu, "Domain Mapping using Nonlinear Finite Element
 Formulation") names morphing as the first use of a domain map: a dog face turns into a cat face
-once both are mapped onto the same sphere.  DESIGN.md, "Morphing between two objects", fixes the
-recipe this module implements:
+once both are mapped onto the same sphere.  This module implements that recipe:
 
 1. Both sphere images are normalised to unit spheres about their own centres.
 2. They are aligned by a rotation: by default the one taking the source's south pole, north pole
@@ -20,8 +19,8 @@ even when A and B have different vertex counts and connectivity.
 
 Frames.  ``points`` (and ``morph_targets``) are in the *target's* coordinates: they lie exactly on
 the target surface as given, i.e. B as B is modelled, and that is what the add-on's last shape key
-uses (issue 9: the alignment rotation decides the correspondence and shows in the in-between
-frames, never in the end shape).  ``to_source_frame`` (and ``MorphResult.source_points``) is the
+uses (the alignment rotation decides the correspondence and shows in the in-between frames,
+never in the end shape).  ``to_source_frame`` (and ``MorphResult.source_points``) is the
 rigid map  x -> c_A + R^T (x - c_B)  into A's sphere frame (the alignment undone about c_B, c_B
 moved onto c_A), for callers that want B posed like A's sphere; it is not the end shape.
 
@@ -36,7 +35,8 @@ from scipy.spatial import cKDTree
 from .volume import inv3, det3
 
 __all__ = ["morph_targets", "morph", "MorphResult", "alignment", "pole_frame", "locate_on_sphere", "to_source_frame",
-           "closest_point_on_triangles", "point_mesh_distance", "coverage_gap"]
+           "closest_point_on_triangles", "point_mesh_distance", "coverage_gap", "unit", "directions",
+           "axis_angle"]
 
 _EPS_COEF = 1e-12     # ray/triangle inclusion slack on the vertex-basis coefficients
 _DEG = 180.0 / np.pi
@@ -58,14 +58,15 @@ class MorphResult:
 # ----------------------------------------------------------------------------------------------
 # small geometry helpers
 
-def _unit(x, axis=-1):
+def unit(x, axis=-1):
+    """x scaled to unit length along `axis` (zero vectors stay zero)."""
     n = np.linalg.norm(x, axis=axis, keepdims=True)
     return x / np.where(n > 0, n, 1.0)
 
 
-def _directions(sm):
+def directions(sm):
     """Unit-sphere image of a SurfaceMap, about its own centre."""
-    return _unit(np.asarray(sm.sphere, float) - np.asarray(sm.center, float))
+    return unit(np.asarray(sm.sphere, float) - np.asarray(sm.center, float))
 
 
 def _bbox_diag(V):
@@ -78,8 +79,9 @@ def _angles(a, b):
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.einsum("ij,ij->i", a, b))
 
 
-def _axis_angle(axis, angle):
-    k = _unit(np.asarray(axis, float))
+def axis_angle(axis, angle):
+    """The rotation matrix of `angle` radians about `axis` (Rodrigues)."""
+    k = unit(np.asarray(axis, float))
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
@@ -88,7 +90,7 @@ def _expm_so3(w):
     t = float(np.linalg.norm(w))
     if t < 1e-300:
         return np.eye(3)
-    return _axis_angle(w / t, t)
+    return axis_angle(w / t, t)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -102,12 +104,12 @@ def pole_frame(sm):
     mesh), so it is independent of how the surface pipeline orients its sphere and of its theta
     handedness: z and x alone fix the rotation between two such frames.
     """
-    U = _directions(sm)
+    U = directions(sm)
     uS, uN = U[int(sm.south)], U[int(sm.north)]
     z = uN - uS
     if np.linalg.norm(z) < 1e-9:    # coincident poles cannot define an axis; use the S direction
         z = -uS
-    z = _unit(z)
+    z = unit(z)
     path = np.asarray(sm.path, int)
     inner = path[(path != int(sm.south)) & (path != int(sm.north))]
     x = None
@@ -117,13 +119,13 @@ def pole_frame(sm):
         p = U[inner] - np.outer(U[inner] @ z, z)
         p = p[np.linalg.norm(p, axis=1) > 1e-9]
         if len(p):
-            x = _unit(p).sum(axis=0)
+            x = unit(p).sum(axis=0)
             x = x - (x @ z) * z
             if np.linalg.norm(x) < 1e-9:
                 x = None
     if x is None:
         x = _meridian_from_theta(U, z, np.asarray(sm.theta, float))
-    x = _unit(x)
+    x = unit(x)
     y = np.cross(z, x)
     return np.stack([x, y, z])
 
@@ -228,7 +230,7 @@ def _landmark_rotation(source, target, Us, Ut, landmarks, R_poles):
         pa, pb = a - (a @ z) * z, B[0] - (B[0] @ z) * z
         if np.linalg.norm(pa) > 1e-9 and np.linalg.norm(pb) > 1e-9:
             ang = np.arctan2(np.cross(pa, pb) @ z, pa @ pb)
-            R = _axis_angle(z, ang) @ R_poles
+            R = axis_angle(z, ang) @ R_poles
         else:
             R = R_poles
         info["method"] = "poles+landmark spin"
@@ -261,7 +263,7 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
 
     Returns (tri (n,), bary (n,3), stats dict).
     """
-    Q = _unit(np.asarray(directions, float))
+    Q = unit(np.asarray(directions, float))
     P = np.asarray(sphere_dirs, float)
     T = np.asarray(triangles, int)
     m = len(T)
@@ -270,9 +272,9 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     scale = np.linalg.norm(M, axis=(1, 2)) ** 3 + 1e-300
     good = np.abs(det) > 1e-14 * scale
     Minv = np.zeros_like(M)
-    Minv[good] = inv3(M[good])   # closed form: batched LAPACK inv was erratic (1 s for 16k) here
+    Minv[good] = inv3(M[good])   # closed form: batched LAPACK inv's time was erratic
     cen = P[T].sum(axis=1)
-    cen = _unit(cen)
+    cen = unit(cen)
     tree = cKDTree(cen)
 
     n = len(Q)
@@ -411,11 +413,8 @@ def point_mesh_distance(X, V, T, k=8, chunk=200000):
 
 
 def coverage_gap(points, source_triangles, target_vertices):
-    """Distance from every target vertex to the morphed source mesh (points, source_triangles).
-
-    A small maximum means the morph covers the whole target; a large one means part of the target
-    is only spanned by long morphed triangles, or missed entirely.
-    """
+    """Distance from every target vertex to the morphed source mesh (points, source_triangles):
+    a large maximum means part of the target is only spanned by long triangles, or missed."""
     return point_mesh_distance(target_vertices, points, source_triangles)
 
 
@@ -425,7 +424,7 @@ def coverage_gap(points, source_triangles, target_vertices):
 def alignment(source, target, *, align="poles", landmarks=None):
     """The rotation R (source unit directions -> target unit directions) of ``morph``, and its
     report entries (align, landmarks, rotation_angle_deg). Shared with ``core.overlay``."""
-    Us, Ut = _directions(source), _directions(target)
+    Us, Ut = directions(source), directions(target)
     rep = {}
     R_poles = _poles_rotation(source, target)
     if landmarks is not None and len(landmarks):
@@ -448,12 +447,9 @@ def alignment(source, target, *, align="poles", landmarks=None):
 
 
 def to_source_frame(X, rotation, source, target):
-    """Target-frame positions X (n,3) in the source's sphere frame: c_A + R^T (X - c_B).
-
-    R = ``MorphResult.rotation`` (source directions -> target directions), c_A, c_B the sphere
-    centres.  Rigid, so the target keeps its size; its sphere centre lands on the source's and its
-    alignment frame (poles, theta = 0 meridian) on the source's.
-    """
+    """Target-frame positions X (n,3) in the source's sphere frame: c_A + R^T (X - c_B), with
+    R = ``MorphResult.rotation`` and c_A, c_B the sphere centres (rigid: the target keeps its
+    size, and its alignment frame lands on the source's)."""
     X = np.asarray(X, float)
     R = np.asarray(rotation, float)
     return np.asarray(source.center, float) + (X - np.asarray(target.center, float)) @ R
@@ -481,7 +477,7 @@ def morph(source, target, *, align="poles", landmarks=None, report=True):
       target_diagonal       target bbox diagonal
       n_source, n_target
     """
-    Us, Ut = _directions(source), _directions(target)
+    Us, Ut = directions(source), directions(target)
     Vt = np.asarray(target.vertices, float)
     Tt = np.asarray(target.triangles, int)
     rep = {"n_source": len(Us), "n_target": len(Ut)}

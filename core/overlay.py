@@ -30,14 +30,14 @@ The result is checked before it is returned: closed and manifold, Euler characte
 or degenerate triangle on the sphere, total solid angle 4 pi, every vertex of A and of B present.
 """
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .linalg import cross as _cross
 from .mesh import MeshError, edge_table, unique_edges
-from .morph import _axis_angle, _directions, _unit, alignment
+from .morph import alignment, axis_angle, directions, unit
 from .quality import solid_angles
 
 __all__ = ["overlay", "Overlay", "carried_edges"]
@@ -91,7 +91,7 @@ class _Side:
         self.tri_sign = np.where(T < np.roll(T, -1, axis=1), 1.0, -1.0)   # edge i runs lo -> hi?
         self.normal = _cross(U[self.edges[:, 0]], U[self.edges[:, 1]])  # plane of edge lo -> hi
         c = U[T].sum(axis=1)
-        self.centroid = _unit(c)
+        self.centroid = unit(c)
         self.radius = np.linalg.norm(U[T] - self.centroid[:, None], axis=2).max(axis=1)
         self.det = _dot(U[T[:, 0]], _cross(U[T[:, 1]], U[T[:, 2]]))
 
@@ -136,15 +136,45 @@ class _Degenerate(Exception):
     """Some predicate is too close to zero for its sign to be sure: try another tiny rotation."""
 
 
-def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
-    """Triangles of the intersection polygons of the face pairs (fa, fb)."""
+_NXT = np.array([1, 2, 0])
+_II, _JJ = np.divmod(np.arange(9), 3)      # crossing slot (i, j): A edge i, B edge j
+
+
+@dataclass
+class _Pairs:
+    """Face pairs (fa, fb) that meet: their corners pa, pb (c,3,3), the predicates DA (c,i,j)
+    and DB (c,j,i) of _predicates, the weights of a crossing of A edge i and B edge j on its ends
+    (wq, wp of a_i, a_i+1; ws, wr of b_j, b_j+1; each (c,3,3)), the crossings' unnormalised
+    points xA (c,3,3,3), and per pair its 15 corner slots (3 A corners, 3 B corners, 9 crossings
+    (i, j)): `valid` (c,15) and their count k."""
+    fa: np.ndarray
+    fb: np.ndarray
+    pa: np.ndarray
+    pb: np.ndarray
+    DA: np.ndarray
+    DB: np.ndarray
+    wq: np.ndarray
+    wp: np.ndarray
+    ws: np.ndarray
+    wr: np.ndarray
+    xA: np.ndarray
+    valid: np.ndarray
+    k: np.ndarray
+
+    def take(self, idx):
+        return _Pairs(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+
+def _meeting_pairs(A, B, fa, fb, stats):
+    """The pairs of (fa, fb) whose faces meet, as _Pairs; _Degenerate when a predicate's sign is
+    unsure, MeshError when two faces meet in something that is not a convex polygon."""
     pa, pb, DA, DB = _predicates(A, B, fa, fb)
     lo = min(float(np.abs(DA).min()), float(np.abs(DB).min()))
     stats["min_abs_predicate"] = min(stats.get("min_abs_predicate", np.inf), lo)
     if lo < _TOL:
         stats["near_degenerate_predicates"] = int((np.abs(DA) < _TOL).sum() + (np.abs(DB) < _TOL).sum())
         raise _Degenerate()
-    nxt = np.array([1, 2, 0])
+    nxt = _NXT
     inA = (DB > 0).all(axis=1)            # (c, i) A corner i inside B face
     inB = (DA > 0).all(axis=1)            # (c, j) B corner j inside A face
     sB = DB > 0                           # side of A corner i w.r.t. B edge j: (c, j, i)
@@ -166,7 +196,6 @@ def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
     ws, wr = np.abs(es), np.abs(er)                       # weights of b_j, b_j+1
     xB = ws[..., None] * pb[:, None, :, :] + wr[..., None] * pb[:, nxt][:, None, :, :]
     crosses &= _dot(xA, xB) > 0           # the arcs meet here, not at the antipode
-    # 15 slots per pair: 3 A corners, 3 B corners, 9 crossings (i, j)
     valid = np.concatenate([inA, inB, crosses.reshape(c, 9)], axis=1)
     k = valid.sum(axis=1)
     bad = (k > 0) & ((k < 3) | (k > 6))
@@ -174,53 +203,68 @@ def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
         raise MeshError(f"overlay: {int(bad.sum())} face pairs meet in a polygon with "
                         f"{sorted(set(k[bad].tolist()))} corners (not a convex polygon); the maps "
                         f"are not bijective there")
-    keep = k >= 3
-    if not keep.any():
-        return None
-    idx = np.flatnonzero(keep)
-    c2 = len(idx)
-    fa, fb, valid, k = fa[idx], fb[idx], valid[idx], k[idx]
-    pa, pb, DA, DB = pa[idx], pb[idx], DA[idx], DB[idx]
-    wq, wp, ws, wr = wq[idx], wp[idx], ws[idx], wr[idx]
-    X = np.concatenate([pa, pb, _unit(xA[idx]).reshape(c2, 9, 3)], axis=1)       # (c,15,3)
+    return _Pairs(fa, fb, pa, pb, DA, DB, wq, wp, ws, wr, xA, valid, k)
+
+
+def _barycentrics(pp):
+    """Barycentrics (c,15,3) of every corner slot in its A face and in its B face."""
+    c2, nxt, ii, jj = len(pp.fa), _NXT, _II, _JJ
     eye = np.eye(3)
-    # barycentrics in the A face: coefficient of a_0 is det(a_1, a_2, x) = DA edge 1, and so on
+    # in the A face: the coefficient of a_0 is det(a_1, a_2, x) = DA edge 1, and so on
     ba = np.zeros((c2, 15, 3))
     ba[:, :3] = eye
-    ba[:, 3:6] = DA[:, [1, 2, 0], :].transpose(0, 2, 1)
+    ba[:, 3:6] = pp.DA[:, [1, 2, 0], :].transpose(0, 2, 1)
     bb = np.zeros((c2, 15, 3))
     bb[:, 3:6] = eye
-    bb[:, :3] = DB[:, [1, 2, 0], :].transpose(0, 2, 1)
-    ii, jj = np.divmod(np.arange(9), 3)
+    bb[:, :3] = pp.DB[:, [1, 2, 0], :].transpose(0, 2, 1)
     cr_a = np.zeros((c2, 3, 3, 3))
-    cr_a[:, ii, jj, ii] = wq.reshape(c2, 9)
-    cr_a[:, ii, jj, nxt[ii]] = wp.reshape(c2, 9)
+    cr_a[:, ii, jj, ii] = pp.wq.reshape(c2, 9)
+    cr_a[:, ii, jj, nxt[ii]] = pp.wp.reshape(c2, 9)
     cr_b = np.zeros((c2, 3, 3, 3))
-    cr_b[:, ii, jj, jj] = ws.reshape(c2, 9)
-    cr_b[:, ii, jj, nxt[jj]] = wr.reshape(c2, 9)
+    cr_b[:, ii, jj, jj] = pp.ws.reshape(c2, 9)
+    cr_b[:, ii, jj, nxt[jj]] = pp.wr.reshape(c2, 9)
     ba[:, 6:] = cr_a.reshape(c2, 9, 3)
     bb[:, 6:] = cr_b.reshape(c2, 9, 3)
-    ba /= np.where(valid, ba.sum(axis=2), 1.0)[..., None]
-    bb /= np.where(valid, bb.sum(axis=2), 1.0)[..., None]
-    ea = A.tri_edge[fa]                                    # (c,3)
-    eb = B.tri_edge[fb]
-    key = np.concatenate([A.T[fa], nA + B.T[fb],
-                          nA + nB + (ea[:, ii] * nEB + eb[:, jj])], axis=1).astype(np.int64)
-    kind = np.concatenate([np.zeros(3, int), np.ones(3, int), np.full(9, 2)])
-    src0 = np.concatenate([A.T[fa], np.full((c2, 3), -1), ea[:, ii]], axis=1)
-    src1 = np.concatenate([np.full((c2, 3), -1), B.T[fb], eb[:, jj]], axis=1)
-    # order the corners of each convex polygon by angle about their mean
-    m = _unit((X * valid[..., None]).sum(axis=1))
+    ba /= np.where(pp.valid, ba.sum(axis=2), 1.0)[..., None]
+    bb /= np.where(pp.valid, bb.sum(axis=2), 1.0)[..., None]
+    return ba, bb
+
+
+def _corner_order(X, valid):
+    """Per pair the slots of its convex polygon's corners (first 6) ordered by angle about
+    their mean."""
+    c2 = len(X)
+    m = unit((X * valid[..., None]).sum(axis=1))
     first = np.argmax(valid, axis=1)
     # tangent coordinates from differences X - m: on a polygon of size s the raw X . e1 would
     # carry e1's radial rounding (~1e-16 / s) and misorder corners of 1e-8-sized polygons
     Dm = X - m[:, None]
     e1 = Dm[np.arange(c2), first]
-    e1 = _unit(e1 - _dot(e1, m)[:, None] * m)
+    e1 = unit(e1 - _dot(e1, m)[:, None] * m)
     e2 = _cross(m, e1)
     ang = np.arctan2(_dot(Dm, e2[:, None]), _dot(Dm, e1[:, None]))
     ang = np.where(valid, ang, np.inf)
-    order = np.argsort(ang, axis=1, kind="stable")[:, :6]
+    return np.argsort(ang, axis=1, kind="stable")[:, :6]
+
+
+def _pair_polygons(A, B, fa, fb, nA, nB, nEB, stats):
+    """Triangles of the intersection polygons of the face pairs (fa, fb): (triangle keys, their
+    A faces, B faces, corner barycentrics in A and in B, the corners' per-vertex data), or None."""
+    pp = _meeting_pairs(A, B, fa, fb, stats)
+    keep = pp.k >= 3
+    if not keep.any():
+        return None
+    pp = pp.take(np.flatnonzero(keep))
+    fa, fb, valid, k, c2 = pp.fa, pp.fb, pp.valid, pp.k, len(pp.fa)
+    X = np.concatenate([pp.pa, pp.pb, unit(pp.xA).reshape(c2, 9, 3)], axis=1)       # (c,15,3)
+    ba, bb = _barycentrics(pp)
+    ea, eb = A.tri_edge[fa], B.tri_edge[fb]                 # (c,3)
+    key = np.concatenate([A.T[fa], nA + B.T[fb],
+                          nA + nB + (ea[:, _II] * nEB + eb[:, _JJ])], axis=1).astype(np.int64)
+    kind = np.concatenate([np.zeros(3, int), np.ones(3, int), np.full(9, 2)])
+    src0 = np.concatenate([A.T[fa], np.full((c2, 3), -1), ea[:, _II]], axis=1)
+    src1 = np.concatenate([np.full((c2, 3), -1), B.T[fb], eb[:, _JJ]], axis=1)
+    order = _corner_order(X, valid)
     tris, tfa, tfb, cba, cbb = [], [], [], [], []
     r = np.arange(c2)
     for j in range(1, 5):                 # fan (o_0, o_j, o_j+1) of a polygon with k corners
@@ -307,7 +351,7 @@ def _assemble(A, B, fa, fb, VA, VB, prog, budget, stats):
     ia, ib = kind == KIND_A, kind == KIND_B
     vertices_a[ia] = VA[source[ia, 0]]     # exact, not 1*x + 0*y + 0*z
     vertices_b[ib] = VB[source[ib, 1]]
-    X = _unit(np.einsum("ki,kij->kj", bary_a, A.U[TA[vface_a]]))    # B's frame
+    X = unit(np.einsum("ki,kij->kj", bary_a, A.U[TA[vface_a]]))    # B's frame
     X[ib] = B.U[source[ib, 1]]
     X[ia] = A.U[source[ia, 0]]
     out.update(vertices_a=vertices_a, vertices_b=vertices_b, bary_a=bary_a, bary_b=bary_b,
@@ -318,14 +362,25 @@ def _assemble(A, B, fa, fb, VA, VB, prog, budget, stats):
 def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None, time_budget=None):
     """The common refinement of two SurfaceMaps on the sphere (see the module docstring).
 
-    align / landmarks: as ``core.morph.morph`` (landmarks are (A vertex, B vertex) pairs of the
-    maps' welded vertices).  progress(stage, fraction) is called between stages and batches;
-    time_budget (seconds, None = no limit) is checked there too.
-    Raises MeshError when a map folds on the sphere or the overlay fails its checks.
+    Parameters
+    ----------
+    map_a, map_b : SurfaceMap
+        Fold-free sphere maps of the two meshes.
+    align, landmarks
+        As ``core.morph.morph``: landmarks are (A vertex, B vertex) pairs of the maps' welded
+        vertices.
+    progress : callable, optional
+        progress(stage, fraction), called between stages and batches.
+    time_budget : float, optional
+        Seconds (None = no limit), checked where progress is reported.
 
-    Report: sizes (n_a, n_b, vertices, triangles, crossings, candidate_pairs), seconds per
-    stage, perturbation (one entry per tiny rotation tried: axis, angle, near-degenerate
-    predicates, the smallest |predicate|, why it was rejected), check (the final checks).
+    Returns
+    -------
+    Overlay
+        Its report: sizes (n_a, n_b, vertices, triangles, crossings, candidate_pairs), seconds
+        per stage, perturbation (one entry per tiny rotation tried: axis, angle, near-degenerate
+        predicates, the smallest |predicate|, why it was rejected), check (the final checks).
+        Raises MeshError when a map folds on the sphere or the overlay fails its checks.
     """
     prog = progress or (lambda s, f: None)
     t0 = time.perf_counter()
@@ -337,23 +392,45 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None, time_
             raise MeshError(f"overlay: time budget of {time_budget:g} s used up after {el:.1f} s, "
                             f"in {stage} at {100 * frac:.0f}%")
     R0, arep = alignment(map_a, map_b, align=align, landmarks=landmarks)
-    UA0 = _directions(map_a)
+    UA0 = directions(map_a)
     TA = np.asarray(map_a.triangles, np.int64)
     TB = np.asarray(map_b.triangles, np.int64)
-    VA = np.asarray(map_a.vertices, float)
-    VB = np.asarray(map_b.vertices, float)
-    B = _Side(_directions(map_b), TB)
-    tiny = {}
-    for name, S in (("B", B), ("A", _Side(UA0, TA))):
-        if (S.det <= 0).any():
-            raise MeshError(f"the sphere map of {name} has {int((S.det <= 0).sum())} flipped or "
-                            f"degenerate triangles; the overlay needs a fold-free map")
-        tiny[name] = int((S.det < _TOL).sum())    # legal, but predicates near them may be unsure
+    B = _Side(directions(map_b), TB)
+    tiny = {name: _tiny_triangles(name, S) for name, S in (("B", B), ("A", _Side(UA0, TA)))}
     prog("overlay: candidates", 0.0)
+    VA, VB = np.asarray(map_a.vertices, float), np.asarray(map_b.vertices, float)
+    A, R, fa, out, check, attempts = _perturbed(UA0, TA, B, R0, VA, VB, prog, budget, times)
+    times["total"] = time.perf_counter() - t0
+    prog("overlay: checked", 1.0)
+    kind = out["kind"]
+    rep = dict(arep)
+    rep.update({"n_a": {"vertices": len(UA0), "triangles": len(TA)},
+                "n_b": {"vertices": len(B.U), "triangles": len(TB)},
+                "vertices": len(kind), "triangles": len(out["triangles"]),
+                "crossings": int((kind == KIND_CROSS).sum()), "candidate_pairs": int(len(fa)),
+                "perturbation": attempts, "check": check, "seconds": times,
+                "tiny_sphere_triangles": tiny})
+    X = out.pop("X")
+    return Overlay(directions=X @ R, edges_a=A.edges, edges_b=B.edges, rotation=R, report=rep, **out)
+
+
+def _tiny_triangles(name, S):
+    """How many of the side's sphere triangles are tiny (legal, but predicates near them may be
+    unsure); MeshError if any is flipped or degenerate."""
+    if (S.det <= 0).any():
+        raise MeshError(f"the sphere map of {name} has {int((S.det <= 0).sum())} flipped or "
+                        f"degenerate triangles; the overlay needs a fold-free map")
+    return int((S.det < _TOL).sum())
+
+
+def _perturbed(UA0, TA, B, R0, VA, VB, prog, budget, times):
+    """The overlay under the first tiny rotation (of _AXES) whose predicates are sure and whose
+    result passes the checks: (A's side, the rotation, the candidate pairs' A faces, the
+    assembled mesh, its check, one report entry per rotation tried)."""
     attempts = []
     for attempt, axis in enumerate(_AXES):
         angle = _PERTURB * (1 + attempt)
-        R = _axis_angle(axis, angle) @ R0
+        R = axis_angle(axis, angle) @ R0
         A = _Side(UA0 @ R.T, TA)
         ts = time.perf_counter()
         fa, fb = _candidates(A, B)
@@ -374,24 +451,11 @@ def overlay(map_a, map_b, *, align="poles", landmarks=None, progress=None, time_
         check = _check(out["triangles"], len(out["kind"]), out["X"])
         times["check"] = time.perf_counter() - ts
         if check["ok"]:
-            break
+            return A, R, fa, out, check, attempts
         # slivers whose float orientation is lost (crossings of nearly parallel arcs)
         info["rejected"] = f"checks failed: {check}"
-    else:
-        raise MeshError(f"overlay: no tiny rotation of {len(attempts)} tried gives a valid overlay: "
-                        f"{attempts[-1].get('rejected')}")
-    times["total"] = time.perf_counter() - t0
-    prog("overlay: checked", 1.0)
-    kind = out["kind"]
-    rep = dict(arep)
-    rep.update({"n_a": {"vertices": len(UA0), "triangles": len(TA)},
-                "n_b": {"vertices": len(B.U), "triangles": len(TB)},
-                "vertices": len(kind), "triangles": len(out["triangles"]),
-                "crossings": int((kind == KIND_CROSS).sum()), "candidate_pairs": int(len(fa)),
-                "perturbation": attempts, "check": check, "seconds": times,
-                "tiny_sphere_triangles": tiny})
-    X = out.pop("X")
-    return Overlay(directions=X @ R, edges_a=A.edges, edges_b=B.edges, rotation=R, report=rep, **out)
+    raise MeshError(f"overlay: no tiny rotation of {len(attempts)} tried gives a valid overlay: "
+                    f"{attempts[-1].get('rejected')}")
 
 
 def carried_edges(ov, marked, side="a"):

@@ -1,4 +1,4 @@
-"""Quality of a sphere map (DESIGN "Quality and honesty"): is the boundary map of the paper's Sec. 2
+"""Quality of a sphere map: is the boundary map of the paper's Sec. 2
 a bijection onto the sphere of eq. (1), and how much does it distort?
 
 Flipped triangles (chord triangle against the outward normal), degenerate triangles, coverage
@@ -48,12 +48,9 @@ def _angles(P, T):
 
 
 def rest_measures(V, T, area=None):
-    """(corner angles, areas) of the input triangles: the reference of sphere_quality, computed
-    once when several maps of the same mesh are scored (map_surface scores the paper's and the
-    relaxed map). A triangle the mesh check counts as zero-area (degenerate_input_triangles) gets
-    rest area 0, so no area ratio and no angle change: a U-tube whose bend collapses its inner side
-    to a point has 36 of 624 at 1e-18 of the total area, and its area p95 read 34 for a map at 0.2.
-    `area`: triangle_areas(V, T), if known (map_surface's, for the sphere's radius)."""
+    """(corner angles, areas) of the input triangles, the reference of sphere_quality. A
+    zero-area triangle (mesh.zero_area) gets rest area 0: no area ratio, no angle change.
+    `area`: triangle_areas(V, T), if known."""
     area = triangle_areas(V, T) if area is None else area.copy()
     area[zero_area(V, T, float(np.ptp(V, axis=0).max()), area)] = 0.0
     return _angles(V, T), area
