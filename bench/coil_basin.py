@@ -1,4 +1,4 @@
-"""Where the coil's area error sits and which level of the hierarchy decides it (issue 8).
+"""Where the coil's area error sits and which level of the hierarchy decides it.
 
     .venv/bin/python bench/coil_basin.py
 
@@ -14,24 +14,9 @@ around, 600 rings). This prints, on the same mesh:
   * the membrane energy (the paper's, without the area term) and area p95 of a hand-made
     "meridian" map (the tube's axis on a meridian, z linear in arc length, exactly
     area-preserving along the tube) and of the relaxation (with map_surface's area term) from it.
-Measured on main a9a630e (loaded machine; this float64 coil, the bench's float32 copy gives
-4.08 / 3.23 in 42 steps): start 4.09, relaxed 3.27; the meridian map relaxes to 0.83 in 6 steps
-at membrane energy 1683 against 2628, so the relaxation sits in a far worse basin than one that
-exists. Where: the tube's ends are compressed
-(mean log ratio -3 to -4 over the first and last 60 rings), and the middle is a chevron pattern:
-the rings bend at three ridge lines along the tube and 1% of the triangles (|log ratio| > 3) hold
-44% of the sphere. When: on the coarse levels. embedding.simplify collapses into the nearest
-neighbour, shortest first; a ring's edges (0.031) are shorter than the tube's (0.063), so the
-rings go first: up to 1602 triangles every level keeps one vertex per ring, a zig-zag strip. Its
-levels end at p95 1.3 (88 triangles) to 2.1 (1602, the last with whole-level steps), then every
-finer level adds crushed insertions: 3.1 at 2130, 4.3 at 14736. Tried: the area term
-in the levels' whole-level steps 3.28 -> 3.23 (now on main); 15 or 40 local sweeps per level 3.50
-/ 3.17; whole-level steps on every level (9 s start) 3.29; the final relaxation for 120 steps
-2.89. Simplifying the same connectivity laid out as a straight tube with rings 0.005 apart (so
-the tube is shortened first and the rings are kept): start 1.07, relaxed 0.92 in 11 steps,
-energy 1924. A general rule with that effect is a quadric-error collapse order (Garland & Heckbert
-1997): a ring collapse moves a vertex off the tube's tangent planes, a collapse along the tube
-barely does (branch area-qem, not on main: coil 1.33, 57 steps; spider 1.28 -> 0.63).
+It showed why core.embedding.simplify collapses by quadric error, not into the nearest
+neighbour: a ring's edges are shorter than the tube's, so nearest-first collapses took the rings
+first and the coarse levels were a zig-zag strip, a far worse basin (docs/tuning.md).
 """
 import os
 import sys

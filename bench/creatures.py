@@ -1,12 +1,10 @@
-"""Awkward closed genus-0 test meshes nobody here designed by hand (issue 8, part 5).
+"""Awkward closed genus-0 test meshes nobody here designed by hand.
 
 "Creatures" are Blender's Skin modifier on branching skeletons (legs, horns, fingers, tentacles),
 smoothed by a Subdivision Surface modifier and triangulated; plus two thin coils and a noisy sphere.
-Also real meshes at sizes the shared set lacks (issue 8 asks for real meshes of 20k-60k
-triangles): the Stanford bunny scan decimated by Blender's Decimate modifier to ~30k triangles,
+Also real meshes at sizes the shared set lacks (20k-60k triangles): the Stanford bunny scan decimated by Blender's Decimate modifier to ~30k triangles,
 and the fandisk CAD model with every triangle split in four (~52k, the same surface).
-Long thin limbs are what crush the paper's Tutte-started chart (the issue measured area ratios of
-1e-14..1e-19 there).
+Long thin limbs are what crush the paper's Tutte-started chart (area ratios of 1e-14..1e-19).
 
     .venv/bin/python bench/creatures.py                 # writes bench/out/creatures/*.npz
     .venv/bin/python bench/creatures.py --tests         # the small ones into tests/data/
@@ -102,7 +100,7 @@ def skeleton(name, seed=0):
             s.chain(knee, pts, rad)
         pts, rad = _limb(s.V[a2], (1, 0, 0.2), 0.4, 2, 0.25, 0.2, rng=rng)
         s.chain(a2, pts, rad)
-    elif name == "centipede":        # a thin body with 38 thin legs (issue 8 probe: 2.9x the time rule)
+    elif name == "centipede":        # a thin body with 38 thin legs
         sp = [s.add((0, 0, 0), 0.15)]
         for x in np.linspace(0.25, 5, 20):
             sp.append(s.add((x, 0, 0), 0.15, sp[-1]))
@@ -195,8 +193,7 @@ def real_variants():
 def slivers(V, T, fraction=0.05, eps=1e-9, seed=3):
     """A random `fraction` of the triangles split in three at a point `eps` (relative) off one edge's
     midpoint towards the centroid: one near-zero-area sliver each (relative area ~1e-10 at
-    eps=1e-9), above the zero-area thresholds of core.mesh and membrane.rest_shapes (issue 8 probe:
-    relaxation to its hard budget, area p95 3.4). Saved in float64: float32 would move the
+    eps=1e-9), above the zero-area thresholds of core.mesh and membrane.rest_shapes. Saved in float64: float32 would move the
     sliver's apex by more than its height."""
     pick = np.random.default_rng(seed).random(len(T)) < fraction
     a, b, c = T[pick].T
@@ -210,7 +207,7 @@ def slivers(V, T, fraction=0.05, eps=1e-9, seed=3):
 def split_pinched(V, T):
     """A vertex where separate sheets of triangles touch (the Skin hull of crossing limbs) becomes
     one vertex per sheet, all at the same position: a closed manifold that touches itself at a
-    point (issue 8's two-vertices-at-one-point case)."""
+    point."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
     m = len(T)
@@ -306,7 +303,7 @@ def main():
         print(fname, len(V), len(T))
     V, T = coil()
     save(os.path.join(out, "coil.npz"), V, T); print("coil", len(V), len(T))
-    # the probe's thin coils (issue 8): 12 around, tube radius 0.05, parallel-transported rings
+    # a thin coil: 12 around, tube radius 0.05, parallel-transported rings
     V, T = coil(n_around=12, r=0.05, transport=True)
     save(os.path.join(out, "thin_coil.npz"), V, T); print("thin_coil", len(V), len(T))
     V, T = noisy_sphere()

@@ -1,4 +1,4 @@
-"""Bench of the final relaxation on the sphere (issue 8): energy against CPU seconds.
+"""Bench of the final relaxation on the sphere: energy against CPU seconds.
 
     .venv/bin/python bench/relax.py                      # hand_creature quadruped coil octopus spider bunny
     .venv/bin/python bench/relax.py --against 969503b    # and the relaxation of that git revision

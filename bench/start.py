@@ -1,4 +1,4 @@
-"""Bench of the sphere start (issue 8): map_surface on meshes nobody here designed, per stage.
+"""Bench of the sphere start: map_surface on meshes nobody here designed, per stage.
 
     .venv/bin/python bench/start.py            # creatures (bench/creatures.py), coil, noisy sphere,
                                                # the shared real meshes
@@ -14,7 +14,7 @@ wall-clock). Columns: which path made the map
 (report['path']: 'paper' = the paper's chart, 'paper+repair' = it with its few folds
 repaired locally, 'hierarchical' = core.embedding), how many chart
 triangles were folded or crushed, the stage times report['seconds'], the result's flips and
-p95 |log area ratio|, and the issue's time rule: the "floor" is one sparse LU factorisation plus
+p95 |log area ratio|, and the time rule: the "floor" is one sparse LU factorisation plus
 one solve of the mesh's own graph Laplacian (SuperLU, COLAMD), and the rule is
 total <= 30 floor + 1 s. Prints one markdown table and writes bench/out/start.md.
 """
@@ -30,7 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 
-from core.linalg import laplacian_floor  # noqa: E402  (one definition of issue 8's cost unit)
+from core.linalg import laplacian_floor  # noqa: E402  (one definition of the time rule's cost unit)
 
 OUT = os.path.join(ROOT, "bench", "out")
 TIMEOUT = 600

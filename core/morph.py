@@ -56,7 +56,7 @@ class MorphResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# small geometry helpers
+# small geometry functions
 
 def unit(x, axis=-1):
     """x scaled to unit length along `axis` (zero vectors stay zero)."""

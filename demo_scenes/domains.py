@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 
-# ----------------------------------------------------------------------------- helpers
+# ----------------------------------------------------------------------------- building blocks
 
 def _finish(V, T):
     """Cast, and flip the whole mesh if it came out inward (the winding is consistent)."""

@@ -1,4 +1,4 @@
-"""Small headless render helpers for the demo (Cycles on the CPU, few samples, small images).
+"""Small headless render functions for the demo (Cycles on the CPU, few samples, small images).
 
 Only run_demo.py uses these. The images show the add-on's outputs: the 'dm_part' dissection,
 the 'DM Atlas' UV map with a checker, the planned path with its follower, and the morph strip.

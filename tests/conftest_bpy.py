@@ -1,4 +1,4 @@
-"""Helpers for the add-on tests (imported by tests/test_addon*.py; not a pytest conftest).
+"""Shared set-up for the add-on tests (imported by tests/test_addon*.py; not a pytest conftest).
 
 `load_addon()` imports the repository root as the package `domain_mapper` (as an installed
 extension would be, minus the bl_ext prefix) so that the add-on's relative imports

@@ -302,7 +302,7 @@ def _deg(a, b):
 def test_two_step_morph_star_to_maze_ends_on_the_maze_as_modelled():
     """Regressions (demo star -> maze): the 'sphere' key was the rotated source image on the
     TARGET's sphere, so the star -> sphere half swung through itself; now it is the star's own
-    sphere. And (issue 9, horseshoe -> cactus) the last key was the target turned by the
+    sphere. And (horseshoe -> cactus) the last key was the target turned by the
     pole-alignment rotation, 0.34 of the diagonal off the target's own surface; now it is the
     target as modelled (object space), or where it stands ('In Place')."""
     from demo_scenes import blend_demo, domains

@@ -1,4 +1,4 @@
-"""The exact morph in Blender (issue 9): dmap.morph_exact builds a new object from the overlay."""
+"""The exact morph in Blender: dmap.morph_exact builds a new object from the overlay."""
 import os
 
 import numpy as np

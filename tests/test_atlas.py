@@ -30,12 +30,10 @@ def _widths(P, T, south, north, frame, uv):
 def test_atlas_is_fold_free_and_no_wider_than_lat_long(name):
     """The creatures' fold-free sphere maps (tests/data/creatures, saved from core.map_surface):
     the layout is lat-long up to a shear, so a UV triangle may be only a little wider than the
-    longitude span of its own corners, which near a crushed pole is wide already (0.47 on
-    octopus_small; measured excess 0.08 at most). The crushed tip (commit b628d7f's stricter
-    relaxation stop): the north pole is a tentacle tip crushed into a cap 0.03 rad wide, and a
-    steepest-ascent seam turned 2.4 rad in longitude on its last step into it; the shear by the
-    seam's longitude then put its neighbours at u ~ 0.62: 10 UV triangles wider than half the
-    atlas, 0.38 wider than their own lat-long span."""
+    longitude span of its own corners, which near a crushed pole is wide already. On a crushed
+    tip (a tentacle tip crushed into a cap 0.03 rad wide at the north pole) a steepest-ascent seam
+    would turn far in longitude on its last step into it, and the shear by the seam's longitude
+    would put UV triangles across half the atlas."""
     P, T, south, north, frame, edges = _case(name)
     path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dissection.path_sides)
     e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
@@ -74,7 +72,7 @@ def _twisted_cylinder(k=10, rings=60, twist=0.04):
 
 @pytest.mark.parametrize("columns", [False, True])
 def test_untwist_theta_takes_the_twist_out_of_a_tube_chart(columns):
-    """atlas.untwist_theta (issue 8, thin coils): the chart's rings turned 0.04 rad per ring
+    """atlas.untwist_theta (thin coils): the chart's rings turned 0.04 rad per ring
     against the mesh's columns come back to their columns,
     the first ring (the south cap's) staying where it was."""
     from core import membrane

@@ -314,7 +314,7 @@ def test_time_budget_raises_clearly():
 def test_same_input_same_interior(tmp_path):
     # fTetWild is not deterministic (not even on one thread), so its tets are kept by input and
     # options: in memory, and in a cache folder across processes (the memory is cleared here
-    # to stand for a new session). Everything after it is deterministic: two runs give the
+    # to stand for a new process). Everything after it is deterministic: two runs give the
     # same tets and the same ball positions, bit for bit.
     from core import tetrahedra
     V, T = D.domain("maze7")
@@ -370,7 +370,7 @@ def _creature(name):
 def test_creature_interior_valid():
     # a Skin-modifier quadruped: the surface map squeezes its thin legs, horns and tail, so
     # the transferred tet boundary folds on the sphere and, with the boundary fixed there,
-    # tets stayed inverted (issue 10: 1003 on the bench quadruped). The boundary is unfolded
+    # tets stayed inverted. The boundary is unfolded
     # and slides on the sphere where needed: 0 inverted, no near-flat tet, a fold-free boundary
     V, T = _creature("quadruped_small")
     dm = core.map_domain(V, T, tet_edge_length=0.08, tet_cache_dir=TET_CACHE)

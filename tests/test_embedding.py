@@ -1,4 +1,4 @@
-"""The fold-free sphere start (issue 8): core.embedding alone, and map_surface on creatures whose
+"""The fold-free sphere start: core.embedding alone, and map_surface on creatures whose
 paper chart is crushed. Orientation and coverage are recomputed here, not read from reports."""
 from pathlib import Path
 
@@ -79,7 +79,7 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
     start = [f for s, f in calls if s == "fold-free start"]
     assert start and start == sorted(start) and 0 <= start[0] and start[-1] == 1.0
     assert calls[-1] == ("done", 1.0)
-    # the paper's chart is crushed on these limbs (measured: hundreds of triangles), and says so
+    # the paper's chart is crushed on these limbs, and says so
     assert rep["path"] == "hierarchical"
     pm = rep["paper_map"]
     assert (pm["dissected"] and pm["folded_or_crushed"] > 0) or not pm["dissected"]
@@ -100,9 +100,8 @@ def test_creature_with_crushed_chart_maps_fold_free(name):
 
 def test_area_term_keeps_area_on_thin_limbs():
     """The relaxation's area term (map_surface relax_area, on by default on the hierarchical route):
-    the quadruped's limbs and neck shrink on the sphere under the paper's membrane alone (measured
-    p95 |log area ratio| 1.34 with relax_area=0, 0.48 with the default), and the map stays
-    fold-free with it. Mesh orientation and coverage are recomputed (assert_valid_map)."""
+    the quadruped's limbs and neck shrink on the sphere under the paper's membrane alone, and the
+    map stays fold-free with it. Mesh orientation and coverage are recomputed (assert_valid_map)."""
     V, T = _creature("quadruped_small")
     m = core.map_surface(V, T)
     assert m.report["path"] == "hierarchical"
@@ -267,8 +266,8 @@ def _coarse_area_spread(V, T, levels):
 def test_coarse_levels_spend_their_vertices_on_area():
     """simplify's area cap: a vertex standing for more than the median area waits, so a Skin
     creature's finely cut limbs are decimated before its coarsely cut body and every coarse
-    level's vertices stand for similar areas (measured p95 / median 1.7-2.6 on the quadruped;
-    without the cap up to 11.2: the body a strip of a few vertices)."""
+    level's vertices stand for similar areas (without the cap the body is a strip of a few
+    vertices that stand for far more)."""
     V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
     levels, T4 = embedding.simplify(T, len(V), V=V)
     assert len(np.unique(T4)) == 4
@@ -281,10 +280,9 @@ def test_coarse_levels_spend_their_vertices_on_area():
 @pytest.mark.parametrize("name", ["quadruped_small", "octopus_small"])
 def test_start_is_near_the_rest_shape(name):
     """The fold-free start is close to the relaxed map: its membrane energy is within 2.5x of the
-    relaxation's end. Measured against fully converged maps (1000 steps): 1.65x and 1.77x; the
-    previous start (topology-only collapses, area-only smoothing) was 5.8x and 3.7x (349 and 569
-    against 60 and 153). The paper's membrane alone (relax_area=0): the default area term adds
-    energy the start was never built to lower."""
+    relaxation's end (a start from topology-only collapses and area-only smoothing is 4-6x). The
+    paper's membrane alone (relax_area=0): the default area term adds energy the start was never
+    built to lower."""
     V, T = _creature(name)
     m = core.map_surface(V, T, relax_area=0)
     rel = m.report["relax"]

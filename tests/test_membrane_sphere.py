@@ -176,7 +176,7 @@ def test_trace_reports_each_step_and_does_not_change_the_relaxation():
 
 def test_convergence_needs_converged_if():
     """A step below tol is convergence only where converged_if holds (map_surface: area p95 at
-    most issue 8's target): with it false the relaxation goes on, here to its step limit."""
+    most the area target): with it false the relaxation goes on, here to its step limit."""
     P, T, B, A = _ellipsoid_problem()
     _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
                                         converged_if=lambda X: True)
@@ -201,7 +201,7 @@ def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
     """A 100:1 cigar: the paper's membrane alone ran ~290 steps to its time budget while area p95
     rose from 1.15 to 1.66. An elongated tube (surface._elongated_tube) now has the area term from
     the first step; a paper map that is not one relaxes on with it at an energy plateau past the
-    area target or past the rule's budget. Both end within issue 8's area target."""
+    area target or past the rule's budget. Both end within the area target."""
     from core import map_surface, surface
     from demo_scenes import domains
     from test_surface import assert_valid_map

@@ -1,5 +1,5 @@
 """Input checks (core/mesh.py): welding closes cracks only; it never glues a closed surface to
-itself (issue 8: two valid meshes touching themselves at a point were refused as non-manifold)."""
+itself (a valid mesh touching itself at a point is not refused as non-manifold)."""
 import numpy as np
 import pytest
 

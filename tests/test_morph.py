@@ -1,5 +1,4 @@
-"""Morphing between two objects through the common sphere (issue 5, DESIGN "Morphing between two
-objects").
+"""Morphing between two objects through the common sphere (docs/method.md, step 13).
 
 Coverage-gap bounds are per pair, as fractions of the target's bounding-box diagonal, set about
 1.5x above the value measured when the bound was written (see each case) so they catch a
@@ -29,7 +28,7 @@ _CACHE = {}
 
 
 def _map(name):
-    """SurfaceMap of a named mesh, built once per session (the surface pipeline is the slow part)."""
+    """SurfaceMap of a named mesh, built once per test run (the surface pipeline is the slow part)."""
     if name not in _CACHE:
         builders = {
             "star": lambda: D.star(3),

@@ -1,4 +1,4 @@
-"""Exact morph by the common refinement of two sphere maps (issue 9, core/overlay.py).
+"""Exact morph by the common refinement of two sphere maps (core/overlay.py).
 
 Every property is recomputed here from the returned arrays, independently of the overlay's own
 report: the t=0 mesh is A (Hausdorff both ways, every A vertex present, area per A face), the

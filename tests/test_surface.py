@@ -1,4 +1,4 @@
-"""Boundary map (issue 2): fold-free, covering, on the sphere of eq. (1), valid atlas, clear refusals.
+"""Boundary map: fold-free, covering, on the sphere of eq. (1), valid atlas, clear refusals.
 
 The checks below recompute orientation, coverage and radius themselves rather than trusting the
 report, so a wrong report cannot make them pass.
@@ -92,8 +92,8 @@ def test_paper_domains(name):
     m = core.map_surface(V, T)
     assert_valid_map(m, V)
     r = m.report
-    # issue 2 targets: p95 |log area ratio| <= 1.5, mean |d angle| <= 15 deg. The star's creases
-    # cost angle under the near-isochoric membrane (measured 18.7 deg); it is held to 20.
+    # targets: p95 |log area ratio| <= 1.5, mean |d angle| <= 15 deg. The star's creases cost
+    # angle under the near-isochoric membrane, so it is held to 20.
     assert r["area_distortion_p95"] <= 1.5
     assert r["angle_distortion_mean_deg"] <= (20 if name == "star" else 15)
     # the relaxed map is no worse than the paper's lat-long chart
@@ -460,7 +460,7 @@ def test_slivers_get_an_equilateral_rest_shape_and_the_map_converges():
 
 
 def test_elongated_tube_is_charted_at_its_graph_diameter_first():
-    """A thin helix (issue 8), an elongated tube: its poles are the ends of a graph diameter from
+    """A thin helix, an elongated tube: its poles are the ends of a graph diameter from
     the start (the principal axis's extremes lie off the tube's ends), where the chart does not
     crush, and relaxed with the area term it is the map."""
     V, T = domains.helix(turns=3, n_along=300, radius=0.06, n_around=10)
@@ -489,7 +489,7 @@ def test_chart_crushed_off_the_ends_is_retried_at_a_graph_diameter(monkeypatch):
 
 
 def test_relaxation_that_ends_past_the_area_target_keeps_a_fair_start(monkeypatch):
-    """From a start within issue 8's area target, a relaxation ending past it (the thin coil's: area
+    """From a start within the area target, a relaxation ending past it (the thin coil's: area
     p95 1.37 -> 1.71) returns the start, and says so."""
     from core import membrane, quality, surface
     V, T = domains.icosphere(3)
@@ -624,7 +624,7 @@ def _swept_tube(C, r, k, frames=None):
 
 
 def test_thin_coil_chart_that_folds_from_its_twist_is_untwisted():
-    """A thin coil (3 turns, tube radius 0.01, 12 around, 300 rings; issue 8): the paper's chart
+    """A thin coil (3 turns, tube radius 0.01, 12 around, 300 rings): the paper's chart
     folds on the sphere (its seam winds round the tube, so its rings twist against each other and
     wide chord triangles fold where the great circles sag). Untwisted (atlas.untwist_theta) the
     start has no fold, and it relaxes, with the area weight following the tube's stretch, to area
@@ -662,7 +662,7 @@ def test_coil_with_jittered_rings_is_untwisted_along_its_columns():
     """A thin coil (4 turns, radius 0.03, 12 around, 400 rings) whose vertices are moved round the
     tube by up to 0.3 of a ring edge: the rings are no longer aligned, the harmonic untwist folds
     thousands of triangles, the columns mode a few, which are repaired locally; the map then meets
-    issue 8's area target (before: the fold-free start, 133 steps to the time budget, p95 2.1)."""
+    area target (without the columns mode: the fold-free start, to its time budget at p95 2.1)."""
     t = np.linspace(0, 8 * np.pi, 400)
     C = np.stack([np.cos(t), np.sin(t), 0.35 * t / (2 * np.pi)], 1)
     V, T = _swept_tube(C, 0.03, 12)
