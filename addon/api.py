@@ -45,8 +45,30 @@ def check_unchanged(obj):
 
 
 def write_map(obj, arrays, result, options):
-    """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the path seams; store the mapping.
-    An interior map that is not valid (inverted tets left) is an error: nothing is written."""
+    """Write 'DM Sphere', 'DM Atlas', 'dm_part' and the seams; store the mapping.
+
+    Parameters
+    ----------
+    obj : bpy.types.Object
+        The mesh object mapped.
+    arrays : MeshArrays
+        Its mesh as the core saw it (taken before the run).
+    result : dict
+        The core's result: 'surface' (SurfaceMap), 'domain' (DomainMap or None), 'seconds'.
+    options : dict
+        The map options used (stored with the mapping).
+
+    Returns
+    -------
+    dict
+        The stored report (also in obj['dm_report']).
+
+    Raises
+    ------
+    MapError
+        An interior map that is not valid (inverted tets left), or outputs that do not fit:
+        nothing is written.
+    """
     dm = result.get("domain")
     if dm is not None and not dm.report.get("valid", False):
         r = dm.report
@@ -60,7 +82,28 @@ def write_map(obj, arrays, result, options):
 
 
 def map_object(obj, options=None, progress=None):
-    """Map `obj` (synchronously) and write its outputs. Returns the report dict."""
+    """Map `obj` synchronously and write its outputs (see write_map).
+
+    Parameters
+    ----------
+    obj : bpy.types.Object
+        A closed genus-0 mesh object (its own mesh data, object space, modifiers not applied).
+    options : dict, optional
+        Map options (keys of cache.DEFAULT_OPTIONS: axis, pole_source, cap_layers, relax,
+        relax_time, interior, tet_edge_length, time_budget, ...); missing keys take defaults.
+    progress : callable, optional
+        progress(stage, fraction) while the core runs.
+
+    Returns
+    -------
+    dict
+        The stored report: 'surface' and 'domain' reports, 'seconds', counts.
+
+    Raises
+    ------
+    MapError
+        Bad input (open, not genus 0, ...) or a failed step; the object stays as it was.
+    """
     o = normalize_options(options)
     arrays, res = compute_map(obj, o, progress=progress)
     return write_map(obj, arrays, res, o)
@@ -134,10 +177,34 @@ def find_object(uid, name):
 # -- path planning ----------------------------------------------------------------------------
 
 def plan_path(obj, start, end, samples=200, progress=None, smooth=True):
-    """Create/replace the curve object '<obj> DM Path' (child of obj, in its object space)
-    from core DomainMap.plan_path (smooth by default). start/end are in obj's object space.
-    Ends that coincide, or lie outside the solid, are an error quoting their world position; a
-    smooth path that would be much longer than the raw one (an excursion) gives way to the raw."""
+    """Create or replace the curve object '<obj> DM Path' (child of obj, in its object space):
+    the image of the straight ball segment between the ends' images (core DomainMap.plan_path).
+
+    Parameters
+    ----------
+    obj : bpy.types.Object
+        The domain (its interior map is computed if missing).
+    start, end : sequence of 3 floats
+        The ends in obj's object space.
+    samples : int
+        Points along the path.
+    progress : callable, optional
+        progress(stage, fraction) while a missing mapping is computed.
+    smooth : bool
+        The smooth path (a spline checked to stay inside); a smooth path longer than
+        SMOOTH_LENGTH_FACTOR times the raw one (an excursion) gives way to the raw path.
+
+    Returns
+    -------
+    bpy.types.Object
+        The curve object; its report is in obj['dm_path_report'].
+
+    Raises
+    ------
+    MapError
+        Ends that coincide (relative to the object's size) or lie outside the solid (the
+        message quotes world coordinates), a mesh changed since Map, or a failed plan.
+    """
     check_unchanged(obj)
     start, end = (np.asarray(p, dtype=np.float64).reshape(3) for p in (start, end))
     box = np.array(obj.bound_box, dtype=np.float64)
@@ -172,8 +239,32 @@ def _world(obj, p):
 # -- animation --------------------------------------------------------------------------------
 
 def animate_morph(obj, frame_start=1, frame_end=100, target="", two_step=False, carried=True):
-    """Keyframe 'DM Sphere' 0 -> 1 -> 0 over the range, or with `target` the key
-    'DM Morph:<target>' 0 -> 1 -> 0, or with two_step A -> sphere -> B -> sphere -> A."""
+    """Keyframe the morph over the frame range; the keyframes the add-on made on its own keys
+    before are replaced (those keys rest at 0), the user's keys keep theirs.
+
+    Parameters
+    ----------
+    obj : bpy.types.Object
+        The mapped (or morphed) mesh object.
+    frame_start, frame_end : int
+        The range; frame_end > frame_start.
+    target : str
+        '' keys 'DM Sphere' 0 -> 1 -> 0; a target name keys 'DM Morph:<target>' 0 -> 1 -> 0.
+    two_step : bool
+        With a target: A -> sphere -> B -> sphere -> A (needs the two-step keys).
+    carried : bool
+        Without a target, also key the 'DM Sphere' of the objects carried by obj.
+
+    Returns
+    -------
+    list of str
+        The names of the objects keyed.
+
+    Raises
+    ------
+    MapError
+        Missing keys, an empty range, or a mesh changed since Map.
+    """
     key = obj.data.shape_keys if obj.type == 'MESH' else None
     if key is None:
         raise MapError(f"{obj.name!r} has no shape keys; run Map first")
@@ -218,7 +309,30 @@ def animate_morph(obj, frame_start=1, frame_end=100, target="", two_step=False, 
 def morph_to_target(obj, target, two_step=False, use_landmarks=True, space='OBJECT', progress=None):
     """Shape key 'DM Morph:<target>' on obj: each vertex moves onto the target surface through
     the common sphere (core.morph). With two_step also 'DM Morph:<target> sphere' for
-    A -> sphere -> B.
+    A -> sphere -> B. New keys start at value 0.
+
+    Parameters
+    ----------
+    obj, target : bpy.types.Object
+        Two different closed genus-0 mesh objects (mapped now if they are not).
+    two_step : bool
+        Also write the sphere key.
+    use_landmarks : bool
+        Align with the 'DM Landmark' vertex groups of both objects.
+    space : {'OBJECT', 'WORLD'}
+        Where the last key lands (see below).
+    progress : callable, optional
+        progress(stage, fraction) while a missing mapping is computed.
+
+    Returns
+    -------
+    bpy.types.ShapeKey
+        The key 'DM Morph:<target>'.
+
+    Raises
+    ------
+    MapError
+        A bad target, a failed map or morph, or obj's mesh changed since Map.
 
     The last key is B as B is modelled (all keys in obj's object space):
       - space='OBJECT' ('Shape', default): the target's object-space coordinates, unrotated: the
@@ -333,8 +447,23 @@ def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT',
     (B as modelled: object space, or with space='WORLD' where it stands), with two_step also
     'DM Morph:<target> sphere' (obj's sphere). obj's UV maps, materials, seams, sharp edges and
     flat faces are carried; the target's UV maps come prefixed with its name and its material
-    index as the face attribute 'dm_material_b'. obj and target are not changed. Returns
-    (the new object, the overlay report)."""
+    index as the face attribute 'dm_material_b'. obj and target are not changed.
+
+    Parameters
+    ----------
+    obj, target, two_step, use_landmarks, space, progress
+        As for morph_to_target.
+
+    Returns
+    -------
+    (bpy.types.Object, dict)
+        The new object and the overlay report (vertices, triangles, crossings, seconds, ...).
+
+    Raises
+    ------
+    MapError
+        A bad target, a failed map or overlay; nothing is made.
+    """
     sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
     try:
         from ..core.overlay import overlay
@@ -381,7 +510,25 @@ class ExactTask(_WorkerTask):
 
 def carry_objects(domain_obj, objects):
     """Objects inside the domain follow its volumetric map: each gets its own 'DM Sphere' key
-    with its vertices sent through DomainMap.to_ball (in the domain's object space)."""
+    with its vertices sent through DomainMap.to_ball (in the domain's object space).
+
+    Parameters
+    ----------
+    domain_obj : bpy.types.Object
+        The domain (its interior map is computed if missing).
+    objects : iterable of bpy.types.Object
+        Candidates; mesh objects other than the domain are carried.
+
+    Returns
+    -------
+    list of str
+        The names of the objects carried.
+
+    Raises
+    ------
+    MapError
+        An object not inside the domain; no object is changed.
+    """
     objects = [o for o in objects if o.type == 'MESH' and o != domain_obj and len(o.data.vertices)]
     if not objects:
         return []
@@ -415,9 +562,27 @@ def carry_objects(domain_obj, objects):
 
 def export_atlas(obj, filepath, size=1024):
     """Write the phi-theta atlas (u = theta/2pi horizontal, v = phi/pi up) as SVG or PNG,
-    triangle edges colored by part (south cap, north cap, path peel, shell). A path starting
-    with '//' is relative to the .blend file (an error while the file is not saved). Returns the
-    absolute path written."""
+    triangle edges colored by part (south cap, north cap, path peel, shell).
+
+    Parameters
+    ----------
+    obj : bpy.types.Object
+        A mapped mesh object (its 'DM Atlas' UV map); Edit Mode is fine.
+    filepath : str
+        Ends in .svg or .png; '//' is the folder of the saved .blend file.
+    size : int
+        Width in pixels (the height is half).
+
+    Returns
+    -------
+    str
+        The absolute path written.
+
+    Raises
+    ------
+    MapError
+        No atlas, a mesh changed since Map, another file type, or '//' in an unsaved file.
+    """
     check_unchanged(obj)
     if filepath.startswith("//") and not bpy.data.filepath:
         raise MapError(f"the atlas path {filepath!r} is relative to the .blend file, which is not "

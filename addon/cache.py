@@ -1,5 +1,5 @@
 """The mapping of an object: its options, the core run (in the worker), and the mapping cache
-(in memory for this session, and as .npz files in the extension's user folder), keyed by the mesh
+(in memory while Blender runs, and as .npz files in the extension's user folder), keyed by the mesh
 data and the options."""
 import hashlib
 import json
@@ -19,7 +19,7 @@ DEFAULT_OPTIONS = {"axis": "AUTO", "pole_source": "AUTO", "pole_group": "", "cap
                    "area_ratio": 1.0, "relax": True, "relax_time": 0.0, "interior": False, "tet_edge_length": 0.05,
                    "time_budget": 120.0}
 
-_MEMORY = {}          # cache key -> result dict (this session)
+_MEMORY = {}          # cache key -> result dict (while Blender runs)
 _MEMORY_MAX = 8
 
 

@@ -4,6 +4,7 @@ keyframes). Every writer is handed outputs computed and checked first, so a fail
 exactly as it was."""
 import hashlib
 import json
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -547,25 +548,22 @@ def _polygon_ints(me, prop):
     return v
 
 
-def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
-    """Create (or replace our own) object '<obj> to <target>' from the overlay `ov` of the maps
-    A (of obj, arrays sa) and B (of target, arrays sb): Basis = ov.vertices_a, then the shape
-    keys `keys` [(name, (k,3) coordinates)], obj's UV maps / materials / seams / sharp edges /
-    flat faces, the target's UV maps (prefixed '<target> ') and material index ('dm_material_b').
-    Everything is computed and checked before anything is created."""
+@dataclass
+class _OverlayData:
+    """What the exact-morph object carries, per overlay triangle: UV maps [(name, (t,3,2))],
+    A's and B's material index, A's smooth flags, marked edges {attribute: (k,2) overlay edges},
+    and B's UV maps left out by Blender's limit."""
+    uvs: list
+    mat_a: np.ndarray
+    mat_b: np.ndarray
+    smooth: np.ndarray
+    marks: dict
+    skipped: list
+
+
+def _overlay_data(obj, target, sa, A, sb, B, ov):
     from ..core.overlay import carried_edges
-    name = f"{obj.name} to {target.name}"
-    old = bpy.data.objects.get(name)
-    if old is not None and old.get(EXACT_TAG) is None:
-        raise MapError(f"an object named {name!r} exists and is not a Domain Mapper exact morph")
-    V = np.asarray(ov.vertices_a, dtype=np.float64)
-    T = np.asarray(ov.triangles, dtype=np.int64)
     fa, fb = np.asarray(ov.face_a), np.asarray(ov.face_b)
-    for kname, co in keys:
-        if np.shape(co) != V.shape or not np.isfinite(co).all():
-            raise MapError(f"shape key {kname!r}: bad coordinates {np.shape(co)}")
-    if not np.isfinite(V).all():
-        raise MapError("the overlay has invalid vertices")
     mea, meb = obj.data, target.data
     cla, vma = _core_corner_loops(sa, A, repr(obj.name))
     clb, vmb = _core_corner_loops(sb, B, repr(target.name))
@@ -580,57 +578,81 @@ def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
             continue
         uvs.append((full, np.einsum("tkc,tcd->tkd", ov.corner_bary_b, uvc[fb])))
     poly_a, poly_b = sa.tri_polygon[fa], sb.tri_polygon[fb]
-    mat_a = _polygon_ints(mea, "material_index")[poly_a]
-    mat_b = _polygon_ints(meb, "material_index")[poly_b]
     smooth = np.zeros(len(mea.polygons), dtype=bool)
     mea.polygons.foreach_get("use_smooth", smooth)
-    smooth = smooth[poly_a]
     marks = {}
     seam = np.zeros(len(mea.edges), dtype=bool)
     mea.edges.foreach_get("use_seam", seam)
     for attr, mask in (("seam", seam), ("sharp_edge", _bool_attr(mea, "sharp_edge", 'EDGE', len(mea.edges)))):
         if mask.any():
             marks[attr] = carried_edges(ov, vma[sa.edges[mask]], side="a")
-    # create
+    return _OverlayData(uvs=uvs, mat_a=_polygon_ints(mea, "material_index")[poly_a],
+                        mat_b=_polygon_ints(meb, "material_index")[poly_b], smooth=smooth[poly_a],
+                        marks=marks, skipped=skipped)
+
+
+def _fill_overlay_mesh(me, V, T, data, materials):
+    """Vertices, triangles, materials, UV maps and marked edges of the new mesh `me`."""
+    k, t = len(V), len(T)
+    me.vertices.add(k)
+    me.vertices.foreach_set("co", V.astype(np.float32).ravel())
+    me.loops.add(3 * t)
+    me.loops.foreach_set("vertex_index", T.astype(np.int32).ravel())
+    me.polygons.add(t)
+    me.polygons.foreach_set("loop_start", np.arange(0, 3 * t, 3, dtype=np.int32))
+    me.update(calc_edges=True)
+    for mat in materials:
+        me.materials.append(mat)
+    me.polygons.foreach_set("material_index", data.mat_a.astype(np.int32))
+    me.polygons.foreach_set("use_smooth", data.smooth)
+    att = me.attributes.new(MATERIAL_B_ATTR, 'INT', 'FACE')
+    att.data.foreach_set("value", data.mat_b.astype(np.int32))
+    for nm, uv in data.uvs:
+        uvl = me.uv_layers.new(name=nm, do_init=False)
+        uvl.data.foreach_set("uv", uv.reshape(-1, 2).astype(np.float32).ravel())
+    if data.uvs:
+        me.uv_layers.active_index = 0
+    if data.marks:
+        E = np.empty(2 * len(me.edges), dtype=np.int32)
+        me.edges.foreach_get("vertices", E)
+        E = np.sort(E.reshape(-1, 2).astype(np.int64), axis=1)
+        ek = E[:, 0] * k + E[:, 1]
+        order = np.argsort(ek)
+        for attr, oe in data.marks.items():
+            q = oe[:, 0] * k + oe[:, 1]
+            pos = order[np.searchsorted(ek, q, sorter=order)]
+            mask = np.zeros(len(E), dtype=bool)
+            mask[pos[ek[pos] == q]] = True
+            if attr == "seam":
+                me.edges.foreach_set("use_seam", mask)
+            else:
+                a = me.attributes.new("sharp_edge", 'BOOLEAN', 'EDGE')
+                a.data.foreach_set("value", mask)
+    me.update()
+
+
+def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
+    """Create (or replace our own) object '<obj> to <target>' from the overlay `ov` of the maps
+    A (of obj, arrays sa) and B (of target, arrays sb): Basis = ov.vertices_a, then the shape
+    keys `keys` [(name, (k,3) coordinates)], obj's UV maps / materials / seams / sharp edges /
+    flat faces, the target's UV maps (prefixed '<target> ') and material index ('dm_material_b').
+    Everything is computed and checked before anything is created."""
+    name = f"{obj.name} to {target.name}"
+    old = bpy.data.objects.get(name)
+    if old is not None and old.get(EXACT_TAG) is None:
+        raise MapError(f"an object named {name!r} exists and is not a Domain Mapper exact morph")
+    V = np.asarray(ov.vertices_a, dtype=np.float64)
+    T = np.asarray(ov.triangles, dtype=np.int64)
+    for kname, co in keys:
+        if np.shape(co) != V.shape or not np.isfinite(co).all():
+            raise MapError(f"shape key {kname!r}: bad coordinates {np.shape(co)}")
+    if not np.isfinite(V).all():
+        raise MapError("the overlay has invalid vertices")
+    data = _overlay_data(obj, target, sa, A, sb, B, ov)
     me = bpy.data.meshes.new(name)
     created = None
     try:
-        k, t = len(V), len(T)
-        me.vertices.add(k)
-        me.vertices.foreach_set("co", V.astype(np.float32).ravel())
-        me.loops.add(3 * t)
-        me.loops.foreach_set("vertex_index", T.astype(np.int32).ravel())
-        me.polygons.add(t)
-        me.polygons.foreach_set("loop_start", np.arange(0, 3 * t, 3, dtype=np.int32))
-        me.update(calc_edges=True)
-        for mat in mea.materials:
-            me.materials.append(mat)
-        me.polygons.foreach_set("material_index", mat_a.astype(np.int32))
-        me.polygons.foreach_set("use_smooth", smooth)
-        att = me.attributes.new(MATERIAL_B_ATTR, 'INT', 'FACE')
-        att.data.foreach_set("value", mat_b.astype(np.int32))
-        for nm, uv in uvs:
-            uvl = me.uv_layers.new(name=nm, do_init=False)
-            uvl.data.foreach_set("uv", uv.reshape(-1, 2).astype(np.float32).ravel())
-        if uvs:
-            me.uv_layers.active_index = 0
-        if marks:
-            E = np.empty(2 * len(me.edges), dtype=np.int32)
-            me.edges.foreach_get("vertices", E)
-            E = np.sort(E.reshape(-1, 2).astype(np.int64), axis=1)
-            ek = E[:, 0] * k + E[:, 1]
-            order = np.argsort(ek)
-            for attr, oe in marks.items():
-                q = oe[:, 0] * k + oe[:, 1]
-                pos = order[np.searchsorted(ek, q, sorter=order)]
-                mask = np.zeros(len(E), dtype=bool)
-                mask[pos[ek[pos] == q]] = True
-                if attr == "seam":
-                    me.edges.foreach_set("use_seam", mask)
-                else:
-                    a = me.attributes.new("sharp_edge", 'BOOLEAN', 'EDGE')
-                    a.data.foreach_set("value", mask)
-        me.update()
+        _fill_overlay_mesh(me, V, T, data, obj.data.materials)
         if old is None:
             cob = created = bpy.data.objects.new(name, me)
             cols = obj.users_collection or (bpy.context.scene.collection,)
@@ -659,5 +681,5 @@ def write_overlay_object(obj, target, sa, A, sb, B, ov, keys):
         "vertices": int(rep["vertices"]), "triangles": int(rep["triangles"]),
         "crossings": int(rep["crossings"]), "seconds": float(rep["seconds"]["total"]),
         "perturbation_deg": float(np.degrees(rep["perturbation"][-1]["angle"])),
-        "skipped_uv_maps": skipped})
+        "skipped_uv_maps": data.skipped})
     return cob

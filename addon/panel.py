@@ -85,88 +85,102 @@ class DMAP_PT_panel(bpy.types.Panel):
         obj = operators._active_mesh(context)
         if obj is None:
             layout.label(text="Select a closed mesh", icon='INFO')
-        col = layout.column(align=True)
-        col.prop(s, "axis")
-        col.prop(s, "pole_source")
-        if s.pole_source == "GROUP" and obj is not None:
-            col.prop_search(s, "pole_group", obj, "vertex_groups")
-        col.prop(s, "cap_layers")
-        col.prop(s, "area_ratio")
-        col.prop(s, "relax")
-        if s.relax:
-            col.prop(s, "relax_time")
-        row = col.row(align=True)
-        row.enabled = worker.has_pytetwild()
-        row.prop(s, "interior")
-        if s.interior:
-            col.prop(s, "tet_edge_length")
-            col.prop(s, "time_budget")
-            col.prop(s, "carry")
-            if s.carry == "COLLECTION":
-                col.prop(s, "carry_collection")
-        if not worker.has_pytetwild():
-            col.label(text="Interior needs pytetwild (not on this platform)", icon='ERROR')
-        col.label(text="Uses the mesh data; modifiers are not applied", icon='MODIFIER')
-        run = operators.RUNNING.get(api.object_uid(obj)) if obj is not None else None
-        if run:
-            layout.label(text=f"{run['stage']}: {100 * run['fraction']:.0f}%  (Esc cancels)", icon='TIME')
-        else:
-            op = layout.operator("dmap.map_domain", text="Map", icon='SPHERE')
-            opts = dict(props.options_from(s), carry=s.carry if s.interior else "NONE",
-                        carry_collection=s.carry_collection.name if s.carry_collection else "")
-            for k, v in opts.items():
-                setattr(op, k, v)
-
-        box = layout.box()
-        box.label(text="Path (Empties; none = 3D cursor)")
-        box.prop(s, "start_object")
-        box.prop(s, "end_object")
-        box.prop(s, "samples")
-        box.prop(s, "smooth_path")
-        op = box.operator("dmap.plan_path", text="Plan Path", icon='CURVE_PATH')
-        op.use_scene, op.samples, op.smooth = True, s.samples, s.smooth_path
-
-        box = layout.box()
-        box.label(text="Morph")
-        box.prop(s, "target")
-        box.prop(s, "two_step")
-        box.prop(s, "use_landmarks")
-        row = box.row(align=True)
-        row.enabled = s.target is not None
-        # in place keeps this object's own mesh; exact builds a new object from both meshes
-        for idname, text, icon in (("dmap.morph_to_target", "Morph to Target", 'SHAPEKEY_DATA'),
-                                   ("dmap.morph_exact", "Exact Morph", 'MOD_DATA_TRANSFER')):
-            op = row.operator(idname, text=text, icon=icon)
-            if s.target is not None:
-                op.target = s.target.name
-            op.two_step, op.use_landmarks = s.two_step, s.use_landmarks
-        row = box.row(align=True)
-        row.prop(s, "frame_start")
-        row.prop(s, "frame_end")
-        op = box.operator("dmap.animate_morph", text="Animate Morph", icon='ANIM')
-        op.frame_start, op.frame_end = s.frame_start, s.frame_end
-        op.target, op.two_step = animated_morph(obj, s)
-
+        _draw_map(layout, s, obj)
+        _draw_path(layout.box(), s)
+        _draw_morph(layout.box(), s, obj)
         box = layout.box()
         box.prop(s, "atlas_path")
         box.prop(s, "atlas_size")
         op = box.operator("dmap.export_atlas", text="Export Atlas", icon='UV')
         op.filepath, op.size = s.atlas_path, s.atlas_size
+        if obj is not None:
+            _draw_report(layout, obj)
 
-        rep = api.report_of(obj) if obj is not None else None
-        changed = api.changed_since(obj) if obj is not None else None
-        if changed:
-            box = layout.box()
-            box.label(text="mesh changed since Map: outputs no longer fit", icon='ERROR')
-            box.label(text=changed)
-        elif rep:
-            box = layout.box()
-            box.label(text="Last report")
-            for label, value, hint in _report_rows(rep):
-                row = box.row()
-                row.label(text=f"{label}: {value}", icon='ERROR' if hint else 'NONE')
-                if hint:
-                    box.label(text="   " + hint)
+
+def _draw_map(layout, s, obj):
+    col = layout.column(align=True)
+    col.prop(s, "axis")
+    col.prop(s, "pole_source")
+    if s.pole_source == "GROUP" and obj is not None:
+        col.prop_search(s, "pole_group", obj, "vertex_groups")
+    col.prop(s, "cap_layers")
+    col.prop(s, "area_ratio")
+    col.prop(s, "relax")
+    if s.relax:
+        col.prop(s, "relax_time")
+    row = col.row(align=True)
+    row.enabled = worker.has_pytetwild()
+    row.prop(s, "interior")
+    if s.interior:
+        col.prop(s, "tet_edge_length")
+        col.prop(s, "time_budget")
+        col.prop(s, "carry")
+        if s.carry == "COLLECTION":
+            col.prop(s, "carry_collection")
+    if not worker.has_pytetwild():
+        col.label(text="Interior needs pytetwild (not on this platform)", icon='ERROR')
+    mods = operators._modifier_note(obj) if obj is not None else ""
+    col.label(text=f"Uses the mesh data: {mods}" if mods else "Uses the mesh data; modifiers are not applied",
+              icon='MODIFIER')
+    run = operators.RUNNING.get(api.object_uid(obj)) if obj is not None else None
+    if run:
+        layout.label(text=f"{run['stage']}: {100 * run['fraction']:.0f}%  (Esc cancels)", icon='TIME')
+        return
+    op = layout.operator("dmap.map_domain", text="Map", icon='SPHERE')
+    opts = dict(props.options_from(s), carry=s.carry if s.interior else "NONE",
+                carry_collection=s.carry_collection.name if s.carry_collection else "")
+    for k, v in opts.items():
+        setattr(op, k, v)
+
+
+def _draw_path(box, s):
+    box.label(text="Path (Empties; none = 3D cursor)")
+    box.prop(s, "start_object")
+    box.prop(s, "end_object")
+    box.prop(s, "samples")
+    box.prop(s, "smooth_path")
+    op = box.operator("dmap.plan_path", text="Plan Path", icon='CURVE_PATH')
+    op.use_scene, op.samples, op.smooth = True, s.samples, s.smooth_path
+
+
+def _draw_morph(box, s, obj):
+    box.label(text="Morph")
+    box.prop(s, "target")
+    box.prop(s, "two_step")
+    box.prop(s, "use_landmarks")
+    row = box.row(align=True)
+    row.enabled = s.target is not None
+    # in place keeps this object's own mesh; exact builds a new object from both meshes
+    for idname, text, icon in (("dmap.morph_to_target", "Morph to Target", 'SHAPEKEY_DATA'),
+                               ("dmap.morph_exact", "Exact Morph", 'MOD_DATA_TRANSFER')):
+        op = row.operator(idname, text=text, icon=icon)
+        if s.target is not None:
+            op.target = s.target.name
+        op.two_step, op.use_landmarks = s.two_step, s.use_landmarks
+    row = box.row(align=True)
+    row.prop(s, "frame_start")
+    row.prop(s, "frame_end")
+    op = box.operator("dmap.animate_morph", text="Animate Morph", icon='ANIM')
+    op.frame_start, op.frame_end = s.frame_start, s.frame_end
+    op.target, op.two_step = animated_morph(obj, s)
+
+
+def _draw_report(layout, obj):
+    """The last report, or instead of it the warning that the mesh changed since."""
+    changed = api.changed_since(obj)
+    rep = api.report_of(obj)
+    if changed:
+        box = layout.box()
+        box.label(text="mesh changed since Map: outputs no longer fit", icon='ERROR')
+        box.label(text=changed)
+    elif rep:
+        box = layout.box()
+        box.label(text="Last report")
+        for label, value, hint in _report_rows(rep):
+            row = box.row()
+            row.label(text=f"{label}: {value}", icon='ERROR' if hint else 'NONE')
+            if hint:
+                box.label(text="   " + hint)
 
 
 CLASSES = (DMAP_PT_panel,)

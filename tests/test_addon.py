@@ -300,11 +300,9 @@ def _deg(a, b):
 
 
 def test_two_step_morph_star_to_maze_ends_on_the_maze_as_modelled():
-    """Regressions (demo star -> maze): the 'sphere' key was the rotated source image on the
-    TARGET's sphere, so the star -> sphere half swung through itself; now it is the star's own
-    sphere. And (horseshoe -> cactus) the last key was the target turned by the
-    pole-alignment rotation, 0.34 of the diagonal off the target's own surface; now it is the
-    target as modelled (object space), or where it stands ('In Place')."""
+    """The two-step morph's 'sphere' key is the star's own sphere (not the rotated source image
+    on the target's sphere, which swung through itself), and its last key is the target as
+    modelled (object space) or where it stands ('In Place'), never turned by the alignment."""
     from demo_scenes import blend_demo, domains
     a = blend_demo.object_from_arrays("star", *domains.star(3))
     b = blend_demo.object_from_arrays("maze", *domains.maze(), location=(3.0, 0.0, 0.0))
