@@ -124,7 +124,7 @@ def main():
     P0 = meridian_map(len(Vw))
     row("meridian (hand-made)", P0)
     tic = time.perf_counter()
-    P1, info, _ = membrane.newton_sphere(P0, Tw, B, A, (1.0, 0.1), reweight=10, area=kappa)
+    P1, info, _ = membrane.newton_sphere(P0, Tw, B, A, (1.0, 0.1), membrane.RelaxOptions(reweight=10, area=kappa))
     row("relaxed from the meridian map (area term as map_surface)", P1,
         f"{time.perf_counter() - tic:.1f} s, {info['steps']} steps ({info['stopped']})")
     print()

@@ -10,8 +10,8 @@ For each mesh, map_surface runs once with the current core, and the inputs of it
 membrane.newton_sphere call are kept (the start on the sphere, rest shapes, options). That call is
 then replayed in a fresh subprocess (OMP_NUM_THREADS=1) with the current core and, with --against,
 with the core of `git archive REV`, on the same inputs, so only the relaxation differs. Times are
-CPU seconds (time.process_time, also for the time budget and `history`): the machine may be
-shared. Per row: steps and stop, final energy, CPU seconds, p95 |log area ratio| and mean angle
+CPU seconds (time.process_time, per step through the progress callback): the machine may be
+shared. --against needs a revision whose newton_sphere takes membrane.RelaxOptions. Per row: steps and stop, final energy, CPU seconds, p95 |log area ratio| and mean angle
 distortion against the rest shapes, folded triangles; the CPU seconds each needs to reach the
 reference's final energy (a run that stops above it is rerun past its stop, for up to twice the
 reference's CPU seconds); the energy at 25/50/75/100% of the reference's CPU seconds (the energy
@@ -37,26 +37,23 @@ ROWS = [("hand_creature", "npz", "bench/out/creatures/hand_creature.npz"),
 ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 CAPTURE = r'''
-import json, sys
+import dataclasses, json, sys
 sys.path.insert(0, ROOT)
 import numpy as np
 import core
 from core import membrane
 from bench.surface import load
 orig = membrane.newton_sphere
-def keep(P, T, B, A, material=(1.0, 0.1), **kw):
-    if kw.get("reweight"):      # map_surface's relaxation (the start's level steps have none)
+def keep(P, T, B, A, material=(1.0, 0.1), options=None, **kw):
+    if options is not None and options.reweight:   # map_surface's relaxation, not the start's levels
         np.savez(OUT + ".npz", P=P, T=T, B=B, A=A, material=np.array(material))
-        # map_surface's soft budget is a function (it times the rule's floor) and its gates
-        # closures: kept as the budget's seconds and flags, the gates rebuilt in the replay
-        kept = {k: v for k, v in kw.items() if k != "progress"}
-        if callable(kept.get("soft_budget")):
-            kept["soft_budget"] = float(kept["soft_budget"]())
+        # the gates are closures: kept as flags, rebuilt in the replay
+        kept = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
         for gate in ("good_enough", "converged_if"):
-            if kept.get(gate) is not None:
-                kept[gate] = True
+            kept[gate] = kept[gate] is not None
+        kept["soft_steps"] = float(kept["soft_steps"])
         json.dump(kept, open(OUT + ".json", "w"))
-    return orig(P, T, B, A, material, **kw)
+    return orig(P, T, B, A, material, options, **kw)
 membrane.newton_sphere = keep
 core.map_surface(*load(KIND, ARG))
 '''
@@ -64,7 +61,6 @@ core.map_surface(*load(KIND, ARG))
 REPLAY = r'''
 import json, sys, time
 sys.path.insert(0, CORE)
-time.perf_counter = time.process_time
 import numpy as np
 from core import membrane
 z = np.load(IN + ".npz")
@@ -75,20 +71,15 @@ seed = kw.pop("perturb", None)
 if seed is not None:        # the start moved by rounding-sized noise (1e-12 relative)
     P = P * (1 + 1e-12 * np.random.default_rng(seed).standard_normal(P.shape))
 from core import quality, surface
-for gate, bound in (("good_enough", "GOOD_AREA_P95"), ("converged_if", "FAIR_AREA_P95")):
-    if kw.get(gate):
-        # GOOD_AREA_P95 (a margin below the target) was dropped: its gate is the target now
-        kw[gate] = lambda X, b=getattr(surface, bound, getattr(surface, "FAIR_AREA_P95", None)): (
-            quality.area_p95(X, T, A) <= b)
-    elif gate in kw and bound not in vars(surface):
-        kw.pop(gate)         # a revision before the gate
-hist = []
-trace = [] if kw.pop("trace", False) else None
-if trace is not None:
-    kw["trace"] = trace
+for gate in ("good_enough", "converged_if"):
+    kw[gate] = (lambda X: quality.area_p95(X, T, A) <= surface.FAIR_AREA_P95) if kw.get(gate) else None
+clock = []
 t0 = time.process_time()
-Q, info, J = membrane.newton_sphere(P, T, B, A, tuple(z["material"]), history=hist, **kw)
+Q, info, J = membrane.newton_sphere(P, T, B, A, tuple(z["material"]), membrane.RelaxOptions(**kw),
+                                    progress=lambda f: clock.append(time.process_time() - t0))
 cpu = time.process_time() - t0
+hist = list(zip(clock, info["energies"]))
+trace = info["trace"]
 R = np.zeros((len(T), 3, 2))
 R[:, 1:] = np.linalg.inv(B).transpose(0, 2, 1)          # rest corners (0, Dm[:, 0], Dm[:, 1])
 X = Q[T]
@@ -173,7 +164,8 @@ def main():
             # no run fills: the same iterates, no convergence stop) for up to twice the
             # reference's CPU seconds, for the reach column
             go_on = r if i == 0 or r["energy"] <= ref["energy"] else \
-                replay(cores[i][1], inp, window=10 ** 9, time_budget=2 * ref["cpu"] + 0.5)
+                replay(cores[i][1], inp, window=10 ** 9, soft_steps=float("inf"),
+                       time_budget=2 * ref["cpu"] + 0.5)
             row = (f"| {label} | {name} | {r['steps']} ({r['stop']}) | {r['energy']:.4g} | {r['cpu']:.2f} | "
                    f"{reach(go_on['history'], ref['energy'])} | {curve(r['history'], ref['cpu'])} | "
                    f"{r['p95']:.3f} | {r['angle']:.2f} | {r['folded']} |")

@@ -30,7 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 
-from core.linalg import laplacian_floor  # noqa: E402  (one definition of the time rule's cost unit)
+from bench.floor import laplacian_floor  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out")
 TIMEOUT = 600
@@ -96,10 +96,11 @@ def _unit_mesh(path):
 def _relax_options(**over):
     """newton_sphere's options as map_surface uses them on the hierarchical route."""
     from core import surface
+    from core import membrane
     opts = dict(reweight=surface.RELAX_REWEIGHT, window=surface.HIER_WINDOW,
                 area=surface.RELAX_AREA * MATERIAL[0])
     opts.update(over)
-    return opts
+    return membrane.RelaxOptions(**opts)
 
 
 def _embed_kappa():
@@ -120,9 +121,9 @@ def start_only(path, repeats):
         P, info = embedding.embed(T, len(V), V, MATERIAL, kappa=_embed_kappa())
         wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
     opts = _relax_options()
-    e0 = membrane._sphere_terms(P, T, B, Ar, *MATERIAL, grad=False, kappa=opts["area"])[0]
+    e0 = membrane._sphere_terms(P, T, B, Ar, *MATERIAL, grad=False, kappa=opts.area)[0]
     t = time.perf_counter()
-    Q, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, **opts)
+    Q, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, opts)
     relax = time.perf_counter() - t
     q = quality.sphere_quality(V, T, Q, np.zeros(3), 1.0, quality.rest_measures(V, T))
     return {"mesh": os.path.basename(path), "triangles": int(len(T)), "start": wall, "start_cpu": cpu,
@@ -130,10 +131,6 @@ def start_only(path, repeats):
             "energy": e0, "relax": relax, "relax_steps": ri["steps"], "stopped": ri["stopped"],
             "energy_relaxed": ri["energy"], "p95": q["area_distortion_p95"],
             "floor": laplacian_floor(np.asarray(T), len(V), repeats=3)}
-
-
-class _Reached(Exception):
-    pass
 
 
 def to_energy(path, ref=None, budget=120.0):
@@ -154,26 +151,21 @@ def to_energy(path, ref=None, budget=120.0):
     out = {"mesh": os.path.basename(path), "triangles": int(len(T)), "start_cpu": start_cpu,
            "relaxed_levels": info["relaxed_levels"], "folded": info["folded"]}
     if ref is None:
-        _, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, **_relax_options())
+        _, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, _relax_options())
         ref = ri["energy"]
         out.update(ref_steps=ri["steps"], ref_stopped=ri["stopped"])
     out["ref"] = ref
-    hist, c = [], time.process_time()
+    c = time.process_time()
     cpu = []
-
-    def step(_):
-        cpu.append(time.process_time() - c)
-        if hist[-1][1] <= ref * (1 + 1e-4):
-            raise _Reached
-    try:
-        membrane.newton_sphere(P, T, B, Ar, MATERIAL, **_relax_options(
-            tol=0.0, time_budget=1e9, max_steps=10 ** 6, history=hist, progress=step))
-        reached = False
-    except _Reached:
-        reached = True
-    reached = reached or (bool(hist) and hist[-1][1] <= ref * (1 + 1e-4))
-    out.update(reached=reached, steps=len(hist), energy=hist[-1][1] if hist else None,
-               relax_cpu=cpu[-1] if cpu else 0.0, total_cpu=start_cpu + (cpu[-1] if cpu else 0.0))
+    # no stop but the clock: the steps' energies come back with the result, their CPU seconds
+    # through the progress callback
+    _, ri, _ = membrane.newton_sphere(P, T, B, Ar, MATERIAL, _relax_options(
+        tol=0.0, time_budget=budget, max_steps=10 ** 6),
+        progress=lambda f: cpu.append(time.process_time() - c))
+    hit = [i for i, e in enumerate(ri["energies"]) if e <= ref * (1 + 1e-4)]
+    k = hit[0] if hit else len(cpu) - 1
+    out.update(reached=bool(hit), steps=k + 1, energy=ri["energies"][k] if ri["energies"] else None,
+               relax_cpu=cpu[k] if cpu else 0.0, total_cpu=start_cpu + (cpu[k] if cpu else 0.0))
     return out
 
 

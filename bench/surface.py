@@ -42,7 +42,7 @@ if ROOT not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from core.linalg import laplacian_floor  # noqa: E402  (the time rule's cost unit)
+from bench.floor import laplacian_floor  # noqa: E402
 from results import markdown_table, write  # noqa: E402
 
 MESH_DIR = os.path.join(ROOT, "tests", "data", "meshes", "good")
@@ -421,7 +421,9 @@ def footnote(quick):
         "inverted patch untangled by a Floater map in its gnomonic chart), paper+untwist = a tube's "
         "chart whose twisted rings fold, untwisted (atlas.untwist_theta) and relaxed, hierarchical "
         "= the fold-free start of core.embedding). *relax steps (stop)*: steps of the relaxation on the sphere and why it "
-        "stopped (converged: energy decrease per step below its tolerance; time budget).",
+        "stopped (converged: energy decrease per step below its tolerance; soft budget: past the step "
+        "budget counted from the mesh, the first step within the area target; time budget: only "
+        "with the caller's relax_time).",
     ]
 
 

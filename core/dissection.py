@@ -47,12 +47,31 @@ def branch_tips(A, src):
     return int(connected_components(A[top][:, top], directed=False)[0])
 
 
+# principal moments within this share of the largest are one: their axis is not the shape's
+AXIS_TIE = 1e-8
+
+
+def _principal_axis(V):
+    """The axis of the largest principal moment. The moments are summed without BLAS (whose
+    kernels and threads sum in other orders), and where the largest is shared (a round shape)
+    the axis is the first of z, y, x nearest its eigenspace, not one rounding picks."""
+    X = V - V.mean(axis=0)
+    C = np.array([[float((X[:, i] * X[:, j]).sum()) for j in range(3)] for i in range(3)])
+    w, U = np.linalg.eigh(C)
+    top = U[:, w >= w[-1] - AXIS_TIE * abs(w[-1])]
+    if top.shape[1] == 1:
+        return top[:, 0]
+    if top.shape[1] == 3:
+        return np.array([0.0, 0.0, 1.0])
+    proj = [top @ (top.T @ e) for e in np.eye(3)[::-1]]
+    k = int(np.argmax([np.linalg.norm(p) for p in proj]))
+    return proj[k] / np.linalg.norm(proj[k])
+
+
 def pole_frame(V, axis):
     """Unit axis vector from the user's choice: None (principal axis), 'x'/'y'/'z', or a 3-vector."""
     if axis is None:
-        X = V - V.mean(axis=0)
-        w, U = np.linalg.eigh(X.T @ X)
-        a = U[:, -1]
+        a = _principal_axis(V)
         # a deterministic sign: prefer the larger positive component
         if a[np.argmax(np.abs(a))] < 0:
             a = -a

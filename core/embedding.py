@@ -908,8 +908,8 @@ def _relax_level(P, Tk, B, Ar, material, max_steps, time_budget, area=0.0, tol=1
     is small. Returns (P, steps)."""
     idx, Tl = np.unique(Tk, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
-    Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, max_steps=max_steps, tol=tol,
-                                        time_budget=time_budget, area=area)
+    opts = membrane.RelaxOptions(max_steps=max_steps, tol=tol, time_budget=time_budget, area=area)
+    Q, info, _ = membrane.newton_sphere(P[idx], Tl, B, Ar, material, opts)
     if (_det(Q, Tl) > 0).all():
         P[idx] = Q
     return P, info["steps"]

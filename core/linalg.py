@@ -3,11 +3,11 @@
 `spd_solver` factorises a symmetric positive definite matrix once and returns a solve function.
 It uses cholespy (sparse Cholesky, measured 4-5x faster per solve than SuperLU on a 50k-vertex
 mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise.
-`pcg` is plain preconditioned CG; `cross` a row-wise cross product. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern is computed once, so
-each Newton step costs one bincount instead of a COO -> CSR conversion and index sort.
+`pcg` is plain preconditioned CG; `cross` a row-wise cross product; `unique_edges` the edges
+of a triangle array. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern
+is computed once, so each Newton step costs one sparse product instead of a COO -> CSR
+conversion and index sort.
 """
-import time
-
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -38,22 +38,22 @@ def spd_solver(A, backend=None):
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
 
 
-def laplacian_floor(T, n, repeats=1, edges=None):
-    """Seconds of one SuperLU factorisation (COLAMD) + one solve of the graph Laplacian of the
-    triangles T on n vertices (best of `repeats`; the matrix build is not timed): the cost unit of
-    issue 8's time rule, "30 of these plus 1 s" per map, which map_surface's default relaxation
-    budget follows and bench/surface.py prints per row. `edges`: T's unique edges, if known."""
-    from .mesh import unique_edges
-    e = unique_edges(T) if edges is None else edges
-    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel() * (1 + 1e-3)) - W).tocsc()
-    b = np.random.default_rng(0).normal(size=n)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        spla.splu(L, permc_spec="COLAMD").solve(b)
-        best = min(best, time.perf_counter() - t0)
-    return best
+def unique_rows(a, **kw):
+    """np.unique(a, axis=0) for small non-negative int rows, via one int64 key (much faster)."""
+    a = np.asarray(a, dtype=np.int64)
+    base = int(a.max()) + 1 if a.size else 1
+    key = np.zeros(len(a), dtype=np.int64)
+    for j in range(a.shape[1]):
+        key = key * base + a[:, j]
+    out = np.unique(key, return_index=True, **kw)
+    rows = a[out[1]]
+    return (rows,) + tuple(out[2:]) if len(out) > 2 else rows
+
+
+def unique_edges(T):
+    """Sorted undirected edges (e, 2) of a triangle array."""
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    return unique_rows(np.sort(e, axis=1))
 
 
 def cross(a, b):
@@ -91,32 +91,38 @@ def row_norm(u):
     return np.sqrt(s)
 
 
+def dot(a, b):
+    """Inner product of two 1-D arrays in one fixed summation order: BLAS's ddot sums in an order
+    that depends on its kernel and its thread count, and the maps must not."""
+    return float(np.einsum("i,i->", a, b))
+
+
 def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
     dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few
     thousand vertices). Stops when |r| < rtol |b| (but not before miniter iterations) or after
     maxiter iterations; returns x. `info` (a dict) receives the iterations and |r| / |b|."""
     x = np.zeros_like(b)
-    nb = np.linalg.norm(b)
+    nb = np.sqrt(dot(b, b))
     tol = rtol * nb
     r = b.copy()
     p = rho_prev = None
     for it in range(maxiter):
-        nr = np.linalg.norm(r)
+        nr = np.sqrt(dot(r, r))
         if (it >= miniter and nr < tol) or nr <= 1e-14 * nb:   # the latter: solved exactly (tiny systems)
             break
         z = M(r)
-        rho = float(r @ z)
+        rho = dot(r, z)
         p = z if p is None else z + (rho / rho_prev) * p
         q = A @ p
-        alpha = rho / float(p @ q)
+        alpha = rho / dot(p, q)
         x += alpha * p
         r -= alpha * q
         rho_prev = rho
     else:
         it = maxiter
     if info is not None:
-        info.update(iterations=it, residual=float(np.linalg.norm(r) / max(nb, 1e-300)))
+        info.update(iterations=it, residual=float(np.sqrt(dot(r, r)) / max(nb, 1e-300)))
     return x
 
 

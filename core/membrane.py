@@ -18,13 +18,14 @@ det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices
 a fold-free embedding instead (core.embedding).
 """
 import time
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
 
-from .mesh import unique_edges
-from .linalg import ElementAssembly, corners as _corners, cross as _cross, pcg, row_norm, spd_solver, \
-    triangle_areas
+from .linalg import ElementAssembly, corners as _corners, cross as _cross, dot, pcg, row_norm, spd_solver, \
+    triangle_areas, unique_edges
 
 
 # a triangle whose |e1 x e2| is at most this times its mean edge length squared (a needle's height
@@ -241,11 +242,11 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
         K = assemble(Hx, out=K)
         step = pcg(K, -grad, M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
-        dec = float(grad @ step)
+        dec = dot(grad, step)
         if dec >= 0:  # CG stopped early on a poor direction: fall back to preconditioned gradient
             step = -M(grad)
             D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
-            dec = float(grad @ step)
+            dec = dot(grad, step)
         t = min(1.0, 0.9 * _max_step_2d(X, D, T))
         while True:   # the projected Hessian only at the accepted point
             Xn = X + t * D
@@ -594,203 +595,213 @@ ISOMETRIC = 1e-3
 REWEIGHT_WORTH = 3.0
 
 
-def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, max_steps=500,
-                  precond=None, progress=None, cg_steps=30, history=None, cg_min=5, reweight=0,
-                  window=3, area=0.0, soft_budget=None, good_enough=None, soft_min=0.0, trace=None,
-                  converged_if=None, hand_back=False, table=None):
-    """Newton-type relaxation on the unit sphere in tangent coordinates. The per-triangle Hessian
-    keeps its two positive parts, 2 Ws (K (x) I3) (the element's Dirichlet stiffness) and
-    WJJ dJ dJ' (the barrier's curvature), so it is PSD without an eigen-decomposition; the
-    dropped terms make it a Gauss-Newton-like model. Each system is solved by truncated CG,
-    preconditioned by the factorised graph Laplacian of the start (1/edge-length weights) applied
-    to both frame coordinates of the step: the tangent frames turn smoothly between neighbours
-    (_smooth_frames), so L^-1 does not mix them. Frames that jump between neighbours need the step
-    lifted to 3-D, Q' L^-1 Q: three right-hand sides instead of two and two more products, 5-16%
-    more time per relaxation step on the creatures and the bunny, for the same number of CG
-    iterations to a given residual (octopus, oblong; bunny 8 instead of 13 to 5% late on). With
-    `reweight` = k > 0 the preconditioner is replaced, once the energy falls by less than 5% a
-    step three steps in a row (REWEIGHT_PHASE) while the last step still fell by REWEIGHT_WORTH x
-    tol or more, and then every k steps, by the factorised scalar
-    stiffness of the current Hessian: the Dirichlet part exactly, the barrier part averaged over
-    the two tangent directions (one factorisation each, the cost of the set-up). Steps are
-    flip-free: a trial point with any J <= 0 has infinite energy and is backtracked.
+@dataclass(frozen=True)
+class RelaxOptions:
+    """How newton_sphere relaxes and when it stops. Every default stop counts work (steps) or
+    measures convergence; `time_budget` is the only clock, and only when the caller sets it."""
+    tol: float = 3e-3               # converged: relative energy decrease (actual and predicted) below this
+    window: int = 3                 # ... averaged over this many steps
+    max_steps: int = 500            # hard budget in steps ('step limit')
+    soft_steps: float = np.inf      # once the next step would pass this many, stop at a good_enough map
+    good_enough: Callable = None    # gate of the soft budget, good_enough(P) -> bool
+    hand_back: bool = False         # at the soft budget return a map that is not good enough
+    converged_if: Callable = None   # a convergence stop also needs converged_if(P)
+    time_budget: float = None       # the caller's wall-clock cap in seconds ('time budget')
+    area: float = 0.0               # weight of the area term kappa (log chord area ratio)^2
+    reweight: int = 0               # refresh the preconditioner with the stiffness every k steps
+    cg_steps: int = 30              # CG iterations per step at most
+    cg_min: int = 5                 # CG iterations per step at least
+    trace: bool = False             # record per-step diagnostics in info['trace']
 
-    Stops when the steps lower the energy, and the quadratic model predicted them to lower it, by
-    less than `tol` (relative) on average over the last `window` steps (map_surface: 1 from the
-    paper's chart); when the map is nearly an isometry (mean energy density below ISOMETRIC;
-    W = 0 only at an isometry); when `time_budget` seconds are used (None: 30 times the set-up,
-    i.e. the Laplacian's factorisation, plus 3 s: the bunny's chart needs ~30 steps for p95
-    |log area| ~1, a crushed fold-free start ~100); or after max_steps. Returns (P, info, J)
-    with info = dict(steps, stopped, energy_start, energy, seconds, time_budget, reweighted_from
-    (the step whose preconditioner was the first reweighted one, or None)). `history`
-    (a list) collects (seconds, energy) per step.
 
-    `soft_budget` (seconds, like time_budget) with `good_enough(P)`: once the next step would end
-    past the soft budget, the relaxation also
-    stops ('soft budget') at the first step whose map is good enough; a map that is not keeps
-    going up to `time_budget`. `soft_budget` may be a function returning those seconds, called
-    once, the first time a step could end past `soft_min` (a lower bound of it): map_surface's
-    times a Laplacian factorisation, which a map that ends sooner never needs.
-    With `hand_back`, a map not good enough at the soft budget is returned then ('not good
-    enough': map_surface relaxes it on with another energy) instead of relaxing on.
-    `converged_if(P)`: a convergence stop also needs it true (map_surface: area p95 at most issue
-    8's target); a plateau with the map still worse goes on. Measured on the coil, whose stop sits
-    on a plateau of ~0.3% decrease a step: starts moved by 1e-12 stopped at 42, 43, 23 and 9
-    steps with area p95 1.38, 1.38, 1.62 and 1.90 (bench/relax.py --seeds).
+class _SphereHessian:
+    """The relaxation's Gauss-Newton matrix in tangent coordinates, assembled into a fixed CSR
+    pattern (linalg.ElementAssembly) every step: the barrier's (and the area term's) rank-1 parts
+    per triangle plus the Dirichlet part 2 A Ws K3 (x) Q_a' Q_b summed per vertex pair."""
 
-    `trace` (a list) receives per step a dict: cg (iterations), cg_residual (|r| / |b|),
-    first_trial (the line search's first t, capped by the largest move), step (the accepted t;
-    the Newton step is t = 1), fold (the first t at which a triangle folds along the step, or
-    None: found by bisection on the det cubic, an extra cost only when tracing), actual and
-    predicted (by the quadratic model, at the accepted t) energy decrease. Measured on the coil
-    (bench/relax.py --trace): the Newton step would fold a triangle at t ~ 0.2-0.5 (a different
-    one each step), the accepted t is the power of 2 below that, and actual / predicted is
-    0.8-1.0 there; an exact solve instead of 30 CG iterations takes as many steps.
+    def __init__(self, n, T, B, table=None):
+        m = T.shape[0]
+        self.n, self.T = n, T
+        Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
+        self.K3 = Dm.T @ (B @ B.transpose(0, 2, 1)) @ Dm                 # (m,3,3)
+        self.assemble = ElementAssembly(T, n, 2, table=None if table is None else table[:2])
+        br, bc = self.assemble.block_rows, self.assemble.block_cols
+        # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
+        up = np.flatnonzero(br <= bc)
+        up_t = np.searchsorted(br.astype(np.int64) * n + bc, bc[up].astype(np.int64) * n + br[up])
+        self.nu = up.size
+        self.UU = np.empty((2 * self.nu, 4))
+        self.src = np.empty(br.size, dtype=np.int64)
+        self.src[up] = np.arange(self.nu)
+        self.src[up_t] = self.nu + np.arange(self.nu)
+        self.up_r, self.up_c = br[up], bc[up]
+        self.Hb = np.empty((m, 3, 3, 2, 2))
+        self.tmp = np.empty((m, 3, 3))
+        self.K = None
+        # the scalar stiffness matrix for `reweight`: one entry per vertex pair
+        self.ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
+        self.ls_ind = bc.astype(np.int32)
+        cols2 = (2 * np.arange(n)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, axis=1).ravel()
+        cols3 = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(2, axis=1).ravel()
+        # the lift v (tangent, 2n) -> Q v (3-D, 3n) and back, refilled with the frames per step
+        self.lift = sp.csr_matrix((np.zeros(6 * n), cols2, np.arange(0, 6 * n + 1, 2)), shape=(3 * n, 2 * n))
+        self.drop = sp.csr_matrix((np.zeros(6 * n), cols3, np.arange(0, 6 * n + 1, 3)), shape=(2 * n, 3 * n))
 
-    `table`: (edges, tri_edge) of T (mesh.edge_table's), if known: the set-up's assembly pattern
-    and preconditioner then need no sort of T's corner pairs and edges (map_surface passes its
-    mesh.edge_triangles)."""
-    C10, C01 = material
-    t0 = time.perf_counter()
-    n, m = P.shape[0], T.shape[0]
-    P = P / np.linalg.norm(P, axis=1, keepdims=True)
-    S_ = _scatter(n, T)
-    keep = {}    # s and the cross products at the current point, for the Hessian
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep, area)
-    e, g, J = terms(P)
-    info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
-                time_budget=time_budget)
-    if not np.isfinite(e):
-        return P, info, J
-    if precond is None:
-        precond = sphere_preconditioner(n, T, P, None if table is None else table[0])
-    setup = time.perf_counter() - t0
-    if time_budget is None:
-        time_budget = 30.0 * setup + 3.0
-    soft_fn = soft_budget if callable(soft_budget) else None
-    if soft_budget is None or good_enough is None:
-        soft = np.inf
-    else:
-        soft = float(soft_min) if soft_fn is not None else float(soft_budget)
-    info["time_budget"] = time_budget
-    info["soft_budget"] = None if soft == np.inf else float(soft)
-    Dm = np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]])
-    K3 = Dm.T @ (B @ B.transpose(0, 2, 1)) @ Dm                 # (m,3,3); einsum: 2.6x the time
-    assemble = ElementAssembly(T, n, 2, table=None if table is None else table[:2])
-    br, bc = assemble.block_rows, assemble.block_cols
-    # the frame products Q_i' Q_j only for i <= j: block (j, i) is the transpose
-    up = np.flatnonzero(br <= bc)
-    up_t = np.searchsorted(br.astype(np.int64) * n + bc, bc[up].astype(np.int64) * n + br[up])
-    # the products for the pairs i <= j (rows :nu) and their transposes (rows nu:), gathered
-    # into block order by one take (the two scattered column writes per product took 3x as long)
-    nu = up.size
-    UU = np.empty((2 * nu, 4))
-    src = np.empty(br.size, dtype=np.int64)
-    src[up] = np.arange(nu)
-    src[up_t] = nu + np.arange(nu)
-    Hb = np.empty((m, 3, 3, 2, 2))
-    tmp = np.empty((m, 3, 3))
-    Kmat = None
-    h = np.sqrt(A.mean())
-    lift_cols = (2 * np.arange(n)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, axis=1).ravel()
-    drop_cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(2, axis=1).ravel()
-    lift_ptr2, lift_ptr3 = np.arange(0, 6 * n + 1, 2), np.arange(0, 6 * n + 1, 3)
-    # the lift v (tangent, 2n) -> Q v (3-D, 3n) and back as two CSR matrices with a fixed
-    # pattern (2 resp. 3 entries per row), refilled with the frames at every step: 0.44 ms per
-    # application at 37k vertices, against 0.94 ms for the same products written per component
-    lift = sp.csr_matrix((np.zeros(6 * n), lift_cols, lift_ptr2), shape=(3 * n, 2 * n))
-    drop = sp.csr_matrix((np.zeros(6 * n), drop_cols, lift_ptr3), shape=(2 * n, 3 * n))
-    up_r, up_c = br[up], bc[up]
-    # the scalar stiffness matrix for `reweight`: one entry per vertex pair, the pattern of the blocks
-    ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
-    ls_ind = bc.astype(np.int32)
-    reweight_at, e_prev, slow = None, np.inf, 0
-    last_used = time.perf_counter() - t0
-    recent = []
-    it, stopped = 0, "step limit"
-    for it in range(1, max_steps + 1):
-        Ws, WJJ = keep["Ws"], keep["WJJ"]          # _dW at the accepted point (_sphere_terms)
-        # the barrier's exact curvature (6 C10 J^-4 for J^-2) lets a Newton step grow a crushed
-        # triangle's J by only 4/3; a third of it doubles J, and the line search guards the step
-        # (measured: 17% fewer steps on the bunny, 20% on a Skin-modifier quadruped)
-        WJJ = np.where(J < 1, WJJ / 3, WJJ)
-        Q = _smooth_frames(P)                               # (n,3,2)
-        smooth = Q is not None
-        if not smooth:
-            Q = _tangent_basis(P)
-        Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
-        # barrier part A WJJ dJ dJ' in tangent coordinates: qJ[t, corner, comp] = Q_comp . dJ_corner
-        Qt = (_corners(Q0, T), _corners(Q1, T))
-        qJ = _in_frames(Qt, keep["c"], np.sqrt(A * WJJ) / (2 * A))
-        if area:     # the area term's part A WcJJ dJc dJc', a second rank-1 term per triangle
-            qC = _in_frames(Qt, keep["gc"], np.sqrt(A * keep["WaJJ"]) / (2 * A))
+    def matrix(self, Q0, Q1, qJ, qC, Ws, A):
+        """Refill and return the matrix for the frames (Q0, Q1) and the rank-1 factors qJ, qC."""
+        Hb, tmp = self.Hb, self.tmp
         for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
-            for j in range(2):  # (a broadcast 5-D product took 1.7x as long at 99k triangles)
+            for j in range(2):
                 np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
-                if area:
+                if qC is not None:
                     np.multiply(qC[:, :, None, i], qC[:, None, :, j], out=tmp)
                     Hb[:, :, :, i, j] += tmp
-        # Dirichlet part 2 A Ws K3[a,b] (Q_a' Q_b): the scalar weights summed per vertex pair first,
-        # then one 2x2 frame product per pair (4x fewer than per triangle corner pair), for the
-        # pairs i <= j only and mirrored: the same numbers in half the time (all pairs: 1/5 of a
-        # step at 99k triangles)
-        kd = assemble.S @ ((2 * A * Ws)[:, None, None] * K3).ravel()
-        # (as four row-wise dot products of the gathered frame vectors: one batched 2x3 by 3x2
-        # einsum took 2.9x as long at 13k triangles, 13% of a step)
-        Qr = (Q0.take(up_r, axis=0), Q1.take(up_r, axis=0))
-        Qc = (Q0.take(up_c, axis=0), Q1.take(up_c, axis=0))
+        # the Dirichlet weights summed per vertex pair first, then one 2x2 frame product per pair
+        kd = self.assemble.S @ ((2 * A * Ws)[:, None, None] * self.K3).ravel()
+        Qr = (Q0.take(self.up_r, axis=0), Q1.take(self.up_r, axis=0))
+        Qc = (Q0.take(self.up_c, axis=0), Q1.take(self.up_c, axis=0))
+        UU, nu = self.UU, self.nu
         for i in range(2):
             for j in range(2):
                 qq = np.einsum("ka,ka->k", Qr[i], Qc[j])
                 UU[:nu, 2 * i + j] = qq
                 UU[nu:, 2 * j + i] = qq
-        QQ = UU.take(src, axis=0)
+        QQ = UU.take(self.src, axis=0)
         QQ *= kd[:, None]
-        Kmat = assemble.from_blocks(Hb.reshape(-1, 4), QQ, out=Kmat)
+        self.K = self.assemble.from_blocks(Hb.reshape(-1, 4), QQ, out=self.K)
+        return self.K
+
+    def stiffness_preconditioner(self, qJ, qC, Ws, A):
+        """Factorised scalar stiffness: the Dirichlet part exactly, the rank-1 parts averaged
+        over the two tangent directions."""
+        sc = (2 * A * Ws)[:, None, None] * self.K3 + 0.5 * _gram(qJ)
+        if qC is not None:
+            sc += 0.5 * _gram(qC)
+        n = self.n
+        Ls = sp.csr_matrix((self.assemble.S @ sc.ravel(), self.ls_ind, self.ls_ptr), shape=(n, n))
+        dl = Ls.diagonal()
+        return spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
+
+    def lifted(self, precond, Q, smooth):
+        """v -> L^-1 per frame coordinate (smooth frames), or Q' L^-1 Q v for frames that jump."""
+        n = self.n
+        if smooth:
+            return lambda v: precond(v.reshape(n, 2)).ravel()
+        self.lift.data[:] = Q.ravel()
+        self.drop.data[:] = Q.transpose(0, 2, 1).ravel()
+        return lambda v: self.drop @ precond((self.lift @ v).reshape(n, 3)).ravel()
+
+
+def _frames_and_factors(P, T, A, J, keep, area):
+    """(Q, smooth, Q0, Q1, qJ, qC) at P: the tangent frames and the rank-1 Hessian factors of the
+    barrier (and of the area term, else None) in them."""
+    # the barrier's exact curvature lets a Newton step grow a crushed triangle's J by only 4/3;
+    # a third of it doubles J, and the line search guards the step
+    WJJ = np.where(J < 1, keep["WJJ"] / 3, keep["WJJ"])
+    Q = _smooth_frames(P)
+    smooth = Q is not None
+    if not smooth:
+        Q = _tangent_basis(P)
+    Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
+    Qt = (_corners(Q0, T), _corners(Q1, T))
+    qJ = _in_frames(Qt, keep["c"], np.sqrt(A * WJJ) / (2 * A))
+    qC = _in_frames(Qt, keep["gc"], np.sqrt(A * keep["WaJJ"]) / (2 * A)) if area else None
+    return Q, smooth, Q0, Q1, qJ, qC
+
+
+def _newton_direction(K, g, Q0, Q1, lifted, opts, row):
+    """(tangent step D (n,3), directional derivative, curvature d'Kd or None) by truncated CG
+    from the tangent gradient; a poor CG direction falls back to the preconditioned gradient."""
+    n = Q0.shape[0]
+    gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
+    d = pcg(K, -gt, lifted, rtol=5e-2, maxiter=opts.cg_steps, miniter=opts.cg_min, info=row)
+    dec = dot(gt, d)
+    if dec >= 0:
+        d = -lifted(gt); dec = dot(gt, d)
+    curv = dot(d, K @ d) if row is not None else None
+    d = d.reshape(n, 2)
+    return Q0 * d[:, :1] + Q1 * d[:, 1:], dec, curv
+
+
+def _stop_reason(it, recent, P, e, A, opts, used):
+    """Why the relaxation stops after step `it`, or None to go on."""
+    window = max(opts.window, 1)
+    if (len(recent) == window and sum(recent) / len(recent) < opts.tol
+            and (opts.converged_if is None or opts.converged_if(P))):
+        return "converged"
+    if e < ISOMETRIC * A.sum():
+        return "isometric"
+    if opts.time_budget is not None and used > opts.time_budget:
+        return "time budget"
+    if it + 1 > opts.soft_steps and opts.good_enough is not None:
+        if opts.good_enough(P):
+            return "soft budget"
+        if opts.hand_back:
+            return "not good enough"
+    return None
+
+
+def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, table=None):
+    """Flip-free Newton-type relaxation on the unit sphere in tangent coordinates.
+
+    The per-triangle Hessian keeps its two positive parts, the Dirichlet stiffness 2 Ws (K (x) I3)
+    and the barrier's curvature WJJ dJ dJ', so it is PSD without an eigen-decomposition (a
+    Gauss-Newton-like model). Each system is solved by truncated CG, preconditioned by the
+    factorised graph Laplacian of the start applied per frame coordinate (the frames turn
+    smoothly, _smooth_frames; where they cannot, the step is lifted to 3-D). With
+    `options.reweight` = k the preconditioner becomes the factorised scalar stiffness once the
+    energy falls slowly (REWEIGHT_PHASE) and is refreshed every k steps. A trial point with any
+    J <= 0 has infinite energy, so every accepted step is fold-free.
+
+    Parameters
+    ----------
+    P : (n, 3) start on the sphere (fold-free); T : (m, 3) triangles;
+    B, A : rest shapes and areas (rest_shapes); material : (C10, C01).
+    options : RelaxOptions, its stops: converged, isometric (ISOMETRIC), soft budget / not good
+        enough, time budget (only the caller's), step limit, no descent.
+    progress : callable(fraction) or None.
+    table : (edges, tri_edge, ...) of T (mesh.edge_triangles), if known.
+
+    Returns
+    -------
+    P : (n, 3) relaxed map; info : dict(steps, stopped, energy_start, energy, seconds,
+    time_limited, reweighted_from, energies, trace); J : (m,) signed chord area ratios.
+    """
+    opts = RelaxOptions() if options is None else options
+    C10, C01 = material
+    t0 = time.perf_counter()
+    n = P.shape[0]
+    P = P / np.linalg.norm(P, axis=1, keepdims=True)
+    S_ = _scatter(n, T)
+    keep = {}    # the derivatives at the current point, for the Hessian
+    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep, opts.area)
+    e, g, J = terms(P)
+    info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
+                time_limited=False, reweighted_from=None, energies=[], trace=[] if opts.trace else None)
+    if not np.isfinite(e):
+        return P, info, J
+    precond = sphere_preconditioner(n, T, P, None if table is None else table[0])
+    hess = _SphereHessian(n, T, B, table)
+    h = np.sqrt(A.mean())
+    reweight_at, e_prev, slow, recent = None, np.inf, 0, []
+    it, stopped = 0, "step limit"
+    for it in range(1, opts.max_steps + 1):
+        Q, smooth, Q0, Q1, qJ, qC = _frames_and_factors(P, T, A, J, keep, opts.area)
+        K = hess.matrix(Q0, Q1, qJ, qC, keep["Ws"], A)
         slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
-        # a factorisation costs one to two steps: not worth starting when the last step already
-        # came within REWEIGHT_WORTH x tol of the stop (ico-sphere 10k, revolution: reweighted at
-        # the step that then converged)
-        worth = bool(recent) and recent[-1] >= REWEIGHT_WORTH * tol
-        if reweight and reweight_at is None and slow >= 3 and worth:
+        # a factorisation costs one to two steps: not worth it when the last step came close to the stop
+        worth = bool(recent) and recent[-1] >= REWEIGHT_WORTH * opts.tol
+        if opts.reweight and reweight_at is None and slow >= 3 and worth:
             reweight_at = it
         e_prev = e
-        if reweight_at is not None and (it - reweight_at) % reweight == 0:
-            sc = (2 * A * Ws)[:, None, None] * K3 + 0.5 * _gram(qJ)
-            if area:
-                sc += 0.5 * _gram(qC)
-            Ls = sp.csr_matrix((assemble.S @ sc.ravel(), ls_ind, ls_ptr), shape=(n, n))
-            dl = Ls.diagonal()
-            precond = spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
-        gt = np.stack([np.einsum("ij,ij->i", Q0, g), np.einsum("ij,ij->i", Q1, g)], axis=1).ravel()
-
-        if not smooth:
-            lift.data[:] = Q.ravel()
-            drop.data[:] = Q.transpose(0, 2, 1).ravel()
-
-        def lifted(v):     # L^-1 per frame coordinate, or Q' L^-1 Q v for frames that jump
-            if smooth:
-                return precond(v.reshape(n, 2)).ravel()
-            return drop @ precond((lift @ v).reshape(n, 3)).ravel()
-        # 30 CG steps: on the bunny 60 cost 1.7x the time for no lower energy; Jacobi stalled.
-        # At least cg_min (5): a gradient dominated by a few nearly crushed triangles meets the 5%
-        # residual after 2-3 iterations with a step that repairs only them; its tiny predicted
-        # decrease then passes for convergence (Skin quadruped: stopped at 18 steps with energy 74
-        # and 43 deg mean angle distortion; with 5: 55 steps, energy 56, ~31 deg). 10 did as well
-        # there but changed the bunny's first steps (43 relaxation steps instead of 31)
-        row = {} if trace is not None else None
-        d = pcg(Kmat, -gt, lifted, rtol=5e-2, maxiter=cg_steps, miniter=cg_min, info=row)
-        dec = float(gt @ d)
-        if dec >= 0:
-            d = -lifted(gt); dec = float(gt @ d)
-        if row is not None:
-            curv = float(d @ (Kmat @ d))
-        d = d.reshape(n, 2)
-        D = Q0 * d[:, :1] + Q1 * d[:, 1:]
+        if reweight_at is not None and (it - reweight_at) % opts.reweight == 0:
+            precond = hess.stiffness_preconditioner(qJ, qC, keep["Ws"], A)
+        row = {} if opts.trace else None
+        D, dec, curv = _newton_direction(K, g, Q0, Q1, hess.lifted(precond, Q, smooth), opts, row)
         if row is not None:
             row.update(cg=row.pop("iterations"), cg_residual=row.pop("residual"),
                        fold=_first_fold(P, D, T, keep["c"]))
-        # a step may move a vertex 8 rest edges: 2 (as before) cost the bunny 20% more energy at 30 steps
+        # the first trial moves no vertex more than 8 rest edges
         found = _sphere_line_search(P, D, 8.0 * h, e, dec, terms, T, keep["c"], out=row)
         if found is None:
             stopped = "no descent"
@@ -799,42 +810,21 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), tol=3e-3, time_budget=None, m
         if row is not None:
             t = row["step"]
             row.update(actual=e - en, predicted=-(t * dec + 0.5 * t * t * curv))
-            trace.append(row)
-        # converged = small actual and small predicted decrease: a line search that cuts a big
-        # predicted step short (crushed triangles) is a stall, not convergence. The predicted
-        # decrease (half the Newton decrement) is the model's estimate of what is left to gain, so
-        # one step with both below tol is convergence: map_surface's relaxation uses window=1 (the
-        # default window of three ran two steps past it, changing area p95 and mean angle in the
-        # 3rd-4th digit on hand, spot, fandisk, maze)
-        recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-max(window, 1):]
+            info["trace"].append(row)
+        # converged = small actual and small predicted decrease (half the Newton decrement): a line
+        # search that cuts a big predicted step short is a stall, not convergence
+        recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-max(opts.window, 1):]
         P, e, g, J = Pn, en, gn, Jn
+        info["energies"].append(e)
         used = time.perf_counter() - t0
-        if history is not None:
-            history.append((used, e))
         if progress:
-            progress(min(1.0, max(it / max_steps, used / time_budget)))
-        if (len(recent) == max(window, 1) and sum(recent) / len(recent) < tol
-                and (converged_if is None or converged_if(P))):
-            stopped = "converged"
+            f = it / min(opts.max_steps, max(opts.soft_steps + 1, 1))
+            progress(min(1.0, f if opts.time_budget is None else max(f, used / opts.time_budget)))
+        stopped = _stop_reason(it, recent, P, e, A, opts, used)
+        if stopped is not None:
             break
-        if e < ISOMETRIC * A.sum():
-            stopped = "isometric"
-            break
-        if used > time_budget:
-            stopped = "time budget"
-            break
-        # the next step would end past the soft budget (steps cost alike): stop now if good enough
-        step_dt, last_used = used - last_used, used
-        if used + step_dt > soft and soft_fn is not None:
-            soft, soft_fn = max(float(soft_fn()), soft), None
-            info["soft_budget"] = soft
-        if used + step_dt > soft:
-            if good_enough(P):
-                stopped = "soft budget"
-                break
-            if hand_back:
-                stopped = "not good enough"
-                break
+    else:
+        stopped = "step limit"
     info.update(steps=it, stopped=stopped, energy=e, seconds=time.perf_counter() - t0,
-                reweighted_from=reweight_at)
+                time_limited=stopped == "time budget", reweighted_from=reweight_at)
     return P, info, J

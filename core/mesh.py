@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .linalg import corners, cross, triangle_areas
+from .linalg import corners, cross, triangle_areas, unique_edges, unique_rows
 
 
 class MeshError(ValueError):
@@ -78,24 +78,6 @@ def weld_coincident(V, T, mask=None):
     rank = np.cumsum(keep) - 1
     vmap = rank[rep]
     return V[keep], vmap[T], int(n - keep.sum()), vmap
-
-
-def unique_rows(a, **kw):
-    """np.unique(a, axis=0) for small non-negative int rows, via one int64 key (much faster)."""
-    a = np.asarray(a, dtype=np.int64)
-    base = int(a.max()) + 1 if a.size else 1
-    key = np.zeros(len(a), dtype=np.int64)
-    for j in range(a.shape[1]):
-        key = key * base + a[:, j]
-    out = np.unique(key, return_index=True, **kw)
-    rows = a[out[1]]
-    return (rows,) + tuple(out[2:]) if len(out) > 2 else rows
-
-
-def unique_edges(T):
-    """Sorted undirected edges (e, 2) of a triangle array."""
-    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    return unique_rows(np.sort(e, axis=1))
 
 
 def edge_table(T):

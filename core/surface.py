@@ -16,7 +16,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import laplacian_floor, triangle_areas
+from .linalg import triangle_areas
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -395,47 +395,21 @@ RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
 # term in the start's levels spider_fine keeps falling by 0.4-1% a step (p95 1.31 at 20 steps,
 # 1.18 at 40) and stops on its time budget, not on the window: so the window stays 3
 HIER_WINDOW = 3
-# The default relaxation budget follows issue 8's time rule, total <= RULE_FLOORS floors + RULE_SLACK
-# seconds, a floor being one splu + solve of the mesh's graph Laplacian (linalg.laplacian_floor,
-# timed here once (best of two: one timing ran 10-50% high in a slow moment, and the map then
-# overran the rule by 9%, a 41k dissolved dome), and only when a relaxation step could reach the
-# budget: ~1/15 of it; 2-5% of the small rows' times, which never need it). Once the map has used that, less ATLAS_FLOORS for
-# the atlas and report after the relaxation (measured 0.7-3.3 floors: bunny 0.14 s, octopus_fine
-# 0.54 s, spider_fine 0.90 s), the relaxation stops at the first step whose area distortion (p95 |log area
-# ratio|) meets issue 8's target, FAIR_AREA_P95, or before a step that would end past it; a map
-# still worse than that keeps relaxing (on the paper route with the area term, _relax) to the
-# hard budget (newton_sphere: 30 factorisations + 3 s of relaxation alone). Timing the floor itself: the relaxation's own factorisation (cholespy, with its matrix
-# build) measured 0.79 (maze fine) to 1.92 (spider_fine) floors, too uneven a unit. Measured
-# (loaded machine, to the rule's remainder vs to convergence): spider 4 steps, p95 0.88, mean angle
-# 40.1 deg, total 2.7 s vs 43 steps, 0.62, 36.1 deg, 8.6 s.
-# RULE_SHARE: aim at 80% of the rule, as the floor is timed at one moment and run-to-run timings on the
-# bench machine vary by 10-40% (bunny: 7.46 s against 7.45 allowed when aiming at all of it; at
-# 90%, a quiet bench run timed the octopus's floor at 0.034 s and its map at 2.26 s against 2.02
-# allowed, 6 relaxation steps to its soft budget: the same floor timed 0.052 s in another process)
-RULE_FLOORS, RULE_SLACK, ATLAS_FLOORS, RULE_SHARE = 30.0, 1.0, 3.0, 0.8
-# issue 8's other time target, 10 s per 100k triangles (10 s at least): the rule allows more
-# where a mesh's floor is slow, and the demo's fine C-tube (98k triangles, floor 0.36 s, rule
-# 11.7 s) relaxed 16 steps to 11.2 s
-RULE_PER_100K = 10.0
-# Issue 8's area target: a relaxation stops as converged only with area p95 at most this (the
-# coil's energy plateau stopped starts moved by 1e-12 at p95 1.62 and 1.90), and past the budget
-# at the first step that meets it. Before, the gate past the budget was 1.25 (a margin), and the
-# target itself only past 1.5x the rule: the centipede (30k, its start 1.6 s of the rule's 1.8)
-# hands off at p95 1.55, one step (0.22 s) takes it to 1.50 and six more (0.5 s) to 1.25, past
-# the rule; the spider at a gate of 1.0 took three steps past the budget (2.62 s, p95 0.98, 40.5
-# deg), at 1.25 its start was the map (2.43 s, 1.15, 41.2 deg; allowed 2.71 s)
+# The default relaxation budget: the time rule (RULE_FLOORS floors + 1 s per map) counted in
+# relaxation steps of the whole mesh, the map's unit of work, never timed (docs/tuning.md).
+RULE_FLOORS, FLOOR_STEPS, SLACK_TRIANGLE_STEPS, RULE_SHARE = 30.0, 0.5, 3e5, 0.8
+# work before and after the relaxation, in steps: the fold-free start, the chart's
+# factorisations beside its membrane steps, the atlas and the report
+START_STEPS, CHART_SETUP_STEPS, ATLAS_STEPS = 12.0, 3.0, 1.5
+# the hard budget for a map still outside the area target: HARD_STEPS steps plus HARD_SLACK
+# times the rule's slack, at most MAX_STEPS
+HARD_STEPS, HARD_SLACK, MAX_STEPS = 30.0, 3.0, 500
+# a relaxation stops as converged only with area p95 at most this, and past its soft budget at
+# the first step that meets it
 FAIR_AREA_P95 = 1.5
-# the relaxation's set-up (its preconditioner's factorisation, the frames, the first energy) and its
-# first step cost about this many floors: measured 6.7 (octopus_fine: 1.12 s, floor 0.166 s)
-# and 7.7 (spider_fine). A start that is good enough with less than that left is not relaxed (at
-# 5, octopus_fine with the faster start sometimes took the step and ended at 5.68 s of 5.71; at 8,
-# spider_fine after a slow start took it: 1 step, 3.19 s, 10 floors, total 11.5 s of 10.5; at 8
-# with RULE_SHARE 0.8, octopus_fine took 3 steps and ended at 5.89 s of 5.83). Its cost: meshes
-# On the paper route a step costs ~1-1.5 floors, set-up included (bunny 11 steps in 3.0 s, floor
-# 0.22 s; maze fine 4 in 1.85 s, floor 0.36 s; the demo's fine C-tube 16 in 7.6 s, floor 0.36 s):
-# there FIRST_STEP_FLOORS_PAPER. At 12 there, the 100k rows under RULE_PER_100K and the bunny
-# skipped their relaxation (maze fine mean angle 10.7 -> 12.0 deg, the bunny 19.0 -> 21.6)
-FIRST_STEP_FLOORS, FIRST_STEP_FLOORS_PAPER = 12.0, 4.0
+# a start within the area target is the map when less than this many steps are left (set-up and
+# first step: on the hierarchical route the stiffness changes most)
+FIRST_STEPS, FIRST_STEPS_PAPER = 4.0, 2.0
 # a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
 TUBE_AREA_PER_STRETCH = 0.5
 # atlas.untwist_theta's modes, in the order tried (columns=False, then True). The harmonic one
@@ -457,13 +431,12 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
     prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
     keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
-    relax_time: seconds the relaxation on the sphere may take; it stops earlier once the energy
-    stops decreasing with the area distortion p95 at most FAIR_AREA_P95 (issue 8's target: a
-    plateau with the map still worse goes on). None: the budget follows the time rule of issue 8
-    (RULE_FLOORS floors + RULE_SLACK s, or RULE_PER_100K s per 100k triangles if less): past it
-    the relaxation stops at the first step whose area p95 is at most FAIR_AREA_P95, a start that
-    good is the map when less than FIRST_STEP_FLOORS floors are left (FIRST_STEP_FLOORS_PAPER on
-    the paper route), and a map still worse relaxes on to the hard budget, 30 factorisations of the mesh Laplacian plus 3 s (membrane.newton_sphere).
+    relax_time: a wall-clock cap in seconds on the relaxation on the sphere, which then runs to
+    convergence (energy plateau with area p95 at most FAIR_AREA_P95) or to the cap; a map cut by
+    it has report['time_limited'] True. None (the default): no clock; the budget is counted in
+    relaxation steps of the whole mesh (relax_budget: the time rule of RULE_FLOORS floors plus a
+    slack, counted in work), past which the relaxation stops at the first step within
+    FAIR_AREA_P95, so the same input gives the same map on any machine.
     report['relax'] says why it stopped.
     relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
     relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
@@ -520,9 +493,10 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
         # retry and on an elongated tube's (the membrane alone trades their area for angle)
         area = relax_area if relax_area is not None else (
             kappa if start["route"] == "hierarchical" or tube else None)
-        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, relax_time,
-                               t_start, lambda: laplacian_floor(T, len(V), repeats=2, edges=graph[1]),
-                               prog, table)
+        chart_steps = CHART_SETUP_STEPS + (chart["newton_iterations"] if chart is not None else 0)
+        start_steps = chart_steps + (START_STEPS if start["route"] == "hierarchical" else 0.0)
+        budget = relax_budget(len(T), start_steps, relax_time)
+        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, budget, prog, table)
         secs["relax"] = time.perf_counter() - tic
 
 
@@ -552,6 +526,8 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
     rep["relax_iterations"] = int(relax_info["steps"])
     rep["relax"] = relax_info
+    # the caller's relax_time cut the relaxation: the map depends on the machine's speed
+    rep["time_limited"] = bool(relax_info.get("time_limited", False))
     # the chart is from the ends of a graph diameter (CRUSH_RETRY): why the first pair was not used
     rep["crush_retry"] = why[-1] if retried else None
     # a tube's folded chart untwisted (atlas.untwist_theta): its folds per mode tried, else None
@@ -572,74 +548,69 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
                       frame=frame, report=rep, vertex_map=vertex_map)
 
 
-def _relax(P, T, B, Ar, material, route, kappa, relax_area, relax_time, t_start, time_floor, prog,
-           table=None):
-    """The flip-free relaxation on the sphere (membrane.newton_sphere) with its budget and gates:
-    returns (P, report['relax']). table: the mesh's mesh.edge_triangles, if known."""
+@dataclass(frozen=True)
+class RelaxBudget:
+    """The relaxation's budget in steps of the whole mesh, and the caller's wall-clock cap."""
+    soft_steps: float       # past this, stop at the first map within FAIR_AREA_P95 (inf: none)
+    max_steps: int          # hard budget
+    time_cap: float = None  # relax_time: seconds, None for no clock at all
+
+
+def relax_budget(m, start_steps, relax_time=None):
+    """The default budget of a map of m triangles whose chart and start cost `start_steps`
+    steps: the time rule counted in steps (RULE_FLOORS floors + the slack). With the caller's
+    relax_time, no soft budget: the relaxation runs to convergence or to that many seconds."""
+    slack = SLACK_TRIANGLE_STEPS / max(m, 1)
+    hard = int(min(MAX_STEPS, HARD_STEPS + HARD_SLACK * SLACK_TRIANGLE_STEPS / max(m, 1)))
+    if relax_time is not None:
+        return RelaxBudget(np.inf, MAX_STEPS, float(relax_time))
+    soft = RULE_SHARE * (RULE_FLOORS * FLOOR_STEPS + slack) - start_steps - ATLAS_STEPS
+    return RelaxBudget(soft, hard)
+
+
+def _relax(P, T, B, Ar, material, route, kappa, relax_area, budget, prog, table=None):
+    """The flip-free relaxation on the sphere (membrane.newton_sphere) with its budget and
+    gates: returns (P, report['relax']). table: the mesh's mesh.edge_triangles, if known."""
     prog("relaxing on the sphere", 0.0)
-    # Convergence pays (helix: 30 steps left p95 |log area| at 5, 150 brought it to 0.9 and
-    # made its interior map solvable), so it stops on the energy, within a time budget. The
-    # preconditioner follows the stiffness every 10 steps (membrane.REWEIGHT_PHASE). From the
-    # paper's chart (near its minimum) one step below tol is convergence (window=1: maze fine
-    # 9 -> 7 steps, mean angle 10.725 -> 10.733 deg); from the crushed hierarchical start a
-    # single small step is often a stall (octopus_fine stopped at area p95 1.53, not 1.44),
-    # so there the decrease is averaged over three steps
     tic = time.perf_counter()
+    # from the paper's chart (near its minimum) one step below tol is convergence; from the
+    # hierarchical start a single small step is often a stall
     window = HIER_WINDOW if route == "hierarchical" else 1
     paper_only = route != "hierarchical" and relax_area is None
-    # issue 8's area target: a plateau of the energy with the map still worse is no convergence,
-    # unless the start met it (the start is then kept)
     fair = lambda X: quality.area_p95(X, T, Ar) <= FAIR_AREA_P95
     start_fair = fair(P)
     P_start = P
-    soft, good, floor, soft_min = None, None, [None], 0.0
-    if relax_time is None:     # an explicit relax_time is the user's: no early stop
-        spent = time.perf_counter() - t_start
-
-        def soft():            # timed only if a step could reach the budget
-            if floor[0] is None:
-                floor[0] = time_floor()
-            rule = min(RULE_FLOORS * floor[0] + RULE_SLACK, RULE_PER_100K * max(1.0, len(T) / 1e5))
-            return RULE_SHARE * rule - ATLAS_FLOORS * floor[0] - spent
-        # the budget is at least this (a floor >= 0, RULE_SHARE * RULE_FLOORS > ATLAS_FLOORS; and
-        # where the 100k target binds, its floor is far below RULE_PER_100K / ATLAS_FLOORS)
-        soft_min = RULE_SHARE * RULE_SLACK - spent
-
-        def good(X):
-            # from a start within the target, a relaxation stops at the budget whatever it has
-            # made of the area (the start is kept below if the map is now past the target); a
-            # paper map hands back to the area term instead
-            return start_fair and not paper_only or fair(X)
-    first = FIRST_STEP_FLOORS if route == "hierarchical" else FIRST_STEP_FLOORS_PAPER
-    if soft is not None and soft_min < 0 and good(P) and soft() < first * floor[0]:
-        # the start meets the target and even the relaxation's set-up and first step would end
-        # past the budget: the start is the map
-        info = dict(steps=0, stopped="soft budget", soft_budget=soft(), seconds=time.perf_counter() - tic)
+    soft = np.isfinite(budget.soft_steps)
+    # from a start within the target, the soft budget stops whatever the map's area; a paper
+    # map not within it hands back to the area term
+    good = (lambda X: start_fair and not paper_only or fair(X)) if soft else None
+    first = FIRST_STEPS if route == "hierarchical" else FIRST_STEPS_PAPER
+    base = dict(reweight=RELAX_REWEIGHT, window=window, good_enough=good,
+                converged_if=lambda X: start_fair or fair(X))
+    if soft and good(P) and budget.soft_steps < first:
+        info = dict(steps=0, stopped="soft budget", time_limited=False)
     else:
         run = lambda X, k, **kw: membrane.newton_sphere(
-            X, T, B, Ar, material, reweight=RELAX_REWEIGHT, window=window, area=k * material[0],
-            good_enough=good, converged_if=lambda X: start_fair or fair(X),
-            progress=lambda f: prog("relaxing on the sphere", f), table=table, **kw)
-        P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=relax_time, soft_budget=soft,
-                         soft_min=soft_min, hand_back=paper_only and good is not None)
+            X, T, B, Ar, material, membrane.RelaxOptions(area=k * material[0], **base, **kw),
+            progress=lambda f: prog("relaxing on the sphere", f), table=table)
+        P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=budget.time_cap,
+                         soft_steps=budget.soft_steps, max_steps=budget.max_steps,
+                         hand_back=paper_only and soft)
         info["area_term_from"] = None if paper_only or kappa == 0 else 0
         if paper_only and (info["stopped"] == "not good enough"
                            or info["stopped"] == "converged" and not fair(P)):
-            # the paper's membrane alone spreads area unevenly on elongated shapes and converges
-            # slowly there: a 100:1 cigar (5k triangles) ran ~290 steps to its time budget (3.5 s)
-            # while its area p95 rose from 1.15 to 1.66 (with its start's plateau accepted, it
-            # stops at 7 steps past 1.5). Past the budget, or at such a plateau, the map relaxes
-            # on with the area term (measured: 4 more steps, p95 0.65)
-            left = info["time_budget"] - info["seconds"]
-            P, more, _ = run(P, kappa, time_budget=max(left, 1e-3), soft_budget=0.0)
+            # the paper's membrane alone spreads area unevenly on elongated shapes: past the
+            # budget, or at such a plateau, the map relaxes on with the area term
+            cap = None if budget.time_cap is None else max(budget.time_cap - info["seconds"], 1e-3)
+            P, more, _ = run(P, kappa, time_budget=cap, soft_steps=0.0,
+                             max_steps=max(budget.max_steps - info["steps"], 1))
             info = dict(more, steps=info["steps"] + more["steps"], area_term_from=info["steps"],
-                        energy_start=info["energy_start"], seconds=time.perf_counter() - tic,
-                        soft_budget=info["soft_budget"])
+                        energy_start=info["energy_start"], energies=info["energies"] + more["energies"])
     if start_fair and P is not P_start and not fair(P):
-        # thin tubes: the membrane trades area for angle, and from the thin coil's chart (area
-        # p95 1.37, mean angle 50.3 deg) the relaxation converged at p95 1.71, 51.4 deg
+        # thin tubes: the membrane trades area for angle; a start within the target is kept
         P, info["start_kept"] = P_start, True
-    info["rule_floor"] = floor[0]    # None: the map ended before it was needed
+    info.update(seconds=time.perf_counter() - tic, soft_budget=budget.soft_steps if soft else None,
+                max_steps=budget.max_steps)
     return P, info
 
 

@@ -6,7 +6,7 @@ import pytest
 import core
 from core import linalg
 from core.io import read_mesh
-from core.mesh import unique_edges
+from core.linalg import unique_edges
 from demo_scenes.domains import icosphere_with_faces
 
 

@@ -4,7 +4,7 @@ import numpy as np
 
 from core import membrane, quality
 from demo_scenes.domains import icosphere_with_faces
-from core.mesh import unique_edges
+from core.linalg import unique_edges
 
 
 def _frame_turn(Q, e):
@@ -50,13 +50,12 @@ def _ellipsoid_problem(axes=(2.5, 1.0, 0.6)):
 
 def _relax_ellipsoid():
     P, T, B, A = _ellipsoid_problem()
-    hist = []
-    Q, info, J = membrane.newton_sphere(P, T, B, A, max_steps=25, tol=1e-6, time_budget=60,
-                                        reweight=10, area=64.0, history=hist)
+    opts = membrane.RelaxOptions(max_steps=25, tol=1e-6, reweight=10, area=64.0)
+    Q, info, J = membrane.newton_sphere(P, T, B, A, options=opts)
     assert (J > 0).all()
     det = np.einsum("ij,ij->i", Q[T[:, 0]], np.cross(Q[T[:, 1]], Q[T[:, 2]]))
     assert (det > 0).all(), f"{int((det <= 0).sum())} triangles folded"
-    es = [e for _, e in hist]
+    es = [info["energy_start"]] + info["energies"]
     assert all(b <= a for a, b in zip(es, es[1:]))
     assert info["energy"] < 0.8 * info["energy_start"], info
     return info["energy"]
@@ -83,12 +82,11 @@ def test_soft_budget_stops_only_on_a_good_enough_map():
             seen.append(quality.area_p95(X, T, A))
             return ok
         return good
-    _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
-                                        soft_budget=0.0, good_enough=gate(True))
+    opts = lambda ok: membrane.RelaxOptions(max_steps=12, tol=1e-9, soft_steps=0, good_enough=gate(ok))
+    _, info, J = membrane.newton_sphere(P, T, B, A, options=opts(True))
     assert info["stopped"] == "soft budget" and info["steps"] == 1, info
     assert (J > 0).all()
-    _, info, J = membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-9, time_budget=60,
-                                        soft_budget=0.0, good_enough=gate(False))
+    _, info, J = membrane.newton_sphere(P, T, B, A, options=opts(False))
     assert info["stopped"] == "step limit" and info["steps"] == 12, info
     assert (J > 0).all()
     # the gate judged every step past the soft budget (1 + 12), on fold-free maps
@@ -102,34 +100,46 @@ def test_area_p95_is_sphere_quality_s():
 
 
 def test_map_surface_soft_budget_only_by_default():
-    """With relax_time given the user's budget holds (no early stop); by default the report names
-    the soft budget that followed the time rule."""
+    """With relax_time given the caller's cap holds (no early stop); by default the report names
+    the soft budget in steps, and no clock is read for the map."""
     from core import map_surface
     V, T = icosphere_with_faces(1000)
     V = V * np.array([2.0, 1.0, 0.7])
-    assert map_surface(V, T, relax_time=30.0).report["relax"]["soft_budget"] is None
+    rep = map_surface(V, T, relax_time=30.0).report
+    assert rep["relax"]["soft_budget"] is None and rep["time_limited"] is False
     rep = map_surface(V, T).report
-    assert rep["relax"]["soft_budget"] is not None and rep["flipped"] == 0
-    # a map that ends well within the rule's 1 s never times the floor
-    if rep["seconds"]["total"] < 0.9:
-        assert rep["relax"]["rule_floor"] is None
+    assert rep["relax"]["soft_budget"] > 0 and rep["flipped"] == 0 and rep["time_limited"] is False
 
 
-def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
-    """With the rule's budget used up (a rule of 0 floors + 0 s), a start within the area target
-    is the map: no relaxation step, and still fold-free with coverage 1; one that is not within
-    it is relaxed until it is, and no further."""
+def test_relax_time_that_cuts_the_relaxation_says_so():
+    from core import map_surface
+    V, T = icosphere_with_faces(1000)
+    V = V * np.array([3.0, 1.0, 0.5])
+    rep = map_surface(V, T, relax_time=1e-9).report
+    assert rep["relax"]["stopped"] == "time budget" and rep["relax"]["steps"] == 1
+    assert rep["time_limited"] is True and rep["flipped"] == 0
+
+
+def _no_budget(monkeypatch, surface):
+    """A rule of 0 floors and no slack: the soft budget is used up before the relaxation."""
+    monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
+    monkeypatch.setattr(surface, "SLACK_TRIANGLE_STEPS", 0.0)
+
+
+def test_good_start_with_no_budget_left_is_not_relaxed(monkeypatch):
+    """With the rule's budget used up, a start within the area target is the map: no
+    relaxation step, and still fold-free with coverage 1; one that is not within it is relaxed
+    until it is, and no further."""
     from core import map_surface, surface
     from test_embedding import _creature
     from test_surface import assert_valid_map
     V, T = _creature("quadruped_small")
-    monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
-    monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
+    _no_budget(monkeypatch, surface)
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
     m = map_surface(V, T)
     rel = m.report["relax"]
     assert m.report["path"] == "hierarchical"
-    assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["rule_floor"] > 0
+    assert rel["steps"] == 0 and rel["stopped"] == "soft budget" and rel["soft_budget"] < 0
     assert_valid_map(m, V)
     p0 = map_surface(V, T, relax=False).report["area_distortion_p95"]
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 0.8 * p0)
@@ -140,29 +150,25 @@ def test_good_start_with_no_time_left_is_not_relaxed(monkeypatch):
     assert_valid_map(m, V)
 
 
-def test_soft_budget_function_is_called_once_and_only_when_reachable():
+def test_soft_budget_counts_steps():
+    """The soft budget is a number of steps: with a gate that always passes, the relaxation
+    stops once the next step would pass it."""
     P, T, B, A = _ellipsoid_problem()
-    calls = []
-
-    def budget():
-        calls.append(1)
-        return 0.0
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
-                                        soft_budget=budget, soft_min=1e3, good_enough=lambda X: True)
-    assert not calls and info["steps"] == 6 and info["stopped"] == "step limit"
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
-                                        soft_budget=budget, soft_min=0.0, good_enough=lambda X: True)
-    assert calls == [1] and info["steps"] == 1 and info["stopped"] == "soft budget"
+    for soft, steps in ((3, 3), (2.5, 2), (np.inf, 6)):
+        opts = membrane.RelaxOptions(max_steps=6, tol=1e-9, soft_steps=soft, good_enough=lambda X: True)
+        _, info, _ = membrane.newton_sphere(P, T, B, A, options=opts)
+        assert info["steps"] == steps, (soft, info)
+        assert info["stopped"] == ("step limit" if soft == np.inf else "soft budget")
 
 
 def test_trace_reports_each_step_and_does_not_change_the_relaxation():
     # a long ellipsoid from the round sphere: crushed enough that folds cut the first two steps
     P, T, B, A = _ellipsoid_problem((8.0, 1.0, 0.25))
-    run = lambda **kw: membrane.newton_sphere(P, T, B, A, max_steps=12, tol=1e-6, time_budget=60,
-                                              reweight=10, area=64.0, cg_steps=30, **kw)
+    run = lambda **kw: membrane.newton_sphere(P, T, B, A, options=membrane.RelaxOptions(
+        max_steps=12, tol=1e-6, reweight=10, area=64.0, cg_steps=30, **kw))
     Q0, info0, _ = run()
-    trace = []
-    Q1, info1, _ = run(trace=trace)
+    Q1, info1, _ = run(trace=True)
+    trace = info1["trace"]
     assert np.array_equal(Q0, Q1) and info0["steps"] == info1["steps"]
     assert len(trace) == info1["steps"]
     for r in trace:
@@ -178,22 +184,21 @@ def test_convergence_needs_converged_if():
     """A step below tol is convergence only where converged_if holds (map_surface: area p95 at
     most the area target): with it false the relaxation goes on, here to its step limit."""
     P, T, B, A = _ellipsoid_problem()
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
-                                        converged_if=lambda X: True)
+    opts = lambda gate: membrane.RelaxOptions(max_steps=5, tol=1e9, window=1, converged_if=gate)
+    _, info, _ = membrane.newton_sphere(P, T, B, A, options=opts(lambda X: True))
     assert info["stopped"] == "converged" and info["steps"] == 1
     seen = []
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=5, tol=1e9, window=1,
-                                        converged_if=lambda X: seen.append(1) or False)
+    _, info, _ = membrane.newton_sphere(P, T, B, A, options=opts(lambda X: seen.append(1) or False))
     assert info["stopped"] == "step limit" and info["steps"] == 5 and len(seen) == 5
 
 
 def test_hand_back_returns_a_map_not_good_enough_at_the_soft_budget():
     P, T, B, A = _ellipsoid_problem()
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
-                                        soft_budget=0.0, good_enough=lambda X: False, hand_back=True)
+    opts = lambda back: membrane.RelaxOptions(max_steps=6, tol=1e-9, soft_steps=0,
+                                              good_enough=lambda X: False, hand_back=back)
+    _, info, _ = membrane.newton_sphere(P, T, B, A, options=opts(True))
     assert info["stopped"] == "not good enough" and info["steps"] == 1
-    _, info, _ = membrane.newton_sphere(P, T, B, A, max_steps=6, tol=1e-9, time_budget=60,
-                                        soft_budget=0.0, good_enough=lambda X: False)
+    _, info, _ = membrane.newton_sphere(P, T, B, A, options=opts(False))
     assert info["stopped"] == "step limit" and info["steps"] == 6
 
 
@@ -222,16 +227,15 @@ def test_paper_route_relaxes_an_elongated_shape_with_the_area_term(monkeypatch):
 
 
 def test_relaxation_past_the_budget_stops_at_the_area_target(monkeypatch):
-    """A relaxation that runs past the rule's budget (here a rule of 0 s, and the start made to
-    look as if it had left time for a step) stops at its first step within the area target; with
-    the user's relax_time it goes on to convergence."""
+    """A relaxation that runs past the rule's budget (here a rule of 0 steps, the start made to
+    look as if it had left room for a step) stops at its first step within the area target;
+    with the caller's relax_time it goes on to convergence."""
     from core import map_surface, surface
     from test_embedding import _creature
     V, T = _creature("quadruped_small")
-    monkeypatch.setattr(surface, "RULE_FLOORS", 0.0)
-    monkeypatch.setattr(surface, "RULE_SLACK", 0.0)
+    _no_budget(monkeypatch, surface)
     monkeypatch.setattr(surface, "FAIR_AREA_P95", 50.0)
-    monkeypatch.setattr(surface, "FIRST_STEP_FLOORS", -np.inf)
+    monkeypatch.setattr(surface, "FIRST_STEPS", -np.inf)
     rel = map_surface(V, T).report["relax"]
     assert rel["steps"] == 1 and rel["stopped"] == "soft budget", rel
     rel = map_surface(V, T, relax_time=60.0).report["relax"]

@@ -3,6 +3,7 @@
 The checks below recompute orientation, coverage and radius themselves rather than trusting the
 report, so a wrong report cannot make them pass.
 """
+import json
 import time
 from pathlib import Path
 
@@ -196,15 +197,16 @@ def test_second_reweighting_round_opens_a_still_crowded_start_further(monkeypatc
 
 def test_paper_chart_of_a_sphere_is_nearly_isometric():
     # the membrane measures strain in the sphere's metric (eq. 1 pulled back to the plane), so the
-    # chart of a round mesh is close to an isometry before any relaxation (measured on this
-    # ico-sphere: area p95 0.26 -> 0.17, mean angle distortion 4.7 -> 3.6 degrees)
+    # chart of a round mesh is close to an isometry before any relaxation. A round mesh has no
+    # principal axis: its poles are on z, not where rounding in a BLAS kernel puts them
     from demo_scenes.domains import icosphere_with_faces
     V, T = icosphere_with_faces(1000, exact=True)
     m = core.map_surface(V, T, relax=False)
     assert_valid_map(m, V)
     assert m.report["path"] == "paper"
-    assert m.report["paper_map"]["area_distortion_p95"] < 0.2
-    assert m.report["paper_map"]["angle_distortion_mean_deg"] < 4.2
+    assert abs(m.frame[2] @ [0, 0, 1]) > 1 - 1e-9
+    assert m.report["paper_map"]["area_distortion_p95"] < 0.12
+    assert m.report["paper_map"]["angle_distortion_mean_deg"] < 3.0
 
 
 BAD_EXPECT = {
@@ -501,10 +503,10 @@ def test_relaxation_that_ends_past_the_area_target_keeps_a_fair_start(monkeypatc
     assert quality.area_p95(P0, T, Ar) <= surface.FAIR_AREA_P95 < quality.area_p95(worse, T, Ar)
 
     def fake(P, *a, **k):
-        return worse, dict(steps=3, stopped="converged", time_budget=1.0, seconds=0.0), None
+        return worse, dict(steps=3, stopped="converged", seconds=0.0, energies=[]), None
     monkeypatch.setattr(membrane, "newton_sphere", fake)
-    P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "hierarchical", 64.0, 64.0, 5.0,
-                             time.perf_counter(), lambda: 1e-3, lambda s, f: None)
+    P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "hierarchical", 64.0, 64.0,
+                             surface.relax_budget(len(T), 0.0), lambda s, f: None)
     assert P is P0 and info["start_kept"]
 
 
@@ -679,3 +681,85 @@ def test_coil_with_jittered_rings_is_untwisted_along_its_columns():
     assert columns < harmonic, r["untwisted_folded"]
     assert r["path"] == "paper+untwist" and r["area_distortion_p95"] <= 1.0
     assert_valid_map(m, V)
+
+
+REPRO = r"""
+import hashlib, json, sys
+sys.path[:0] = [ROOT, ROOT + "/tests"]
+import numpy as np
+from core import map_surface, surface
+from core.io import read_mesh
+from core.linalg import unique_edges
+from test_embedding import _creature
+
+
+def subdivide(V, T):
+    # midpoint 1-to-4 split: more than 5000 vertices, so BLAS would thread the relaxation's dots
+    e = unique_edges(T)
+    key = {(int(a), int(b)): len(V) + i for i, (a, b) in enumerate(e)}
+    mid = lambda a, b: np.array([key[(min(x, y), max(x, y))] for x, y in zip(a, b)])
+    a, b, c = T.T
+    ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    T4 = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return np.vstack([V, 0.5 * (V[e[:, 0]] + V[e[:, 1]])]), T4
+
+
+def plain(x):
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items() if k != "seconds"}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return plain(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+out = []
+saved = surface.SLACK_TRIANGLE_STEPS, surface.FIRST_STEPS
+fandisk = read_mesh(ROOT + "/tests/data/meshes/good/fandisk.off")
+for (V, T), binding in ((subdivide(*_creature("octopus_small")), True), (fandisk, False)):
+    if binding:      # the step budget binds: the soft budget's stop is exercised too
+        surface.SLACK_TRIANGLE_STEPS, surface.FIRST_STEPS = 0.0, -np.inf
+    m = map_surface(V, T)
+    surface.SLACK_TRIANGLE_STEPS, surface.FIRST_STEPS = saved
+    h = hashlib.sha256()
+    for a in (m.sphere, m.uv, m.labels, m.phi, m.theta, m.path):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(json.dumps(plain(m.report), sort_keys=True).encode())
+    out.append((h.hexdigest(), m.report["path"], m.report["relax"]["steps"], m.report["relax"]["stopped"]))
+print(json.dumps(out))
+"""
+
+
+def _map_in_a_fresh_process(threads):
+    import os
+    import subprocess
+    import sys
+    root = str(Path(__file__).resolve().parent.parent)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=str(threads), OMP_NUM_THREADS=str(threads),
+               MKL_NUM_THREADS=str(threads))
+    r = subprocess.run([sys.executable, "-c", f"ROOT = {root!r}\n" + REPRO], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout.strip().splitlines()[-1]
+
+
+def test_same_input_same_map_in_fresh_processes_under_load_and_any_thread_count():
+    """The map is a function of the input and the options: two fresh processes, one beside a busy
+    process and with other BLAS thread counts, give the same sphere, uv, labels and report
+    (timings aside) bit for bit, on both routes, with the step budget binding."""
+    import subprocess
+    import sys
+    first = _map_in_a_fresh_process(1)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        second = _map_in_a_fresh_process(2)
+    finally:
+        busy.kill()
+        busy.wait()
+    assert first == second
+    (_, route, steps, stopped), (_, route2, _, _) = json.loads(first)
+    assert route == "hierarchical" and steps == 1 and stopped == "soft budget", first
+    assert route2 == "paper", first
