@@ -53,8 +53,8 @@ AXIS_TIE = 1e-8
 
 def _principal_axis(V):
     """The axis of the largest principal moment. The moments are summed without BLAS (whose
-    kernels and threads sum in other orders), and where the largest is shared (a round shape)
-    the axis is the first of z, y, x nearest its eigenspace, not one rounding picks."""
+    kernels and threads sum in other orders), and where the largest is shared (a round or a
+    cubic shape) the axis is the first of z, y, x nearest its eigenspace, not one rounding picks."""
     X = V - V.mean(axis=0)
     C = np.array([[float((X[:, i] * X[:, j]).sum()) for j in range(3)] for i in range(3)])
     w, U = np.linalg.eigh(C)
@@ -64,8 +64,8 @@ def _principal_axis(V):
     if top.shape[1] == 3:
         return np.array([0.0, 0.0, 1.0])
     proj = [top @ (top.T @ e) for e in np.eye(3)[::-1]]
-    k = int(np.argmax([np.linalg.norm(p) for p in proj]))
-    return proj[k] / np.linalg.norm(proj[k])
+    k = int(np.argmax([np.sqrt((p * p).sum()) for p in proj]))
+    return proj[k] / np.sqrt((proj[k] * proj[k]).sum())
 
 
 def pole_frame(V, axis):

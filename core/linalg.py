@@ -97,6 +97,11 @@ def dot(a, b):
     return float(np.einsum("i,i->", a, b))
 
 
+def norm(a):
+    """Euclidean norm of a 1-D array, summed in dot's fixed order."""
+    return float(np.sqrt(dot(a, a)))
+
+
 def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
     dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few

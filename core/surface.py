@@ -16,10 +16,11 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import triangle_areas
+from .linalg import dot, norm, row_norm, triangle_areas
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
+HEIGHT_TIE = 1e-9  # pole heights closer than this (the mesh scaled to a unit diagonal) tie
 PART_NAMES = ("south cap", "north cap", "path peel", "shell")
 
 
@@ -81,16 +82,16 @@ class SurfaceMap:
 
 def _frame(V, south, north, path):
     z = V[north] - V[south]
-    if not np.linalg.norm(z) > 1e-12:
+    if not norm(z) > 1e-12:
         # the poles share a position (a surface that touches itself there; the C-tube whose cap
         # tips meet: they are its graph diameter's ends): any axis makes a frame
         z = dis.pole_frame(V, None)
-    z = z / np.linalg.norm(z)
+    z = z / norm(z)
     mid = V[path[len(path) // 2]] - 0.5 * (V[south] + V[north])
-    x = mid - (mid @ z) * z
-    if np.linalg.norm(x) < 1e-9:
+    x = mid - dot(mid, z) * z
+    if norm(x) < 1e-9:
         x = np.cross(z, np.eye(3)[np.argmin(np.abs(z))])
-    x = x / np.linalg.norm(x)
+    x = x / norm(x)
     return np.stack([x, np.cross(z, x), z])
 
 
@@ -261,17 +262,25 @@ def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
         if s == nn:
             raise MeshError(f"poles {poles!r} are one vertex once coincident vertices are welded")
         return [(s, nn)]
-    a = dis.pole_frame(V, axis)
-    h = V @ a
+    south, north = _extremes(V, dis.pole_frame(V, axis))
     # the extremes first; the next-most-extreme vertices are fallbacks when a pole's first ring
     # is not a simple chordless cycle (e.g. next to a flat triangle)
-    o = np.argsort(h, kind="stable")
     k = min(3, len(V) // 2)
-    pairs = [(int(o[i]), int(o[-1 - j])) for i in range(k) for j in range(k)]
+    pairs = [(int(south[i]), int(north[j])) for i in range(k) for j in range(k)]
     if axis is None:
         # fall back to the ends of a graph diameter: the caps then have the most room
         pairs.append(_diameter(A, pairs[0][0]))
     return pairs
+
+
+def _extremes(V, a):
+    """Vertex orders from the lowest and from the highest along the axis a. Heights within
+    HEIGHT_TIE tie (a flat end, e.g. a cube's face): the tied vertex nearest the axis through the
+    centroid comes first (the face's centre), not the one of the lowest index."""
+    h = (V * a).sum(axis=1)
+    r = row_norm(V - V.mean(axis=0) - h[:, None] * a)
+    q = np.round(h / HEIGHT_TIE)
+    return np.lexsort((r, q)), np.lexsort((r, -q))
 
 
 def _diameter(A, start):
@@ -454,7 +463,7 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     material, cap_layers = _check_options(area_ratio, material, relax_time, cap_layers, relax_area)
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
-    V = (V_in - V_in.mean(axis=0)) / float(np.linalg.norm(np.ptp(V_in, axis=0)))
+    V = (V_in - V_in.mean(axis=0)) / norm(np.ptp(V_in, axis=0))
     # (edge-length adjacency, edges, mesh.edge_triangles from the check, triangle areas): built once
     graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table, triangle_areas(V, T))
     pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
