@@ -305,6 +305,14 @@ def test_rename_during_a_background_map_keeps_the_result():
         r = cls.modal(op, ctx, types.SimpleNamespace(type='TIMER'))
     assert r == {'FINISHED'}, op.reports
     assert bpy.ops.dmap.map_domain.poll()
+    # the exact morph in the background too
+    tgt = ico(subdivisions=1, location=(3, 0, 0))
+    task = api.ExactTask(obj, tgt)
+    tgt.name = "Target renamed"
+    task.job.wait(timeout=120)
+    task.step()
+    new, rep = task.finish()
+    assert new.name == f"{obj.name} to {tgt.name}" and rep["triangles"] > 0
 
 
 # 10 ------------------------------------------------------------------------------------------
