@@ -11,7 +11,8 @@ from .volume import TimeBudgetExceeded
 from .morph import morph_targets
 from .overlay import Overlay, overlay
 from .tetmesh import map_tet_mesh
+from .parts import Part, PartsMap, map_parts
 
 __all__ = ["MeshError", "SurfaceMap", "map_surface", "SOUTH_CAP", "NORTH_CAP", "PEEL", "SHELL",
            "PART_NAMES", "DomainMap", "Path", "map_domain", "TimeBudgetExceeded", "morph_targets",
-           "overlay", "Overlay", "map_tet_mesh"]
+           "overlay", "Overlay", "map_tet_mesh", "map_parts", "PartsMap", "Part"]

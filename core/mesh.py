@@ -200,7 +200,7 @@ def check_closed_genus0(vertices, triangles, with_table=False):
         also = (f"; it also has {zero.size} zero-area triangle{'s' if zero.size != 1 else ''} "
                 f"(e.g. {_sample(zero)})") if zero.size else ""
         raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); "
-                        f"the mesh must be closed{also}")
+                        f"the mesh must be closed{also}; core.map_parts caps holes")
     n = V.shape[0]
     used = np.zeros(n, dtype=bool); used[T.ravel()] = True
     if not used.all():
@@ -212,14 +212,16 @@ def check_closed_genus0(vertices, triangles, with_table=False):
         raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")
     if ncomp > 1:
         sizes = np.bincount(lab)
-        raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part")
+        raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part, or "
+                        "map each on its own sphere with core.map_parts")
     # non-manifold vertices: the triangle fan around a vertex must be one cycle
     # one sort of the half-edges by edge for the fans, the orientation and the returned table
     order = np.argsort(tri_edge.ravel(), kind="stable")
     nv_fan = np.bincount(_vertex_fans(n, T, tri_edge, order)[1], minlength=n)
     if (nv_fan > 1).any():
         bad = np.flatnonzero(nv_fan > 1)
-        raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)})")
+        raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)}); "
+                        "core.map_parts splits them")
     chi = n - edges.shape[0] + T.shape[0]
     if chi != 2:
         g = (2 - chi) / 2
