@@ -394,6 +394,12 @@ def _two_maps(obj, target, use_landmarks, space, progress):
     except MapError as e:
         raise MapError(f"target {target.name!r}: {e}") from None
     A, B = ra["surface"], rb["surface"]
+    for o, m in ((obj, A), (target, B)):
+        parts = int(m.report.get("parts", 1))
+        if parts > 1:
+            raise MapError(f"{o.name!r} has {parts} separate parts, each on its own sphere; a morph "
+                           "pairs one surface with one: separate the part you want (Edit Mode: "
+                           "P > By Loose Parts) and morph that")
     if _target_transform(obj, target, space)[2]:
         B = _mirrored(B)
     lm = landmark_pairs(obj, target) if use_landmarks else None
@@ -465,12 +471,23 @@ def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT',
         A bad target, a failed map or overlay; nothing is made.
     """
     sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
+    _closed_for_exact((obj, A), (target, B))
     try:
         from ..core.overlay import overlay
         ov = overlay(A, B, align="poles", landmarks=lm, progress=progress)
     except (core.MeshError, ValueError, RuntimeError, MemoryError) as e:
         raise MapError(f"exact morph failed: {e}") from None
     return _write_exact(obj, target, sa, A, sb, B, ov, two_step, space), ov.report
+
+
+def _closed_for_exact(*pairs):
+    """The exact morph keeps both meshes exactly: an open one (its holes capped) is refused."""
+    for o, m in pairs:
+        holes = int(m.report.get("holes_closed", 0))
+        if holes:
+            raise MapError(f"Exact Morph needs closed meshes: {o.name!r} has {holes} "
+                           f"hole{'s' if holes != 1 else ''}; fill {'them' if holes != 1 else 'it'} "
+                           "(Edit Mode: Face > Fill) or use Morph to Target, which maps open meshes")
 
 
 def _write_exact(obj, target, sa, A, sb, B, ov, two_step, space):
@@ -488,6 +505,7 @@ class ExactTask(_WorkerTask):
 
     def __init__(self, obj, target, two_step=False, use_landmarks=True, space='OBJECT'):
         self.sa, self.A, self.sb, self.B, lm = _two_maps(obj, target, use_landmarks, space, None)
+        _closed_for_exact((obj, self.A), (target, self.B))
         self.names = (obj.name, target.name)
         self.uids = (object_uid(obj), object_uid(target))
         self.digests = (self.sa.digest(), self.sb.digest())

@@ -192,11 +192,12 @@ def corner_uvs(arrays, sm):
     """
     T, L, P = arrays.triangles, arrays.loops, arrays.tri_polygon
     m = len(T)
-    if sm.triangles.shape != (m, 3) or sm.uv.shape != (m, 3, 2):
+    # an open mesh's map has its hole caps after the input's own triangles
+    if len(sm.triangles) < m or len(sm.uv) != len(sm.triangles):
         raise MapError(f"core returned {len(sm.triangles)} triangles for {m} input triangles")
     vm = vertex_map(sm, arrays)
     Tw = vm[T]
-    match = Tw[:, :, None] == np.asarray(sm.triangles)[:, None, :]
+    match = Tw[:, :, None] == np.asarray(sm.triangles)[:m, None, :]
     if not match.any(axis=2).all():
         raise MapError("core triangles do not correspond to the input triangles")
     j = match.argmax(axis=2)
@@ -258,10 +259,11 @@ def _next_loops(me):
     return nxt
 
 
-def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6):
+def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6, poles=None):
     """Edge mask of the atlas' breaks: edges whose faces disagree in `loop_uv` at an end that is
     not a pole (the path, and on quads and n-gons the polygon borders where the atlas jumps). At
-    a pole the longitude is undefined and every face keeps its own, so a pole end never counts."""
+    a pole the longitude is undefined and every face keeps its own, so a pole end never counts.
+    `poles`: more pole vertices (mesh vertex ids), e.g. of every part of a map of several."""
     vm = vertex_map(sm, arrays)
     nxt = _next_loops(me)
     uv = np.asarray(loop_uv, dtype=np.float32)
@@ -274,6 +276,8 @@ def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6):
     keys, first, inv = np.unique(lo * n + hi, return_index=True, return_inverse=True)
     pole = np.zeros(n, dtype=bool)
     pole[[int(sm.south), int(sm.north)]] = True
+    if poles is not None and len(poles):
+        pole[vm[np.asarray(poles, dtype=np.int64)]] = True
     dev = np.maximum(np.where(pole[lo], 0.0, np.abs(uv_lo - uv_lo[first[inv]]).max(axis=1)),
                      np.where(pole[hi], 0.0, np.abs(uv_hi - uv_hi[first[inv]]).max(axis=1)))
     brk = np.zeros(len(keys))
@@ -282,6 +286,14 @@ def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6):
     ek = ew[:, 0] * n + ew[:, 1]
     pos = np.minimum(np.searchsorted(keys, ek), len(keys) - 1)
     return (keys[pos] == ek) & (brk[pos] > tol)
+
+
+def seam_edge_mask(arrays, pairs):
+    """Edges of the mesh whose two vertices form one of the vertex `pairs` (k,2)."""
+    pairs = np.sort(np.asarray(pairs, dtype=np.int64).reshape(-1, 2), axis=1)
+    n = len(arrays.vertices)
+    e = np.sort(arrays.edges, axis=1)
+    return np.isin(e[:, 0] * n + e[:, 1], pairs[:, 0] * n + pairs[:, 1])
 
 
 def ensure_basis(obj):
@@ -320,7 +332,10 @@ def write_map_outputs(obj, arrays, result):
     if not np.isfinite(loop_uv).all():
         raise MapError("core returned invalid atlas coordinates")
     labels = polygon_labels(arrays, sm)
-    seams = atlas_break_edges(me, arrays, sm, loop_uv)
+    # the atlas' breaks, with every part's poles (core.map_parts), and the hole rims
+    seams = atlas_break_edges(me, arrays, sm, loop_uv, poles=result.get("poles"))
+    if result.get("seams") is not None:
+        seams |= seam_edge_mask(arrays, result["seams"])
     if me.uv_layers.get(UV_NAME) is None and len(me.uv_layers) >= 8:
         raise MapError("the mesh already has 8 UV maps (Blender's limit); remove one for 'DM Atlas'")
     if len(me.vertices) != len(arrays.vertices):
@@ -514,7 +529,7 @@ def _core_corner_loops(arrays, sm, who):
     """(m,3) loop of each corner of the core's triangles sm.triangles[f, c] (the core keeps the
     loop triangles in order but may start each at another corner and welds split vertices)."""
     T, L = arrays.triangles, arrays.loops
-    St = np.asarray(sm.triangles)
+    St = np.asarray(sm.triangles)[:len(T)]      # an open mesh's hole caps follow its triangles
     if St.shape != T.shape:
         raise MapError(f"{who}: the core returned {len(St)} triangles for {len(T)} loop triangles")
     vm = vertex_map(sm, arrays)

@@ -155,7 +155,10 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
         if self.carry != "NONE":
             carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
         sr = (rep or {}).get("surface", {})
-        msg = (f"Mapped {obj.name!r}: {sr.get('flipped', '?')} flipped triangles, "
+        parts, holes = sr.get("parts", 1), sr.get("holes_closed", 0)
+        shape = (f"{parts} parts, each on its own sphere, " if parts > 1 else "") + (
+            f"{holes} hole{'s' if holes != 1 else ''} capped, " if holes else "")
+        msg = (f"Mapped {obj.name!r}: {shape}{sr.get('flipped', '?')} flipped triangles, "
                f"{(rep or {}).get('seconds', 0):.2f} s")
         if carried:
             msg += f"; carried {len(carried)} objects"

@@ -57,6 +57,11 @@ class Progress:
 
 # -- the jobs ---------------------------------------------------------------------------------
 
+# the map options of the surface map; the rest are the interior's
+SURFACE_OPTIONS = ("axis", "poles", "cap_layers", "area_ratio", "material", "relax", "relax_time",
+                   "relax_area")
+
+
 def compute(core, fn_name, args, progress=None):
     """Run job `fn_name` with keyword `args` using the `core` module. Returns core objects."""
     progress = progress or (lambda *a, **k: None)
@@ -66,6 +71,13 @@ def compute(core, fn_name, args, progress=None):
         interior = opts.pop("interior", False)
         tet = opts.pop("tet_edge_length", 0.05)
         t0 = time.perf_counter()
+        sm, seams, poles = args.get("surface"), None, None
+        if sm is None:
+            # every part on its own sphere, holes capped (core.map_parts): one part is its map
+            pm = core.map_parts(V, T, progress=Progress(progress),
+                                **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
+            sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()
+            poles = poles[poles >= 0]
         if interior:
             if not has_pytetwild():
                 raise RuntimeError(
@@ -74,15 +86,21 @@ def compute(core, fn_name, args, progress=None):
                     "Turn 'Interior' off to map the surface only.")
             if not hasattr(core, "map_domain"):
                 raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
+            parts = int(sm.report.get("parts", 1))
+            if parts > 1:
+                raise RuntimeError(
+                    f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
+                    "Separate the part you want (Edit Mode: P > By Loose Parts) and map it, or "
+                    "turn 'Interior' off to map every part onto its own sphere.")
             mode = interior if isinstance(interior, str) else "auto"
-            dm = core.map_domain(V, T, surface=args.get("surface"), tet_edge_length=tet, interior=mode,
-                                 progress=Progress(progress), **opts)
+            # an open part's solid is the one its caps close (sm holds the capped surface)
+            dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,
+                                 interior=mode, progress=Progress(progress),
+                                 **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
             out = {"surface": dm.surface, "domain": dm}
         else:
-            sm = args.get("surface")
-            if sm is None:
-                sm = core.map_surface(V, T, progress=Progress(progress), **opts)
             out = {"surface": sm, "domain": None}
+        out["seams"], out["poles"] = seams, poles
         out["seconds"] = time.perf_counter() - t0
         return out
     if fn_name == "overlay":  # the exact morph: maps arrive packed (see `pack`), as core objects

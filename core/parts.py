@@ -53,6 +53,7 @@ class PartsMap:
     part_of_triangle: np.ndarray   # (m,) index into `parts`
     parts: list
     seam_edges: np.ndarray     # (k,2) input vertex pairs: every part's path and every hole rim
+    poles: np.ndarray          # (p,2) input vertex of each part's south and north pole (-1: a cap)
     report: dict = field(default_factory=dict)
     working: "_Working" = None     # the welded, split vertices the parts are made of
 
@@ -389,7 +390,15 @@ def _assemble(V, T, W, pms, maps, tri_part, rpt):
     report = _totals(built, rpt)
     return PartsMap(vertices=V, triangles=T_out, sphere=sphere, uv=uv, part_of_triangle=tri_part,
                     parts=built, seam_edges=_input_edges(T, W.T, np.vstack(seams)),
+                    poles=np.array([_poles(W, pm, sm) for pm, sm in zip(pms, maps)]).reshape(-1, 2),
                     report=report, working=W)
+
+
+def _poles(W, pm, sm):
+    """(south, north) of a part's map as input vertices, -1 where a pole is a cap's apex."""
+    inv = np.full(len(sm.vertices), -1)
+    inv[sm.vertex_map[:len(pm.verts)]] = W.rep[pm.verts]
+    return int(inv[sm.south]), int(inv[sm.north])
 
 
 def _own_area(sm, t):

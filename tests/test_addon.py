@@ -200,12 +200,9 @@ def test_torus_refused_and_unchanged():
     assert H.mesh_state(obj) == before
     assert len(bpy.data.objects) == n_obj
     assert "dm_report" not in obj
-    # open mesh
+    # an open mesh maps (its hole capped, core.map_parts); a handle stays refused
     bpy.ops.mesh.primitive_grid_add()
-    grid = bpy.context.active_object
-    before = H.mesh_state(grid)
-    assert "open" in _refused()
-    assert H.mesh_state(grid) == before
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
     # a non-mesh object: poll fails
     bpy.ops.object.empty_add()
     assert not bpy.ops.dmap.map_domain.poll()

@@ -79,12 +79,13 @@ def test_worker_errors_come_back():
     stage, frac, done, payload = job.wait(timeout=60)
     assert done and isinstance(payload, jobs.JobError)
     assert payload.kind == "MeshError" and "boom 42" in str(payload)
-    # a real core error: an open mesh (one triangle short of an octahedron)
+    # a real core error: an octahedron with one face twice
     V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
-    T = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5]])
+    T = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5],
+                  [0, 3, 5], [0, 3, 5]])
     job = jobs.start("map", {"vertices": V, "triangles": T, "options": {}}, core_module=core)
     _, _, done, payload = job.wait(timeout=60)
-    assert isinstance(payload, jobs.JobError) and "open surface" in payload.message
+    assert isinstance(payload, jobs.JobError) and "duplicate faces" in payload.message
 
 
 def test_worker_module_does_not_import_bpy():

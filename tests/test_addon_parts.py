@@ -1,0 +1,242 @@
+"""The add-on on everyday meshes: Map on Suzanne (three parts, four holes) in one click, open
+meshes through Interior and Morph, and clear messages where several parts cannot go."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import bpy  # noqa: E402  (a requirement: a missing bpy must fail, not skip)
+import conftest_bpy as H  # noqa: E402
+from conftest_bpy import clean  # noqa: E402,F401  (autouse: each test starts from an empty scene)
+
+DM = H.load_addon()
+api = DM.addon.api
+core = DM.core
+
+
+def suzanne():
+    bpy.ops.mesh.primitive_monkey_add()
+    return bpy.context.active_object
+
+
+def from_arrays(name, V, T):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(V).tolist(), [], np.asarray(T).tolist())
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    return obj
+
+
+def bowl():
+    """An ico-sphere with its top cut off: one open part, one hole."""
+    from demo_scenes import domains
+    V, T = domains.icosphere(3)
+    T = T[(V[T][:, :, 2] < 0.5).all(axis=1)]
+    used, T = np.unique(T, return_inverse=True)
+    return V[used], T.reshape(-1, 3)
+
+
+def loose_parts(T, n):
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]]])
+    _, lab = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)),
+                                  directed=False)
+    return lab[T[:, 0]]
+
+
+def assert_each_part_on_a_sphere_fold_free(obj, basis):
+    """'DM Sphere': the triangles of every loose part on one sphere round that part's area
+    centroid, facing out, none degenerate, no two overlapping."""
+    S = H.key_coords(obj, "DM Sphere")
+    T, _ = H.loop_tris(obj)
+    lab = loose_parts(T, len(S))
+    D = _directions()
+    for k in np.unique(lab):
+        Tk = T[lab == k]
+        a, b, c = (basis[Tk[:, j]] for j in range(3))
+        w = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        cen = ((a + b + c) / 3 * w[:, None]).sum(0) / w.sum()
+        r = np.linalg.norm(S[np.unique(Tk)] - cen, axis=1)
+        assert r.std() < 1e-5 * r.mean(), f"part {k} is not on one sphere"
+        assert H.flipped_on_sphere(S, Tk, cen) == 0
+        U = (S - cen) / np.linalg.norm(S - cen, axis=1, keepdims=True)
+        nrm = np.cross(U[Tk[:, 1]] - U[Tk[:, 0]], U[Tk[:, 2]] - U[Tk[:, 0]])
+        assert (np.linalg.norm(nrm, axis=1) > 1e-9).all()
+        inside = np.ones((len(D), len(Tk)), dtype=bool)
+        for p, q in ((0, 1), (1, 2), (2, 0)):
+            inside &= D @ np.cross(U[Tk[:, p]], U[Tk[:, q]]).T > 0
+        assert inside.sum(axis=1).max() == 1, f"part {k}: triangles overlap on its sphere"
+    return lab
+
+
+def _directions(k=4000):
+    i = np.arange(k) + 0.5
+    z = 1 - 2 * i / k
+    a = np.pi * (1 + 5 ** 0.5) * i
+    return np.stack([np.sqrt(1 - z * z) * np.cos(a), np.sqrt(1 - z * z) * np.sin(a), z], 1)
+
+
+def rim_edges(obj):
+    me = obj.data
+    E = np.empty(2 * len(me.edges), dtype=np.int32)
+    me.edges.foreach_get("vertices", E)
+    E = np.sort(E.reshape(-1, 2), axis=1)
+    count = {}
+    for p in me.polygons:
+        vs = list(p.vertices)
+        for a, b in zip(vs, vs[1:] + vs[:1]):
+            key = (min(a, b), max(a, b))
+            count[key] = count.get(key, 0) + 1
+    return np.array([count[tuple(e)] == 1 for e in E])
+
+
+def test_map_suzanne_in_one_click():
+    obj = suzanne()
+    basis = H.key_coords(obj, "Basis") if obj.data.shape_keys else None
+    co = np.array([v.co for v in obj.data.vertices], dtype=np.float64)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    assert np.array_equal(H.key_coords(obj, "Basis"), co.astype(np.float32)) and basis is None
+    assert np.array_equal(np.array([v.co for v in obj.data.vertices], dtype=np.float32), co.astype(np.float32))
+    lab = assert_each_part_on_a_sphere_fold_free(obj, co)
+    assert len(np.unique(lab)) == 3
+    me = obj.data
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
+    assert np.isfinite(uv).all() and uv.min() >= 0 and uv.max() <= 1
+    part = np.empty(len(me.polygons), dtype=np.int32)
+    me.attributes["dm_part"].data.foreach_get("value", part)
+    assert set(np.unique(part)) <= {0, 1, 2, 3}
+    seams = np.zeros(len(me.edges), dtype=bool)
+    me.edges.foreach_get("use_seam", seams)
+    rims = rim_edges(obj)
+    assert rims.sum() == 42 and seams[rims].all() and seams.sum() > rims.sum()
+    rep = api.report_of(obj)["surface"]
+    assert rep["parts"] == 3 and rep["holes_closed"] == 4 and rep["flipped"] == 0
+
+
+def test_map_suzanne_reports_parts_and_holes():
+    obj = suzanne()
+    op = DM.addon.operators.DMAP_OT_map_domain
+    msgs = []
+    import types
+    self = types.SimpleNamespace(carry="NONE", report=lambda kind, msg: msgs.append(msg))
+    arrays, res = api.compute_map(obj, {})
+    rep = api.write_map(obj, arrays, res, {})
+    assert op._after_write(self, bpy.context, obj, rep) == {'FINISHED'}
+    assert "3 parts" in msgs[0] and "4 holes capped" in msgs[0] and "0 flipped" in msgs[0], msgs
+
+
+def test_interior_and_morph_with_several_parts_say_why_and_change_nothing():
+    obj = suzanne()
+    before = H.mesh_state(obj)
+    with pytest.raises(RuntimeError, match="Interior mapping needs one solid; this mesh has 3 separate parts"):
+        bpy.ops.dmap.map_domain(interior=True)
+    assert H.mesh_state(obj) == before
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, location=(3, 0, 0))
+    target = bpy.context.active_object
+    with pytest.raises(api.MapError, match=r"'Suzanne' has 3 separate parts"):
+        api.morph_to_target(obj, target)
+    with pytest.raises(api.MapError, match=r"'Suzanne' has 3 separate parts"):
+        api.morph_exact(obj, target)
+
+
+def test_open_part_maps_and_morphs():
+    obj = from_arrays("bowl", *bowl())
+    co = np.array([v.co for v in obj.data.vertices], dtype=np.float64)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    assert_each_part_on_a_sphere_fold_free(obj, co)
+    assert api.report_of(obj)["surface"]["holes_closed"] == 1
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, location=(3, 0, 0))
+    target = bpy.context.active_object
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.dmap.morph_to_target(target=target.name) == {'FINISHED'}
+    K = H.key_coords(obj, "DM Morph:" + target.name)
+    # every vertex of the bowl on the ico-sphere's surface (radius 1 there, chords inside)
+    r = np.linalg.norm(K, axis=1)
+    assert np.isfinite(K).all() and r.max() <= 1 + 1e-5 and r.min() > 0.95
+    with pytest.raises(api.MapError, match=r"Exact Morph needs closed meshes: 'bowl' has 1 hole"):
+        api.morph_exact(obj, target)
+    # the other way: the sphere onto the open bowl (its hole: onto the bowl's cap)
+    bpy.context.view_layer.objects.active = target
+    assert bpy.ops.dmap.morph_to_target(target=obj.name) == {'FINISHED'}
+    assert np.isfinite(H.key_coords(target, "DM Morph:" + obj.name)).all()
+
+
+@pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
+def test_open_part_interior_is_the_capped_solid():
+    V, T = bowl()
+    obj = from_arrays("bowl", V, T)
+    before = H.mesh_state(obj)
+    assert bpy.ops.dmap.map_domain(interior=True, tet_edge_length=0.1) == {'FINISHED'}
+    rep = api.report_of(obj)
+    assert rep["surface"]["holes_closed"] == 1 and rep["domain"]["valid"]
+    assert bpy.ops.dmap.plan_path(start=(-0.3, 0, -0.2), end=(0.3, 0.1, 0.2)) == {'FINISHED'}
+    assert H.mesh_state(obj)["co"] == before["co"]
+
+
+INSTALLED_SUZANNE = textwrap.dedent(r'''
+    import json, sys
+    import numpy as np
+    def main():
+        import bpy
+        r = bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default",
+                                                     enable_on_install=True)
+        for o in list(bpy.data.objects):
+            bpy.data.objects.remove(o)
+        bpy.ops.mesh.primitive_monkey_add()
+        obj = bpy.context.active_object
+        me = obj.data
+        co = np.array([v.co for v in me.vertices], dtype=np.float32)
+        out = {"install": sorted(r), "map": sorted(bpy.ops.dmap.map_domain())}
+        def key(name):
+            a = np.empty(3 * len(me.vertices), dtype=np.float32)
+            me.shape_keys.key_blocks[name].data.foreach_get("co", a)
+            return a.reshape(-1, 3)
+        out["basis_unchanged"] = bool(np.array_equal(key("Basis"), co))
+        np.save(sys.argv[2], key("DM Sphere").astype(np.float64))
+        uv = np.empty(2 * len(me.loops), dtype=np.float32)
+        me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
+        out["uv"] = [float(uv.min()), float(uv.max())]
+        out["report"] = json.loads(obj["dm_report"])["surface"]
+        print("RESULT " + json.dumps({k: out[k] for k in ("install", "map", "basis_unchanged", "uv")}
+                                     | {"parts": out["report"]["parts"], "flipped": out["report"]["flipped"]}))
+    if __name__ == "__main__":
+        main()
+''')
+
+
+def test_installed_zip_maps_suzanne(tmp_path):
+    """A fresh user profile with the built zip: Map on Suzanne finishes, each of its three parts
+    on its own sphere fold-free, the atlas in [0, 1], the Basis unchanged."""
+    sys.path.insert(0, os.path.dirname(__file__))
+    from test_addon_install import _build_linux
+    z = _build_linux(tmp_path)
+    home = tmp_path / "home"
+    home.mkdir()
+    script = tmp_path / "suzanne.py"
+    script.write_text(INSTALLED_SUZANNE)
+    env = dict(os.environ, HOME=str(home))
+    env.pop("BLENDER_USER_RESOURCES", None)
+    env.pop("PYTHONPATH", None)
+    r = subprocess.run([sys.executable, str(script), z, str(tmp_path / "sphere.npy")], env=env,
+                       capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert r.returncode == 0 and line, r.stdout[-3000:] + r.stderr[-3000:]
+    out = json.loads(line[0][7:])
+    assert out["install"] == ["FINISHED"] and out["map"] == ["FINISHED"]
+    assert out["basis_unchanged"] and out["parts"] == 3 and out["flipped"] == 0
+    assert 0 <= out["uv"][0] and out["uv"][1] <= 1
+    # the same mesh here: its key puts every part on a sphere, fold-free
+    obj = suzanne()
+    co = np.array([v.co for v in obj.data.vertices], dtype=np.float64)
+    obj.shape_key_add(name="Basis")
+    kb = obj.shape_key_add(name="DM Sphere")
+    kb.data.foreach_set("co", np.load(tmp_path / "sphere.npy").astype(np.float32).ravel())
+    lab = assert_each_part_on_a_sphere_fold_free(obj, co)
+    assert len(np.unique(lab)) == 3
