@@ -9,6 +9,7 @@ shape keys 'DM Sphere' / 'DM Morph:<target>', the UV map 'DM Atlas', the face at
 Mesh <-> arrays and the writers live in mesh_data.py, the mapping cache in cache.py.
 """
 import copy
+import hashlib
 import os
 
 import bpy
@@ -17,9 +18,9 @@ import numpy as np
 from .. import core
 from . import atlas_export, worker
 # names the operators, panel and scripts reach through api besides the actions in __all__
-from .cache import (cache_dir, changed_since, clear, compute_map, core_surface_options,  # noqa: F401
-                    get_mapping, job_args, mesh_users, normalize_options, record_mesh, report_of,
-                    store_mapping)
+from .cache import (_MEMORY, cache_dir, cache_key, changed_since, clear, compute_map,  # noqa: F401
+                    core_surface_options, get_mapping, job_args, mesh_users, normalize_options,
+                    record_mesh, report_of, stored_options, store_mapping)
 from .mesh_data import (MORPH_PREFIX, PATH_SUFFIX, SPHERE_KEY, SPHERE_SUFFIX, UV_NAME,  # noqa: F401
                         MapError, MeshArrays, ObjectMode, atlas_segments, clear_own_keyframes,
                         corner_uvs, key_value, landmark_pairs, path_edge_mask, vertex_map,
@@ -211,7 +212,7 @@ def plan_path(obj, start, end, samples=200, progress=None, smooth=True):
     if np.linalg.norm(end - start) <= COINCIDENT_ENDS * np.linalg.norm(box.max(0) - box.min(0)):
         raise MapError(f"the path's start and end coincide at {_world(obj, start)}: set the "
                        "panel's Start and End Empties (with neither, both ends are the 3D cursor)")
-    arrays, res = get_mapping(obj, need_domain=True, progress=progress)
+    arrays, res = _domain_mapping(obj, start, progress)
     dm = res["domain"]
     for name, p in (("start", start), ("end", end)):
         if not np.isfinite(dm.to_ball(p[None])).all():
@@ -234,6 +235,33 @@ def _world(obj, p):
     from mathutils import Vector
     w = obj.matrix_world @ Vector(tuple(float(x) for x in p))
     return "(" + ", ".join(f"{round(x, 6) + 0.0:.4g}" for x in w) + ") in world space"
+
+
+class PartArrays:
+    """The triangles `tris` of a MeshArrays as a mesh of their own (its vertices compacted)."""
+
+    def __init__(self, arrays, tris):
+        used, T = np.unique(arrays.triangles[tris], return_inverse=True)
+        self.vertices, self.triangles = arrays.vertices[used], T.reshape(-1, 3)
+        self._digest = hashlib.sha1(arrays.digest().encode() + np.asarray(tris).tobytes()).hexdigest()
+
+    def digest(self):
+        return self._digest
+
+
+def _domain_mapping(obj, start, progress=None):
+    """The interior map for a path from `start`: the object's, or with several parts, that of
+    the part that holds `start` (core.parts.part_at), cached in memory by part and options."""
+    arrays, res = get_mapping(obj, progress=progress)
+    if int(res["surface"].report.get("parts", 1)) == 1:
+        return get_mapping(obj, need_domain=True, progress=progress)
+    _, tris = core.parts.part_at(arrays.vertices, arrays.triangles, start)
+    sub = PartArrays(arrays, tris)
+    o = dict(stored_options(obj), interior=True, pole_source="AUTO")
+    key = cache_key(sub, o)
+    if key not in _MEMORY:
+        _MEMORY[key] = compute_map(obj, o, arrays=sub, progress=progress)[1]
+    return sub, _MEMORY[key]
 
 
 # -- animation --------------------------------------------------------------------------------

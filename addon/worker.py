@@ -90,8 +90,8 @@ def compute(core, fn_name, args, progress=None):
             if parts > 1:
                 raise RuntimeError(
                     f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
-                    "Separate the part you want (Edit Mode: P > By Loose Parts) and map it, or "
-                    "turn 'Interior' off to map every part onto its own sphere.")
+                    "Map without 'Interior' (every part on its own sphere): Plan Path then maps "
+                    "the interior of the part that holds its start point.")
             mode = interior if isinstance(interior, str) else "auto"
             # an open part's solid is the one its caps close (sm holds the capped surface)
             dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,

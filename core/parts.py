@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from .mesh import (MeshError, _sample, _vertex_fans, edge_table, unique_rows, validate_arrays,
                    weld_coincident)
 from .quality import solid_angles, sphere_quality
+from .queries import winding_number
 from .surface import SurfaceMap, map_surface
 
 CAP_LIFT = 0.1       # a cap's apex above the rim's centroid, in mean rim radii
@@ -526,3 +527,26 @@ def _joined_surface(pm):
                       radius=parts[big].radius, phi=phi, theta=theta, uv=pm.uv.copy(), labels=labels,
                       south=south, north=north, path=path,
                       frame=sb.frame, report=dict(pm.report), vertex_map=W.vertex_map.copy())
+
+
+def part_at(vertices, triangles, point):
+    """The part of a mesh whose capped solid holds a point, as `map_parts` splits the mesh.
+
+    Parameters
+    ----------
+    vertices, triangles : the mesh, as for `map_parts`
+    point : (3,) array_like
+
+    Returns
+    -------
+    (int, ndarray)
+        The part's index in `map_parts(...).parts` and its input triangle ids: the part whose
+        capped surface winds most round the point (its winding number is ~1 inside).
+    """
+    V, T = validate_arrays(vertices, triangles)
+    W, _ = _working_mesh(V, T)
+    pms, _ = _part_meshes(V, W)
+    p = np.asarray(point, dtype=np.float64).reshape(1, 3)
+    wind = [abs(float(winding_number(p, pm.V, _orient(pm.T, len(pm.V))[0])[0])) for pm in pms]
+    i = int(np.argmax(wind))
+    return i, pms[i].triangle_ids

@@ -180,6 +180,24 @@ def test_open_part_interior_is_the_capped_solid():
     assert H.mesh_state(obj)["co"] == before["co"]
 
 
+@pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
+def test_plan_path_with_several_parts_uses_the_part_that_holds_the_start():
+    from demo_scenes import domains
+    V, T = domains.icosphere(3)
+    obj = from_arrays("two", np.vstack([V, V * 0.8 + [3, 0, 0]]), np.vstack([T, T + len(V)]))
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    before = H.mesh_state(obj)
+    assert bpy.ops.dmap.plan_path(start=(2.6, -0.1, 0), end=(3.4, 0.2, 0.1)) == {'FINISHED'}
+    cu = bpy.data.objects[obj.name + " DM Path"].data
+    P = np.array([p.co[:3] for p in cu.splines[0].points])
+    assert (np.linalg.norm(P - [3, 0, 0], axis=1) < 0.8).all()
+    assert min(cu["dm_clearance"]) > 0
+    # a path from one part into the other leaves the first part's solid
+    with pytest.raises(RuntimeError, match="is outside .two."):
+        bpy.ops.dmap.plan_path(start=(2.6, -0.1, 0), end=(0.2, 0, 0))
+    assert H.mesh_state(obj)["co"] == before["co"]
+
+
 INSTALLED_SUZANNE = textwrap.dedent(r'''
     import json, sys
     import numpy as np
