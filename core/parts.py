@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh import (MeshError, _sample, _vertex_fans, edge_table, unique_rows, validate_arrays,
+from .mesh import (MeshError, _vertex_fans, edge_table, unique_rows, validate_arrays,
                    weld_coincident)
 from .quality import solid_angles, sphere_quality
 from .queries import winding_number
@@ -76,8 +76,8 @@ class PartsMap:
 @dataclass
 class _Working:
     """The welded and split vertices: rep[w] the input vertex of working vertex w, T the input's
-    triangles on them, vertex_map the working vertex of each input vertex (-1 loose), part and
-    local the part and the index in its capped mesh of each working vertex."""
+    triangles on them, vertex_map the working vertex of each input vertex (a loose vertex has its
+    own, in no part), part (-1: none) and local (the index in its part's capped mesh) of each."""
     rep: np.ndarray
     T: np.ndarray
     vertex_map: np.ndarray
@@ -99,7 +99,7 @@ def _weld(V, T):
         bad = np.zeros(len(V), dtype=bool)
         rep = (Tw[:, 0] == Tw[:, 1]) | (Tw[:, 1] == Tw[:, 2]) | (Tw[:, 0] == Tw[:, 2])
         bad[T[rep].ravel()] = True
-        ew, tew, cw, _ = edge_table(Tw)
+        _, tew, cw, _ = edge_table(Tw)
         if (cw > 2).any():
             hit = (cw > 2)[tew].any(axis=1)
             bad[T[hit].ravel()] = True
@@ -220,11 +220,13 @@ def _part_meshes(V, W):
 
 
 def _cap_part(V, W, tris, i):
+    """Part i (input triangles `tris` of the working mesh W) checked and, if open, capped and
+    oriented outward; a closed part keeps its triangles as given (map_surface orients them)."""
     Tp = W.T[tris]
     verts, T_loc = np.unique(Tp, return_inverse=True)
     T_loc = T_loc.reshape(-1, 3)
     k = len(verts)
-    edges, _, counts, he = edge_table(T_loc)
+    edges, _, counts, _ = edge_table(T_loc)
     name = f"part {i} ({k} vertices, {len(tris)} triangles)"
     nb = counts == 1
     b = edges[nb]
@@ -252,7 +254,8 @@ def _cap_part(V, W, tris, i):
         return _PartMesh(tris, verts, Vp, T_loc, T_loc, 0, np.zeros((0, 2), dtype=np.int64))
     To = oriented[0]
     Vc, Tc = _caps(Vp, To)
-    if _signed_volume(np.vstack([Vp, Vc]), np.vstack([To, Tc])) < 0:   # the caps bulge out: orient outward first
+    if _signed_volume(np.vstack([Vp, Vc]), np.vstack([To, Tc])) < 0:
+        # inward: turned round first, so the caps bulge outward (the interior's solid)
         To = To[:, ::-1].copy()
         Vc, Tc = _caps(Vp, To)
     return _PartMesh(tris, verts, np.vstack([Vp, Vc]), np.vstack([To, Tc]), T_loc, holes, b)
@@ -277,7 +280,8 @@ def _caps(V, T):
     a, b = V[hb[:, 0]], V[hb[:, 1]]
     w = np.linalg.norm(b - a, axis=1)
     wsum = np.maximum(np.bincount(loop, w, h), 1e-300)
-    cen = np.stack([np.bincount(loop, w * (a[:, j] + b[:, j]) / 2, h) for j in range(3)], 1) / wsum[:, None]
+    mid = w[:, None] * (a + b) / 2
+    cen = np.stack([np.bincount(loop, mid[:, j], h) for j in range(3)], 1) / wsum[:, None]
     rel_a, rel_b = a - cen[loop], b - cen[loop]
     va = 0.5 * np.cross(rel_b, rel_a)
     area = np.stack([np.bincount(loop, va[:, j], h) for j in range(3)], 1)
@@ -327,9 +331,12 @@ def map_parts(vertices, triangles, *, poles=None, progress=None, **options):
         W.part[pm.verts], W.local[pm.verts] = i, np.arange(len(pm.verts))
     part_poles = _poles_per_part(poles, W, len(pms), len(V))
     maps = []
+    # overall progress: the parts' shares of the triangles
+    share = np.cumsum([0] + [len(pm.T) for pm in pms]) / sum(len(pm.T) for pm in pms)
     for i, pm in enumerate(pms):
         pr = None if progress is None else (
-            lambda s, f, i=i: progress(f"part {i + 1}/{len(pms)}: {s}", f))
+            lambda s, f, i=i: progress(f"part {i + 1}/{len(pms)}: {s}",
+                                       share[i] + (share[i + 1] - share[i]) * f))
         try:
             sm = map_surface(pm.V, pm.T, poles=part_poles[i], progress=pr, **options)
         except MeshError as e:
@@ -524,7 +531,8 @@ def _joined_surface(pm):
     south, north = (int(inv[x]) if inv[x] >= 0 else int(y) for x, y in
                     ((sb.south, path[0]), (sb.north, path[-1])))
     return SurfaceMap(vertices=pm.vertices[W.rep], triangles=Tw, sphere=P, center=parts[big].center,
-                      radius=parts[big].radius, phi=phi, theta=theta, uv=pm.uv.copy(), labels=labels,
+                      radius=parts[big].radius, phi=phi, theta=theta, uv=pm.uv.copy(),
+                      labels=labels,
                       south=south, north=north, path=path,
                       frame=sb.frame, report=dict(pm.report), vertex_map=W.vertex_map.copy())
 

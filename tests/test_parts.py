@@ -308,10 +308,15 @@ def test_as_surface_gives_writers_the_input_triangles():
 def test_poles_and_progress_reach_the_part_that_holds_them():
     V, T = two_spheres()
     calls = []
-    m = core.map_parts(V, T, poles=(len(V) // 2 + 3, len(V) // 2 + 40), progress=lambda s, f: calls.append(s))
+    m = core.map_parts(V, T, poles=(len(V) // 2 + 3, len(V) // 2 + 40),
+                       progress=lambda s, f: calls.append((s, f)))
     sm = m.parts[1].surface
     assert sm.south == 3 and sm.north == 40
-    assert any(s.startswith("part 2/2: ") for s in calls)
+    assert any(s.startswith("part 2/2: ") for s, _ in calls)
+    # one bar for the whole map: the second part starts where the first ended
+    f = np.array([f for _, f in calls])
+    assert f.min() >= 0 and f[-1] == pytest.approx(1.0)
+    assert min(f for s, f in calls if s.startswith("part 2/2")) >= max(f for s, f in calls if s.startswith("part 1/2"))
     with pytest.raises(core.MeshError, match="not in one part"):
         core.map_parts(V, T, poles=(0, len(V) - 1))
 
