@@ -481,7 +481,9 @@ def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT',
     (B as modelled: object space, or with space='WORLD' where it stands), with two_step also
     'DM Morph:<target> sphere' (obj's sphere). obj's UV maps, materials, seams, sharp edges and
     flat faces are carried; the target's UV maps come prefixed with its name and its material
-    index as the face attribute 'dm_material_b'. obj and target are not changed.
+    index as the face attribute 'dm_material_b'. obj and target are not changed. An open obj
+    stays open (its hole caps are left out); where obj covers a hole of an open target, the key
+    lies on the target's cap over it, with 'dm_material_b' -1 and the target's UVs 0 there.
 
     Parameters
     ----------
@@ -499,23 +501,37 @@ def morph_exact(obj, target, two_step=False, use_landmarks=True, space='OBJECT',
         A bad target, a failed map or overlay; nothing is made.
     """
     sa, A, sb, B, lm = _two_maps(obj, target, use_landmarks, space, progress)
-    _closed_for_exact((obj, A), (target, B))
     try:
         from ..core.overlay import overlay
         ov = overlay(A, B, align="poles", landmarks=lm, progress=progress)
     except (core.MeshError, ValueError, RuntimeError, MemoryError) as e:
         raise MapError(f"exact morph failed: {e}") from None
+    ov = _without_caps_of_a(ov, len(sa.triangles))
     return _write_exact(obj, target, sa, A, sb, B, ov, two_step, space), ov.report
 
 
-def _closed_for_exact(*pairs):
-    """The exact morph keeps both meshes exactly: an open one (its holes capped) is refused."""
-    for o, m in pairs:
-        holes = int(m.report.get("holes_closed", 0))
-        if holes:
-            raise MapError(f"Exact Morph needs closed meshes: {o.name!r} has {holes} "
-                           f"hole{'s' if holes != 1 else ''}; fill {'them' if holes != 1 else 'it'} "
-                           "(Edit Mode: Face > Fill) or use Morph to Target, which maps open meshes")
+# an overlay's per-vertex fields, compacted with its vertices by _without_caps_of_a
+OVERLAY_VERTEX_FIELDS = ("vertices_a", "vertices_b", "bary_a", "bary_b", "vface_a", "vface_b",
+                         "directions", "kind", "source")
+OVERLAY_FACE_FIELDS = ("face_a", "face_b", "corner_bary_a", "corner_bary_b")
+
+
+def _without_caps_of_a(ov, m_a):
+    """The overlay without its triangles in A's hole caps (A's face ids m_a and up): the new
+    object is A exactly, holes and all. Its vertices are compacted."""
+    keep = np.asarray(ov.face_a) < m_a
+    if keep.all():
+        return ov
+    used, T = np.unique(np.asarray(ov.triangles)[keep], return_inverse=True)
+    out = copy.copy(ov)
+    for name in OVERLAY_VERTEX_FIELDS:
+        setattr(out, name, np.asarray(getattr(ov, name))[used])
+    for name in OVERLAY_FACE_FIELDS:
+        setattr(out, name, np.asarray(getattr(ov, name))[keep])
+    out.triangles = T.reshape(-1, 3)
+    out.report = dict(ov.report, vertices=int(len(used)), triangles=int(keep.sum()),
+                      triangles_in_source_holes=int((~keep).sum()))
+    return out
 
 
 def _write_exact(obj, target, sa, A, sb, B, ov, two_step, space):
@@ -533,7 +549,6 @@ class ExactTask(_WorkerTask):
 
     def __init__(self, obj, target, two_step=False, use_landmarks=True, space='OBJECT'):
         self.sa, self.A, self.sb, self.B, lm = _two_maps(obj, target, use_landmarks, space, None)
-        _closed_for_exact((obj, self.A), (target, self.B))
         self.names = (obj.name, target.name)
         self.uids = (object_uid(obj), object_uid(target))
         self.digests = (self.sa.digest(), self.sb.digest())
@@ -549,7 +564,7 @@ class ExactTask(_WorkerTask):
         if any(o is None or o.type != 'MESH' for o in objs) or \
                 tuple(MeshArrays(o).digest() for o in objs) != self.digests:
             raise MapError("a mesh changed during the exact morph; nothing was made. Run it again")
-        ov = self.payload["overlay"]
+        ov = _without_caps_of_a(self.payload["overlay"], len(self.sa.triangles))
         return _write_exact(objs[0], objs[1], self.sa, self.A, self.sb, self.B, ov, self.two_step,
                             self.space), ov.report
 

@@ -579,6 +579,9 @@ class _OverlayData:
 def _overlay_data(obj, target, sa, A, sb, B, ov):
     from ..core.overlay import carried_edges
     fa, fb = np.asarray(ov.face_a), np.asarray(ov.face_b)
+    # faces over a hole of an open target lie in its hole caps (core.map_parts): no target face
+    hole_b = fb >= len(sb.triangles)
+    fb = np.where(hole_b, 0, fb)
     mea, meb = obj.data, target.data
     cla, vma = _core_corner_loops(sa, A, repr(obj.name))
     clb, vmb = _core_corner_loops(sb, B, repr(target.name))
@@ -591,7 +594,8 @@ def _overlay_data(obj, target, sa, A, sb, B, ov):
         if len(uvs) >= UV_LIMIT:
             skipped.append(full)
             continue
-        uvs.append((full, np.einsum("tkc,tcd->tkd", ov.corner_bary_b, uvc[fb])))
+        uvs.append((full, np.where(hole_b[:, None, None], 0.0,
+                                   np.einsum("tkc,tcd->tkd", ov.corner_bary_b, uvc[fb]))))
     poly_a, poly_b = sa.tri_polygon[fa], sb.tri_polygon[fb]
     smooth = np.zeros(len(mea.polygons), dtype=bool)
     mea.polygons.foreach_get("use_smooth", smooth)
@@ -602,7 +606,8 @@ def _overlay_data(obj, target, sa, A, sb, B, ov):
         if mask.any():
             marks[attr] = carried_edges(ov, vma[sa.edges[mask]], side="a")
     return _OverlayData(uvs=uvs, mat_a=_polygon_ints(mea, "material_index")[poly_a],
-                        mat_b=_polygon_ints(meb, "material_index")[poly_b], smooth=smooth[poly_a],
+                        mat_b=np.where(hole_b, -1, _polygon_ints(meb, "material_index")[poly_b]),
+                        smooth=smooth[poly_a],
                         marks=marks, skipped=skipped)
 
 

@@ -271,10 +271,10 @@ def test_modifiers_not_applied_are_named(capfd):
     bpy.ops.mesh.delete(type='VERT')
     bpy.ops.object.mode_set(mode='OBJECT')
     half.modifiers.new("Mirror", 'MIRROR')
-    before = H.mesh_state(half)
-    with pytest.raises(RuntimeError, match=r"open.*1 modifier not applied \('Mirror'\)"):
-        bpy.ops.dmap.map_domain()
-    assert H.mesh_state(half) == before
+    # it maps with its hole capped (core.map_parts), and the Info line says why it was open
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert "1 hole capped" in out and "1 modifier not applied ('Mirror')" in out
 
 
 # 9 -------------------------------------------------------------------------------------------

@@ -120,16 +120,11 @@ def test_map_suzanne_in_one_click():
     assert rep["parts"] == 3 and rep["holes_closed"] == 4 and rep["flipped"] == 0
 
 
-def test_map_suzanne_reports_parts_and_holes():
-    obj = suzanne()
-    op = DM.addon.operators.DMAP_OT_map_domain
-    msgs = []
-    import types
-    self = types.SimpleNamespace(carry="NONE", report=lambda kind, msg: msgs.append(msg))
-    arrays, res = api.compute_map(obj, {})
-    rep = api.write_map(obj, arrays, res, {})
-    assert op._after_write(self, bpy.context, obj, rep) == {'FINISHED'}
-    assert "3 parts" in msgs[0] and "4 holes capped" in msgs[0] and "0 flipped" in msgs[0], msgs
+def test_map_suzanne_reports_parts_and_holes(capfd):
+    suzanne()
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert "3 parts, each on its own sphere, 4 holes capped, 0 flipped triangles" in out, out
 
 
 def test_interior_and_morph_with_several_parts_say_why_and_change_nothing():
@@ -144,6 +139,8 @@ def test_interior_and_morph_with_several_parts_say_why_and_change_nothing():
         api.morph_to_target(obj, target)
     with pytest.raises(api.MapError, match=r"'Suzanne' has 3 separate parts"):
         api.morph_exact(obj, target)
+    with pytest.raises(api.MapError, match=r"target 'Suzanne' has 3 separate parts|'Suzanne' has 3"):
+        api.morph_to_target(target, obj)
 
 
 def test_open_part_maps_and_morphs():
@@ -160,12 +157,48 @@ def test_open_part_maps_and_morphs():
     # every vertex of the bowl on the ico-sphere's surface (radius 1 there, chords inside)
     r = np.linalg.norm(K, axis=1)
     assert np.isfinite(K).all() and r.max() <= 1 + 1e-5 and r.min() > 0.95
-    with pytest.raises(api.MapError, match=r"Exact Morph needs closed meshes: 'bowl' has 1 hole"):
-        api.morph_exact(obj, target)
     # the other way: the sphere onto the open bowl (its hole: onto the bowl's cap)
     bpy.context.view_layer.objects.active = target
     assert bpy.ops.dmap.morph_to_target(target=obj.name) == {'FINISHED'}
     assert np.isfinite(H.key_coords(target, "DM Morph:" + obj.name)).all()
+
+
+def _mesh_arrays(obj, key=None):
+    T, _ = H.loop_tris(obj)
+    X = H.key_coords(obj, key) if key else np.array([v.co for v in obj.data.vertices], float)
+    return X, T
+
+
+def _area(X, T):
+    return 0.5 * np.linalg.norm(np.cross(X[T[:, 1]] - X[T[:, 0]], X[T[:, 2]] - X[T[:, 0]]), axis=1).sum()
+
+
+def test_exact_morph_with_open_meshes():
+    from demo_scenes import domains
+    from domain_mapper.core.morph import point_mesh_distance
+    Vb, Tb = bowl()
+    obj = from_arrays("bowl", Vb, Tb)
+    Vi, Ti = domains.icosphere(3)
+    target = from_arrays("ball", Vi * 1.3, Ti)
+    # open source: its Basis is the bowl exactly (the hole stays a hole), its key on the ball
+    cob, rep = api.morph_exact(obj, target)
+    X, T = _mesh_arrays(cob)
+    assert _area(X, T) == pytest.approx(_area(Vb, Tb), rel=1e-6)
+    assert point_mesh_distance(X, Vb, Tb).max() < 1e-6
+    K, _ = _mesh_arrays(cob, "DM Morph:ball")
+    assert point_mesh_distance(K, Vi * 1.3, Ti).max() < 1e-5
+    assert rep["triangles_in_source_holes"] > 0 and rep["triangles"] == len(T)
+    # open target: the ball exactly, its key on the bowl, on the bowl's cap over its hole
+    cob, rep = api.morph_exact(target, obj)
+    X, T = _mesh_arrays(cob)
+    assert _area(X, T) == pytest.approx(_area(Vi * 1.3, Ti), rel=1e-6)
+    K, _ = _mesh_arrays(cob, "DM Morph:bowl")
+    mat_b = np.empty(len(cob.data.polygons), dtype=np.int32)
+    cob.data.attributes["dm_material_b"].data.foreach_get("value", mat_b)
+    over = mat_b == -1
+    assert over.any() and not over.all()
+    on_bowl = np.unique(T[~over])
+    assert point_mesh_distance(K[on_bowl], Vb, Tb).max() < 1e-5
 
 
 @pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
