@@ -35,8 +35,9 @@ MESHES = os.path.join(ROOT, "tests", "data", "meshes", "good")
 CREATURES = os.path.join(ROOT, "tests", "data", "creatures")
 TARGET_SECONDS = 5.0        # issue target: at most 5 s for 100k tets
 BIG = ("spot", 100_000)     # the 100k-tet row: Spot the cow
+# (quadruped_small intersects itself: TetGen and gmsh refuse it)
 HELD_OUT = [("hand", 20_000), ("fandisk", 40_000), ("oblong", 10_000), ("octopus_small", 30_000),
-            ("quadruped_small", 20_000), ("blobby_shuffled_orientation", 20_000)]
+            ("blobby_shuffled_orientation", 20_000)]
 
 
 def surface(name):
@@ -74,7 +75,9 @@ def gmsh_file(V, T, tets, path):
         loop = gmsh.model.geo.addSurfaceLoop([s for _, s in gmsh.model.getEntities(2)])
         gmsh.model.geo.addVolume([loop])
         gmsh.model.geo.synchronize()
-        h = (6 * np.sqrt(2) * abs(signed_volume(V, T)) / tets) ** (1 / 3)
+        # the edge of a regular tet of the mean volume; gmsh's tets come out about half as
+        # many as that volume gives (its sizes grade up from the boundary), hence the 2
+        h = (6 * np.sqrt(2) * abs(signed_volume(V, T)) / (2 * tets)) ** (1 / 3)
         gmsh.option.setNumber("Mesh.MeshSizeMax", h)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.model.mesh.generate(3)

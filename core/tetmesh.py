@@ -9,6 +9,7 @@ cannot be valid with a fixed boundary are split; the user's nodes keep their num
 come after them) and every tet of the result names the user's tet it lies in (its parent).
 """
 import time
+import warnings
 
 import numpy as np
 
@@ -201,10 +202,12 @@ def map_tet_mesh(nodes, tets, *, time_budget=120.0, progress=None, **surface_opt
     surface checks' message).
     """
     from .surface import map_surface
-    from .domain import DomainMap, volume_ratio_stats
+    from .domain import DomainMap
     t_start = time.perf_counter()
     deadline = None if time_budget is None else t_start + float(time_budget)
     sec = {}
+    if progress:
+        progress("checking tet mesh", 0.0)
     X, K, reoriented = check_tet_mesh(nodes, tets)
     faces = sharing_faces(K)
     sec["check"] = time.perf_counter() - t_start
@@ -221,6 +224,9 @@ def map_tet_mesh(nodes, tets, *, time_budget=120.0, progress=None, **surface_opt
     targets = surface.sphere[surface.vertex_map]
     t0 = time.perf_counter()
     V, T, Y, parent, irep = _interior(X, K, boundary, targets, progress, deadline)
+    if (parent < 0).any():
+        raise RuntimeError(f"map_tet_mesh: {int((parent < 0).sum())} tets of the interior lie in "
+                           "none of the input tets")
     order = np.argsort(parent, kind="stable")      # the user's tet order, children together
     T, parent = T[order], parent[order]
     sec["interior"] = time.perf_counter() - t0
@@ -228,14 +234,21 @@ def map_tet_mesh(nodes, tets, *, time_budget=120.0, progress=None, **surface_opt
     on_sphere[:len(X)] = boundary
     dev = np.linalg.norm(Y[bidx] - targets, axis=1).max() / surface.radius
     inverted = int((tt.signed_volumes(Y, T) <= 0).sum())
-    rmin, r5 = volume_ratio_stats(V, Y, T)
     rep = {"nodes": len(X), "tets": len(K), "boundary_faces": len(faces),
            "boundary_nodes": int(bidx.size), "reoriented_tets": int(reoriented),
            "split_tets": int((np.bincount(parent, minlength=len(K)) > 1).sum()),
            "new_nodes": int(len(V) - len(X)), "new_tets": int(len(T) - len(K)),
-           "parent": parent, "inverted_final": inverted, "min_volume_ratio": rmin,
-           "p5_volume_ratio": r5, "boundary_deviation": float(dev),
+           "parent": parent, "inverted_final": inverted,
+           "min_volume_ratio": irep["min_volume_ratio"],
+           "p5_volume_ratio": irep["p5_volume_ratio"], "boundary_deviation": float(dev),
            "valid": inverted == 0, "interior": irep, "seconds": sec}
+    if inverted:
+        msg = (f"map_tet_mesh: {inverted} of {len(T)} tets are still inverted in the ball; the "
+               "map is NOT bijective there (report['valid'] is False)")
+        rep["warnings"] = [msg]
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
     sec["total"] = time.perf_counter() - t_start
+    if progress:
+        progress("done", 1.0)
     return DomainMap(surface=surface, tet_vertices=V, tets=T, ball=Y, boundary=on_sphere,
                      boundary_faces=faces, report=rep)

@@ -187,3 +187,4 @@ def test_bad_tet_meshes_refused_with_counts(case, message):
 
 def test_exported_from_core():
     assert core.map_tet_mesh is map_tet_mesh and "map_tet_mesh" in core.__all__
+
