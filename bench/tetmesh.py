@@ -156,6 +156,7 @@ def main():
         meshers = ["tetgen"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        os.chdir(tmp)                 # TetGen leaves its files of a failed run in the cwd
         cases = [(BIG[0], "tetgen", ".msh", BIG[1])]
         if not a.quick:
             cases += [(BIG[0], m, e, BIG[1]) for m in meshers for e in (".msh", ".vtu")
