@@ -120,8 +120,23 @@ def _is_disc(T_sub):
 
 
 def cap_rings(T, dist, K, edges):
-    """Validate the cap of K layers around a pole. Returns list of ordered rings 1..K (each in the
-    cap boundary's winding) or raises DissectionError saying why."""
+    """Check the cap of K layers around a pole.
+
+    Parameters
+    ----------
+    T : (m, 3) int array
+    dist : (n,) int array
+        Hop distance from the pole (bfs_distance).
+    K : int
+        Layers.
+    edges : (e, 2) int array, optional
+        unique_edges(T), if known.
+
+    Returns
+    -------
+    list of int arrays
+        Rings 1..K, each ordered in the cap boundary's winding; DissectionError says why not.
+    """
     rings = []
     tri_d = dist[T]
     for k in range(1, K + 1):
@@ -144,7 +159,25 @@ def cap_rings(T, dist, K, edges):
 
 def band_path(A_len, T, dS, dN, KS, KN, south, north):
     """Shortest path S -> N that descends the caps ring by ring and crosses the band between the
-    outer rings without touching them elsewhere. Returns vertex indices."""
+    outer rings without touching them elsewhere.
+
+    Parameters
+    ----------
+    A_len : sparse (n, n)
+        Edge-length adjacency (adjacency).
+    T : (m, 3) int array
+    dS, dN : (n,) int arrays
+        Hop distances from the poles.
+    KS, KN : int
+        The caps' layers.
+    south, north : int
+        The poles.
+
+    Returns
+    -------
+    (p,) int array
+        The path's vertices, south to north.
+    """
     n = A_len.shape[0]
     ringS, ringN = dS == KS, dN == KN
     allowed = (dS >= KS) & (dN >= KN)
@@ -230,9 +263,24 @@ def path_sides(T, path):
 
 def make_shell_disc(T, labels, shell_label, peel_label, max_rounds=50, table=None):
     """Move shell triangles into the peel until the shell is one disc: keep the largest component
-    and release triangles at pinched (non-manifold) vertices. `table`: (edges, tri_edge,
-    edge_tris) of the whole closed mesh T (mesh.edge_triangles), if known: a round then counts the
-    shell's edges per mesh edge instead of sorting its half-edges (the same labels, faster)."""
+    and release triangles at pinched (non-manifold) vertices.
+
+    Parameters
+    ----------
+    T : (m, 3) int array
+    labels : (m,) int array
+        Part labels, changed in place and returned.
+    shell_label, peel_label : int
+    max_rounds : int
+    table : (edges, tri_edge, edge_tris), optional
+        mesh.edge_triangles of the whole closed mesh T: a round then counts the shell's edges
+        per mesh edge instead of sorting its half-edges (the same labels, faster).
+
+    Returns
+    -------
+    (m,) int array
+        The labels.
+    """
     from .mesh import edge_table, vertex_fan_count
     nv = int(T.max()) + 1 if table is not None else 0
     for _ in range(max_rounds):

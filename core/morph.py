@@ -261,7 +261,24 @@ def locate_on_sphere(directions, sphere_dirs, triangles, k=8):
     or edge hits) the one whose smallest coefficient is largest wins; exact ties go to the
     candidate met first in the (deterministic) KD order.
 
-    Returns (tri (n,), bary (n,3), stats dict).
+    Parameters
+    ----------
+    directions : (n, 3) array
+        Ray directions from the centre (normalised here).
+    sphere_dirs : (m_v, 3) array
+        Unit directions of the triangulation's vertices.
+    triangles : (m, 3) int array
+    k : int
+        Centroid neighbours tried first per ray.
+
+    Returns
+    -------
+    tri : (n,) int array
+        The triangle each ray hits.
+    bary : (n, 3) array
+        Barycentric weights of the hit point in it.
+    stats : dict
+        rounds, k_final, missed, min_coefficient.
     """
     Q = unit(np.asarray(directions, float))
     P = np.asarray(sphere_dirs, float)
@@ -378,6 +395,20 @@ def point_mesh_distance(X, V, T, k=8, chunk=200000):
     stretched triangles are huge), so triangles are bucketed by radius (powers of two) and each
     bucket is searched with its own radius; the bound d starts from the k nearest centroids and
     tightens bucket by bucket, sparse (large) buckets first.
+
+    Parameters
+    ----------
+    X : (n, 3) array
+        Points.
+    V, T : (n_v, 3) array, (m, 3) int array
+        The mesh.
+    k, chunk : int
+        Nearest centroids for the first bound; points per batch.
+
+    Returns
+    -------
+    (n,) array
+        The distances.
     """
     X = np.asarray(X, float)
     V = np.asarray(V, float)
@@ -422,8 +453,21 @@ def coverage_gap(points, source_triangles, target_vertices):
 # public API
 
 def alignment(source, target, *, align="poles", landmarks=None):
-    """The rotation R (source unit directions -> target unit directions) of ``morph``, and its
-    report entries (align, landmarks, rotation_angle_deg). Shared with ``core.overlay``."""
+    """The rotation of ``morph`` (shared with ``core.overlay``).
+
+    Parameters
+    ----------
+    source, target : SurfaceMap
+    align, landmarks
+        As ``morph``.
+
+    Returns
+    -------
+    R : (3, 3) array
+        Source unit directions -> target unit directions.
+    report : dict
+        align, landmarks (with landmarks), rotation_angle_deg.
+    """
     Us, Ut = directions(source), directions(target)
     rep = {}
     R_poles = _poles_rotation(source, target)
@@ -455,27 +499,26 @@ def to_source_frame(X, rotation, source, target):
     return np.asarray(source.center, float) + (X - np.asarray(target.center, float)) @ R
 
 def morph(source, target, *, align="poles", landmarks=None, report=True):
-    """Morph ``source`` (SurfaceMap) onto ``target`` (SurfaceMap) through the common sphere.
+    """Morph ``source`` onto ``target`` through the common sphere.
 
-    align: 'poles' (S->S, N->N, theta = 0 meridian onto theta = 0 meridian) or 'none' (sphere
-    images used as they are, only normalised).  With ``landmarks`` (a
-    list of (source vertex, target vertex) index pairs) the rotation is fitted to the pairs instead:
-    weighted Kabsch, then geodesic refinement; a single pair keeps the poles axis and spins about it.
+    Parameters
+    ----------
+    source, target : SurfaceMap
+    align : str
+        'poles' (S->S, N->N, theta = 0 meridian onto theta = 0) or 'none' (as they are).
+    landmarks : sequence of (source vertex, target vertex), optional
+        Fit the rotation to these pairs instead (weighted Kabsch, then geodesic refinement; one
+        pair keeps the poles axis and spins about it).
+    report : bool
+        Also measure how well the morph covers the target.
 
-    Report fields:
-      align                 'poles', 'none' or 'landmarks'
-      landmarks             (only with landmarks) method, pairs, and residuals 'before' (poles
-                            alignment), 'kabsch', 'after' (final): each with per-pair 'chord' (unit
-                            sphere = units of radius) and 'deg', plus rms/max;
-                            'surface_distance' = |morphed source landmark - target landmark| in the
-                            target's world space, as a fraction of its bbox diagonal
-      rotation_angle_deg    angle of the alignment rotation
-      location              ray-location stats (rounds, k_final, missed, min_coefficient, ...)
-      on_surface_max        max distance of the morphed points to their hit triangle / diagonal
-      coverage_gap_max      max distance of a target vertex to the morphed mesh / target diagonal
-      coverage_gap_mean     mean of the same
-      target_diagonal       target bbox diagonal
-      n_source, n_target
+    Returns
+    -------
+    MorphResult
+        Its report: align; landmarks (method, pairs, residuals 'before', 'kabsch', 'after' in
+        chord and degrees, surface_distance over the target's diagonal); rotation_angle_deg;
+        location (ray-location stats); on_surface_max, coverage_gap_max and _mean (over the
+        target's diagonal); target_diagonal; n_source, n_target.
     """
     Us, Ut = directions(source), directions(target)
     Vt = np.asarray(target.vertices, float)
@@ -509,5 +552,6 @@ def morph(source, target, *, align="poles", landmarks=None, report=True):
 
 
 def morph_targets(source, target, *, align="poles", landmarks=None):
-    """(n_source,3) points on the target's surface, one per source vertex (see ``morph``)."""
+    """(n_source,3) points on the target's surface, one per source vertex: ``morph``'s points
+    (the same parameters), without its report."""
     return morph(source, target, align=align, landmarks=landmarks, report=False).points

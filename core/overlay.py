@@ -459,9 +459,24 @@ def _perturbed(UA0, TA, B, R0, VA, VB, prog, budget, times):
 
 
 def carried_edges(ov, marked, side="a"):
-    """Overlay edges (e,2) that lie on marked edges of A (side='a') or B: `marked` is an (m,2)
-    array of vertex pairs of that mesh's map.  An overlay edge lies on mesh edge e when both its
-    ends do: an end vertex of e, or a crossing on e."""
+    """The overlay edges that lie on marked edges of A or B (seams, sharp edges).
+
+    An overlay edge lies on mesh edge e when both its ends do: an end vertex of e, or a crossing
+    on e.
+
+    Parameters
+    ----------
+    ov : Overlay
+    marked : (m, 2) int array
+        Vertex pairs of that mesh's map.
+    side : str
+        'a' or 'b'.
+
+    Returns
+    -------
+    (e, 2) int array
+        Overlay vertex pairs.
+    """
     col = 0 if side == "a" else 1
     kv = KIND_A if side == "a" else KIND_B
     E = ov.edges_a if side == "a" else ov.edges_b

@@ -72,7 +72,23 @@ def area_p95(P, T, rest_area):
 
 
 def sphere_quality(V, T, P, center, radius, rest=None):
-    """Report dict for the sphere image P of mesh (V, T); rest = rest_measures(V, T) if known."""
+    """How the sphere image P of the mesh (V, T) folds and distorts.
+
+    Parameters
+    ----------
+    V, T : (n, 3) array, (m, 3) int array
+        The mesh.
+    P : (n, 3) array
+        Its image on the sphere (center, radius).
+    rest : (angles, areas), optional
+        rest_measures(V, T), if known.
+
+    Returns
+    -------
+    dict
+        flipped, degenerate, coverage (summed solid angle / 4 pi), angle_distortion_mean_deg
+        and _max_deg (|delta angle|), area_distortion_mean and _p95 (|log area ratio|).
+    """
     # a chord plane through the centre (det ~ 0) is as bad as a flip: its solid angle is undefined
     o = chord_orientation(P, T, center) / radius ** 3
     area = triangle_areas(P, T)
