@@ -70,15 +70,19 @@ class MeshArrays:
 
 def mesh_fingerprint(me):
     """A digest of the mesh's geometry and connectivity: vertex positions, the vertex of every
-    loop and the size of every polygon (not its name, layers or selection)."""
-    h = hashlib.sha1()
+    loop and the counts (not its name, layers or selection). The panel draws it on every redraw:
+    read through the attribute API, which is much faster than the per-element collections."""
+    h = hashlib.sha1(f"{len(me.vertices)} {len(me.loops)} {len(me.polygons)}".encode())
     co = np.empty(3 * len(me.vertices), dtype=np.float32)
-    me.vertices.foreach_get("co", co)
     lv = np.empty(len(me.loops), dtype=np.int32)
-    me.loops.foreach_get("vertex_index", lv)
-    pt = np.empty(len(me.polygons), dtype=np.int32)
-    me.polygons.foreach_get("loop_total", pt)
-    for a in (co, lv, pt):
+    pos, cv = me.attributes.get("position"), me.attributes.get(".corner_vert")
+    if pos is not None and cv is not None:
+        pos.data.foreach_get("vector", co)
+        cv.data.foreach_get("value", lv)
+    else:
+        me.vertices.foreach_get("co", co)
+        me.loops.foreach_get("vertex_index", lv)
+    for a in (co, lv):
         h.update(a.tobytes())
     return h.hexdigest()[:20]
 

@@ -247,6 +247,12 @@ def test_a_mesh_changed_since_map_is_refused_by_every_operator(tmp_path):
     assert bpy.ops.dmap.map_domain() == {'FINISHED'}
     assert not any("changed" in t for t in draw_panel().labels)
     assert bpy.ops.dmap.animate_morph() == {'FINISHED'}
+    # moving one vertex is a change too; renaming the object or the mesh is not
+    obj.name, obj.data.name = "Renamed", "Renamed mesh"
+    assert not any("changed" in t for t in draw_panel().labels)
+    obj.data.vertices[5].co.z += 1e-3
+    with pytest.raises(RuntimeError, match=r"changed since Map \(162 -> 162 vertices\)"):
+        bpy.ops.dmap.animate_morph()
 
 
 # 8 -------------------------------------------------------------------------------------------
