@@ -47,7 +47,7 @@ def _one(root, label):
             finally:
                 cpu_in[name] = cpu_in.get(name, 0.0) + time.process_time() - c
         return g
-    surface._paper_chart = clocked("shell", surface._paper_chart)
+    surface._find_chart = clocked("shell", surface._find_chart)
     membrane.newton_sphere = clocked("relax", membrane.newton_sphere)
     membrane.solve_plane = clocked("plane", membrane.solve_plane)
     c0, w0 = time.process_time(), time.perf_counter()

@@ -136,6 +136,11 @@ _EP = np.array([[1, 0, 0, 1], [0, 1, -1, 0]]) * _S2   # conformal directions: H_
 _EM = np.array([[1, 0, 0, -1], [0, 1, 1, 0]]) * _S2   # anti-conformal: H_J = -1
 
 
+def plane_energy(X, T, B, A, material):
+    """The membrane energy of the plane map X (inf if a triangle is folded or flat)."""
+    return _plane_terms(X, T, B, A, *material, False)[0]
+
+
 def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
     """Eigen-vectors and PSD-clamped eigen-values of d2W/dF2, in closed form (cf. Smith et al.
     2019): H = 2 Ws I + 2 WsJ (f g' + g f') + WJJ g g' + WJ H_J with g = cof F = f+ - f-, so it acts
@@ -275,7 +280,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
 EDGE_FLOOR = 1e-6   # Tutte weights: edge lengths below this share of the median count as this
 
 
-def _edge_weights(T, X3):
+def edge_weights(T, X3):
     """(unique edges of T, their Tutte weights: 1/length in X3, mean 1; all 1 without X3)."""
     e = unique_edges(T)
     if X3 is None:
@@ -322,8 +327,8 @@ def tutte(k, T, fixed, fixed_pos, X3=None, weights=None):
     (weights 1/edge length in the rest mesh), boundary prescribed. Bijective for a convex boundary
     (Floater 2003), for any positive weights. Returns (X, solve) where solve applies the
     factorised free-vertex Laplacian inverse (reused as the Newton preconditioner). `weights`:
-    _edge_weights(T, X3), if known (map_surface's chart computes them once for both Tutte maps)."""
-    e, w = _edge_weights(T, X3) if weights is None else weights
+    edge_weights(T, X3), if known (map_surface's chart computes them once for both Tutte maps)."""
+    e, w = edge_weights(T, X3) if weights is None else weights
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
     return X, _embed(k, e, w, fixed, X)
 
@@ -350,7 +355,7 @@ def tutte_reweighted(X, T, fixed, X3, rounds=None, weights=None):
     equal to 0.01). A third round (bunny: sigma 5.8) gained less than its factorisation.
     `weights`: as in `tutte`."""
     k = X.shape[0]
-    e, w = _edge_weights(T, X3) if weights is None else weights
+    e, w = edge_weights(T, X3) if weights is None else weights
     for _ in range(REWEIGHT_ROUNDS if rounds is None else rounds):
         sig = _area_stretch(X, T, X3, k)
         if sig.max() <= REWEIGHT_ABOVE:
@@ -445,6 +450,13 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     if scatter is None:
         scatter = _scatter(n, T)
     return energy, scatter @ np.concatenate([g0, g1, g2]), J
+
+
+def sphere_stretch(P, T, B, A, material):
+    """(m,) s = |F|^2 of every triangle of the fold-free sphere map P against its rest shape."""
+    keep = {}
+    _sphere_terms(P, T, B, A, material[0], material[1], keep=keep)
+    return keep["s"]
 
 
 def _scatter(n, T):

@@ -8,7 +8,7 @@ construction (core.embedding) -> optional flip-free relaxation on the sphere -> 
 """
 import operator
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
@@ -26,28 +26,19 @@ PART_NAMES = ("south cap", "north cap", "path peel", "shell")
 
 CRUSHED = 1e-8    # Tutte-start area share / rest area share below this counts as crushed
 # mean membrane energy density (on the sphere's metric) at which the chart stops: strain of a few
-# percent, which the relaxation removes in a few steps (ico-sphere 10k: the chart took 11 steps
-# down to 0.0033 and the relaxation 6 more; stopped at 0.006 after 5 steps, it leaves the same 6)
+# percent, which the relaxation removes in a few steps
 NEAR_ISOMETRIC = 1e-2
-# A chart crushing fewer than this share of the triangles has a pole pair off the shape's ends,
-# not protrusions off its band: the coils' first pairs (mid-tube) crush 0.5% and 2.9%, and at the
-# ends of a graph diameter they do not crush (coil: chart area p95 1.08, 0.15 s; relaxed with the
-# area term in 3 steps, 2.7 -> 0.4 s). Every creature's first crushed pair crushes 7-40%, and its
-# diameter pair as many (a retry would cost octopus_fine 0.48 s for nothing). A tube is retried
-# whatever its first chart crushes: a flat spiral's principal-axis extremes crush 43%, and at its
-# diameter's ends the chart maps it in 0.7 s instead of 6.3 s (helper "probe")
+# a chart crushing fewer than this share of the triangles has its poles off the shape's ends,
+# not protrusions off its band: it is retried at a graph diameter's ends (a tube always is)
 CRUSH_RETRY = 0.05
-# an elongated tube's paper chart is relaxed with the area term from the first step, as the crush
-# retry's is (_elongated_tube): the membrane alone trades a long tube's area for angle (100:1
-# cigar, 10k triangles: 11 steps, 0.63 s, area p95 1.18; with the term 4 steps, 0.26 s, p95 0.46,
-# mean angle 46.4 -> 46.7 deg); on a round shape the term costs angle (noisy sphere 25.3 -> 30.5)
+# D^2 / area above which a tube is elongated: its chart is relaxed with the area term from the
+# first step, as the membrane alone trades a long tube's area for angle
 ELONGATED = 4.0
 
 
 class ChartCrushed(DissectionError):
-    """The chart is crushed: the Tutte start shrinks a protrusion exponentially (area shares of
-    1e-10..1e-26 measured on creatures and a coil, >= 1.5e-4 on every mesh whose chart works), and
-    the membrane's few flip-free steps cannot decompress it. Another pole pair crushes the same
+    """The chart is crushed: the Tutte start shrinks a protrusion exponentially, and the
+    membrane's few flip-free steps cannot decompress it. Another pole pair crushes the same
     limbs, so this goes straight to the fold-free start (but see CRUSH_RETRY). `count` = crushed
     triangles."""
 
@@ -95,18 +86,64 @@ def _frame(V, south, north, path):
     return np.stack([x, np.cross(z, x), z])
 
 
+@dataclass(frozen=True)
+class MeshGraph:
+    """The mesh's edge structure, built once per map and shared by every pole pair."""
+    adjacency: object         # (n, n) sparse edge-length adjacency
+    edges: np.ndarray         # (e, 2) sorted unique edges
+    table: tuple              # mesh.edge_triangles: (edges, tri_edge, edge_tris)
+    areas: np.ndarray         # (m,) triangle areas
+
+
+@dataclass(frozen=True)
+class Chart:
+    """The paper's chart for one pole pair: the dissection and the atlas values."""
+    path: np.ndarray          # vertex indices S..N (the meridian theta = 0)
+    phi: np.ndarray           # (n,) latitudes
+    theta: np.ndarray         # (n,) longitudes
+    side: np.ndarray          # (m,) dissection.path_sides: +1 left of the path, -1 right, 0 off it
+    labels: np.ndarray        # (m,) SOUTH_CAP / NORTH_CAP / PEEL / SHELL
+    frame: np.ndarray         # (3, 3) pole frame
+    layers: tuple             # (KS, KN) rings per cap
+    newton_iterations: int    # membrane steps in the plane
+    rest_degenerate: int      # shell triangles given an equilateral rest shape
+    caps: tuple               # ((n,) bool, (n,) bool) vertices within each cap
+
+
+@dataclass(frozen=True)
+class _Caps:
+    """The caps and path of one pole pair, laid out on the sphere without folding."""
+    dS: np.ndarray            # hop distance from the south pole
+    dN: np.ndarray
+    KS: int
+    KN: int
+    path: np.ndarray
+    phi: np.ndarray
+    theta: np.ndarray
+    frame: np.ndarray
+    capS: np.ndarray          # (m,) triangles of the south cap
+    capN: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Band:
+    """The band between the caps, cut open along the path: the shell's plane problem."""
+    Tl: np.ndarray            # (k, 3) band triangles on the band's own vertices
+    orig: np.ndarray          # (nb,) mesh vertex of each band vertex (path vertices twice)
+    fixed: np.ndarray         # (nb,) on the rectangle's sides
+    Xfix: np.ndarray          # (nb, 2) the rectangle's boundary values
+    W: float                  # rectangle width (band area / height)
+    H: float                  # rectangle height (path length between the caps)
+    phS: float                # latitudes of the rectangle's bottom and top
+    phN: float
+
+
 def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
-    """Latitudes of the path vertices (DESIGN step 7): ring k of a cap at the latitude whose
-    spherical cap has the surface's area share of the cap's first k layers (equal-area rings, the
-    paper's "phi = k Delta" with Delta chosen per ring); the band's path vertices by arc length
-    between the two outer rings, as in the paper. By arc length along the whole path (as before)
-    a pole whose star has one short edge and long ones got its ring at a tiny latitude: the
-    oblong's one-layer cap (edges 4 to 54 long, the band 78) sat at phi 0.099 and its triangles'
-    chord area ratios at 5e-3..2e-2, 30800 of the relaxation's start energy 31000; equal-area:
-    phi 0.58, start energy 145, relaxation 23 -> 15 steps. Fandisk's chart then no longer folds
-    (relaxation 8 -> 6 steps); measured (loaded machine, CPU): oblong -13%, fandisk -6%, star,
-    revolution, maze -5..-15%, hand, blobby, ico-spheres within noise, spot +10% (7 -> 8 steps);
-    relaxed area p95 and mean angle equal to 0.01 (oblong 1.075 -> 1.063, 11.60 -> 11.51 deg)."""
+    """Latitudes of the path vertices: ring k of a cap at the latitude whose spherical cap has
+    the surface's area share of the cap's first k layers (equal-area rings, the paper's
+    "phi = k Delta" with Delta chosen per ring); the band's path vertices by arc length between
+    the two outer rings, as in the paper. By arc length along the whole path, a pole with one
+    short edge among long ones put its ring at a tiny latitude (docs/tuning.md)."""
     total = tri_area.sum()
     phi = np.zeros(len(path))
     for k in range(1, KS + 1):
@@ -122,13 +159,9 @@ def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
     return phi
 
 
-def _chart(V, T, south, north, cap_layers, material, prog, graph):
-    """Dissect and lay out the chart for one pole pair. Returns a dict or raises DissectionError.
-    graph = (edge-length adjacency, edges, edge_triangles table, triangle areas) of the mesh,
-    shared by every pole pair."""
-    n = V.shape[0]
-    A_len, edges, table, tri_area = graph
-    dS, dN = dis.bfs_distance(A_len, south), dis.bfs_distance(A_len, north)   # hops: unweighted BFS
+def _cap_rings(T, graph, dS, dN, north, south, cap_layers):
+    """(K, rings): the most layers (up to cap_layers) per cap whose rings are simple cycles and
+    whose caps do not touch."""
     K = {"S": min(cap_layers, int(dS[north]) - 1), "N": min(cap_layers, int(dN[south]) - 1)}
     rings = {}
     for side, d in (("S", dS), ("N", dN)):
@@ -136,7 +169,7 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
             if K[side] < 1:
                 raise DissectionError("poles are too close for caps")
             try:
-                rings[side] = dis.cap_rings(T, d, K[side], edges)
+                rings[side] = dis.cap_rings(T, d, K[side], graph.edges)
                 break
             except DissectionError:
                 K[side] -= 1
@@ -145,15 +178,24 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
         if K[big] == 1:
             raise DissectionError("the caps touch even with one layer each")
         K[big] -= 1
+    return K, rings
+
+
+def _lay_out_caps(V, T, graph, south, north, cap_layers):
+    """The caps, the path and their atlas values; a cap whose rings fold on the sphere loses
+    its outer ring until none folds. Returns _Caps or raises DissectionError."""
+    n = V.shape[0]
+    dS, dN = dis.bfs_distance(graph.adjacency, south), dis.bfs_distance(graph.adjacency, north)
+    K, rings = _cap_rings(T, graph, dS, dN, north, south, cap_layers)
     for _ in range(2 * cap_layers + 2):
         KS, KN = K["S"], K["N"]
-        path = dis.band_path(A_len, T, dS, dN, KS, KN, south, north)
-        phi_path = _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area)
+        path = dis.band_path(graph.adjacency, T, dS, dN, KS, KN, south, north)
+        phi_path = _cap_latitudes(V, T, path, dS, dN, KS, KN, graph.areas)
         frame = _frame(V, south, north, path)
         phi = np.zeros(n); theta = np.zeros(n)
         phi[path] = phi_path
         # caps: ring k at the latitude of its path vertex, theta by arc length from it
-        for side, d, kk in (("S", dS, KS), ("N", dN, KN)):
+        for side, kk in (("S", KS), ("N", KN)):
             for k in range(1, kk + 1):
                 start = path[k] if side == "S" else path[-1 - k]
                 loop, th = atlas.ring_theta(V, rings[side][k - 1], start, reverse=(side == "S"))
@@ -172,16 +214,25 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
             K["S"] -= 1; rings["S"] = rings["S"][:-1]
         if badN:
             K["N"] -= 1; rings["N"] = rings["N"][:-1]
-    prog("dissection", 1.0)
-    side = dis.path_sides(T, path)
-    band = ~(capS | capN)
-    labels = np.where(capS, SOUTH_CAP, np.where(capN, NORTH_CAP, SHELL))
-    on_path = np.zeros(n, dtype=bool); on_path[path] = True
-    labels[band & on_path[T].any(axis=1)] = PEEL
-    labels = dis.make_shell_disc(T, labels, SHELL, PEEL, table=table)
+    return _Caps(dS, dN, KS, KN, path, phi, theta, frame, capS, capN)
 
-    # ---- the band, cut open along the path, on the plane of stretch (the paper's rectangle)
-    pm = path[KS:len(path) - KN]
+
+def _parts(T, caps, table):
+    """(m,) labels: the caps, the path peel (band triangles at a path vertex) and the shell,
+    made a topological disc."""
+    band = ~(caps.capS | caps.capN)
+    labels = np.where(caps.capS, SOUTH_CAP, np.where(caps.capN, NORTH_CAP, SHELL))
+    on_path = np.zeros(len(caps.phi), dtype=bool); on_path[caps.path] = True
+    labels[band & on_path[T].any(axis=1)] = PEEL
+    return dis.make_shell_disc(T, labels, SHELL, PEEL, table=table)
+
+
+def _cut_band(V, T, caps, side, tri_area):
+    """The band between the caps cut open along the path (the path's band vertices get a copy
+    on its left side) with the paper's rectangle as its boundary values."""
+    n = V.shape[0]
+    band = ~(caps.capS | caps.capN)
+    pm = caps.path[caps.KS:len(caps.path) - caps.KN]
     Tb = T[band].copy()
     copy_of = np.full(n, -1); copy_of[pm] = n + np.arange(pm.size)
     left = side[band] > 0
@@ -189,61 +240,79 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     used, Tl = np.unique(Tb, return_inverse=True)
     Tl = Tl.reshape(-1, 3)
     orig = np.where(used < n, used, pm[np.clip(used - n, 0, pm.size - 1)])
-    th_b = np.where(used >= n, 2 * np.pi, theta[orig])
-    ph_b = phi[orig]
-    ringKS = dS[orig] == KS
-    ringKN = dN[orig] == KN
+    th_b = np.where(used >= n, 2 * np.pi, caps.theta[orig])
+    ph_b = caps.phi[orig]
+    on_path = np.zeros(n, dtype=bool); on_path[caps.path] = True
     pathv = on_path[orig]
-    fixed = ringKS | ringKN | pathv
+    fixed = (caps.dS[orig] == caps.KS) | (caps.dN[orig] == caps.KN) | pathv
     th_b[pathv & (used < n)] = 0.0
-    phS, phN = phi[pm[0]], phi[pm[-1]]
-    seg = np.linalg.norm(np.diff(V[pm], axis=0), axis=1)
-    H = float(seg.sum())
-    Ab = float(tri_area[band].sum())
-    W = Ab / H
+    phS, phN = caps.phi[pm[0]], caps.phi[pm[-1]]
+    H = float(np.linalg.norm(np.diff(V[pm], axis=0), axis=1).sum())
+    W = float(tri_area[band].sum()) / H
     Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
-    prog("shell: Tutte start", 0.0)
-    ew = membrane._edge_weights(Tl, V[orig])      # for both Tutte maps
-    X, lap_solve = membrane.tutte(used.size, Tl, np.flatnonzero(fixed), Xfix[fixed], V[orig], ew)
+    return _Band(Tl, orig, fixed, Xfix, W, H, phS, phN)
+
+
+def _tutte_start(V, band, material):
+    """The band's Tutte start, checked for crushed triangles, then reweighted: (X, its
+    factorised Laplacian, rest shapes B, rest areas, degenerate rest shapes)."""
+    Tl, orig, fixed = band.Tl, band.orig, band.fixed
+    ew = membrane.edge_weights(Tl, V[orig])      # for both Tutte maps
+    X, lap_solve = membrane.tutte(orig.size, Tl, np.flatnonzero(fixed), band.Xfix[fixed], V[orig], ew)
     B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
-    J0 = membrane._plane_terms(X, Tl, B, Ar, *material, False)[0]
-    if not np.isfinite(J0):
-        e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
+    e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
+    if not np.isfinite(membrane.plane_energy(X, Tl, B, Ar, material)):
         flat = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0
         if fixed[Tl[flat]].all(axis=1).any():   # a chord on the rectangle's side: other poles may do
             raise DissectionError("the Tutte start has a degenerate triangle (a chord on the rectangle's side)")
         raise ChartCrushed(f"the Tutte start crushes {int(flat.sum())} triangles to zero area",
                            int(flat.sum()))
-    e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
-    share = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) / (W * H)
+    share = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) / (band.W * band.H)
     crushed = int((share < CRUSHED * Ar / Ar.sum()).sum())
     if crushed:
         raise ChartCrushed(f"the Tutte start crushes {crushed} triangles below {CRUSHED:g} of their "
                            "area share", crushed)
     X = membrane.tutte_reweighted(X, Tl, np.flatnonzero(fixed), V[orig], weights=ew)
-    prog("shell: membrane", 0.0)
-    # The membrane measures strain as it will be on the sphere: eq. (1) takes plane (x, y) to
-    # theta = 2 pi x / W, phi = phS + (phN - phS) y / H, so the sphere (radius R, 4 pi R^2 = the
-    # surface's area) has the metric diag(a, b), a = 2 pi R sin(phi) / W, b = R (phN - phS) / H,
-    # in plane coordinates, taken at each triangle's mean latitude. In the plane's own metric the
-    # membrane's minimum is not the sphere's (the band keeps its width W up to the caps, where the
-    # sphere's circles shrink), and the relaxation then had to undo it (maze fine: its first steps
-    # from 250 down to 11; with the sphere's metric it starts at 7.4, paper area p95 0.87 -> 0.44).
-    R = np.sqrt(float(tri_area.sum()) / (4 * np.pi))
+    return X, lap_solve, B, Ar, n_deg
+
+
+def _sphere_metric(band, R):
+    """metric(X) for solve_plane: eq. (1) takes the plane (x, y) to theta = 2 pi x / W,
+    phi = phS + (phN - phS) y / H, so the sphere of radius R has the metric diag(a, b),
+    a = 2 pi R sin(phi) / W, b = R (phN - phS) / H, per triangle at its mean latitude. In the
+    plane's own metric the membrane's minimum is not the sphere's (the band keeps its width up
+    to the caps, where the sphere's circles shrink)."""
+    W, H, phS, phN = band.W, band.H, band.phS, band.phN
     b_y = R * (phN - phS) / H
 
-    def sphere_metric(X):
-        a = (2 * np.pi * R / W) * np.sin(phS + X[:, 1].take(Tl).mean(axis=1) * ((phN - phS) / H))
+    def metric(X):
+        a = (2 * np.pi * R / W) * np.sin(phS + X[:, 1].take(band.Tl).mean(axis=1) * ((phN - phS) / H))
         return np.stack([a, a, np.full_like(a, b_y), np.full_like(a, b_y)], axis=1)
-    X, iters, _ = membrane.solve_plane(X, Tl, ~fixed, B, Ar, material, precond=lap_solve,
+    return metric
+
+
+def _chart(V, T, south, north, cap_layers, material, prog, graph):
+    """The paper's chart for one pole pair (Chart), or DissectionError / ChartCrushed."""
+    caps = _lay_out_caps(V, T, graph, south, north, cap_layers)
+    prog("dissection", 1.0)
+    side = dis.path_sides(T, caps.path)
+    labels = _parts(T, caps, graph.table)
+    band = _cut_band(V, T, caps, side, graph.areas)
+    prog("shell: Tutte start", 0.0)
+    X, lap_solve, B, Ar, n_deg = _tutte_start(V, band, material)
+    prog("shell: membrane", 0.0)
+    # the membrane measures strain as it will be on the sphere (4 pi R^2 = the surface's area)
+    metric = _sphere_metric(band, np.sqrt(float(graph.areas.sum()) / (4 * np.pi)))
+    free = ~band.fixed
+    X, iters, _ = membrane.solve_plane(X, band.Tl, free, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f),
-                                       metric=sphere_metric, done=NEAR_ISOMETRIC * float(Ar.sum()))
-    free = ~fixed
-    theta[orig[free]] = 2 * np.pi * X[free, 0] / W
-    phi[orig[free]] = phS + X[free, 1] / H * (phN - phS)
-    return dict(path=path, phi=phi, theta=theta, side=side, labels=labels, frame=frame,
-                layers=(KS, KN), newton_iterations=iters, rest_degenerate=n_deg,
-                caps=(dS <= KS, dN <= KN))
+                                       metric=metric, done=NEAR_ISOMETRIC * float(Ar.sum()))
+    phi, theta = caps.phi.copy(), caps.theta.copy()
+    theta[band.orig[free]] = 2 * np.pi * X[free, 0] / band.W
+    phi[band.orig[free]] = band.phS + X[free, 1] / band.H * (band.phN - band.phS)
+    return Chart(path=caps.path, phi=phi, theta=theta, side=side, labels=labels, frame=caps.frame,
+                 layers=(caps.KS, caps.KN), newton_iterations=iters, rest_degenerate=n_deg,
+                 caps=(caps.dS <= caps.KS, caps.dN <= caps.KN))
 
 
 def _pole_pairs(V, T, axis, poles, A, vertex_map=None):
@@ -291,46 +360,58 @@ def _diameter(A, start):
 
 def _elongated_tube(A, pair, area, tips=None):
     """A tube (one branch tip seen from the diameter's end pair[1]: dissection.branch_tips, or
-    `tips` if already counted) whose
-    geodesic length D between the diameter's ends is long for its area, D^2 / area > ELONGATED:
-    cigars and coils 6-65, round shapes (ico-spheres, the paper domains, a noisy sphere) 0.5-1.0.
-    The diameter is one of hops, which follows the geometry on an evenly sampled mesh (not on a
-    stretched ico-sphere: such a mesh keeps the membrane alone, and the hand-back of _relax)."""
+    `tips` if already counted) whose geodesic length D between the diameter's ends is long for
+    its area, D^2 / area > ELONGATED (cigars and coils, not round shapes). The diameter is one of
+    hops, which follows the geometry on an evenly sampled mesh."""
     if (dis.branch_tips(A, pair[1]) if tips is None else tips) != 1:
         return False
     D = float(dijkstra(A, indices=pair[1])[pair[0]])
     return D * D > ELONGATED * area
 
 
-def _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph, retry=None, tube=False):
+@dataclass(frozen=True)
+class _ChartSearch:
+    """What the search for the paper's chart found."""
+    chart: Chart = None       # None: no pole pair dissected, or the chart crushed
+    pairs: list = None        # the pole pairs, in the order tried
+    why: list = None          # why the pairs before failed
+    crushed: int = 0          # triangles the crushed chart crushed
+    retried: bool = False     # the chart is the crush retry's, at a graph diameter's ends
+    elongated: bool = False   # an elongated tube (_elongated_tube)
+
+
+def _find_chart(V, T, pairs, graph, cap_layers, material, prog, auto):
     """The paper's chart for the first pole pair that dissects. A failed dissection costs
     milliseconds and moves on to the next pair. A crushed chart stops: another pair crushes the
-    same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles, or one of
-    a tube (`tube`: a single branch tip seen from the diameter's end, dissection.branch_tips),
-    gets one more try, at `retry` (the ends of a graph diameter). Returns (chart or None, reasons, crushed
-    triangle count, whether the chart is the retry's)."""
-    why = []
-    tic = time.perf_counter()
-    chart, crushed, retried = None, 0, False
+    same protrusions. Only a chart that crushes fewer than CRUSH_RETRY of the triangles, or one
+    of a tube (a single branch tip seen from the diameter's end), gets one more try at the ends
+    of a graph diameter. `auto`: the poles are the map's choice (the last pair is the
+    diameter's), and an elongated tube is charted at its diameter's ends first."""
+    retry = pairs[-1] if auto else None
+    diam = retry or _diameter(graph.adjacency, pairs[0][0])
+    tips = dis.branch_tips(graph.adjacency, diam[1])      # 1: a tube, seen from the diameter's end
+    elongated = _elongated_tube(graph.adjacency, diam, float(graph.areas.sum()), tips)
+    if elongated and retry is not None:
+        # the principal axis's extremes sit on a coil's end rings, off its tips: its chart folds more
+        pairs = [retry] + [p for p in pairs if set(p) != set(retry)]
+    why, crushed = [], 0
     for s, nn in pairs:
         try:
-            chart = _chart(V, T, s, nn, cap_layers, material, prog, graph)
-            break
+            return _ChartSearch(_chart(V, T, s, nn, cap_layers, material, prog, graph), pairs, why,
+                                elongated=elongated)
         except ChartCrushed as e:
             why.append(str(e))
             crushed = e.count
-            if retry is not None and {s, nn} != set(retry) and (
-                    e.count < CRUSH_RETRY * len(T) or tube):
+            if retry is not None and {s, nn} != set(retry) and (e.count < CRUSH_RETRY * len(T) or tips == 1):
                 try:
                     chart = _chart(V, T, *retry, cap_layers, material, prog, graph)
-                    retried = True
+                    return _ChartSearch(chart, pairs, why, crushed, True, elongated)
                 except DissectionError as e2:
                     why.append(str(e2))
             break
         except DissectionError as e:
             why.append(str(e))
-    secs["dissection+shell"] = time.perf_counter() - tic
-    return chart, why, crushed, retried
+    return _ChartSearch(None, pairs, why, crushed, False, elongated)
 
 
 def _face_like_object(P, V):
@@ -363,9 +444,7 @@ def _seam_labels(T, south, north, path, A, cap_layers, table=None):
     """Parts of a map the paper's chart did not make, named as the paper's dissection names them:
     the caps are the triangles within min(cap_layers, a little under half the pole distance) rings
     of S and N, the path peel the other triangles at an inner vertex of the atlas seam, the shell
-    the rest, made a disc (the poles' stars alone, the old parts, left an annulus that was not a
-    disc: every triangle but one became peel). A = the mesh's edge adjacency, table = its
-    mesh.edge_triangles."""
+    the rest, made a disc. A = the mesh's edge adjacency, table = its mesh.edge_triangles."""
     dS, dN = dis.bfs_distance(A, south), dis.bfs_distance(A, north)
     k = max(1, min(cap_layers, (int(dS[north]) - 1) // 2))
     cap_s = (dS[T] <= k).all(axis=1)
@@ -383,26 +462,12 @@ def _seam_labels(T, south, north, path, A, cap_layers, table=None):
 
 
 # weight kappa / C10 of the relaxation's area term kappa (log chord area ratio)^2 on the
-# hierarchical route (membrane._area_dW; past the paper). Measured (area p95 / mean angle, loaded
-# machine): spider 2.03 / 54.3 deg at 0, 1.53 / 54.4 at 32, 1.28 / 54.9 at 64, 1.07 / 55.8 at 128;
-# quadruped 1.23 -> 0.37, octopus 1.43 -> 0.52 at 64 (angle +2.5 / +3.3 deg); relaxation time
-# 1.0x-1.75x. Off on the paper route: its rows already have p95 <= 0.72, and the term raised
-# their mean angle by 2-4 deg (kappa 32: maze 11.9 -> 14.9, fandisk 12.8 -> 15.1, past 15).
-# The same term is in the start's whole-level steps (embedding.embed's kappa): the coarse levels
-# decide how area is shared between the parts. Measured (loaded machine, relaxation unchanged):
-# start energy / start area p95 / final area p95, without -> with: spider_fine 1092 / 2.06 / 1.64
-# -> 957 / 1.66 / 1.29 (22 steps each), octopus 717 / 1.80 / 0.58 -> 562 / 1.39 / 0.53 (both to the
-# time budget), quadruped 277 / 1.54 / 0.37 -> 227 / 1.11 / 0.38, hand creature 437 / 1.38 / 0.22
-# -> 358 / 1.14 / 0.21, coil 5425 / 4.35 / 3.28 -> 5423 / 4.08 / 3.23; start time within noise
+# hierarchical route and in its start's whole-level steps (past the paper): the membrane alone
+# shrinks long limbs; off on the paper route, where it costs angle
 RELAX_AREA = 64.0
 RELAX_REWEIGHT = 10     # newton_sphere's preconditioner refresh period
-# steps over which the hierarchical route's stop averages the decrease. spider_fine's old stop
-# ('converged' at 22 steps, area p95 1.64) was a stale preconditioner's plateau: steps 19-22 fell
-# by ~1e-3 each, the refresh at 23-24 by 1e-2 and 2e-2. A window of one refresh period (10) runs
-# past it, but costs +6 steps on the quadruped and the hand creature and runs the coil to its
-# budget, for area p95 0.37 -> 0.36, 0.22 -> 0.21, 3.28 -> 3.10 (loaded machine). With the area
-# term in the start's levels spider_fine keeps falling by 0.4-1% a step (p95 1.31 at 20 steps,
-# 1.18 at 40) and stops on its time budget, not on the window: so the window stays 3
+# steps over which the hierarchical route's stop averages the decrease: from the crushed start a
+# single small step is often a stall
 HIER_WINDOW = 3
 # The default relaxation budget: the time rule (RULE_FLOORS floors + 1 s per map) counted in
 # relaxation steps of the whole mesh, the map's unit of work, never timed (docs/tuning.md).
@@ -421,38 +486,43 @@ FAIR_AREA_P95 = 1.5
 FIRST_STEPS, FIRST_STEPS_PAPER = 4.0, 2.0
 # a tube chart's relaxation area weight per unit of its start's median stretch (_tube_area_weight)
 TUBE_AREA_PER_STRETCH = 0.5
-# atlas.untwist_theta's modes, in the order tried (columns=False, then True). The harmonic one
-# follows the tube's own geometry (the probe's coils, swept with parallel-transport frames: 0
-# folds on 9 of 13 where the chart folded 86-2157); the columns one follows the mesh's columns,
-# which is what a coil swept with Frenet frames needs (a Screw-modifier-like helix, 8 around,
-# 300 rings: chart 56 folds, harmonic 20, columns 10, repaired locally), while on the probe's
-# coils it leaves 8-10 folds where the harmonic one leaves 0-2
+# atlas.untwist_theta's modes, in the order tried: the harmonic one follows the tube's own
+# geometry, the columns one the mesh's columns (a coil swept with Frenet frames)
 UNTWIST_MODES = (False, True)
 
 
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
                 material=(1.0, 0.1), relax=True, relax_time=None, relax_area=None, progress=None):
-    """Map a closed genus-0 triangle mesh onto a sphere without folds.
+    """Map a closed genus-0 triangle mesh onto a sphere without folds (paper Sec. 2).
 
-    axis, poles: the pole pair (DESIGN Stage 1 step 2); with neither, the principal axis's
-    extremes, except on an elongated tube (_elongated_tube), whose poles are its graph diameter's
-    ends, the extremes along its own axis.
-    material = (C10, C01), Mooney-Rivlin constants. Only their ratio matters (no forces act, only
-    prescribed boundary displacements); the default C01/C10 = 0.1 is a typical rubber ratio and
-    keeps the energy dominated by the neo-Hookean term, whose J^-2 barrier prevents collapse.
-    relax_time: a wall-clock cap in seconds on the relaxation on the sphere, which then runs to
-    convergence (energy plateau with area p95 at most FAIR_AREA_P95) or to the cap; a map cut by
-    it has report['time_limited'] True. None (the default): no clock; the budget is counted in
-    relaxation steps of the whole mesh (relax_budget: the time rule of RULE_FLOORS floors plus a
-    slack, counted in work), past which the relaxation stops at the first step within
-    FAIR_AREA_P95, so the same input gives the same map on any machine.
-    report['relax'] says why it stopped.
-    relax_area: weight (per C10) of an area term kappa (log chord area ratio)^2 added to the
-    relaxation's energy, past the paper (membrane.newton_sphere). None: RELAX_AREA on the
-    hierarchical route (long thin shapes: spider area p95 2.03 -> 1.28), on a tube's chart from
-    the first step and at least TUBE_AREA_PER_STRETCH times its median stretch
-    (_tube_area_weight), on the paper route 0 up to the budget, then RELAX_AREA for a map still
-    worse than FAIR_AREA_P95 (_relax); 0 turns it off.
+    Parameters
+    ----------
+    vertices : (n, 3) float array; triangles : (m, 3) int array (a closed, oriented or not,
+        2-manifold genus-0 surface; coincident boundary vertices are welded).
+    axis : None, 'x', 'y', 'z' or a 3-vector. The poles are the extremes along it; None: the
+        principal axis (z for a round or cubic mesh), or a graph diameter's ends on an elongated
+        tube (_elongated_tube).
+    poles : (south, north) input vertex indices, instead of axis.
+    cap_layers : rings per pole cap (the paper's K = 3), fewer where a cap cannot have them.
+    area_ratio : lambda in 4 pi r^2 = lambda A, the sphere's area against the surface's.
+    material : (C10, C01), Mooney-Rivlin constants; only their ratio matters (no forces act).
+    relax : run the flip-free relaxation on the sphere after the paper's chart.
+    relax_time : None, or a wall-clock cap in seconds on the relaxation, which then runs to
+        convergence (an energy plateau with area p95 at most FAIR_AREA_P95) or to the cap;
+        report['time_limited'] says whether the cap cut it. None: no clock at all; the budget is
+        counted in steps from the mesh (relax_budget), so the same input gives the same map on
+        any machine.
+    relax_area : weight (per C10) of an area term kappa (log chord area ratio)^2 in the
+        relaxation. None: RELAX_AREA on the hierarchical route, on a tube's chart at least
+        TUBE_AREA_PER_STRETCH times its median stretch, on the paper route only for a map still
+        past FAIR_AREA_P95 at its budget; 0 turns it off.
+    progress : callable(stage, fraction) or None.
+
+    Returns
+    -------
+    SurfaceMap, whose report gives the repairs made to the mesh, the quality of the map and of
+    the paper's chart ('paper_map'), the route ('path'), why the relaxation stopped ('relax')
+    and the seconds per stage (the only part that depends on the machine).
     """
     t_start = time.perf_counter()
     secs = {}
@@ -464,97 +534,54 @@ def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, are
     vertex_map = info.pop("vertex_map")
     # work on a normalised copy so 1e-6 and 1e6 sized inputs behave like size 1
     V = (V_in - V_in.mean(axis=0)) / norm(np.ptp(V_in, axis=0))
-    # (edge-length adjacency, edges, mesh.edge_triangles from the check, triangle areas): built once
-    graph = dis.adjacency(len(V), T, V, edges=table[0]) + (table, triangle_areas(V, T))
-    pairs = _pole_pairs(V, T, axis, poles, graph[0], vertex_map)
+    graph = MeshGraph(*dis.adjacency(len(V), T, V, edges=table[0]), table, triangle_areas(V, T))
+    pairs = _pole_pairs(V, T, axis, poles, graph.adjacency, vertex_map)
     secs["check"] = time.perf_counter() - tic
 
-    retry = pairs[-1] if axis is None and poles is None else None
-    area_total = float(graph[3].sum())
-    diam = retry or _diameter(graph[0], pairs[0][0])
-    tips = dis.branch_tips(graph[0], diam[1])      # 1: a tube, seen from the diameter's end
-    elongated = _elongated_tube(graph[0], diam, area_total, tips)
-    if elongated and retry is not None:
-        # an elongated tube's poles: its graph diameter's ends (the extremes along its own axis)
-        # first. The principal axis's extremes sit on a coil's end rings, off its tips, and their
-        # chart folds more: coil_25t 5.8 s (10 steps, area p95 1.06) against 2.5 s (3 steps,
-        # 1.02), the fat 3-turn coil 2.0 s (p95 1.43, repaired) against 0.7 s (0.18, fold-free)
-        pairs = [retry] + [p for p in pairs if set(p) != set(retry)]
-    chart, why, crushed, retried = _paper_chart(V, T, pairs, cap_layers, material, prog, secs, graph,
-                                                retry, tube=tips == 1)
     tic = time.perf_counter()
-    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / area_total))
+    found = _find_chart(V, T, pairs, graph, cap_layers, material, prog, axis is None and poles is None)
+    secs["dissection+shell"] = time.perf_counter() - tic
+    tic = time.perf_counter()
+    B, Ar, _ = membrane.rest_shapes(V, T, np.sqrt(4 * np.pi / float(graph.areas.sum())))
     # a tube's chart: from the crush retry, or of an elongated tube
-    tube = chart is not None and (retried or elongated)
+    tube = found.chart is not None and (found.retried or found.elongated)
     # the hierarchical route's area weight, in its start's whole-level steps and its relaxation
     kappa = RELAX_AREA if relax_area is None else float(relax_area)
-    start = _sphere_start(V, T, chart, pairs, material, prog, kappa * material[0],
+    start = _sphere_start(V, T, found.chart, found.pairs, material, prog, kappa * material[0],
                           untwist=(B, Ar) if tube else None)
-    P = start["P"]
     secs["sphere"] = time.perf_counter() - tic
 
-    relax_info = dict(steps=0, stopped="relax=False")
+    P, relax_info = start.P, None
     if relax:
         tic = time.perf_counter()
-        if tube and relax_area is None and start["route"] != "hierarchical":
-            kappa = _tube_area_weight(P, T, B, Ar, material, kappa)
-        # the area term from the first step on the hierarchical route, on a chart from the crush
-        # retry and on an elongated tube's (the membrane alone trades their area for angle)
-        area = relax_area if relax_area is not None else (
-            kappa if start["route"] == "hierarchical" or tube else None)
-        chart_steps = CHART_SETUP_STEPS + (chart["newton_iterations"] if chart is not None else 0)
-        start_steps = chart_steps + (START_STEPS if start["route"] == "hierarchical" else 0.0)
-        budget = relax_budget(len(T), start_steps, relax_time)
-        P, relax_info = _relax(P, T, B, Ar, material, start["route"], kappa, area, budget, prog, table)
+        P, relax_info = _relax_start(start, found, graph.table, T, (B, Ar), material, kappa,
+                                     (relax_area, relax_time), prog, tube)
         secs["relax"] = time.perf_counter() - tic
-
-
     tic = time.perf_counter()
-    aw = triangle_areas(V_in, T)
-    radius = float(np.sqrt(area_ratio * aw.sum() / (4 * np.pi)))
-    tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
-    center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
-    south, north, frame = start["south"], start["north"], start["frame"]
-    if start["route"] == "hierarchical":
-        P, nearest = _south_down(P, south, frame)
-        north = north if poles is not None else nearest
-    sphere = center + radius * P
-    labels, path, phi, theta, uv, atlas_info = _parts_and_atlas(P, T, chart, start, south, north, frame,
-                                                                graph, cap_layers)
-    rep = dict(info)
-    rest = quality.rest_measures(V_in, T, aw)
-    q = quality.sphere_quality(V_in, T, sphere, center, radius, rest)
-    rep.update(q)
-    # 'paper' (the paper's chart), 'paper+repair' (it, with its few folds repaired locally: _repair),
-    # 'paper+untwist' (a tube's chart whose twist made it fold, untwisted: atlas.untwist_theta)
-    # or 'hierarchical' (core.embedding)
-    rep["path"] = start["route"]
-    rep["paper_map"] = _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest)
-    rep["relaxed"] = bool(relax)
-    rep["layers"] = tuple(int(k) for k in chart["layers"]) if chart is not None else (0, 0)
-    rep["newton_iterations"] = int(chart["newton_iterations"]) if chart is not None else 0
-    rep["relax_iterations"] = int(relax_info["steps"])
-    rep["relax"] = relax_info
-    # the caller's relax_time cut the relaxation: the map depends on the machine's speed
-    rep["time_limited"] = bool(relax_info.get("time_limited", False))
-    # the chart is from the ends of a graph diameter (CRUSH_RETRY): why the first pair was not used
-    rep["crush_retry"] = why[-1] if retried else None
-    # a tube's folded chart untwisted (atlas.untwist_theta): its folds per mode tried, else None
-    rep["untwisted_folded"] = start.get("untwisted_folded")
-    rep["embedding_levels"] = int(start["embedding"].get("levels", 0))
-    # the old untangle-per-pole-pair and subdivision retries are gone (issue 8): kept, always 0
-    rep["untangled_triangles"] = 0
-    rep["subdivided_for_layout"] = 0
-    rep["uv_flipped"] = int((atlas.chart_areas(uv) <= 0).sum())
-    rep["atlas"] = atlas_info
+    m, aw, atlas_info = _surface_map(V_in, T, P, start, found, graph, cap_layers, area_ratio,
+                                     poles is not None)
+    m.vertex_map = vertex_map
+    m.report = _report(m, aw, info, start, found, relax_info, atlas_info)
     secs["atlas+report"] = time.perf_counter() - tic
     secs["total"] = time.perf_counter() - t_start
-    rep["seconds"] = secs
+    m.report["seconds"] = secs
     prog("done", 1.0)
-    return SurfaceMap(vertices=V_in, triangles=T, sphere=sphere, center=center, radius=radius,
-                      phi=phi, theta=theta, uv=uv, labels=np.asarray(labels, dtype=np.int64),
-                      south=int(south), north=int(north), path=np.asarray(path, dtype=np.int64),
-                      frame=frame, report=rep, vertex_map=vertex_map)
+    return m
+
+
+def _relax_start(start, found, table, T, rest, material, kappa, options, prog, tube):
+    """The relaxation of the start with map_surface's area weight and budget: (P, report).
+    rest = (B, areas) of T; options = map_surface's (relax_area, relax_time)."""
+    (B, Ar), (relax_area, relax_time) = rest, options
+    hier = start.route == "hierarchical"
+    if tube and relax_area is None and not hier:
+        kappa = _tube_area_weight(start.P, T, B, Ar, material, kappa)
+    # the area term from the first step on the hierarchical route, on a chart from the crush
+    # retry and on an elongated tube's (the membrane alone trades their area for angle)
+    area = relax_area if relax_area is not None else (kappa if hier or tube else None)
+    chart_steps = CHART_SETUP_STEPS + (found.chart.newton_iterations if found.chart is not None else 0)
+    budget = relax_budget(len(T), chart_steps + (START_STEPS if hier else 0.0), relax_time)
+    return _relax(start.P, T, B, Ar, material, start.route, kappa, area, budget, prog, table)
 
 
 @dataclass(frozen=True)
@@ -650,139 +677,191 @@ def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None
 def _tube_area_weight(P, T, B, Ar, material, kappa):
     """The relaxation's area weight on a tube's chart: at least TUBE_AREA_PER_STRETCH times the
     start's median stretch s = |F|^2 (per C10). The membrane's pull on a triangle's area grows
-    like s (scaling a triangle's area by J scales s by J), the area term's like kappa log J, so at
-    a fixed kappa a thin tube, whose rings are stretched ~20-50x round the sphere (s ~ 100-2500),
-    is drawn into the poles where the rings are short: from the untwisted start of the thinnest
-    coils (s ~ 480) the relaxation at kappa 64 ran 72-128 steps to its time budget while raising
-    the area p95 from 1.65-1.75 to 1.8-2.1; at 256 it converged in 4-5 steps at 0.67-0.88, mean
-    angle 59 -> 55 deg. Tubes with s <= 128 (the bench coil, cigars up to 200:1) keep kappa."""
-    keep = {}
-    membrane._sphere_terms(P, T, B, Ar, material[0], material[1], keep=keep)
-    return max(kappa, TUBE_AREA_PER_STRETCH * float(np.median(keep["s"])))
+    like s, the area term's like kappa log J, so at a fixed kappa a thin tube, whose rings are
+    stretched round the sphere, is drawn into the poles where the rings are short."""
+    return max(kappa, TUBE_AREA_PER_STRETCH * float(np.median(membrane.sphere_stretch(P, T, B, Ar, material))))
+
+
+@dataclass
+class Start:
+    """The map's start on the unit sphere and how it was made."""
+    P: np.ndarray = None          # (n, 3) fold-free start, or None while none is found
+    route: str = "paper"          # 'paper', 'paper+repair', 'paper+untwist' or 'hierarchical'
+    south: int = 0
+    north: int = 0
+    frame: np.ndarray = None      # (3, 3) pole frame
+    paper_P: np.ndarray = None    # the paper chart's sphere (eq. 1), folded or not; None: no chart
+    phi: np.ndarray = None        # the atlas values of the paper routes
+    theta: np.ndarray = None
+    folded: int = 0               # chart triangles with det <= VALID_DET
+    inverted: int = 0             # ... with det <= 0
+    repaired: int = 0             # vertices the local repair moved
+    untwisted_folded: list = None  # folds left per untwist mode tried (tubes), or None
+    embedding: dict = field(default_factory=dict)   # embedding.embed's info (hierarchical)
 
 
 def _sphere_start(V, T, chart, pairs, material, prog, area=0.0, untwist=None):
     """The sphere of eq. (1) with its fold check: the paper's chart if every chord triangle has
-    det > VALID_DET; if a few fold, the chart repaired locally (_repair: the folded patch's Floater
-    map, else kernel moves; milliseconds) when that leaves the sphere and an atlas fold-free;
-    else (many folds, crushed, or no chart) the fold-free start of core.embedding, once: no
-    untangling per pole pair, no subdivided retries. `area`: the weight of the area term
-    in its whole-level membrane steps (embedding.embed's kappa). A tube's chart (`untwist` = the
-    rest shapes (B, area)) that folds is untwisted before the repair (atlas.untwist_theta)."""
-    out = dict(P=None, paper_P=None, route="paper", embedding={}, folded=0, inverted=0, repaired=0)
+    det > VALID_DET; if a few fold, the chart repaired locally (_repair) when that leaves the
+    sphere and an atlas fold-free; else (many folds, crushed, or no chart) the fold-free start of
+    core.embedding, once. `area`: the weight of the area term in its whole-level membrane steps
+    (embedding.embed's kappa). A tube's chart (`untwist` = the rest shapes (B, area)) that folds
+    is untwisted before the repair (atlas.untwist_theta). Returns a Start."""
     if chart is not None:
-        _chart_start(out, T, chart, untwist)
+        start = _chart_start(T, chart, untwist)
     else:
         s, nn = pairs[0]
-        out.update(south=s, north=nn, frame=_frame(V, s, nn, np.array([s, nn])))
-    if out["P"] is None:
-        out["route"] = "hierarchical"
+        start = Start(south=s, north=nn, frame=_frame(V, s, nn, np.array([s, nn])))
+    if start.P is None:
         prog("fold-free start", 0.0)
-        P, out["embedding"] = embedding.embed(T, len(V), V, material, kappa=area,
-                                              progress=lambda f: prog("fold-free start", f))
-        out["P"] = _face_like_object(P, V)
-    return out
+        P, info = embedding.embed(T, len(V), V, material, kappa=area,
+                                  progress=lambda f: prog("fold-free start", f))
+        start = replace(start, P=_face_like_object(P, V), route="hierarchical", embedding=info)
+    return start
 
 
-def _chart_start(out, T, chart, untwist):
-    """The chart's sphere with its fold check, untwist (tubes) and local repair, into `out`
-    (P stays None if all of them leave folds)."""
-    out["paper_P"] = atlas.to_sphere(chart["phi"], chart["theta"], chart["frame"], np.zeros(3), 1.0)
-    out.update(phi=chart["phi"], theta=chart["theta"])
-    det = quality.chord_orientation(out["paper_P"], T)
+def _chart_start(T, chart, untwist):
+    """The chart's sphere with its fold check, untwist (tubes) and local repair: a Start whose
+    P is None if all of them leave folds."""
+    paper_P = atlas.to_sphere(chart.phi, chart.theta, chart.frame, np.zeros(3), 1.0)
+    det = quality.chord_orientation(paper_P, T)
     # a NaN determinant (a non-finite chart) counts as folded and inverted, never as valid
-    out["folded"], out["inverted"] = int((~(det > VALID_DET)).sum()), int((~(det > 0)).sum())
-    out.update(south=int(chart["path"][0]), north=int(chart["path"][-1]), frame=chart["frame"])
-    if out["folded"] == 0:
-        out["P"] = out["paper_P"]
-        return
-    base = out["paper_P"]
-    if untwist is not None and np.isfinite(chart["phi"]).all() and np.isfinite(chart["theta"]).all():
+    start = Start(paper_P=paper_P, phi=chart.phi, theta=chart.theta, folded=int((~(det > VALID_DET)).sum()),
+                  inverted=int((~(det > 0)).sum()), south=int(chart.path[0]), north=int(chart.path[-1]),
+                  frame=chart.frame)
+    if start.folded == 0:
+        return replace(start, P=paper_P)
+    base = paper_P
+    if untwist is not None and np.isfinite(chart.phi).all() and np.isfinite(chart.theta).all():
         # a tube's chart folds where its rings twist (atlas.untwist_theta): untwisted, in the
         # sphere's harmonic way first, then with the mesh's columns made meridians
-        best = out["folded"]
+        best, counts = start.folded, []
         for columns in UNTWIST_MODES:
-            th = atlas.untwist_theta(T, chart["phi"], chart["theta"], *chart["caps"], *untwist,
-                                     columns=columns)
-            P_u = atlas.to_sphere(chart["phi"], th, chart["frame"], np.zeros(3), 1.0)
+            th = atlas.untwist_theta(T, chart.phi, chart.theta, *chart.caps, *untwist, columns=columns)
+            P_u = atlas.to_sphere(chart.phi, th, chart.frame, np.zeros(3), 1.0)
             folded = int((~(quality.chord_orientation(P_u, T) > VALID_DET)).sum())
-            out.setdefault("untwisted_folded", []).append(folded)
+            counts.append(folded)
             if folded < best:
                 base, best = P_u, folded
             if folded == 0:
-                out.update(P=P_u, route="paper+untwist")
-                return
-    _repair(out, T, chart, base, untwisted=base is not out["paper_P"])
+                return replace(start, P=P_u, route="paper+untwist", untwisted_folded=counts)
+        start = replace(start, untwisted_folded=counts)
+    fixed = _repair(T, chart, base, untwisted=base is not paper_P)
+    return start if fixed is None else replace(start, **fixed)
 
 
-def _repair(out, T, chart, base, untwisted=False):
-    """Try the local repair of a folded chart; on success set out's P, phi, theta and route.
-    First a Floater map of the folded patch in its gnomonic chart (atlas.untangle_gnomonic: the
-    oblong's inverted patch, 7 ms instead of 0.18 s for the fold-free start); if it cannot, kernel
-    moves (atlas.repair_folds). The Floater map first: on the oblong the kernel moves spent 12 ms
-    before giving up, and from the Floater map the relaxation needs fewer steps (hand 11 -> 9,
-    bunny_30k 16 -> 11: CPU 2.40 -> 1.69 s; relaxed area p95 +0.004, mean angle +0.08 deg at
-    most). From either the relaxation reaches the same quality as from the fold-free start. The
-    atlas is the lat-long of the repaired sphere if that is fold-free, else the paper's chart
+def _repair(T, chart, base, untwisted=False):
+    """The local repair of a folded chart: dict(P, phi, theta, route, repaired), or None. First a
+    Floater map of the folded patch in its gnomonic chart (atlas.untangle_gnomonic), else kernel
+    moves (atlas.repair_folds); the Floater map first, as the relaxation then needs fewer steps.
+    The atlas is the lat-long of the repaired sphere if that is fold-free, else the paper's chart
     itself; the repair is kept only if one of them is fold-free."""
-    path = chart["path"]
+    path = chart.path
     # an untwisted start's atlas is the chart, whatever moves: only the poles are kept
     fixed = path[[0, -1]] if untwisted else path
     P = atlas.untangle_gnomonic(base, T, fixed, VALID_DET)
     if P is None:
         P = atlas.repair_folds(base, T, fixed, VALID_DET)
     if P is None:
-        return
+        return None
     # the Floater correction also moves vertices away from the folds by round-off only
     moved = np.flatnonzero(np.linalg.norm(P - base, axis=1) > 1e-9)
-    local = P[moved] @ chart["frame"].T
-    phi, theta = chart["phi"].copy(), chart["theta"].copy()
+    local = P[moved] @ chart.frame.T
+    phi, theta = chart.phi.copy(), chart.theta.copy()
     phi[moved] = np.arccos(np.clip(-local[:, 2], -1.0, 1.0))
     theta[moved] = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
-    uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
+    uv = atlas.corner_uv(T, theta, phi, chart.side, path[0], path[-1])
     if untwisted or (atlas.chart_areas(uv) <= 0).any():
-        # lat-long of the moved vertices folds the atlas (long chart triangles: measured on
-        # jittered oblongs, 1-8 UV triangles): the atlas stays the paper's chart, as it does for
-        # every vertex once the relaxation has moved them; it must be fold-free itself
-        phi, theta = chart["phi"], chart["theta"]
-        uv = atlas.corner_uv(T, theta, phi, chart["side"], path[0], path[-1])
+        # the lat-long of moved vertices can fold the atlas (long chart triangles): the atlas
+        # stays the paper's chart, as it does once the relaxation has moved the vertices
+        phi, theta = chart.phi, chart.theta
+        uv = atlas.corner_uv(T, theta, phi, chart.side, path[0], path[-1])
         if (atlas.chart_areas(uv) <= 0).any():
-            return
-    out.update(P=P, phi=phi, theta=theta, route="paper+untwist" if untwisted else "paper+repair",
-               repaired=int(moved.size))
+            return None
+    return dict(P=P, phi=phi, theta=theta, route="paper+untwist" if untwisted else "paper+repair",
+                repaired=int(moved.size))
 
 
-def _parts_and_atlas(P, T, chart, start, south, north, frame, graph, cap_layers):
-    """(labels, path, phi, theta, uv, info): the paper's parts and lat-long atlas when its chart
-    (repaired or not) made the map; otherwise a lat-long atlas of the sphere itself with its poles
-    at S and N and its seam on mesh edges (atlas.sphere_atlas), and parts around those poles and
-    that seam (_seam_labels). graph = (edge adjacency, edges, edge_triangles table, areas)."""
-    A, edges, table, _ = graph
-    if start["route"] != "hierarchical":
-        phi, theta = start["phi"], start["theta"]
-        uv = atlas.corner_uv(T, theta, phi, chart["side"], south, north)
-        return chart["labels"], chart["path"], phi, theta, uv, {}
-    path, phi, theta, uv, info = atlas.sphere_atlas(P, T, south, north, frame, edges, dis.path_sides)
-    return _seam_labels(T, south, north, path, A, cap_layers, table), path, phi, theta, uv, info
+def _surface_map(V_in, T, P, start, found, graph, cap_layers, area_ratio, poles_given):
+    """(SurfaceMap without report and vertex_map, input triangle areas, atlas info) of the
+    unit-sphere map P: the sphere of eq. (1), its parts and its atlas."""
+    aw = triangle_areas(V_in, T)
+    radius = float(np.sqrt(area_ratio * aw.sum() / (4 * np.pi)))
+    tri_c = (V_in[T[:, 0]] + V_in[T[:, 1]] + V_in[T[:, 2]]) / 3
+    center = (tri_c * aw[:, None]).sum(axis=0) / aw.sum()
+    south, north, frame = start.south, start.north, start.frame
+    if start.route == "hierarchical":
+        P, nearest = _south_down(P, south, frame)
+        north = north if poles_given else nearest
+    chart = found.chart
+    if start.route != "hierarchical":
+        phi, theta, labels, path = start.phi, start.theta, chart.labels, chart.path
+        uv = atlas.corner_uv(T, theta, phi, chart.side, south, north)
+        atlas_info = {}
+    else:
+        # a lat-long atlas of the sphere itself with its poles at S and N and its seam on mesh
+        # edges, and parts around those poles and that seam
+        path, phi, theta, uv, atlas_info = atlas.sphere_atlas(P, T, south, north, frame, graph.edges,
+                                                              dis.path_sides)
+        labels = _seam_labels(T, south, north, path, graph.adjacency, cap_layers, graph.table)
+    m = SurfaceMap(vertices=V_in, triangles=T, sphere=center + radius * P, center=center,
+                   radius=radius, phi=phi, theta=theta, uv=uv,
+                   labels=np.asarray(labels, dtype=np.int64), south=int(south), north=int(north),
+                   path=np.asarray(path, dtype=np.int64), frame=frame)
+    return m, aw, atlas_info
 
 
-def _paper_report(V_in, T, start, chart, why, crushed, center, radius, q, rest):
+def _report(m, aw, info, start, found, relax_info, atlas_info):
+    """report: the mesh repairs (info), the returned map's quality, and how it was made (aw: the
+    input's triangle areas; relax_info None: not relaxed)."""
+    relaxed = relax_info is not None
+    relax_info = relax_info if relaxed else dict(steps=0, stopped="relax=False")
+    T, V_in, chart = m.triangles, m.vertices, found.chart
+    rep = dict(info)
+    rest = quality.rest_measures(V_in, T, aw)
+    q = quality.sphere_quality(V_in, T, m.sphere, m.center, m.radius, rest)
+    rep.update(q)
+    # 'paper' (the paper's chart), 'paper+repair' (its few folds repaired locally: _repair),
+    # 'paper+untwist' (a tube's twisted chart untwisted) or 'hierarchical' (core.embedding)
+    rep["path"] = start.route
+    rep["paper_map"] = _paper_report(m, start, found, q, rest)
+    rep["relaxed"] = relaxed
+    rep["layers"] = tuple(int(k) for k in chart.layers) if chart is not None else (0, 0)
+    rep["newton_iterations"] = int(chart.newton_iterations) if chart is not None else 0
+    rep["relax_iterations"] = int(relax_info["steps"])
+    rep["relax"] = relax_info
+    # the caller's relax_time cut the relaxation: the map depends on the machine's speed
+    rep["time_limited"] = bool(relax_info.get("time_limited", False))
+    # the chart is from the ends of a graph diameter (CRUSH_RETRY): why the first pair was not used
+    rep["crush_retry"] = found.why[-1] if found.retried else None
+    # a tube's folded chart untwisted (atlas.untwist_theta): its folds per mode tried, else None
+    rep["untwisted_folded"] = start.untwisted_folded
+    rep["embedding_levels"] = int(start.embedding.get("levels", 0))
+    rep["untangled_triangles"] = 0      # kept for readers of older reports: always 0
+    rep["subdivided_for_layout"] = 0
+    rep["uv_flipped"] = int((atlas.chart_areas(m.uv) <= 0).sum())
+    rep["atlas"] = atlas_info
+    return rep
+
+
+def _paper_report(m, start, found, q, rest):
     """report['paper_map']: what the paper's chart gave, honestly (quality keys None if no chart)."""
-    if start["paper_P"] is not None:
-        rep = quality.sphere_quality(V_in, T, center + radius * start["paper_P"], center, radius, rest)
+    if start.paper_P is not None:
+        rep = quality.sphere_quality(m.vertices, m.triangles, m.center + m.radius * start.paper_P,
+                                     m.center, m.radius, rest)
     else:
         rep = dict.fromkeys(q)
-    ok = start["route"] == "paper"
-    fail = (f"{start['folded']} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
-            f"{start['inverted']} of them inverted)")
-    if "untwisted_folded" in start:
-        fail += f"; {' then '.join(map(str, start['untwisted_folded']))} once untwisted"
-    if start["repaired"]:
-        fail += f"; repaired locally by moving {start['repaired']} vertices"
+    chart = found.chart
+    fail = (f"{start.folded} chart triangles folded or crushed on the sphere (det <= {VALID_DET:g}; "
+            f"{start.inverted} of them inverted)")
+    if start.untwisted_folded is not None:
+        fail += f"; {' then '.join(map(str, start.untwisted_folded))} once untwisted"
+    if start.repaired:
+        fail += f"; repaired locally by moving {start.repaired} vertices"
     rep.update({
-        "dissected": chart is not None or crushed > 0,
-        "failure": None if ok else (fail if chart is not None else "; ".join(why[-2:])),
-        "folded_or_crushed": start["folded"] if chart is not None else crushed,
-        "repaired_vertices": start["repaired"],
-        "flipped_before_untangle": start["folded"]})
+        "dissected": chart is not None or found.crushed > 0,
+        "failure": None if start.route == "paper" else (fail if chart is not None else "; ".join(found.why[-2:])),
+        "folded_or_crushed": start.folded if chart is not None else found.crushed,
+        "repaired_vertices": start.repaired,
+        "flipped_before_untangle": start.folded})
     return rep
