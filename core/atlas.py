@@ -1,4 +1,4 @@
-"""Atlas values (paper Sec. 2.1-2.3; DESIGN Stage 1 steps 7, 9, 10).
+"""Atlas values (paper Sec. 2.1-2.3): latitudes and longitudes, the sphere of eq. (1), the UV atlas.
 
 phi is latitude (0 at S, pi at N), theta longitude (0 on the path). Cap ring k sits at constant
 phi, its path vertex's (surface._cap_latitudes: the latitude whose spherical cap has the area share
@@ -70,7 +70,7 @@ def chart_areas(uv):
 
 
 def untwist_theta(T, phi, theta, south, north, B, area, columns=False):
-    """The chart's longitudes made free of twist along a tube (issue 8's thin coils): theta + g,
+    """The chart's longitudes made free of twist along a tube (a thin coil's): theta + g,
     g a least-squares correction of the chart's longitude 1-form (per-triangle differences of
     theta, wrapped), with g = 0 on the south cap's vertices and one common shift on the north
     cap's (the caps turn rigidly, so stay as they were); phi is kept. B, area: membrane.rest_shapes
@@ -154,8 +154,7 @@ def _kernel_centre(A, B, p0):
     two, or the point equidistant from three; every candidate is evaluated at once. Only
     candidates that keep the star's summed solid angle of the current position p0 qualify: in an
     inverted patch the ring can wind twice round part of its kernel, and a move there would leave
-    every triangle positive but the sphere covered twice (measured on the oblong: coverage 2, two
-    branch points). Returns (None, -inf) when no candidate qualifies."""
+    every triangle positive but the sphere covered twice (two branch points). Returns (None, -inf) when no candidate qualifies."""
     N = np.cross(A, B)
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
     k = len(N)
@@ -250,7 +249,7 @@ def untangle_gnomonic(P, T, fixed, valid_det, passes=8, cap=0.5):
     degrees; ~87 if the patch itself reaches further; never the `fixed` path); the others stay. Mean value
     weights (Floater 2003, unsigned angles) of the chart layout X0, solved as a correction to X0,
     reproduce X0 wherever its 1-rings are positive fans, so only the neighbourhood of the folds
-    moves (measured on the oblong: median move 0.001 of the radius); the patch's outer ring is not
+    moves; the patch's outer ring is not
     convex, so fold-freeness is checked in the chart, not assumed. Kernel moves (repair_folds)
     cannot untangle such a patch: its ring winds twice round their kernels. At most `passes` small
     sparse solves; returns the untangled copy of P (fold-free, covering the sphere once) or None."""
@@ -326,8 +325,7 @@ def ascending_path(n, edges, phi, theta, south, north):
     pole counts dphi only: the pole has every longitude). That metric charges a turn in longitude
     as much near a pole as at the equator, where a shortest path on the sphere (or a steepest
     ascent) turns freely; a seam that winds by dtheta over a small dphi shears every triangle
-    beside it by dtheta (measured: 2.4 rad between phi 2.89 and 3.11 on a crushed octopus tip,
-    UV triangles 0.62 of the atlas wide). Else the shortest such path on all edges; never the
+    beside it by dtheta (on a crushed tip: UV triangles more than half the atlas wide). Else the shortest such path on all edges; never the
     edge S-N itself (the cut would not be a disc). Then chords are short-cut, so no mesh edge
     joins two non-consecutive seam vertices (they would lie on one side of the atlas rectangle).
     Returns vertex indices S..N."""
@@ -428,14 +426,13 @@ def _mean_value_weights(Ta, X, n=None):
 
 def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     """Lat-long atlas of a fold-free unit sphere image P with the poles at the vertices `south`
-    and `north` and the seam on mesh edges (DESIGN Stage 1 step 10, for maps the paper's chart
-    did not make). Returns (path, phi, theta, uv (m,3,2), info).
+    and `north` and the seam on mesh edges (for maps the paper's chart did not make). Returns (path, phi, theta, uv (m,3,2), info).
 
     phi, theta: `pole_lat_long`; the seam: `ascending_path`; theta is lifted on the mesh cut open
     along the seam and sheared by the seam's own theta (piecewise linear in phi, det 1) so the
     seam sits at u = 0 (its right side) and u = 1 (its left side). That layout X0 is lat-long, but
     the straight triangle between the lat-long images of a wide or a thin (crushed) spherical
-    triangle can flip (measured: 2.5% of a quadruped's triangles, 16% of a spider's). So X0 gives
+    triangle can flip (a few percent of a creature's triangles). So X0 gives
     the mean value weights of a Tutte map (Floater) onto the rectangle [0,1]^2 with the seam on its
     sides and one corner per pole triangle on its bottom/top: X0 is reproduced wherever it is
     fold-free, and the result is fold-free by Floater's theorem. It is solved as a correction to
@@ -443,13 +440,28 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     The returned phi, theta are the atlas coordinates (v = phi / pi, u = theta / 2 pi)."""
     n = len(P)
     phi, theta = pole_lat_long(P, south, north, frame)
-    Q = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), -np.cos(phi)], axis=1)
     path = ascending_path(n, edges, phi, theta, south, north)
     side = side_fn(T, path)
     inner = path[1:-1]
-    nin = inner.size
-    copy_of = np.full(n, -1); copy_of[inner] = n + np.arange(nin)
+    copy_of = np.full(n, -1); copy_of[inner] = n + np.arange(inner.size)
     Tc = np.where(side > 0, copy_of[T], T)
+    X0, monotone = _seam_layout(Tc, phi, theta, path, south, north)
+    Ta, X0, fixed, extra = _pole_sides(n, T, Tc, X0, path, side)
+    uv, phi_v, theta_v, info = _floater_atlas(n, Ta, np.r_[Ta, *extra], X0, fixed)
+    phi_v[[south, north]] = 0.0, np.pi
+    theta_v[[south, north]] = 0.0
+    info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone, **info)
+    return path, phi_v, np.mod(theta_v, TWO_PI), uv, info
+
+
+def _seam_layout(Tc, phi, theta, path, south, north):
+    """(X0, seam monotone in phi): the lat-long layout of the mesh cut open along the seam (Tc;
+    the seam's inner vertices copied after the n originals), theta lifted and sheared so the seam
+    sits at u = 0 and u = 1."""
+    n = len(phi)
+    Q = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), -np.cos(phi)], axis=1)
+    inner = path[1:-1]
+    nin = inner.size
     orig = np.r_[np.arange(n), inner]
     skip = np.zeros(orig.size, dtype=bool); skip[[south, north]] = True
     lift, comp = lift_theta(Tc, theta[orig], skip)
@@ -458,9 +470,8 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     if monotone:
         # shear by the seam's longitude smoothed over SHEAR_SIGMA of latitude: the seam zigzags on
         # mesh edges, and the raw curve passes every zigzag to all vertices at that latitude
-        # round the sphere (measured on the coil: UV triangles 0.22 wider than their own lat-long
-        # span, 0.09 smoothed; 5096 -> 4966 folded lat-long triangles). The seam itself is fixed
-        # on the rectangle's sides below, so the layout stays fold-free (Floater) either way.
+        # round the sphere; the seam itself is fixed on the rectangle's sides below, so the
+        # layout stays fold-free (Floater) either way
         grid = np.linspace(0.0, np.pi, SHEAR_GRID)
         shear = gaussian_filter1d(np.interp(grid, vp, lift[inner]), SHEAR_SIGMA / (grid[1] - grid[0]), mode="nearest")
         lift -= np.interp(phi[orig], grid, shear)
@@ -476,11 +487,18 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     X0 = np.stack([lift / TWO_PI, phi[orig] / np.pi], axis=1)
     X0[inner] = np.stack([np.zeros(nin), vp / np.pi], axis=1)
     X0[n:] = np.stack([np.ones(nin), vp / np.pi], axis=1)
-    # one atlas vertex per pole triangle, on the bottom (S) / top (N) side, at the mean u of the
-    # triangle's other corners; consecutive ones and their shared link vertex close the side
-    Ta, fixed, extra = Tc.copy(), np.zeros(orig.size, dtype=bool), []
+    return X0, monotone
+
+
+def _pole_sides(n, T, Tc, X0, path, side):
+    """(Ta, X0, fixed, extra) with one atlas vertex per pole triangle, on the bottom (S) / top (N)
+    side, at the mean u of the triangle's other corners; consecutive ones and their shared link
+    vertex close the side (the `extra` triangles). n: the mesh's vertex count."""
+    south, north = path[0], path[-1]
+    inner = path[1:-1]
+    Ta, fixed, extra = Tc.copy(), np.zeros(len(X0), dtype=bool), []
     fixed[inner] = fixed[n:] = fixed[[south, north]] = True
-    nv = orig.size
+    nv = len(X0)
     for pole, p1, v in ((south, path[1], 0.0), (north, path[-2], 1.0)):
         order, links = _pole_fan(T, pole, p1, side)
         c = np.argmax(T[order] == pole, axis=1)
@@ -496,10 +514,17 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
         X0 = np.r_[X0, np.stack([u, np.full(order.size, v)], axis=1)]
         fixed = np.r_[fixed, np.ones(order.size, dtype=bool)]
         nv += order.size
-    Tall = np.r_[Ta, *extra]
+    return Ta, X0, fixed, extra
+
+
+def _floater_atlas(n, Ta, Tall, X0, fixed):
+    """(uv, phi, theta, info): the Tutte (Floater) map with X0's mean value weights onto the
+    rectangle, as a correction to X0 (which it reproduces wherever X0 is fold-free)."""
+    m = len(Ta)
     e1, e2 = X0[Tall[:, 1]] - X0[Tall[:, 0]], X0[Tall[:, 2]] - X0[Tall[:, 0]]
-    folded = int((e1[:len(T), 0] * e2[:len(T), 1] - e1[:len(T), 1] * e2[:len(T), 0] <= 0).sum())
+    folded = int((e1[:m, 0] * e2[:m, 1] - e1[:m, 1] * e2[:m, 0] <= 0).sum())
     W = _mean_value_weights(Tall, X0)
+    nv = len(X0)
     free = np.flatnonzero(~fixed)
     Wf = W[free]
     deg = np.asarray(Wf.sum(axis=1)).ravel()
@@ -510,15 +535,13 @@ def sphere_atlas(P, T, south, north, frame, edges, side_fn):
     uv = X[Ta]
     phi_v = np.pi * X[:n, 1]
     theta_v = TWO_PI * X[:n, 0]
-    phi_v[[south, north]] = 0.0, np.pi
-    theta_v[[south, north]] = 0.0
     moved = row_norm(d) if free.size else np.zeros(1)
     off = np.zeros(nv); off[free] = moved if free.size else 0.0
     # triangles whose corners the repair left within 1e-3 of X0 (a texel of a 1k texture): lat-long
     lat_long_share = float((off[Ta].max(axis=1) < 1e-3).mean())
     # how far the repair moved vertices off the lat-long layout X0 (atlas units)
-    info = dict(seam_edges=int(path.size - 1), seam_phi_monotone=monotone, lat_long_folded=folded,
-                lat_long_share=lat_long_share,
+    info = dict(lat_long_folded=folded, lat_long_share=lat_long_share,
                 repair_move_p50=float(np.median(moved)), repair_move_p95=float(np.percentile(moved, 95)),
                 repair_move_max=float(moved.max()))
-    return path, phi_v, np.mod(theta_v, TWO_PI), uv, info
+    return uv, phi_v, theta_v, info
+

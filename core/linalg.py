@@ -1,8 +1,8 @@
 """Sparse linear algebra shared by the membrane solvers (paper Sec. 2.2: the FE systems).
 
 `spd_solver` factorises a symmetric positive definite matrix once and returns a solve function.
-It uses cholespy (sparse Cholesky, measured 4-5x faster per solve than SuperLU on a 50k-vertex
-mesh Laplacian) when it is installed and falls back to scipy's SuperLU otherwise.
+It uses cholespy (sparse Cholesky, several times faster per solve than SuperLU on mesh
+Laplacians) when it is installed and falls back to scipy's SuperLU otherwise.
 `pcg` is plain preconditioned CG; `cross` a row-wise cross product; `unique_edges` the edges
 of a triangle array. `ElementAssembly` sums per-element matrices into a CSR matrix whose pattern
 is computed once, so each Newton step costs one sparse product instead of a COO -> CSR
@@ -34,7 +34,7 @@ def spd_solver(A, backend=None):
             f.solve(b, x)
             return x
         return solve
-    # COLAMD: MMD_AT_PLUS_A took 40x longer to factor a 40k-vertex mesh Laplacian here
+    # COLAMD: MMD_AT_PLUS_A orders mesh Laplacians far worse
     return spla.splu(A.tocsc(), permc_spec="COLAMD").solve
 
 
@@ -57,10 +57,9 @@ def unique_edges(T):
 
 
 def cross(a, b):
-    """Cross product over the last axis of (..., 3) arrays: np.cross's axis handling cost 1.5x
-    (2.4k rows) to 3.8x (13k rows) the time of these six products, and the relaxation takes ~10
-    per step. Fixed summation order, so the same inputs give bit-identical results everywhere
-    (core.overlay's predicates rely on that)."""
+    """Cross product over the last axis of (..., 3) arrays: six products, without np.cross's axis
+    handling (which costs more than the products). Fixed summation order, so the same inputs
+    give bit-identical results everywhere (core.overlay's predicates rely on that)."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     np.subtract(a[..., 1] * b[..., 2], a[..., 2] * b[..., 1], out=out[..., 0])
     np.subtract(a[..., 2] * b[..., 0], a[..., 0] * b[..., 2], out=out[..., 1])
@@ -70,7 +69,7 @@ def cross(a, b):
 
 def corners(X, T):
     """X at the corners of the triangles T as one (3, m, ...) array: one take on T's transpose
-    (0.11 ms at 25k triangles, against 0.97 ms for the three fancy indexings X[T[:, i]])."""
+    (far cheaper than three fancy indexings X[T[:, i]])."""
     return X.take(np.ascontiguousarray(T.T), axis=0)
 
 
@@ -104,8 +103,7 @@ def norm(a):
 
 def pcg(A, b, M, rtol, maxiter, miniter=0, info=None):
     """Preconditioned conjugate gradients from x = 0 (scipy's cg, without its LinearOperator
-    dispatch, which cost ~0.1 ms per iteration: a third of an iteration on meshes of a few
-    thousand vertices). Stops when |r| < rtol |b| (but not before miniter iterations) or after
+    dispatch, a large share of an iteration on small meshes). Stops when |r| < rtol |b| (but not before miniter iterations) or after
     maxiter iterations; returns x. `info` (a dict) receives the iterations and |r| / |b|."""
     x = np.zeros_like(b)
     nb = np.sqrt(dot(b, b))
@@ -161,7 +159,7 @@ class ElementAssembly:
         """`table`: (edges, tri_edge) of T (mesh.edge_table's), if known and keep is None: the
         vertex pairs are then the diagonal and the edges both ways, and each triangle's nine
         blocks are found from its edge ids, without sorting its 9 m corner pairs (the same
-        pattern; 30k triangles: 16 -> 5 ms)."""
+        pattern)."""
         if keep is None and table is not None:
             uk, inv = _pattern_from_edges(T, n, *table)
             ok = np.ones(inv.size, dtype=bool)
@@ -178,7 +176,7 @@ class ElementAssembly:
             uk, inv = np.unique(key, return_inverse=True)
         bcol = uk % n
         brow_ptr = np.searchsorted(uk // n, np.arange(n + 1))
-        # scalar CSR (its matvec measured 1.4x faster than scipy's BSR here): block k = (i, j) holds
+        # scalar CSR (its matvec is faster than scipy's BSR): block k = (i, j) holds
         # entry (r, c) at row b i + r, column b j + c, stored at row_start + b (k - brow_ptr[i]) + c
         nb = np.diff(brow_ptr)
         brow = np.repeat(np.arange(n), nb)

@@ -1,4 +1,4 @@
-"""Mooney-Rivlin membrane FE (paper Sec. 2.2; DESIGN Stage 1 step 8) and its use on the sphere.
+"""Mooney-Rivlin membrane FE (paper Sec. 2.2) in the plane of stretch and on the sphere.
 
 Each triangle is an incompressible hyperelastic membrane. With F the 2x2 deformation gradient from
 the rest triangle (in its own plane) to the plane of stretch, C = F^T F, and lambda_3 = 1/(l1 l2):
@@ -12,7 +12,7 @@ rectangle boundary, by projected Newton (per-element Hessians projected to PSD, 
 a flip-free line search capped at the first det F = 0, then Armijo backtracking).
 
 `newton_sphere` minimises the same energy between every input triangle and its chord triangle on
-the unit sphere (DESIGN "relaxation on the sphere"); J is the signed chord area ratio (via
+the unit sphere (a relaxation past the paper); J is the signed chord area ratio (via
 det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices stay on the sphere
 (tangent steps + normalisation). A folded start is never repaired here: map_surface starts from
 a fold-free embedding instead (core.embedding).
@@ -29,10 +29,8 @@ from .linalg import ElementAssembly, corners as _corners, cross as _cross, dot, 
 
 
 # a triangle whose |e1 x e2| is at most this times its mean edge length squared (a needle's height
-# below ~4e-7 of its long edges) is a sliver, given an equilateral rest shape. At 1e-10 slivers
-# of 1e-9 relative height kept near-singular rest shapes: a hand with 127 of them relaxed ~400
-# steps to its hard budget (3.3 s, area p95 3.44); at 1e-6 it converges in 11 steps (0.22 s, p95
-# 0.77). No bench mesh has a triangle between the two (found by helper "probe")
+# below ~4e-7 of its long edges) is a sliver, given an equilateral rest shape: near-singular rest
+# shapes stall the relaxation
 REST_SLIVER = 1e-6
 
 
@@ -57,8 +55,7 @@ def rest_shapes(V, T, scale=1.0):
         L = np.where(mean_e[bad] > 0, mean_e[bad], h)
         Dm[bad] = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]]) * L[:, None, None]
     area = 0.5 * (Dm[:, 0, 0] * Dm[:, 1, 1])
-    # Dm is upper triangular: invert in closed form (batched LAPACK inv of 16k 2x2 matrices took
-    # 1.9 s here)
+    # Dm is upper triangular: invert in closed form (far cheaper than a batched LAPACK inv)
     Bm = np.zeros_like(Dm)
     Bm[:, 0, 0] = 1 / Dm[:, 0, 0]
     Bm[:, 1, 1] = 1 / Dm[:, 1, 1]
@@ -96,7 +93,7 @@ def _plane_F(X, T, B, Tt=None):
     """vec F row-major (m,4) of the plane map X on the triangles T (Tt: T's transpose, contiguous)."""
     Xc = X.take(np.ascontiguousarray(T.T) if Tt is None else Tt, axis=0)   # one take, not 3 gathers
     e1, e2 = Xc[1] - Xc[0], Xc[2] - Xc[0]
-    # F = [e1 e2] B column by column (3x faster than a batched (m,2,2) matmul)
+    # F = [e1 e2] B column by column (faster than a batched (m,2,2) matmul)
     f = np.empty((T.shape[0], 4))
     f[:, 0::2] = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
     f[:, 1::2] = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
@@ -124,9 +121,7 @@ def _plane_terms(X, T, B, A, C10, C01, want_hess, metric=None, f=None, Tt=None):
         gF = gF * metric
     energy = float((A * W).sum())
     # as on the sphere (newton_sphere): with the barrier's exact curvature a Newton step grows a
-    # crushed triangle's J by only 4/3 and the energy of a Tutte start halves per step (measured on
-    # every mesh); a third of it doubles J. Measured at the 15-step cap: maze fine 2281 -> 6.1,
-    # bunny 22008 -> 333, and the relaxation on the sphere then takes 10 steps instead of 19 (maze fine)
+    # crushed triangle's J by only 4/3; a third of it doubles J
     hess = lambda: _projected_hessian(f, s, J, Ws, WJ, WsJ, np.where(J < 1, WJJ / 3, WJJ), metric)
     return energy, gF, (hess() if want_hess else hess)
 
@@ -172,8 +167,8 @@ def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
         vecs *= metric[:, None, :]
     v3, v4 = 2 * Ws + WJ, 2 * Ws - WJ
     vals = np.stack([l1, l2, v3, v4], axis=1)
-    # the largest |eigen-value| per triangle by pairwise maxima (a row-wise reduction over 4
-    # columns took 5x as long); the maximum is exact, so the clamp is the same
+    # the largest |eigen-value| per triangle by pairwise maxima (cheaper than a row-wise
+    # reduction); the maximum is exact, so the clamp is the same
     big = np.maximum(np.maximum(np.abs(l1), np.abs(l2)), np.maximum(np.abs(v3), np.abs(v4)))
     return vecs, np.maximum(vals, (1e-8 * big)[:, None])
 
@@ -208,14 +203,9 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
     e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
     preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
     x and y alike), which is far cheaper than a direct solve of the 2k x 2k Hessian.
-    Stops when a step lowers the energy by less than `tol` (relative) or after `iters` steps. 2%
-    (not 0.1%): newton_sphere then minimises the same membrane energy on the sphere, so a tighter
-    chart only moves work from one solver to the other (measured in the plane's metric: fandisk
-    11 -> 5 plane steps and 10 -> 8 sphere steps, 0.75 -> 0.57 s; in the sphere's metric, 1% ->
-    2%: maze fine 8 -> 5 plane steps, 7.2 -> 5.8 s CPU in all, hand 0.146 -> 0.127 s, spot, star,
-    blobby and the ico-sphere 10k within noise, fandisk +5%, bunny +9% (its relaxation took 17
-    steps instead of 14); the relaxed maps keep their mean angle and area p95 to the 2nd decimal).
-    Also stops once the energy is below `done` (near an isometry: what is left is the
+    Stops when a step lowers the energy by less than `tol` (relative) or after `iters` steps (a
+    loose 2%: newton_sphere then minimises the same energy on the sphere, so a tighter chart
+    only moves work from one solver to the other). Also stops once the energy is below `done` (near an isometry: what is left is the
     relaxation's, which also moves the caps and the path).
 
     `metric(X)` (m,4) measures the strain in the metric the chart is drawn for (map_surface: the
@@ -238,7 +228,7 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
     it = 0
     K = None
     for it in range(1, iters + 1):
-        # matmul, not einsum: the 3-operand einsum was 1/4 of the bunny's shell time
+        # matmul, not einsum: the 3-operand einsum is far slower
         gx = (gF[:, None, :] @ G)[:, 0, :] * A[:, None]
         vecs, vals = H
         q = vecs @ G                                    # (m, modes, 6): G^T w per mode
@@ -294,14 +284,15 @@ def edge_weights(T, X3):
 
 
 def _embed(k, e, w, fixed, X):
-    """Solve the weighted Laplacian for the free vertices of X (fixed rows kept); returns the
-    factorised free-vertex solve."""
+    """(X with its free vertices solved from the weighted Laplacian, the factorised free-vertex
+    solve or None when no vertex is free); X's fixed rows are kept."""
+    X = X.copy()
     W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
     deg = np.asarray(W.sum(axis=1)).ravel()
     isfix = np.zeros(k, dtype=bool); isfix[fixed] = True
     fr = np.flatnonzero(~isfix)
     if fr.size == 0:
-        return None
+        return X, None
     # the free rows of L = diag(deg) - W straight from W's entries (scipy's difference and two
     # fancy slicings cost a third of the factorisation on meshes of a few thousand vertices)
     pos = np.cumsum(~isfix) - 1                       # free index of each free vertex
@@ -319,7 +310,7 @@ def _embed(k, e, w, fixed, X):
     Lfx = sp.csr_matrix((vals[fx], (pos[rows[fx]], fpos[cols[fx]])), shape=(fr.size, int(isfix.sum())))
     rhs = -(Lfx @ X[isfix])
     X[fr] = solve(np.ascontiguousarray(rhs)).reshape(fr.size, -1)
-    return solve
+    return X, solve
 
 
 def tutte(k, T, fixed, fixed_pos, X3=None, weights=None):
@@ -330,7 +321,7 @@ def tutte(k, T, fixed, fixed_pos, X3=None, weights=None):
     edge_weights(T, X3), if known (map_surface's chart computes them once for both Tutte maps)."""
     e, w = edge_weights(T, X3) if weights is None else weights
     X = np.zeros((k, fixed_pos.shape[1])); X[fixed] = fixed_pos
-    return X, _embed(k, e, w, fixed, X)
+    return _embed(k, e, w, fixed, X)
 
 
 def tutte_reweighted(X, T, fixed, X3, rounds=None, weights=None):
@@ -340,20 +331,9 @@ def tutte_reweighted(X, T, fixed, X3, rounds=None, weights=None):
     share, rest-area-weighted over its triangles) divides the weights, w_ij / (sigma_i sigma_j):
     that is their w_ij / sigma_j with a symmetric (Cholesky-able) matrix, still positive, so the
     embedding stays bijective. A crowded protrusion pulls less on its neighbours and opens up.
-    Measured (the membrane's energy after its first Newton step, plane metric): hand 1921 -> 3.8,
-    spot 76 -> 1.6, bunny 4e7 -> 22, maze fine 1.9e6 -> 9. The first factorisation stays the
-    Newton preconditioner: it did better than the reweighted one (hand: 8 steps against 5 to the
-    same energy). Each round costs one more factorisation.
-
-    Up to `rounds` (REWEIGHT_ROUNDS) rounds, each on the weights of the last, while the embedding
-    is still crowded: one round leaves max sigma 10.5 on the bunny, 7.1 on the maze fine, 5.4 on
-    bunny_30k, 4.1 on hand (967, 454, 114, 44 before). The second round starts the membrane at a
-    lower energy (sphere's metric, / NEAR_ISOMETRIC: bunny 1860 -> 771, hand 208 -> 122, maze fine
-    161 -> 108) and saved plane steps (bunny 11 -> 8) or relaxation steps (CPU, same run: bunny
-    7.20 -> 6.56 s, bunny_30k 2.66 -> 2.24, maze fine 5.36 -> 4.81, hand 0.14 -> 0.12; spot,
-    fandisk, fandisk_52k unchanged as they stop after one round; relaxed area p95 and mean angle
-    equal to 0.01). A third round (bunny: sigma 5.8) gained less than its factorisation.
-    `weights`: as in `tutte`."""
+    The first factorisation stays the Newton preconditioner (it does better than the reweighted
+    one). Up to `rounds` (REWEIGHT_ROUNDS) rounds, each on the weights of the last, while the
+    embedding is still crowded; each costs one more factorisation. `weights`: as in `tutte`."""
     k = X.shape[0]
     e, w = edge_weights(T, X3) if weights is None else weights
     for _ in range(REWEIGHT_ROUNDS if rounds is None else rounds):
@@ -361,15 +341,13 @@ def tutte_reweighted(X, T, fixed, X3, rounds=None, weights=None):
         if sig.max() <= REWEIGHT_ABOVE:
             break
         w = w / (sig[e[:, 0]] * sig[e[:, 1]])
-        X = X.copy()
-        _embed(k, e, w, fixed, X)
+        X, _ = _embed(k, e, w, fixed, X)
     return X
 
 
 STRETCH_CLIP = 1e3   # sigma in [1/clip, clip]: weights change by at most 1e6, the matrix stays usable
-# reweight only a crowded start (some vertex with an area stretch above 16): measured max sigma
-# 8 to 81 on hand, spot, maze and fandisk, below 3.2 on the ico-spheres, star, revolution, blobby
-# and the noisy sphere, where the second factorisation would be pure cost (ico-sphere 100k: 0.3 s)
+# reweight only a crowded start (some vertex with an area stretch above 16): round meshes stay
+# below, where the second factorisation would be pure cost
 REWEIGHT_ABOVE = 4.0
 REWEIGHT_ROUNDS = 2
 
@@ -404,7 +382,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     Jc, its gradients and curvature), so newton_sphere does not evaluate them again."""
     p0, p1, p2 = _corners(P, T)
     e1, e2 = p1 - p0, p2 - p0
-    # F = [e1 e2] B column by column (a batched (m,3,2)@(m,2,2) matmul was 3x slower)
+    # F = [e1 e2] B column by column (faster than a batched (m,3,2)@(m,2,2) matmul)
     f0 = e1 * B[:, 0, 0, None] + e2 * B[:, 1, 0, None]
     f1 = e1 * B[:, 0, 1, None] + e2 * B[:, 1, 1, None]
     s = (f0 * f0).sum(axis=1) + (f1 * f1).sum(axis=1)
@@ -417,8 +395,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     if kappa:
         # the area term on the chord area |e1 x e2|, not on J: det[p0,p1,p2] is the chord area
         # times the chord plane's distance from the centre, so a sliver along a great circle
-        # has J ~ 0 (the barrier pushes it to grow) while its chord triangle stands wide (coil:
-        # J / chord ratio 0.05 at the 5th percentile)
+        # has J ~ 0 (the barrier pushes it to grow) while its chord triangle stands wide
         cn = _cross(e1, e2)
         ca = np.sqrt((cn * cn).sum(axis=1))
         Jc = ca / (2 * A)
@@ -496,8 +473,8 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=N
     """Backtracking (Armijo) along the tangent step D with the normalising retraction. The first
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
     energy, so accepted points are fold-free. With T and the cross products at P, trials that the
-    cubic det along the step shows folded are skipped without an energy evaluation (measured: most
-    rejected trials on the bunny). Returns (P, energy, grad, J) or None; `out` (a dict) receives
+    cubic det along the step shows folded are skipped without an energy evaluation (most rejected
+    trials are). Returns (P, energy, grad, J) or None; `out` (a dict) receives
     the first trial's t and the accepted one."""
     t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
     if out is not None:
@@ -515,8 +492,8 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=N
             continue
         Pn = P + t * D
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
-        # the first trial that passes the fold check is nearly always accepted (bunny: 24 of 24
-        # steps), so it gets the gradient at once; later trials get it only once accepted
+        # the first trial that passes the fold check is nearly always accepted, so it gets the
+        # gradient at once; later trials get it only once accepted
         en, gn, Jn = terms(Pn, first)
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
             if gn is None:
@@ -593,13 +570,11 @@ def _gram(q):
 
 # `reweight` starts once three steps in a row lower the energy by less than this share each: while
 # it falls faster (a crushed start decompressing) the stiffness changes by orders of magnitude
-# per step and a stiffness-weighted preconditioner is stale at once (bunny chart: 26 -> 43 steps
-# to energy 15.3 when started at step 1). Measured to a fixed energy against the graph Laplacian:
-# coil 28 -> 12 steps, octopus 46 -> 37..43, quadruped 28 -> 27..29
+# per step and a stiffness-weighted preconditioner is stale at once
 REWEIGHT_PHASE = 0.05
 
 # mean energy density below which the sphere map is within ~1% strain of an isometry (a round
-# input): nothing is left to relax (ico-sphere 100k: p95 |log area| 0.009 after 3 steps, not 8)
+# input): nothing is left to relax
 ISOMETRIC = 1e-3
 
 # `reweight` starts only if the last step lowered the energy by at least this many times tol:

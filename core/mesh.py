@@ -1,5 +1,5 @@
 """Mesh checks and repairs: the input contract of the boundary map (paper Sec. 2: a closed genus-0
-surface; DESIGN Stage 1, "Input").
+surface).
 
 A closed, oriented, 2-manifold, connected triangle mesh with Euler characteristic 2 is accepted.
 Exactly coincident vertices on boundary edges are welded (that closes unwelded exports and
@@ -103,7 +103,7 @@ def edge_triangles(T):
 def components(n, T, edges=None):
     """(count, vertex labels) of the edge-connected components of T; `edges` (unique_edges(T))
     if known: the graph of the edges, not the product of the triangle-vertex incidence with its
-    transpose, which cost 4x as much (the same components, so the same labels)."""
+    transpose, which costs several times as much (the same components, so the same labels)."""
     e = unique_edges(T) if edges is None else edges
     A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
     return connected_components(A, directed=False)
@@ -135,7 +135,7 @@ def orient_consistently(T, edges, tri_edge, he, order=None):
     same = f_s[0::2] == f_s[1::2]  # same direction -> the two triangles disagree
     if not same.any():
         # consistent already (the usual input): on a connected mesh the 2-colouring below keeps
-        # every triangle, so it is skipped (centipede, 30k triangles: 4 ms)
+        # every triangle, so it is skipped
         return T.copy(), 0
     # Orientation as a 2-colouring: triangle t in state s (0 kept, 1 flipped) is node 2t+s. A pair of
     # triangles that disagree on a shared edge must take opposite states, otherwise equal ones.
