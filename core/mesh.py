@@ -159,74 +159,30 @@ def signed_volume(V, T):
 
 
 def check_closed_genus0(vertices, triangles, with_table=False):
-    """Validate and repair. Returns (V, T, info) where info lists the repairs made; with `with_table`,
-    (V, T, info, edge_triangles(T)) for the returned T, from the check's own edge table."""
+    """Validate and repair the input of the boundary map.
+
+    Parameters
+    ----------
+    vertices : (n, 3) array; triangles : (m, 3) integer array.
+    with_table : also return the edge table of the returned T (edge_triangles' layout).
+
+    Returns
+    -------
+    (V, T, info) or, with `with_table`, (V, T, info, (edges, tri_edge, edge_tris)): the welded
+    vertices, the consistently outward triangles, and info listing the repairs made
+    (welded_vertices, vertex_map, reoriented_triangles, degenerate_input_triangles). Raises
+    MeshError naming the problem with counts.
+    """
     V, T = validate_arrays(vertices, triangles)
     info = {"welded_vertices": 0, "reoriented_triangles": 0, "degenerate_input_triangles": 0}
     scale = float(np.ptp(V, axis=0).max())
     if not scale > 0:
         raise MeshError("all vertices coincide: the mesh has zero extent")
-    # Weld only where it closes cracks: coincident vertices on boundary edges (an unwelded export,
-    # a triangle soup). Vertices the connectivity already keeps apart stay apart, e.g. a closed
-    # surface that touches itself at a point (welding would make that point non-manifold).
-    table = edge_table(T)
-    e0, c0 = table[0], table[2]
-    on_boundary = np.zeros(V.shape[0], dtype=bool)
-    on_boundary[e0[c0 == 1].ravel()] = True
-    T_in = T
-    V, T, nw, vmap = weld_coincident(V, T, on_boundary)
-    info["welded_vertices"] = nw
-    info["vertex_map"] = vmap
-    rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
-    if rep.any():
-        raise MeshError(f"{int(rep.sum())} triangles collapse to an edge after welding coincident vertices")
-    n = V.shape[0]
-    st = np.sort(T, axis=1)
-    _, cnt = unique_rows(st, return_counts=True)
-    if (cnt > 1).any():
-        raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
-    # nothing welded (the usual closed input): T is unchanged, so is its edge table
-    edges, tri_edge, counts, he = table if nw == 0 else edge_table(T)
-    if nw and not (counts > 2).any():
-        V, T, vmap, ns = _unweld_pinches(V, T, tri_edge, T_in, vmap)
-        if ns:
-            info["welded_vertices"] = nw = nw - ns
-            info["vertex_map"] = vmap
-            edges, tri_edge, counts, he = edge_table(T)
-    nb = int((counts == 1).sum()); nn = int((counts > 2).sum())
-    if nb:
-        loops = _boundary_loops(edges, counts)
-        zero = np.flatnonzero(zero_area(V, T, scale))
-        also = (f"; it also has {zero.size} zero-area triangle{'s' if zero.size != 1 else ''} "
-                f"(e.g. {_sample(zero)})") if zero.size else ""
-        raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); "
-                        f"the mesh must be closed{also}; core.map_parts caps holes")
-    n = V.shape[0]
-    used = np.zeros(n, dtype=bool); used[T.ravel()] = True
-    if not used.all():
-        loose = np.flatnonzero(~used)
-        raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
-    ncomp, lab = components(n, T, edges)
-    if nn:
-        bad = edges[counts > 2]
-        raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")
-    if ncomp > 1:
-        sizes = np.bincount(lab)
-        raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part, or "
-                        "map each on its own sphere with core.map_parts")
-    # non-manifold vertices: the triangle fan around a vertex must be one cycle
-    # one sort of the half-edges by edge for the fans, the orientation and the returned table
-    order = np.argsort(tri_edge.ravel(), kind="stable")
-    nv_fan = np.bincount(_vertex_fans(n, T, tri_edge, order)[1], minlength=n)
-    if (nv_fan > 1).any():
-        bad = np.flatnonzero(nv_fan > 1)
-        raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)}); "
-                        "core.map_parts splits them")
-    chi = n - edges.shape[0] + T.shape[0]
-    if chi != 2:
-        g = (2 - chi) / 2
-        gs = f"{int(g)}" if g == int(g) else f"{g}"
-        raise MeshError(f"genus {gs}, needs genus 0 (Euler characteristic {chi}: V={n}, E={edges.shape[0]}, F={T.shape[0]})")
+    V, T, vmap, table = _weld_cracks(V, T)
+    info["welded_vertices"], info["vertex_map"] = int(len(vmap) - len(V)), vmap
+    edges, tri_edge, counts, he = table
+    _check_closed(V, T, edges, counts, scale)
+    order = _check_manifold(V, T, edges, tri_edge, counts)
     T0 = T
     T, nf = orient_consistently(T, edges, tri_edge, he, order)
     flipped = T[:, 0] != T0[:, 0]
@@ -244,6 +200,80 @@ def check_closed_genus0(vertices, triangles, with_table=False):
     return V, T, info, (edges, tri_edge, (order // 3).reshape(-1, 2))
 
 
+def _weld_cracks(V, T):
+    """(V, T, vertex_map, edge_table(T)) with coincident vertices on boundary edges welded (an
+    unwelded export, a triangle soup). Vertices the connectivity already keeps apart stay apart,
+    e.g. a closed surface that touches itself at a point (welding would make it non-manifold)."""
+    table = edge_table(T)
+    e0, c0 = table[0], table[2]
+    on_boundary = np.zeros(V.shape[0], dtype=bool)
+    on_boundary[e0[c0 == 1].ravel()] = True
+    T_in = T
+    V, T, nw, vmap = weld_coincident(V, T, on_boundary)
+    rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
+    if rep.any():
+        raise MeshError(f"{int(rep.sum())} triangles collapse to an edge after welding coincident vertices")
+    st = np.sort(T, axis=1)
+    _, cnt = unique_rows(st, return_counts=True)
+    if (cnt > 1).any():
+        raise MeshError(f"non-manifold: {int((cnt > 1).sum())} duplicate faces (the same three vertices twice)")
+    # nothing welded (the usual closed input): T is unchanged, so is its edge table
+    if nw == 0:
+        return V, T, vmap, table
+    table = edge_table(T)
+    if not (table[2] > 2).any():
+        V, T, vmap, ns = _unweld_pinches(V, T, table[1], T_in, vmap)
+        if ns:
+            table = edge_table(T)
+    return V, T, vmap, table
+
+
+def _check_closed(V, T, edges, counts, scale):
+    """Refuse holes (with any zero-area triangles named) and loose vertices."""
+    nb = int((counts == 1).sum())
+    if nb:
+        loops = _boundary_loops(edges, counts)
+        zero = np.flatnonzero(zero_area(V, T, scale))
+        also = (f"; it also has {zero.size} zero-area triangle{'s' if zero.size != 1 else ''} "
+                f"(e.g. {_sample(zero)})") if zero.size else ""
+        raise MeshError(f"open surface: {loops} hole{'s' if loops != 1 else ''} ({nb} boundary edges); "
+                        f"the mesh must be closed{also}; core.map_parts caps holes")
+    n = V.shape[0]
+    used = np.zeros(n, dtype=bool); used[T.ravel()] = True
+    if not used.all():
+        loose = np.flatnonzero(~used)
+        raise MeshError(f"{loose.size} loose vertices are not used by any triangle (e.g. {_sample(loose)})")
+
+
+def _check_manifold(V, T, edges, tri_edge, counts):
+    """Refuse non-manifold edges, several components, touching sheets and genus > 0. Returns
+    np.argsort(tri_edge.ravel(), kind="stable"): one sort of the half-edges by edge for the fans,
+    the orientation and the returned table."""
+    n = V.shape[0]
+    nn = int((counts > 2).sum())
+    ncomp, lab = components(n, T, edges)
+    if nn:
+        bad = edges[counts > 2]
+        raise MeshError(f"non-manifold: {nn} edges are shared by more than two triangles (e.g. edge {tuple(int(x) for x in bad[0])})")
+    if ncomp > 1:
+        sizes = np.bincount(lab)
+        raise MeshError(f"{ncomp} separate components (vertex counts {_sample(np.sort(sizes)[::-1])}); pick one part, or "
+                        "map each on its own sphere with core.map_parts")
+    # non-manifold vertices: the triangle fan around a vertex must be one cycle
+    order = np.argsort(tri_edge.ravel(), kind="stable")
+    nv_fan = np.bincount(_vertex_fans(n, T, tri_edge, order)[1], minlength=n)
+    if (nv_fan > 1).any():
+        bad = np.flatnonzero(nv_fan > 1)
+        raise MeshError(f"non-manifold: {bad.size} vertices where separate sheets touch (e.g. vertices {_sample(bad)}); "
+                        "core.map_parts splits them")
+    chi = n - edges.shape[0] + T.shape[0]
+    if chi != 2:
+        g = (2 - chi) / 2
+        gs = f"{int(g)}" if g == int(g) else f"{g}"
+        raise MeshError(f"genus {gs}, needs genus 0 (Euler characteristic {chi}: V={n}, E={edges.shape[0]}, F={T.shape[0]})")
+    return order
+
+
 def zero_area(V, T, scale, area=None):
     """Triangles of zero area up to round-off (scale = the mesh's largest extent); `area`:
     triangle_areas(V, T), if known."""
@@ -254,7 +284,7 @@ def _unweld_pinches(V, T, tri_edge, T_in, vmap):
     """Undo the welds that glued a closed surface to itself at a point: an unwelded export (a
     triangle soup) of a surface that touches itself has all its corners on the boundary, so the
     weld also merges the touching point, which then has two fans (non-manifold). Such a welded
-    vertex gets one vertex per fan again (issue 8: never weld what the connectivity keeps apart).
+    vertex gets one vertex per fan again (never weld what the connectivity keeps apart).
     A vertex that was already non-manifold in the input is left for the check to refuse.
     Returns (V, T, vertex_map, number of vertices split off)."""
     n = V.shape[0]
