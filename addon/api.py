@@ -423,11 +423,14 @@ def _two_maps(obj, target, use_landmarks, space, progress):
         raise MapError(f"target {target.name!r}: {e}") from None
     A, B = ra["surface"], rb["surface"]
     for o, m in ((obj, A), (target, B)):
-        parts = int(m.report.get("parts", 1))
+        parts, loose = int(m.report.get("parts", 1)), int(m.report.get("loose_vertices", 0))
         if parts > 1:
             raise MapError(f"{o.name!r} has {parts} separate parts, each on its own sphere; a morph "
                            "pairs one surface with one: separate the part you want (Edit Mode: "
                            "P > By Loose Parts) and morph that")
+        if loose:
+            raise MapError(f"{o.name!r} has {loose} loose vertices (in no face); delete them "
+                           "(Edit Mode: Mesh > Clean Up > Delete Loose) to morph it")
     if _target_transform(obj, target, space)[2]:
         B = _mirrored(B)
     lm = landmark_pairs(obj, target) if use_landmarks else None

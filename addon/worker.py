@@ -92,6 +92,11 @@ def compute(core, fn_name, args, progress=None):
                     f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
                     "Map without 'Interior' (every part on its own sphere): Plan Path then maps "
                     "the interior of the part that holds its start point.")
+            loose = int(sm.report.get("loose_vertices", 0))
+            if loose:
+                raise RuntimeError(
+                    f"Interior mapping needs every vertex in a face; this mesh has {loose} loose "
+                    "vertices: delete them (Edit Mode: Mesh > Clean Up > Delete Loose)")
             mode = interior if isinstance(interior, str) else "auto"
             # an open part's solid is the one its caps close (sm holds the capped surface)
             dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,

@@ -201,6 +201,21 @@ def test_exact_morph_with_open_meshes():
     assert point_mesh_distance(K[on_bowl], Vb, Tb).max() < 1e-5
 
 
+def test_loose_vertices_map_but_interior_and_morph_name_them():
+    V, T = bowl()
+    obj = from_arrays("bowl", np.vstack([V, [[5.0, 5.0, 5.0]]]), T)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    S = H.key_coords(obj, "DM Sphere")
+    assert np.allclose(S[-1], [5, 5, 5]) and api.report_of(obj)["surface"]["loose_vertices"] == 1
+    before = H.mesh_state(obj)
+    with pytest.raises(RuntimeError, match="1 loose vertices"):
+        bpy.ops.dmap.map_domain(interior=True)
+    assert H.mesh_state(obj) == before
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, location=(3, 0, 0))
+    with pytest.raises(api.MapError, match="'bowl' has 1 loose vertices"):
+        api.morph_to_target(obj, bpy.context.active_object)
+
+
 @pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
 def test_open_part_interior_is_the_capped_solid():
     V, T = bowl()
