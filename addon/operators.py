@@ -156,8 +156,10 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
             carried = api.carry_objects(obj, _carry_list(context, obj, self.carry, self.carry_collection))
         sr = (rep or {}).get("surface", {})
         parts, holes = sr.get("parts", 1), sr.get("holes_closed", 0)
+        solid = holes and (rep or {}).get("domain")
         shape = (f"{parts} parts, each on its own sphere, " if parts > 1 else "") + (
-            f"{holes} hole{'s' if holes != 1 else ''} capped, " if holes else "")
+            f"{holes} hole{'s' if holes != 1 else ''} capped, " if holes else "") + (
+            "the interior is the solid the caps close, " if solid else "")
         msg = (f"Mapped {obj.name!r}: {shape}{sr.get('flipped', '?')} flipped triangles, "
                f"{(rep or {}).get('seconds', 0):.2f} s")
         if carried:

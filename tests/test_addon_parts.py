@@ -217,11 +217,12 @@ def test_loose_vertices_map_but_interior_and_morph_name_them():
 
 
 @pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
-def test_open_part_interior_is_the_capped_solid():
+def test_open_part_interior_is_the_capped_solid(capfd):
     V, T = bowl()
     obj = from_arrays("bowl", V, T)
     before = H.mesh_state(obj)
     assert bpy.ops.dmap.map_domain(interior=True, tet_edge_length=0.1) == {'FINISHED'}
+    assert "1 hole capped, the interior is the solid the caps close" in capfd.readouterr().out
     rep = api.report_of(obj)
     assert rep["surface"]["holes_closed"] == 1 and rep["domain"]["valid"]
     assert bpy.ops.dmap.plan_path(start=(-0.3, 0, -0.2), end=(0.3, 0.1, 0.2)) == {'FINISHED'}
