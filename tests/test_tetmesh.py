@@ -188,3 +188,10 @@ def test_bad_tet_meshes_refused_with_counts(case, message):
 def test_exported_from_core():
     assert core.map_tet_mesh is map_tet_mesh and "map_tet_mesh" in core.__all__
 
+
+
+def test_plan_path_through_the_users_mesh(box_map):
+    X, T, _, d = box_map
+    path = d.plan_path([-0.6, -0.5, -0.4], [0.6, 0.5, 0.5], samples=50)
+    assert np.allclose(path.points[[0, -1]], [[-0.6, -0.5, -0.4], [0.6, 0.5, 0.5]])
+    assert (path.clearance[1:-1] > 0).all() and np.isfinite(d.to_ball(path.points)).all()
