@@ -111,6 +111,8 @@ def read_mesh(path):
 
 
 TET_FORMATS = {".msh": "gmsh", ".vtu": "vtu", ".vtk": "vtk", ".mesh": "medit"}
+_OTHER_SOLIDS = {"tetra10", "hexahedron", "hexahedron20", "hexahedron27", "wedge", "wedge15",
+                 "pyramid", "pyramid13"}
 
 
 @dataclass
@@ -163,11 +165,12 @@ def read_tet_mesh(path, file_format=None):
 
     Returns
     -------
-    TetMeshFile; other cells (triangles, lines, points) are not part of it.
+    TetMeshFile; surface cells (triangles, lines, points) are not part of it.
 
     Raises
     ------
-    MeshError if the file holds no linear tetrahedra (naming the cells it has).
+    MeshError if the file holds no linear tetrahedra, or other solid cells besides them
+    (naming the cells it has).
     """
     import meshio
     fmt = _tet_format(path, file_format)
@@ -177,6 +180,11 @@ def read_tet_mesh(path, file_format=None):
         have = ", ".join(f"{len(c.data)} {c.type}" for c in m.cells) or "no cells"
         raise MeshError(f"{os.path.basename(str(path))}: no tetrahedra (4-node 'tetra' cells) in "
                         f"the file, it has {have}")
+    solid = [c for c in m.cells if c.type in _OTHER_SOLIDS]
+    if solid:
+        have = ", ".join(f"{len(c.data)} {c.type}" for c in solid)
+        raise MeshError(f"{os.path.basename(str(path))}: besides its tetrahedra the file has {have} "
+                        "cells; only meshes of 4-node tetrahedra are mapped")
     tets = np.concatenate([m.cells[i].data for i in blocks]).astype(np.int64)
     cell_data = {k: np.concatenate([np.asarray(v[i]) for i in blocks])
                  for k, v in m.cell_data.items()}

@@ -195,3 +195,12 @@ def test_plan_path_through_the_users_mesh(box_map):
     path = d.plan_path([-0.6, -0.5, -0.4], [0.6, 0.5, 0.5], samples=50)
     assert np.allclose(path.points[[0, -1]], [[-0.6, -0.5, -0.4], [0.6, 0.5, 0.5]])
     assert (path.clearance[1:-1] > 0).all() and np.isfinite(d.to_ball(path.points)).all()
+
+
+def test_file_with_other_solid_cells_is_refused(tmp_path):
+    X, T, _ = warped_box(2)
+    path = tmp_path / "mixed.vtu"
+    hexa = np.array([[0, 1, 2, 3, 4, 5, 6, 7]])
+    meshio.write(str(path), meshio.Mesh(X, [("tetra", T), ("hexahedron", hexa)]))
+    with pytest.raises(MeshError, match=r"besides its tetrahedra the file has 1 hexahedron cells"):
+        read_tet_mesh(path)
