@@ -97,10 +97,12 @@ def _check_volumes(X, K):
     """Zero-volume and inverted tets: MeshError with counts. A mesh whose every tet is
     negatively oriented (a file's convention) is turned around (corners 2 and 3 swapped).
     Returns the positively oriented tets and how many were turned."""
-    vol6 = 6.0 * tt.signed_volumes(X, K)
     P = X[K]
-    edge = np.linalg.norm(P[:, tt._PAIRS[:, 0]] - P[:, tt._PAIRS[:, 1]], axis=2).max(axis=1)
-    zero = np.abs(vol6) <= ZERO_VOLUME * edge ** 3
+    e = P[:, 1:] - P[:, :1]                                    # edges from corner 0
+    vol6 = np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2]))
+    d = [e[:, 0], e[:, 1], e[:, 2], e[:, 1] - e[:, 0], e[:, 2] - e[:, 0], e[:, 2] - e[:, 1]]
+    longest2 = np.max([np.einsum("ij,ij->i", x, x) for x in d], axis=0)    # all six edges
+    zero = vol6 * vol6 <= ZERO_VOLUME ** 2 * longest2 ** 3
     if zero.any():
         raise MeshError(f"{int(zero.sum())} of {len(K)} tets have zero volume (flat: all four "
                         f"nodes in a plane, e.g. tets {_sample(np.flatnonzero(zero))})")
