@@ -295,3 +295,20 @@ def test_paper_path_is_kept_when_the_chart_is_fold_free():
     m = core.map_surface(V, T)
     assert m.report["path"] == "paper" and m.report["paper_map"]["folded_or_crushed"] == 0
     assert m.report["paper_map"]["failure"] is None
+
+
+def test_embed_options_are_its_tuning():
+    """EmbedOptions holds embed's tuning: the defaults are the default map bit for bit, a changed
+    field changes what embed does (no whole-level steps), the map stays fold-free, and the
+    options cannot be changed in place."""
+    import dataclasses
+    V, T, _ = check_closed_genus0(*_creature("quadruped_small"))
+    P, info = embedding.embed(T, len(V), V)
+    Q, _ = embedding.embed(T, len(V), V, options=embedding.EmbedOptions())
+    assert np.array_equal(P, Q) and info["relaxed_levels"]
+    opts = dataclasses.replace(embedding.EmbedOptions(), relax_max=0)
+    R, info_r = embedding.embed(T, len(V), V, options=opts)
+    assert info_r["relaxed_levels"] == [] and info_r["relax_steps"] == 0
+    _assert_embedding(R, T)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opts.sweeps = 1
