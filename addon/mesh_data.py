@@ -636,6 +636,8 @@ def _fill_overlay_mesh(me, V, T, data, materials):
         uvl.data.foreach_set("uv", uv.reshape(-1, 2).astype(np.float32).ravel())
     if data.uvs:
         me.uv_layers.active_index = 0
+    if any(nm == UV_NAME for nm, _ in data.uvs):
+        me[OWN_LAYERS] = [UV_NAME]          # the carried atlas is ours: a Map replaces it
     if data.marks:
         E = np.empty(2 * len(me.edges), dtype=np.int32)
         me.edges.foreach_get("vertices", E)

@@ -122,3 +122,26 @@ def modal_harness(cls, task, methods, **attrs):
     op._cancelled = cls._cancelled
     ctx = types.SimpleNamespace(window_manager=Recorder(), workspace=Recorder(), screen=None)
     return cls, op, ctx
+
+
+def uv_breaks(obj, poles):
+    """Edges whose two sides disagree in 'DM Atlas' at an end that is not a pole (at a pole the
+    longitude is undefined and every face has its own), by a plain per-loop walk."""
+    me = obj.data
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
+    uv = uv.reshape(-1, 2)
+    sides = {}
+    for p in me.polygons:
+        ls = list(p.loop_indices)
+        for i, l in enumerate(ls):
+            nl = ls[(i + 1) % len(ls)]
+            e = me.loops[l].edge_index
+            a, b = me.loops[l].vertex_index, me.loops[nl].vertex_index
+            sides.setdefault(e, []).append({a: uv[l], b: uv[nl]})
+    out = set()
+    for e, ss in sides.items():
+        for v in me.edges[e].vertices:
+            if v not in poles and any(np.abs(s[v] - ss[0][v]).max() > 1e-5 for s in ss[1:]):
+                out.add(e)
+    return out

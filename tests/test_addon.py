@@ -73,7 +73,10 @@ def check_outputs(obj, sm, arrays, exact_uv):
     E = np.empty(2 * len(me.edges), dtype=np.int32)
     me.edges.foreach_get("vertices", E)
     on_path = np.isin(vm[E.reshape(-1, 2)], sm.path).all(axis=1)
-    assert on_path[seams].all()
+    if exact_uv:                     # triangles: the atlas breaks only along the path
+        assert on_path[seams].all()
+    poles = set(np.flatnonzero((vm == sm.south) | (vm == sm.north)).tolist())
+    assert set(np.flatnonzero(seams).tolist()) == H.uv_breaks(obj, poles)
     rep = api.report_of(obj)
     assert rep["surface"]["flipped"] == sm.report["flipped"] == 0
 

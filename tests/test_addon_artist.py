@@ -349,29 +349,6 @@ def test_atlas_path_relative_to_the_blend_file(tmp_path, capfd):
 
 # 11 ------------------------------------------------------------------------------------------
 
-def uv_breaks(obj, poles):
-    """Edges whose two sides disagree in 'DM Atlas' at an end that is not a pole (at a pole the
-    longitude is undefined and every face has its own), by a plain per-loop walk."""
-    me = obj.data
-    uv = np.empty(2 * len(me.loops), dtype=np.float32)
-    me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
-    uv = uv.reshape(-1, 2)
-    sides = {}
-    for p in me.polygons:
-        ls = list(p.loop_indices)
-        for i, l in enumerate(ls):
-            nl = ls[(i + 1) % len(ls)]
-            e = me.loops[l].edge_index
-            a, b = me.loops[l].vertex_index, me.loops[nl].vertex_index
-            sides.setdefault(e, []).append({a: uv[l], b: uv[nl]})
-    out = set()
-    for e, ss in sides.items():
-        for v in me.edges[e].vertices:
-            if v not in poles and any(np.abs(s[v] - ss[0][v]).max() > 1e-5 for s in ss[1:]):
-                out.add(e)
-    return out
-
-
 @pytest.mark.parametrize("make", ["cube", "cylinder"])
 def test_seams_are_exactly_the_atlas_breaks_on_quads_and_ngons(make):
     if make == "cube":
@@ -384,7 +361,7 @@ def test_seams_are_exactly_the_atlas_breaks_on_quads_and_ngons(make):
     vm = np.asarray(sm.vertex_map)
     poles = set(np.flatnonzero((vm == sm.south) | (vm == sm.north)).tolist())
     seams = {e.index for e in obj.data.edges if e.use_seam}
-    assert seams and seams == uv_breaks(obj, poles)
+    assert seams and seams == H.uv_breaks(obj, poles)
 
 
 # 12 ------------------------------------------------------------------------------------------
@@ -422,6 +399,19 @@ def test_linked_duplicates_are_named_and_both_show_the_report(capfd):
     activate(b)
     assert not any("changed" in t for t in draw_panel().labels)
     assert bpy.ops.dmap.animate_morph() == {'FINISHED'}
+
+
+def test_the_atlas_an_exact_morph_carries_is_ours():
+    src = ico()
+    tgt = cube(location=(3, 0, 0))
+    activate(src)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    assert bpy.ops.dmap.morph_exact(target=tgt.name) == {'FINISHED'}
+    new = bpy.data.objects[f"{src.name} to {tgt.name}"]
+    assert "DM Atlas" in new.data.uv_layers
+    activate(new)
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    assert [u.name for u in new.data.uv_layers].count("DM Atlas") == 1
 
 
 @pytest.mark.parametrize("layer", ["uv", "attribute"])
