@@ -29,6 +29,7 @@ def adjacency(n, T, V=None, edges=None):
 
 
 def bfs_distance(A, src):
+    """Hop distance (int64) of every vertex from `src` in the graph A; -1 where unreachable."""
     d = dijkstra(A, unweighted=True, indices=src)
     return np.where(np.isfinite(d), d, -1).astype(np.int64)
 
@@ -220,9 +221,22 @@ def _descend(A, dist, v):
 
 
 def path_sides(T, path):
-    """For each triangle corner that is an inner path vertex (not a pole): +1 if the triangle lies
-    left of the directed path S -> N, -1 if right, 0 elsewhere. Triangles around a path vertex split
-    into two fans at the two path edges; fans are found as components of the corner graph."""
+    """Which side of the path each triangle corner on it lies: triangles around a path vertex split
+    into two fans at the two path edges, found as components of the corner graph.
+
+    Parameters
+    ----------
+    T : (m, 3) int array
+    path : (p,) int array
+        Vertex indices S .. N.
+
+    Returns
+    -------
+    (m, 3) int array
+        Per corner that is an inner path vertex (not a pole): +1 if its triangle lies left of
+        the directed path S -> N, -1 if right; 0 elsewhere. DissectionError if the path does not
+        split the triangles around it into two sides.
+    """
     m = T.shape[0]
     n = int(T.max()) + 1
     on_path = np.zeros(n, dtype=bool); on_path[path[1:-1]] = True
