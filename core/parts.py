@@ -68,8 +68,10 @@ class PartsMap:
         if len(self.parts) == 1 and w.part[w.vertex_map].min() == 0:
             p = self.parts[0]
             vm = p.surface.vertex_map[w.local[w.vertex_map]]
-            return replace(p.surface, vertex_map=vm, uv=p.surface.uv.copy(),
-                           report=dict(p.surface.report, **self.report))
+            # the totals are the part's own triangles'; the stages' times are its map's
+            rep = dict(p.surface.report, **self.report)
+            rep["seconds"] = p.surface.report["seconds"]
+            return replace(p.surface, vertex_map=vm, uv=p.surface.uv.copy(), report=rep)
         return _joined_surface(self)
 
 
@@ -500,7 +502,12 @@ def _totals(parts, rpt):
              flipped=sum(p.report["flipped"] for p in parts),
              degenerate=sum(p.report["degenerate"] for p in parts),
              capped_flipped=sum(p.report["capped_flipped"] or 0 for p in parts),
-             seconds=sum(p.report["seconds"] for p in parts),
+             # the parts' distortion: the mean angle change over all their triangles, the worst p95
+             angle_distortion_mean_deg=float(np.average(
+                 [p.report["angle_distortion_mean_deg"] for p in parts],
+                 weights=[p.report["triangles"] for p in parts])),
+             area_distortion_p95=max(p.report["area_distortion_p95"] for p in parts),
+             seconds={"total": sum(p.report["seconds"] for p in parts)},
              per_part=[p.report for p in parts])
     return r
 

@@ -290,6 +290,7 @@ def test_closed_mesh_maps_exactly_as_map_surface(make):
     assert np.array_equal(a.uv, b.uv) and np.array_equal(a.triangles, b.triangles)
     s = b.as_surface()
     assert np.array_equal(s.sphere, a.sphere) and np.array_equal(s.vertex_map, a.vertex_map)
+    assert s.report["parts"] == 1 and set(s.report["seconds"]) == set(a.report["seconds"])
 
 
 def test_as_surface_gives_writers_the_input_triangles():
