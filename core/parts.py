@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .mesh import (MeshError, _vertex_fans, edge_table, unique_rows, validate_arrays,
-                   weld_coincident)
+                   weld_coincident, zero_area)
 from .quality import solid_angles, sphere_quality
 from .queries import winding_number
 from .surface import SurfaceMap, map_surface
@@ -252,6 +252,9 @@ def _cap_part(V, W, tris, i):
             f"map cannot hold a handle. Cut each handle open (delete a ring of faces round it; "
             f"the hole is then capped) or delete the part")
     Vp = V[W.rep[verts]]
+    if zero_area(Vp, T_loc, float(np.ptp(V, axis=0).max())).all():
+        raise MeshError(f"{name} has no area: all its triangles are degenerate (zero area); "
+                        "delete it (Mesh > Clean Up > Degenerate Dissolve)")
     if holes == 0:
         return _PartMesh(tris, verts, Vp, T_loc, T_loc, 0, np.zeros((0, 2), dtype=np.int64))
     To = oriented[0]

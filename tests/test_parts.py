@@ -253,6 +253,8 @@ def _moebius(n=20):
     (np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0.0]]), np.array([[0, 1, 2]]), ["NaN", "1 vert"]),
     (grid()[0], np.vstack([grid()[1], grid()[1][:2]]), ["duplicate faces", "2"]),
     (*_moebius(), ["part 0", "not orientable"]),
+    (np.vstack([grid()[0], [[5, 0, 0], [6, 0, 0], [7, 0, 0]]]),
+     np.vstack([grid()[1], [[144, 145, 146]]]), ["part 1 (3 vertices, 1 triangles) has no area"]),
 ])
 def test_bad_input_refused(V, T, words):
     with pytest.raises(core.MeshError) as ei:
@@ -268,6 +270,23 @@ def test_non_manifold_edge_refused():
     T2 = np.vstack([T, [[0, 5, len(V)]]])
     with pytest.raises(core.MeshError, match=r"1 edges are shared by more than two triangles"):
         core.map_parts(V2, T2)
+
+
+@pytest.mark.parametrize("name", ["twenty loose triangles", "bowtie", "holes touching at a corner"])
+def test_small_and_touching_pieces_map(name):
+    if name == "twenty loose triangles":
+        V = np.random.default_rng(0).normal(size=(60, 3))
+        T = np.arange(60).reshape(-1, 3)
+    elif name == "bowtie":                  # two triangles sharing one vertex
+        V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0.0]])
+        T = np.array([[0, 1, 2], [0, 3, 4]])
+    else:                                    # two holes of a grid that share a corner
+        V, T = grid(8)
+        T = np.delete(T, [2 * (2 * 7 + 2), 2 * (2 * 7 + 2) + 1, 2 * (3 * 7 + 3), 2 * (3 * 7 + 3) + 1], axis=0)
+    m = core.map_parts(V, T)
+    expect = {"twenty loose triangles": (20, 20, 0), "bowtie": (2, 2, 1), "holes touching at a corner": (1, 2, 1)}
+    assert (len(m.parts), m.report["holes_closed"], m.report["split_vertices"]) == expect[name]
+    assert_parts_map(m, V, T)
 
 
 def test_soup_of_an_open_mesh_is_welded():
