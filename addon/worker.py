@@ -62,52 +62,60 @@ SURFACE_OPTIONS = ("axis", "poles", "cap_layers", "area_ratio", "material", "rel
                    "relax_area")
 
 
+def _map(core, args, progress):
+    """The 'map' job: every part on its own sphere, holes capped (core.map_parts; one part is its
+    map), and with 'interior' the solid of the one part (an open part's: its caps close it)."""
+    opts = dict(args.get("options") or {})
+    V, T = args["vertices"], args["triangles"]
+    interior = opts.pop("interior", False)
+    tet = opts.pop("tet_edge_length", 0.05)
+    t0 = time.perf_counter()
+    sm, seams, poles = args.get("surface"), None, None
+    if sm is None:
+        pm = core.map_parts(V, T, progress=Progress(progress),
+                            **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
+        sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()
+        poles = poles[poles >= 0]
+    out = {"surface": sm, "domain": None}
+    if interior:
+        _check_one_solid(core, sm)
+        mode = interior if isinstance(interior, str) else "auto"
+        dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,
+                             interior=mode, progress=Progress(progress),
+                             **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
+        out = {"surface": dm.surface, "domain": dm}
+    out["seams"], out["poles"] = seams, poles
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _check_one_solid(core, sm):
+    """RuntimeError unless the interior can be mapped: pytetwild, one part, no loose vertex."""
+    if not has_pytetwild():
+        raise RuntimeError(
+            "Interior mapping needs pytetwild, which is not available on this platform "
+            "(pytetwild wheels exist for linux-x64, windows-x64 and macos-arm64). "
+            "Turn 'Interior' off to map the surface only.")
+    if not hasattr(core, "map_domain"):
+        raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
+    parts = int(sm.report.get("parts", 1))
+    if parts > 1:
+        raise RuntimeError(
+            f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
+            "Map without 'Interior' (every part on its own sphere): Plan Path then maps "
+            "the interior of the part that holds its start point.")
+    loose = int(sm.report.get("loose_vertices", 0))
+    if loose:
+        raise RuntimeError(
+            f"Interior mapping needs every vertex in a face; this mesh has {loose} loose "
+            "vertices: delete them (Edit Mode: Mesh > Clean Up > Delete Loose)")
+
+
 def compute(core, fn_name, args, progress=None):
     """Run job `fn_name` with keyword `args` using the `core` module. Returns core objects."""
     progress = progress or (lambda *a, **k: None)
     if fn_name == "map":
-        opts = dict(args.get("options") or {})
-        V, T = args["vertices"], args["triangles"]
-        interior = opts.pop("interior", False)
-        tet = opts.pop("tet_edge_length", 0.05)
-        t0 = time.perf_counter()
-        sm, seams, poles = args.get("surface"), None, None
-        if sm is None:
-            # every part on its own sphere, holes capped (core.map_parts): one part is its map
-            pm = core.map_parts(V, T, progress=Progress(progress),
-                                **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
-            sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()
-            poles = poles[poles >= 0]
-        if interior:
-            if not has_pytetwild():
-                raise RuntimeError(
-                    "Interior mapping needs pytetwild, which is not available on this platform "
-                    "(pytetwild wheels exist for linux-x64, windows-x64 and macos-arm64). "
-                    "Turn 'Interior' off to map the surface only.")
-            if not hasattr(core, "map_domain"):
-                raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
-            parts = int(sm.report.get("parts", 1))
-            if parts > 1:
-                raise RuntimeError(
-                    f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
-                    "Map without 'Interior' (every part on its own sphere): Plan Path then maps "
-                    "the interior of the part that holds its start point.")
-            loose = int(sm.report.get("loose_vertices", 0))
-            if loose:
-                raise RuntimeError(
-                    f"Interior mapping needs every vertex in a face; this mesh has {loose} loose "
-                    "vertices: delete them (Edit Mode: Mesh > Clean Up > Delete Loose)")
-            mode = interior if isinstance(interior, str) else "auto"
-            # an open part's solid is the one its caps close (sm holds the capped surface)
-            dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,
-                                 interior=mode, progress=Progress(progress),
-                                 **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
-            out = {"surface": dm.surface, "domain": dm}
-        else:
-            out = {"surface": sm, "domain": None}
-        out["seams"], out["poles"] = seams, poles
-        out["seconds"] = time.perf_counter() - t0
-        return out
+        return _map(core, args, progress)
     if fn_name == "overlay":  # the exact morph: maps arrive packed (see `pack`), as core objects
         A, B = unpack(args["map_a"], core), unpack(args["map_b"], core)
         t0 = time.perf_counter()
