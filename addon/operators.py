@@ -132,7 +132,7 @@ class _WorkerModal:
 
 
 class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
-    """Map the active closed genus-0 mesh onto the sphere (and its solid onto the ball): writes the 'DM Sphere' shape key, the 'DM Atlas' UV map and the 'dm_part' face attribute"""
+    """Map the active mesh onto the sphere, each loose part onto its own with its holes capped (and the solid onto the ball): writes the 'DM Sphere' shape key, the 'DM Atlas' UV map and the 'dm_part' face attribute"""
     bl_idname = "dmap.map_domain"
     bl_label = "Map Domain"
     bl_options = {'REGISTER', 'UNDO'}

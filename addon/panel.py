@@ -84,7 +84,7 @@ class DMAP_PT_panel(bpy.types.Panel):
         s = context.scene.dmap
         obj = operators._active_mesh(context)
         if obj is None:
-            layout.label(text="Select a closed mesh", icon='INFO')
+            layout.label(text="Select a mesh", icon='INFO')
         _draw_map(layout, s, obj)
         _draw_path(layout.box(), s)
         _draw_morph(layout.box(), s, obj)
