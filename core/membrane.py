@@ -18,7 +18,7 @@ det[p0,p1,p2], so J > 0 exactly when the chord triangle faces outward). Vertices
 a fold-free embedding instead (core.embedding).
 """
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -375,11 +375,26 @@ def _area_dW(Jc, kappa):
     return kappa * L * L, 2 * kappa * L / Jc, 2 * kappa * np.maximum(1 - L, 1) / (Jc * Jc)
 
 
-def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kappa=0.0):
+@dataclass(frozen=True)
+class _Derivs:
+    """The derivatives at a point of the sphere energy that newton_sphere's Hessian needs."""
+    s: np.ndarray             # |F|^2 per triangle
+    c: tuple                  # the corners' cross products (p1 x p2, p2 x p0, p0 x p1)
+    Ws: np.ndarray            # dW/ds
+    WJJ: np.ndarray           # d2W/dJ2
+    gc: tuple = None          # the area term's d|e1 x e2| / d p per corner (kappa > 0)
+    WaJJ: np.ndarray = None   # ... and its curvature in the chord area ratio
+
+
+def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, kappa=0.0):
     """(energy, gradient (n,3) or None without `grad`, J) of the sphere energy at P (with
-    kappa > 0 plus the area term, _area_dW). With `grad`, `keep` (a dict) receives s, the
-    corners' cross products and the derivatives the Hessian needs (Ws, WJJ; with the area term
-    Jc, its gradients and curvature), so newton_sphere does not evaluate them again."""
+    kappa > 0 plus the area term, _area_dW)."""
+    return _sphere_eval(P, T, B, A, C10, C01, scatter, grad, kappa)[:3]
+
+
+def _sphere_eval(P, T, B, A, C10, C01, scatter=None, grad=True, kappa=0.0):
+    """_sphere_terms and, with `grad`, the _Derivs at P (else None), so newton_sphere does not
+    evaluate them again."""
     p0, p1, p2 = _corners(P, T)
     e1, e2 = p1 - p0, p2 - p0
     # F = [e1 e2] B column by column (faster than a batched (m,3,2)@(m,2,2) matmul)
@@ -390,7 +405,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     det = np.einsum("ij,ij->i", p0, c12)
     J = det / (2 * A)
     if (J <= 0).any():
-        return np.inf, None, J
+        return np.inf, None, J, None
     W, Ws, WJ, _, WJJ = _dW(s, J, C10, C01)
     if kappa:
         # the area term on the chord area |e1 x e2|, not on J: det[p0,p1,p2] is the chord area
@@ -403,7 +418,7 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
         W = W + Wa
     energy = float((A * W).sum())
     if not grad:
-        return energy, None, J
+        return energy, None, J, None
     c20, c01 = _cross(p2, p0), _cross(p0, p1)
     # ds/d[e1 e2] = 2 F B^T
     d1 = 2 * (f0 * B[:, 0, 0, None] + f1 * B[:, 0, 1, None])
@@ -413,27 +428,23 @@ def _sphere_terms(P, T, B, A, C10, C01, scatter=None, grad=True, keep=None, kapp
     g1 = gs * d1 + gj * c20
     g2 = gs * d2 + gj * c01
     g0 = -gs * (d1 + d2) + gj * c12
-    if keep is not None:
-        keep.update(s=s, c=(c12, c20, c01), Ws=Ws, WJJ=WJJ)
+    derivs = _Derivs(s=s, c=(c12, c20, c01), Ws=Ws, WJJ=WJJ)
     if kappa:
         nrm = cn / ca[:, None]
         h1, h2 = _cross(e2, nrm), _cross(nrm, e1)      # d|e1 x e2| / d p1, d p2
         gc = (-(h1 + h2), h1, h2)
         ga = (0.5 * WaJ)[:, None]
         g0, g1, g2 = g0 + ga * gc[0], g1 + ga * gc[1], g2 + ga * gc[2]
-        if keep is not None:
-            keep.update(Jc=Jc, gc=gc, WaJJ=WaJJ)
+        derivs = replace(derivs, gc=gc, WaJJ=WaJJ)
     n = P.shape[0]
     if scatter is None:
         scatter = _scatter(n, T)
-    return energy, scatter @ np.concatenate([g0, g1, g2]), J
+    return energy, scatter @ np.concatenate([g0, g1, g2]), J, derivs
 
 
 def sphere_stretch(P, T, B, A, material):
     """(m,) s = |F|^2 of every triangle of the fold-free sphere map P against its rest shape."""
-    keep = {}
-    _sphere_terms(P, T, B, A, material[0], material[1], keep=keep)
-    return keep["s"]
+    return _sphere_eval(P, T, B, A, material[0], material[1])[3].s
 
 
 def _scatter(n, T):
@@ -474,7 +485,7 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=N
     trial moves no vertex more than max_move; any trial with a folded triangle has infinite
     energy, so accepted points are fold-free. With T and the cross products at P, trials that the
     cubic det along the step shows folded are skipped without an energy evaluation (most rejected
-    trials are). Returns (P, energy, grad, J) or None; `out` (a dict) receives
+    trials are). Returns (P, energy, grad, J, _Derivs) or None; `out` (a dict) receives
     the first trial's t and the accepted one."""
     t = min(1.0, max_move / max(np.linalg.norm(D, axis=1).max(), 1e-300))
     if out is not None:
@@ -494,13 +505,13 @@ def _sphere_line_search(P, D, max_move, e, dec, terms, T=None, cross=None, out=N
         Pn /= np.linalg.norm(Pn, axis=1, keepdims=True)
         # the first trial that passes the fold check is nearly always accepted, so it gets the
         # gradient at once; later trials get it only once accepted
-        en, gn, Jn = terms(Pn, first)
+        en, gn, Jn, dn = terms(Pn, first)
         if np.isfinite(en) and en <= e + 1e-4 * t * dec:
             if gn is None:
-                en, gn, Jn = terms(Pn)
+                en, gn, Jn, dn = terms(Pn)
             if out is not None:
                 out["step"] = t
-            return Pn, en, gn, Jn
+            return Pn, en, gn, Jn, dn
         first = False
         t *= 0.5
     return None
@@ -679,20 +690,20 @@ class _SphereHessian:
         return lambda v: self.drop @ precond((self.lift @ v).reshape(n, 3)).ravel()
 
 
-def _frames_and_factors(P, T, A, J, keep, area):
+def _frames_and_factors(P, T, A, J, d, area):
     """(Q, smooth, Q0, Q1, qJ, qC) at P: the tangent frames and the rank-1 Hessian factors of the
     barrier (and of the area term, else None) in them."""
     # the barrier's exact curvature lets a Newton step grow a crushed triangle's J by only 4/3;
     # a third of it doubles J, and the line search guards the step
-    WJJ = np.where(J < 1, keep["WJJ"] / 3, keep["WJJ"])
+    WJJ = np.where(J < 1, d.WJJ / 3, d.WJJ)
     Q = _smooth_frames(P)
     smooth = Q is not None
     if not smooth:
         Q = _tangent_basis(P)
     Q0, Q1 = np.ascontiguousarray(Q[:, :, 0]), np.ascontiguousarray(Q[:, :, 1])
     Qt = (_corners(Q0, T), _corners(Q1, T))
-    qJ = _in_frames(Qt, keep["c"], np.sqrt(A * WJJ) / (2 * A))
-    qC = _in_frames(Qt, keep["gc"], np.sqrt(A * keep["WaJJ"]) / (2 * A)) if area else None
+    qJ = _in_frames(Qt, d.c, np.sqrt(A * WJJ) / (2 * A))
+    qC = _in_frames(Qt, d.gc, np.sqrt(A * d.WaJJ) / (2 * A)) if area else None
     return Q, smooth, Q0, Q1, qJ, qC
 
 
@@ -760,9 +771,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
     n = P.shape[0]
     P = P / np.linalg.norm(P, axis=1, keepdims=True)
     S_ = _scatter(n, T)
-    keep = {}    # the derivatives at the current point, for the Hessian
-    terms = lambda X, grad=True: _sphere_terms(X, T, B, A, C10, C01, S_, grad, keep, opts.area)
-    e, g, J = terms(P)
+    terms = lambda X, grad=True: _sphere_eval(X, T, B, A, C10, C01, S_, grad, opts.area)
+    e, g, J, d = terms(P)
     info = dict(steps=0, stopped="invalid start", energy_start=e, energy=e, seconds=0.0,
                 time_limited=False, reweighted_from=None, energies=[], trace=[] if opts.trace else None)
     if not np.isfinite(e):
@@ -773,8 +783,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
     reweight_at, e_prev, slow, recent = None, np.inf, 0, []
     it, stopped = 0, "step limit"
     for it in range(1, opts.max_steps + 1):
-        Q, smooth, Q0, Q1, qJ, qC = _frames_and_factors(P, T, A, J, keep, opts.area)
-        K = hess.matrix(Q0, Q1, qJ, qC, keep["Ws"], A)
+        Q, smooth, Q0, Q1, qJ, qC = _frames_and_factors(P, T, A, J, d, opts.area)
+        K = hess.matrix(Q0, Q1, qJ, qC, d.Ws, A)
         slow = slow + 1 if e_prev - e < REWEIGHT_PHASE * e_prev else 0
         # a factorisation costs one to two steps: not worth it when the last step came close to the stop
         worth = bool(recent) and recent[-1] >= REWEIGHT_WORTH * opts.tol
@@ -782,18 +792,18 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
             reweight_at = it
         e_prev = e
         if reweight_at is not None and (it - reweight_at) % opts.reweight == 0:
-            precond = hess.stiffness_preconditioner(qJ, qC, keep["Ws"], A)
+            precond = hess.stiffness_preconditioner(qJ, qC, d.Ws, A)
         row = {} if opts.trace else None
         D, dec, curv = _newton_direction(K, g, Q0, Q1, hess.lifted(precond, Q, smooth), opts, row)
         if row is not None:
             row.update(cg=row.pop("iterations"), cg_residual=row.pop("residual"),
-                       fold=_first_fold(P, D, T, keep["c"]))
+                       fold=_first_fold(P, D, T, d.c))
         # the first trial moves no vertex more than 8 rest edges
-        found = _sphere_line_search(P, D, 8.0 * h, e, dec, terms, T, keep["c"], out=row)
+        found = _sphere_line_search(P, D, 8.0 * h, e, dec, terms, T, d.c, out=row)
         if found is None:
             stopped = "no descent"
             break
-        Pn, en, gn, Jn = found
+        Pn, en, gn, Jn, dn = found
         if row is not None:
             t = row["step"]
             row.update(actual=e - en, predicted=-(t * dec + 0.5 * t * t * curv))
@@ -801,7 +811,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
         # converged = small actual and small predicted decrease (half the Newton decrement): a line
         # search that cuts a big predicted step short is a stall, not convergence
         recent = (recent + [max(e - en, -0.5 * dec) / max(abs(e), 1e-30)])[-max(opts.window, 1):]
-        P, e, g, J = Pn, en, gn, Jn
+        P, e, g, J, d = Pn, en, gn, Jn, dn
         info["energies"].append(e)
         used = time.perf_counter() - t0
         if progress:
