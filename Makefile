@@ -49,6 +49,7 @@ bench: venv
 	$(VPY) bench/overlay.py
 	$(VPY) bench/atlas.py
 	$(VPY) bench/tetmesh.py
+	$(VPY) bench/sculpt.py
 	$(VPY) bench/results.py
 
 extension: venv

@@ -33,9 +33,10 @@ PYTHONS = ("3.11", "3.13")
 # cholespy (sparse Cholesky for the membrane solvers; core falls back to SuperLU without it):
 # cp311 wheels and cp312-abi3 wheels (used for cp313) exist for all three platforms.
 # meshio (tet mesh files, core.io) is pure Python; it imports rich, which needs markdown-it-py,
-# mdurl and pygments: one wheel each for every platform.
+# mdurl and pygments: one wheel each for every platform. threadpoolctl (pure Python) pins BLAS
+# to one thread in the maps, so they do not depend on the thread count.
 PURE = ["meshio==5.3.5", "rich==15.0.0", "markdown-it-py==4.4.0", "mdurl==0.1.2",
-        "pygments==2.21.1"]
+        "pygments==2.21.1", "threadpoolctl==3.8.0"]
 REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE,
                 "3.13": ["scipy", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE}
 EXCLUDE = ["__pycache__", "*.pyc", "build_extension.py"]

@@ -8,6 +8,8 @@ of a triangle array. `ElementAssembly` sums per-element matrices into a CSR matr
 is computed once, so each Newton step costs one sparse product instead of a COO -> CSR
 conversion and index sort.
 """
+import functools
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -18,6 +20,23 @@ except ImportError:  # pragma: no cover - exercised where cholespy is missing
     CholeskySolverD = None
 
 BACKEND = "cholespy" if CholeskySolverD is not None else "superlu"
+
+try:  # optional: without it BLAS runs on its own threads (dot below still sums in one order)
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - exercised where threadpoolctl is missing
+    threadpool_limits = None
+
+
+def one_blas_thread(fn):
+    """Decorator: run fn with BLAS on one thread. Its kernels split sums and products between
+    threads in an order that depends on their count, and a map must not depend on it."""
+    @functools.wraps(fn)
+    def pinned(*args, **kwargs):
+        if threadpool_limits is None:
+            return fn(*args, **kwargs)
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return pinned
 
 
 def spd_solver(A, backend=None):

@@ -16,7 +16,7 @@ from .mesh import MeshError, check_closed_genus0
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
-from .linalg import dot, norm, row_norm, triangle_areas
+from .linalg import dot, norm, one_blas_thread, row_norm, triangle_areas
 
 SOUTH_CAP, NORTH_CAP, PEEL, SHELL = 0, 1, 2, 3
 VALID_DET = 1e-11  # det[p0,p1,p2] on the unit sphere below this counts as folded
@@ -491,6 +491,7 @@ TUBE_AREA_PER_STRETCH = 0.5
 UNTWIST_MODES = (False, True)
 
 
+@one_blas_thread
 def map_surface(vertices, triangles, *, axis=None, poles=None, cap_layers=3, area_ratio=1.0,
                 material=(1.0, 0.1), relax=True, relax_time=None, relax_area=None, progress=None):
     """Map a closed genus-0 triangle mesh onto a sphere without folds (paper Sec. 2).
