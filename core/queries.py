@@ -188,3 +188,60 @@ class TetLocator:
         ok = t >= 0
         out[ok] = np.einsum("ij,ijk->ik", b[ok], values[self.tets[t[ok]]])
         return out, t
+
+
+def _orient(a, b, c, d):
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
+
+
+def _edges_cross(P, Q, A, B, C):
+    """Does segment P[i]Q[i] cross triangle A[i]B[i]C[i] (proper crossings; touching and
+    coplanar cases count as no crossing)?"""
+    s1, s2 = _orient(A, B, C, P), _orient(A, B, C, Q)
+    u, v, w = _orient(P, Q, A, B), _orient(P, Q, B, C), _orient(P, Q, C, A)
+    return (s1 * s2 < 0) & (((u > 0) & (v > 0) & (w > 0)) | ((u < 0) & (v < 0) & (w < 0)))
+
+
+def _near_pairs(cent, rad):
+    """Index pairs i < j of balls (cent, rad) that may overlap: the usual triangles against each
+    other at twice their largest radius, the 1% biggest each at its own radius plus the
+    largest."""
+    tree = cKDTree(cent)
+    q = float(np.percentile(rad, 99))
+    big = np.flatnonzero(rad > q)
+    small = np.flatnonzero(rad <= q)
+    pairs = cKDTree(cent[small]).query_pairs(2.0 * q, output_type="ndarray")
+    i, j = [small[pairs[:, 0]]], [small[pairs[:, 1]]]
+    if big.size:
+        lists = tree.query_ball_point(cent[big], rad[big] + float(rad.max()))
+        cnt = np.fromiter((len(x) for x in lists), np.int64, big.size)
+        i.append(np.repeat(big, cnt))
+        j.append(np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum())))
+    i, j = np.concatenate(i), np.concatenate(j)
+    keep = (i != j) & ~(np.isin(i, big) & np.isin(j, big) & (i > j))     # big pairs once
+    return i[keep], j[keep]
+
+
+def self_intersections(V, T, chunk=200_000):
+    """Pairs of triangles of (V, T) that share no vertex and cross each other (an edge of one
+    passes through the other). Candidates: triangles whose centroids are within the sum of
+    their radii (KD-tree), then bounding boxes, then exact orientation signs. Returns (k,2)."""
+    V = np.asarray(V, np.float64); T = np.asarray(T, np.int64)
+    P = V[T]                                                   # (m,3,3)
+    cent = P.mean(axis=1)
+    rad = np.linalg.norm(P - cent[:, None], axis=2).max(axis=1)
+    i, j = _near_pairs(cent, rad)
+    near = np.linalg.norm(cent[i] - cent[j], axis=1) <= rad[i] + rad[j]
+    lo, hi = P.min(axis=1), P.max(axis=1)
+    near &= np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+    shared = (T[i][:, :, None] == T[j][:, None, :]).any(axis=(1, 2))
+    i, j = i[near & ~shared], j[near & ~shared]
+    hit = np.zeros(i.size, bool)
+    for s in range(0, i.size, chunk):
+        a, b = P[i[s:s + chunk]], P[j[s:s + chunk]]
+        h = np.zeros(a.shape[0], bool)
+        for x, y in ((a, b), (b, a)):
+            for k in range(3):
+                h |= _edges_cross(x[:, k], x[:, (k + 1) % 3], y[:, 0], y[:, 1], y[:, 2])
+        hit[s:s + chunk] = h
+    return np.stack([i[hit], j[hit]], axis=1)

@@ -9,6 +9,7 @@ is fixed by the boundary condition and could be inverted with nothing left to re
 import hashlib
 import importlib.metadata
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,6 +40,94 @@ def orient_positive(X, tets):
     neg = signed_volumes(X, tets) < 0
     tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
     return tets
+
+
+class MesherFailed(RuntimeError):
+    """The tet mesher refused the surface or crashed; the message says which and why."""
+
+
+def _die_with_parent():             # Linux: the worker ends when its caller does
+    import ctypes
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, 9)     # PR_SET_PDEATHSIG, SIGKILL
+    except (OSError, AttributeError):
+        pass
+
+
+def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
+    """Run a tet mesher ('tetgen' or 'fTetWild') in a worker process (mesher_job.py), so that
+    `deadline` (a time.perf_counter() value) can end it and a crash in its C code cannot end
+    the caller.
+
+    Returns
+    -------
+    X (k,3), tets (t,4) as the mesher gives them.
+    Raises TimeBudgetExceeded past the deadline (the worker is ended), MesherFailed when the
+    mesher refuses the input or its process dies.
+    """
+    import subprocess
+    import sys
+    import tempfile
+    import time
+    from .volume import TimeBudgetExceeded
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mesher_job.py")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    with tempfile.TemporaryDirectory(prefix="dm_tets_") as d:
+        inp, out, err = (os.path.join(d, f) for f in ("in.npz", "out.npz", "err.txt"))
+        np.savez(inp, V=np.ascontiguousarray(V, np.float64), T=np.ascontiguousarray(T, np.int64),
+                 mesher=np.array(mesher), **{"opt_" + k: np.array(v) for k, v in opts.items()})
+        t0 = time.perf_counter()
+        with open(err, "wb") as ferr:
+            proc = subprocess.Popen([sys.executable, script, inp, out], stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=ferr, env=env,
+                                    preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+            while proc.poll() is None:
+                if deadline is not None and time.perf_counter() > deadline:
+                    proc.kill()
+                    proc.wait()
+                    raise TimeBudgetExceeded(
+                        f"{mesher} was stopped after {time.perf_counter() - t0:.1f} s")
+                if progress is not None:
+                    progress("tetrahedralize", 0.0)
+                time.sleep(poll)
+        if not os.path.exists(out):
+            with open(err, "rb") as f:
+                tail = f.read()[-400:].decode("utf-8", "replace").strip()
+            raise MesherFailed(f"{mesher} ended without a result (exit code {proc.returncode})"
+                               + (f": {tail}" if tail else ""))
+        with np.load(out) as z:
+            if "error" in z.files:
+                raise MesherFailed(f"{mesher}: {z['error']}")
+            return z["X"], z["tets"]
+
+
+def conforming_tets(V, T, *, max_volume, radius_edge=1.5, min_dihedral=10.0, deadline=None,
+                    progress=None):
+    """TetGen tets of the solid bounded by the closed surface (V, T) that keep it exactly: its
+    triangles are the boundary faces and its vertices the first len(V) nodes, bit for bit
+    (-Y: no Steiner points on the boundary); Steiner points inside make the tets' radius-edge
+    ratio <= radius_edge, their dihedral angles >= min_dihedral degrees and their volumes <=
+    max_volume. TetGen is deterministic: the same input gives the same tets.
+
+    Returns
+    -------
+    X (k,3), tets (t,4) positively oriented.
+    Raises MesherFailed when TetGen refuses the surface (self-intersecting) or its result does
+    not keep it.
+    """
+    sw = f"pq{radius_edge:g}/{min_dihedral:g}Ya{max_volume:.17g}Q"
+    X, tets = run_mesher("tetgen", V, T, {"switches": sw}, deadline=deadline, progress=progress)
+    X = np.asarray(X, np.float64)
+    tets = orient_positive(X, np.asarray(tets, np.int64))
+    n = len(V)
+    if X.shape[0] < n or not np.array_equal(X[:n], V):
+        raise MesherFailed("TetGen moved or dropped input vertices")
+    key = lambda F: np.unique(np.sort(F, axis=1), axis=0)
+    bF = boundary_faces(tets)
+    if bF.shape[0] != len(T) or not np.array_equal(key(bF), key(np.asarray(T))):
+        raise MesherFailed(f"TetGen's boundary ({bF.shape[0]} faces) is not the input's "
+                           f"{len(T)} triangles")
+    return X, tets
 
 
 _MEMO = {}          # tet meshes of this process, by input + options (see tetrahedralize)
@@ -180,10 +269,12 @@ def split_edges(tets, n, edges, max_rounds=64, seed=0):
     vectorized 1->2 split of every tet around the edge; replacing one corner by the new vertex
     keeps the orientation. Returns tets, ends (m,2): the original edge of each new vertex, in
     new-vertex order (a new vertex's position is the mean of its two ends, in any
-    configuration, so every tet's signed volume is split exactly: sum of halves = whole)."""
+    configuration, so every tet's signed volume is split exactly: sum of halves = whole), and
+    parent: per output tet, the input tet it lies in."""
     edges = np.unique(np.sort(np.asarray(edges, np.int64).reshape(-1, 2), axis=1), axis=0)
+    parent = np.arange(len(tets))
     if edges.size == 0:
-        return tets, np.zeros((0, 2), np.int64)
+        return tets, np.zeros((0, 2), np.int64), parent
     rng = np.random.default_rng(seed)
     B = n + edges.shape[0] + 1                      # key base, fixed over the rounds
     todo = edges[:, 0] * B + edges[:, 1]            # sorted (unique rows are lexicographic)
@@ -220,18 +311,20 @@ def split_edges(tets, n, edges, max_rounds=64, seed=0):
         t1 = tsel.copy(); t1[r, _PAIRS[c, 1]] = m
         t2 = tsel.copy(); t2[r, _PAIRS[c, 0]] = m
         tets = np.vstack([tets[~sel], t1, t2])
+        parent = np.concatenate([parent[~sel], parent[sel], parent[sel]])
         todo = np.setdiff1d(todo, split_keys)
     ends = np.concatenate(ends) if ends else np.zeros((0, 2), np.int64)
-    return tets, ends
+    return tets, ends, parent
 
 
 def split_faces(tets, n, faces):
     """Insert a vertex at each given face (k,3) (1->3 split of every tet on it: 2->6 for an
     interior face). At most one listed face per tet is split (the others are skipped and
-    returned in `skipped`). Returns tets, corners (m,3) of each new vertex's face, skipped."""
+    returned in `skipped`). Returns tets, corners (m,3) of each new vertex's face, skipped, and
+    parent: per output tet, the input tet it lies in."""
     faces = np.unique(np.sort(np.asarray(faces, np.int64).reshape(-1, 3), axis=1), axis=0)
     if faces.size == 0:
-        return tets, np.zeros((0, 3), np.int64), faces
+        return tets, np.zeros((0, 3), np.int64), faces, np.arange(len(tets))
     F = tets[:, _FACES]                                   # (t,4,3) outward corner order
     key = np.sort(F, axis=2)
     fk = (key[..., 0] * n + key[..., 1]) * n + key[..., 2]
@@ -257,64 +350,91 @@ def split_faces(tets, n, faces):
         t[np.arange(len(idx)), pos] = m
         out.append(t)
     corners = np.stack([done // (n * n), (done // n) % n, done % n], axis=1)
-    return np.vstack(out), corners, faces[~ok]
+    parent = np.concatenate([np.flatnonzero(~sel)] + [idx] * 3)
+    return np.vstack(out), corners, faces[~ok], parent
 
 
-def split_boundary_spanning_edges(X, tets, is_boundary_vertex, boundary_edges, max_rounds=12):
-    """Give every tet a free (interior) vertex.
+@dataclass
+class Split:
+    """A tet mesh after split_fixed: the input vertices first, new (free) vertices appended."""
+    X: np.ndarray
+    tets: np.ndarray
+    boundary: np.ndarray      # (n,) bool, the input's boundary mask, False for new vertices
+    parent: np.ndarray        # (t,) the input tet each output tet lies in
+    edges: int = 0            # interior edges split at their midpoints
+    faces: int = 0            # faces split at their centroids
+
+
+def _spanning_edges(tets, boundary):
+    """Interior edges (not on a boundary face) whose two ends are both boundary vertices."""
+    bF = boundary_faces(tets)
+    B = int(tets.max()) + 1
+    bkey = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1)
+                     @ np.array([B, 1]))
+    E = edges_of(tets)
+    E = E[boundary[E[:, 0]] & boundary[E[:, 1]]]
+    return E[~np.isin(E @ np.array([B, 1]), bkey)]
+
+
+def _face_partners(tets, boundary):
+    """Per tet and face: is the face interior, and is the tet across it one with a free vertex."""
+    Ft, fid, cnt = face_table(tets)
+    interior = (cnt[fid] == 2).reshape(-1, 4)
+    owner = np.repeat(np.arange(len(tets)), 4)
+    o = np.argsort(fid, kind="stable")
+    fs = fid[o]
+    partner = np.full(4 * len(tets), -1)
+    same = fs[1:] == fs[:-1]
+    partner[o[:-1][same]] = owner[o[1:][same]]
+    partner[o[1:][same]] = owner[o[:-1][same]]
+    partner = partner.reshape(-1, 4)
+    nb_free = np.where(partner >= 0, ~boundary[tets[np.maximum(partner, 0)]].all(1), False)
+    return Ft.reshape(-1, 4, 3), interior, nb_free
+
+
+def split_fixed(X, tets, boundary, max_rounds=12):
+    """Give every tet a free (interior) vertex, so that a boundary held fixed leaves each tet
+    something to move.
 
     1. Split interior edges whose two ends are boundary vertices at their midpoints: such an
-       edge's length on the ball is fixed by the boundary condition.
-    2. A tet whose four corners are still all boundary vertices (all six edges on the boundary:
-       e.g. a corner tet with three boundary faces, frequent on thin/sharp parts) is fixed by the
-       boundary condition: if the sphere positions make it negative, no interior solve, and no
-       refinement inside it (its sub-tet volumes add up to its own), can repair it. Split one of
+       edge's length in the map is fixed by the boundary condition, and it may have to cross
+       outside the target domain.
+    2. A tet whose four corners are still all boundary vertices (e.g. a corner tet with three
+       boundary faces, frequent on thin or sharp parts) is fixed by the boundary condition: if
+       the boundary positions make it negative, nothing inside it can repair it. Split one of
        its interior faces (preferably towards a tet with a free vertex) with a new free vertex:
-       the tet becomes three cones from that vertex, which can sit on the inner side of the
-       fixed boundary faces.
-    Returns X, tets, is_boundary_vertex (new vertices are interior), number of splits."""
+       the tet becomes three cones from that vertex.
+    Every split keeps the orientation and the volumes (sub-tets add up to their parent) and
+    leaves the boundary faces as they are.
+
+    Returns
+    -------
+    Split
+    """
     n0 = X.shape[0]
-    bkey = np.sort(boundary_edges, axis=1)
-    a = tets[:, _PAIRS[:, 0]].ravel(); b = tets[:, _PAIRS[:, 1]].ravel()
-    E = np.unique(np.sort(np.stack([a, b], 1), axis=1), axis=0)
-    both = is_boundary_vertex[E[:, 0]] & is_boundary_vertex[E[:, 1]]
-    E = E[both]
-    Bk = n0 + 1
-    E = E[~np.isin(E[:, 0] * Bk + E[:, 1], bkey[:, 0] * Bk + bkey[:, 1])]
-    tets, ends = split_edges(tets, n0, E, max_rounds=max_rounds)
+    tets = np.asarray(tets, np.int64)
+    boundary = np.asarray(boundary, bool)
+    tets, ends, parent = split_edges(tets, n0, _spanning_edges(tets, boundary), max_rounds=max_rounds)
     X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
-    is_boundary_vertex = np.concatenate([is_boundary_vertex, np.zeros(len(ends), bool)])
-    nsplit = len(ends)
+    boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
+    nfaces = 0
     for _ in range(max_rounds):
-        stuck = np.flatnonzero(is_boundary_vertex[tets].all(axis=1))
+        stuck = np.flatnonzero(boundary[tets].all(axis=1))
         if stuck.size == 0:
             break
-        n = X.shape[0]
-        Ft, fid, cnt = face_table(tets)
-        interior = (cnt[fid] == 2).reshape(-1, 4)
-        # the neighbour across each face: the other tet with the same face id
-        owner = np.repeat(np.arange(len(tets)), 4)
-        o = np.argsort(fid, kind="stable")
-        fs = fid[o]
-        partner = np.full(4 * len(tets), -1)
-        same = fs[1:] == fs[:-1]
-        partner[o[:-1][same]] = owner[o[1:][same]]
-        partner[o[1:][same]] = owner[o[:-1][same]]
-        partner = partner.reshape(-1, 4)
-        nb_free = np.where(partner >= 0, ~is_boundary_vertex[tets[np.maximum(partner, 0)]].all(1), False)
-        score = interior[stuck].astype(int) + nb_free[stuck]
+        F, interior, nb_free = _face_partners(tets, boundary)
         if not interior[stuck].any(1).any():
             break                                          # isolated tets: nothing to split
-        pick = np.argmax(score, axis=1)
+        pick = np.argmax(interior[stuck].astype(int) + nb_free[stuck], axis=1)
         keep = interior[stuck, pick]
-        faces = Ft.reshape(-1, 4, 3)[stuck[keep], pick[keep]]
-        tets, corners, _ = split_faces(tets, n, faces)
+        tets, corners, _, p = split_faces(tets, X.shape[0], F[stuck[keep], pick[keep]])
         if len(corners) == 0:
             break
+        parent = parent[p]
         X = np.vstack([X, X[corners].mean(axis=1)])
-        is_boundary_vertex = np.concatenate([is_boundary_vertex, np.zeros(len(corners), bool)])
-        nsplit += len(corners)
-    return X, tets, is_boundary_vertex, nsplit
+        boundary = np.concatenate([boundary, np.zeros(len(corners), bool)])
+        nfaces += len(corners)
+    return Split(X, tets, boundary, parent, edges=len(ends), faces=nfaces)
 
 
 def grid_tets(nx, ny, nz, lo=(0.0, 0.0, 0.0), hi=(1.0, 1.0, 1.0)):

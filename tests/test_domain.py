@@ -257,21 +257,45 @@ def test_modes_progress_and_errors(monkeypatch):
 def test_tet_without_free_vertex_is_split():
     # a corner tet (three boundary faces, all six edges on the boundary) glued to a tet with a
     # free apex: the corner tet has no free vertex, so the boundary condition alone fixes it.
-    # The clean-up must give it one (face split of its interior face) and keep volume/boundary.
-    from core.tetrahedra import split_boundary_spanning_edges
+    # The split must give it one (face split of its interior face) and keep volume/boundary.
+    from core.tetrahedra import split_fixed
     X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.6, 0.6, 0.6]], float)
     tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
     tets = np.array([t if signed_volumes(X, t[None])[0] > 0 else t[[0, 1, 3, 2]] for t in tets])
     b = np.array([True, True, True, True, False])
     bF = boundary_faces(tets)
-    be = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1), axis=0)
     assert b[tets].all(axis=1).sum() == 1
-    X2, t2, b2, ns = split_boundary_spanning_edges(X, tets, b, be)
-    assert ns >= 1 and not b2[t2].all(axis=1).any()          # every tet has a free vertex
-    v = signed_volumes(X2, t2)
+    s = split_fixed(X, tets, b)
+    assert s.faces >= 1 and not s.boundary[s.tets].all(axis=1).any()   # every tet has a free vertex
+    v = signed_volumes(s.X, s.tets)
     assert np.all(v > 0) and v.sum() == pytest.approx(signed_volumes(X, tets).sum())
     key = lambda F: {tuple(f) for f in np.sort(F, axis=1)}
-    assert key(boundary_faces(t2)) == key(bF)                  # the boundary is untouched
+    assert key(boundary_faces(s.tets)) == key(bF)                  # the boundary is untouched
+    # each output tet lies in its parent, and the parents' volumes are split exactly
+    assert np.allclose(np.bincount(s.parent, v), signed_volumes(X, tets))
+    assert np.array_equal(s.X[:len(X)], X) and np.array_equal(s.boundary[:len(X)], b)
+
+
+def test_fixed_interior_splits_and_never_moves_the_boundary():
+    # the twisted box with its corner tets (four boundary vertices) and an interior edge
+    # between two boundary vertices: fixed_interior splits them, keeps every boundary node at
+    # its target, and ends valid; parents and the split count describe the new tets
+    from core.interior import fixed_interior
+    X, tets, b, Xt = _twisted_box(n=4, degrees=90.0)
+    assert b[tets].all(axis=1).any()
+    I = fixed_interior(X, tets, b, Xt[b])
+    n = len(X)
+    assert np.array_equal(I.vertices[:n], X) and np.array_equal(I.boundary[:n], b)
+    assert not I.boundary[n:].any()
+    assert np.array_equal(I.ball[np.flatnonzero(I.boundary)], Xt[b])     # exactly, never moved
+    assert I.report.inverted == 0 and count_inverted(I.ball, I.tets) == 0
+    assert I.report.min_volume_ratio >= 1e-3 and I.report.valid
+    assert not I.boundary[I.tets].all(axis=1).any()
+    v = signed_volumes(I.vertices, I.tets)
+    assert np.all(v > 0) and np.allclose(np.bincount(I.parent, v, len(tets)), signed_volumes(X, tets))
+    assert I.n_split == int((np.bincount(I.parent, minlength=len(tets)) > 1).sum()) > 0
+    with pytest.raises(ValueError, match="targets"):
+        fixed_interior(X, tets, b, Xt[b][:-1])
 
 
 def test_repair_moves_misplaced_vertex_and_refines_locally():

@@ -1,0 +1,433 @@
+"""Interior map of a tet mesh with its boundary prescribed (paper, Sec. 3 "inside mapping": the
+boundary nodes are fixed at their sphere positions, a truss FE model places the rest), made
+flip-free where the truss is not (goes past the paper).
+
+fixed_interior is the whole stage on a given tet mesh: tets that no interior solve can make
+valid with their boundary fixed (an interior edge between two boundary nodes, a tet with four
+boundary nodes) are split by interior points first; then the truss; then, if a tet is inverted
+or flatter than MIN_VOLUME_RATIO, one repair (repair_interior): Garanzha untangling local to
+the bad tets, kernel moves, local refinement, edge removal, and a flip-free barrier polish.
+Boundary nodes never move. A valid interior always exists for a star-shaped target such as a
+polyhedron inscribed in the sphere whose triangles face away from the centre.
+"""
+import time
+from dataclasses import dataclass, field, asdict
+
+import numpy as np
+
+from . import tetrahedra as tt
+from . import volume
+from .quality import chord_orientation
+from .truss import truss_map
+from .volume import TimeBudgetExceeded, rest_energy, untangle
+
+MIN_VOLUME_RATIO = 1e-3     # no tet flatter than this share of its rest volume
+LOCAL_RINGS = 3      # the repair moves the vertices this many tet-rings around the bad tets
+POLISH_BELOW = 0.05  # the polish works around the tets flatter than this volume ratio
+POLISH_TOL = 1e-3    # with no tet below MIN_VOLUME_RATIO, polish until the energy falls by less
+                     # than this share per step (later steps leave the worst ratios unchanged)
+
+
+def count_inverted(Y, tets):
+    return int((tt.signed_volumes(Y, tets) <= 0).sum())
+
+
+def _sphere_flips(S, F, c):
+    return chord_orientation(S, F, c) <= 0
+
+
+def volume_ratio_stats(X, Y, tets):
+    r = _ratios(X, Y, tets)
+    return float(r.min()), float(np.percentile(r, 5))
+
+
+def refine_around(X, tets, boundary, Y, ring=1):
+    """Local refinement for over-constrained inverted tets (too few free vertices around them
+    to satisfy every adjacent tet against the fixed boundary): split every edge with a free end
+    among the tets within `ring` tet-neighbourhoods of the inverted ones at its midpoint, in the
+    rest mesh and in the current ball configuration alike (the halves add up to the whole, so
+    the split itself inverts nothing new). Returns X, tets, boundary, Y, new vertex count."""
+    n = X.shape[0]
+    region = _near(tets, tt.signed_volumes(Y, tets) <= 0, ring, n)
+    E = tt.edges_of(tets[region[tets].any(axis=1)])
+    E = E[region[E[:, 0]] & region[E[:, 1]] & ~(boundary[E[:, 0]] & boundary[E[:, 1]])]
+    tets, ends, _ = tt.split_edges(tets, n, E)
+    X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
+    Y = np.vstack([Y, 0.5 * (Y[ends[:, 0]] + Y[ends[:, 1]])])
+    boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
+    return X, tets, boundary, Y, int(len(ends))
+
+
+def _near(tets, bad, rings, n=None):
+    """Vertices (mask of n, default: those the tets use) of the tets `bad` and of `rings`
+    vertex-rings of tets around them."""
+    v = np.zeros(tets.max() + 1 if n is None else n, bool); v[tets[bad].ravel()] = True
+    for _ in range(rings):
+        v[tets[v[tets].any(axis=1)].ravel()] = True
+    return v
+
+
+def _ratios(X, Y, tets):
+    """Volume ratio per tet, normalised: 1 = uniform scaling everywhere."""
+    v0 = tt.signed_volumes(X, tets); v1 = tt.signed_volumes(Y, tets)
+    return (v1 / v0) / (v1.sum() / v0.sum())
+
+
+KERNEL_MAX = 50     # kernel moves for at most this many tets left inverted
+
+
+def kernel_moves(Y, tets, movable, max_tets=KERNEL_MAX, rounds=6):
+    """Move each movable vertex of the few tets left inverted to the Chebyshev centre of the
+    kernel of its star, when that is non-empty: the point farthest from the planes of the
+    faces opposite it, by a linear program, so every tet at it becomes positive (Freitag and
+    Plassmann, "Local optimization-based untangling algorithms for 3D meshes", 2001). The
+    untangling leaves a few tets where its regularized minimum sits at J ~ -1.6 eps, at the
+    eps floor (measured: the noisy sphere's last inverted tet, cleared; an octopus's 2 -> 1).
+    A move only changes the tets at that vertex and makes them all positive, so the inverted
+    count never rises; vertices are taken one at a time (each LP sees the moves before it),
+    odd rounds also centring the vertices around them. Returns Y and the vertices moved."""
+    from scipy.optimize import linprog
+    bad = tt.signed_volumes(Y, tets) <= 0
+    if not bad.any() or bad.sum() > max_tets:
+        return Y, 0
+    Y = Y.copy()
+    moved = 0
+    for r in range(rounds):
+        bad = tt.signed_volumes(Y, tets) <= 0
+        if not bad.any():
+            break
+        # odd rounds: also centre the vertices around them, which opens their kernels
+        cand = _near(tets, bad, r % 2)
+        for v in np.flatnonzero(cand & movable):
+            moved += _centre_in_kernel(Y, tets, v, linprog)
+    return Y, moved
+
+
+def _centre_in_kernel(Y, tets, v, linprog):
+    """kernel_moves for one vertex, in place; 1 if it moved. It moves only when the centre's
+    margin is more than twice the star's current one (a move must pay)."""
+    st = tets[(tets == v).any(axis=1)]
+    slot = st == v
+    # the signed volume of each star tet is affine in v's position p: h + g . p
+    Q = np.repeat(Y[st][None], 4, axis=0)                                # (4,s,4,3)
+    for k in range(4):
+        Q[k][slot] = 0.0 if k == 0 else np.eye(3)[k - 1]
+    vols = tt.signed_volumes(Q.reshape(-1, 3), np.arange(4 * st.size).reshape(-1, 4)).reshape(4, -1)
+    h, g = vols[0], (vols[1:] - vols[0]).T                               # (s,), (s,3)
+    nrm = np.linalg.norm(g, axis=1)
+    d = (h + g @ Y[v]) / nrm        # signed distance of v to each opposite face's plane
+    # maximise the margin m over p = Y[v] + L q (L: the star's size; in these units the
+    # distances are far above the LP's tolerances): ghat . q + d / L >= m
+    L = float(np.linalg.norm(Y[st.ravel()] - Y[v], axis=1).max())
+    res = linprog(np.array([0.0, 0.0, 0.0, -1.0]),
+                  A_ub=np.hstack([-g / nrm[:, None], np.ones((len(st), 1))]), b_ub=d / L,
+                  bounds=[(None, None)] * 3 + [(None, 1.0)], method="highs")
+    if res.status != 0 or res.x[3] <= 0 or res.x[3] * L <= 2.0 * max(d.min(), 0.0):
+        return 0
+    p = Y[v] + L * res.x[:3]
+    if (h + g @ p).min() <= 0:          # checked, not trusted to the LP's tolerances
+        return 0
+    Y[v] = p
+    return 1
+
+
+def rescaled_untangle(X, tets, boundary, Y, *, deadline=None, rings=(1, 2, 3)):
+    """Untangle the few tets left inverted once more, with the rest shapes of their neighbourhood
+    (`rings` tet-rings, boundary fixed) scaled to the volume that neighbourhood has now in Y
+    instead of the whole ball's. Under a crushed stretch of the surface map the tets around
+    are ~1e-3 of their share, so with the global scale J ~ 1e-3 there and the eps floor of the
+    untangle is of the same order: it stalls at J ~ -eps (measured: 3 of ~10 coarse maze7
+    draws ended with one tet at J ~ -1e-9 that kernel moves, a lower eps, sliding and
+    refinement did not clear; rescaled, the 1-ring solve clears it in 30 ms). A result is
+    kept only when fewer tets are inverted. Returns Y and the number of solves kept."""
+    kept = 0
+    for r in rings:
+        bad = tt.signed_volumes(Y, tets) <= 0
+        if not bad.any() or bad.sum() > KERNEL_MAX:
+            break
+        free = _near(tets, bad, r) & ~boundary
+        sub = tets[free[tets].any(axis=1)]
+        have, rest = tt.signed_volumes(Y, sub).sum(), tt.signed_volumes(X, sub).sum()
+        if not free.any() or have <= 0:
+            continue
+        E = volume.BarrierEnergy(X * np.cbrt(have / rest), sub, free)
+        Yn, _ = untangle(E, Y, deadline=deadline)
+        if count_inverted(Yn, tets) < bad.sum():
+            Y, kept = Yn, kept + 1
+    return Y, kept
+
+
+def _edge_link(tets, a, b):
+    """Ring of tets around the edge (a, b) and its link as a closed vertex cycle (None when the
+    edge is on the boundary: its link is a path)."""
+    ring = np.flatnonzero((tets == a).any(axis=1) & (tets == b).any(axis=1))
+    pairs = [[int(v) for v in tets[i] if v != a and v != b] for i in ring]
+    cyc, left = list(pairs[0]), pairs[1:]
+    while left:
+        nxt = [p for p in left if cyc[-1] in p]
+        if not nxt:
+            return ring, None
+        left.remove(nxt[0])
+        cyc.append(nxt[0][1] if nxt[0][0] == cyc[-1] else nxt[0][0])
+    return ring, (cyc[:-1] if cyc[-1] == cyc[0] else None)
+
+
+def remove_edges(X, tets, Y, max_tets=KERNEL_MAX, max_ring=7):
+    """Edge removal (Shewchuk, "Two discrete optimization algorithms for the topological
+    improvement of tetrahedral meshes", 2002) at the few tets left inverted: an interior edge
+    (a, b) of an inverted tet is replaced by a fan triangulation of its link polygon, each
+    triangle coned to a and to b, when every new tet is positive in the rest mesh X and in Y
+    and the new tets fill the old ones' volume in X. The faces on the cluster's outside, and so
+    the boundary, are unchanged. For a tet flattened between fixed neighbours no vertex move
+    can help (measured: a coarse maze7 draw whose last inverted tet sits in a ring of 4 tets
+    all at J ~ 1e-8 around one edge; a 4-4 flip made all positive). Returns tets, flips."""
+    flips = 0
+    for _ in range(max_tets):
+        bad = np.flatnonzero(tt.signed_volumes(Y, tets) <= 0)
+        if bad.size == 0 or bad.size > max_tets:
+            break
+        best = None
+        for t in bad:
+            for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+                a, b = int(tets[t, a]), int(tets[t, b])
+                ring, cyc = _edge_link(tets, a, b)
+                if cyc is None or len(cyc) > max_ring:
+                    continue
+                k = len(cyc)
+                near = tets[np.isin(tets, cyc).any(axis=1)]
+                for j in range(k):
+                    diag = [cyc[(j + i) % k] for i in range(2, k - 1)]
+                    # a diagonal that is already an edge would make a tet twice
+                    if any(((near == cyc[j]).any(axis=1) & (near == d).any(axis=1)).any() for d in diag):
+                        continue
+                    tri = np.array([(cyc[j], cyc[(j + i) % k], cyc[(j + i + 1) % k]) for i in range(1, k - 1)])
+                    new = np.concatenate([np.c_[np.full(len(tri), a), tri], np.c_[np.full(len(tri), b), tri]])
+                    vx = tt.signed_volumes(X, new)
+                    new[vx < 0] = new[vx < 0][:, [1, 0, 2, 3]]
+                    vx, vy = tt.signed_volumes(X, new), tt.signed_volumes(Y, new)
+                    v_old = tt.signed_volumes(X, tets[ring]).sum()
+                    if vx.min() <= 1e-9 * v_old or vy.min() <= 0 or abs(vx.sum() - v_old) > 1e-9 * v_old:
+                        continue
+                    if best is None or vy.min() > best[0]:
+                        best = (vy.min(), ring, new)
+        if best is None:
+            break
+        keep = np.ones(len(tets), bool); keep[best[1]] = False
+        tets = np.concatenate([tets[keep], best[2]])
+        flips += 1
+    return tets, flips
+
+
+def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
+                    refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
+    """One repair of an interior map with inverted (or near-flat) tets.
+
+    Untangle (core.volume.untangle) with the boundary where Y has it. With sphere=(c, R,
+    boundary faces), the boundary is on that sphere: where the untangle stalls, the boundary
+    vertices near the tets still inverted slide on the sphere (volume.Sphere, no boundary
+    triangle may flip) and it goes on; without, it refines around them (refine_around). After
+    each pass that leaves a few inverted, kernel_moves re-centres their free vertices. Then a
+    flip-free barrier polish (volume.polish) while any tet's volume ratio is below min_ratio,
+    sliding the boundary vertices near the flattest tets when on a sphere: with the boundary
+    fixed at a crushed surface map a tet under a triangle of 1e-9 of its area share cannot
+    reach 1e-3 of its volume share. Returns X, tets, boundary, Y, info; info["slid_vertices"]
+    counts the boundary vertices allowed to slide. Raises TimeBudgetExceeded past `deadline`."""
+    t0 = time.perf_counter()
+    info = {"method": "untangle the truss map (Garanzha et al. 2021), the boundary sliding on "
+                      "the sphere where it stalls (else local refinement), barrier Newton polish"
+                      + (" with the boundary sliding near the flattest tets" if sphere else ""),
+            "passes": 0, "rounds": 0, "newton_steps": 0, "refinements": 0, "new_vertices": 0,
+            "slid_vertices": 0, "untangled": True}
+    slid = np.zeros(X.shape[0], bool)
+    eps, ring, rings = None, 1, LOCAL_RINGS
+
+    def energy(slide, free):
+        """Energy, the sphere (None: boundary fixed) and the configuration it works on."""
+        if not slide.any():
+            return rest_energy(X, tets, boundary, Y, free), None, Y
+        c, R, faces = sphere
+        E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces, free)
+        return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
+
+    def flipped():
+        return np.zeros(0, bool) if sphere is None else _sphere_flips(Y, sphere[2], sphere[0])
+
+    if flipped().any():                # folds the unfolding left: slide those from the start
+        slid[sphere[2][flipped()].ravel()] = True
+    while count_inverted(Y, tets) > 0 or flipped().any():
+        if sphere is not None and info["rounds"] > 0:
+            slid |= _near(tets, tt.signed_volumes(Y, tets) <= 0, 2 * ring) & boundary
+            slid[sphere[2][flipped()].ravel()] = True
+        # a local solve: only the vertices within `rings` tet-rings of the inverted tets move
+        # (the noisy sphere: 1.3 s per Newton step over all its 59k tets)
+        free = _near(tets, tt.signed_volumes(Y, tets) <= 0, rings)
+        E, sph, Yw = energy(slid, free)
+        try:
+            Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph,
+                             n_tets=len(tets))
+        except TimeBudgetExceeded as e:
+            raise TimeBudgetExceeded(
+                f"{e} in pass {info['passes'] + 1} of the repair ({info['rounds']} rounds, "
+                f"{info['newton_steps']} Newton steps before it; {int(slid.sum())} boundary "
+                "vertices sliding)") from None
+        info["passes"] += 1
+        Y = Yw[:X.shape[0]]
+        info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
+        info["untangled"] = u["untangled"]
+        eps = u["eps"]
+        if not u["untangled"]:
+            Y, nk = kernel_moves(Y, tets, ~boundary)
+            info["kernel_moves"] = info.get("kernel_moves", 0) + nk
+            if nk and count_inverted(Y, tets) == 0 and not flipped().any():
+                info["untangled"] = True
+        if info["untangled"]:
+            break
+        rings *= 2
+        if sphere is not None:
+            if sph is not None:
+                ring += 1
+            if ring > 3:
+                break
+            continue
+        # refinement is for a few over-constrained tets; when many stay inverted the boundary
+        # itself leaves them no room
+        if info["refinements"] >= refinements or u["inverted"] > max(50, 0.01 * tets.shape[0]):
+            break
+        X, tets, boundary, Y, nnew = refine_around(X, tets, boundary, Y, ring)
+        if nnew == 0:
+            break
+        # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
+        info["refinements"] += 1; info["new_vertices"] += nnew
+        slid = np.concatenate([slid, np.zeros(nnew, bool)])
+    if not info["untangled"]:        # the last resort, once: a few tets at the eps floor
+        Y, info["rescaled_untangles"] = rescaled_untangle(X, tets, boundary, Y, deadline=deadline)
+        tets, info["edge_removals"] = remove_edges(X, tets, Y)
+        info["untangled"] = bool(count_inverted(Y, tets) == 0 and not flipped().any())
+    info["seconds_untangle"] = time.perf_counter() - t0
+    if info["untangled"]:
+        info["polish_iterations"] = 0
+        r = _ratios(X, Y, tets)
+        for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
+            if sphere is not None:
+                slid |= _near(tets, r < min_ratio, 2) & boundary
+            E, sph, Yw = energy(slid, _near(tets, r < POLISH_BELOW, LOCAL_RINGS))
+            # the loose stop only once the worst tet is fine: the energy of a few flat tets
+            # falls slowly while their ratio still climbs (a creature: 9.5e-4 with it)
+            tol = POLISH_TOL if r.min() >= min_ratio else 1e-6
+            Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
+            Y = Yw[:X.shape[0]]
+            info["polish_iterations"] += steps
+            r = _ratios(X, Y, tets)
+            if r.min() >= min_ratio or (deadline is not None and time.perf_counter() > deadline):
+                break
+    info["slid_vertices"] = int(slid.sum())
+    info["seconds"] = time.perf_counter() - t0
+    return X, tets, boundary, Y, info
+
+
+
+@dataclass
+class InteriorReport:
+    """What fixed_interior did. Volume ratios are normalised (1 = uniform scaling)."""
+    split_edges: int = 0             # interior edges between two boundary nodes, split
+    split_faces: int = 0             # faces split so that no tet has four boundary nodes
+    inverted_truss: int = 0          # tets inverted by the truss (the paper's model)
+    min_volume_ratio_truss: float = float("nan")
+    repaired: bool = False           # the flip-free repair ran
+    repair: dict = field(default_factory=dict)
+    refined_vertices: int = 0        # vertices the repair added (local refinement)
+    inverted: int = 0                # tets inverted at the end
+    min_volume_ratio: float = float("nan")
+    p5_volume_ratio: float = float("nan")
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def valid(self):
+        return self.inverted == 0
+
+    def as_dict(self):
+        return dict(asdict(self), valid=self.valid)
+
+
+@dataclass
+class Interior:
+    """A tet mesh and its map with the boundary fixed. Input nodes come first (same indices),
+    split and refinement nodes are appended; boundary nodes sit exactly at their targets."""
+    vertices: np.ndarray      # (n,3) rest positions
+    tets: np.ndarray          # (t,4) positively oriented in `vertices` and in `ball`
+    boundary: np.ndarray      # (n,) bool, the fixed nodes
+    ball: np.ndarray          # (n,3) mapped positions
+    parent: np.ndarray        # (t,) the input tet each tet lies in
+    n_split: int              # input tets that were split
+    report: InteriorReport
+
+
+def _needs_repair(X, Y, tets):
+    return count_inverted(Y, tets) > 0 or _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO
+
+
+def _parents(X_in, tets_in, X, tets):
+    """Parents of the tets after a repair that refined or flipped some: the input tet holding
+    each one's centroid (every sub-tet lies in its parent)."""
+    from .queries import TetLocator
+    t, _ = TetLocator(X_in, tets_in).locate(X[tets].mean(axis=1))
+    return t
+
+
+def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
+    """Map the interior of a tet mesh with its boundary nodes fixed at `targets` (the paper's
+    Dirichlet condition): split what cannot be valid with a fixed boundary (tetrahedra.
+    split_fixed), the truss (core.truss), then, if needed, the flip-free repair with the
+    boundary fixed (repair_interior). Boundary nodes are never moved.
+
+    Parameters
+    ----------
+    X : (n,3) rest positions of the nodes.
+    tets : (t,4) tets, positively oriented in X.
+    boundary : (n,) bool, the nodes to hold fixed (typically those on boundary faces).
+    targets : (b,3) their positions, in the order of np.flatnonzero(boundary).
+    progress : callable(stage, fraction), optional.
+    deadline : time.perf_counter() value, optional; past it TimeBudgetExceeded.
+
+    Returns
+    -------
+    Interior
+    """
+    X = np.asarray(X, np.float64)
+    tets = np.asarray(tets, np.int64)
+    boundary = np.asarray(boundary, bool)
+    targets = np.asarray(targets, np.float64)
+    if targets.shape != (int(boundary.sum()), 3):
+        raise ValueError(f"targets must be ({int(boundary.sum())}, 3), one per boundary node; "
+                         f"got {targets.shape}")
+    rep = InteriorReport()
+    t0 = time.perf_counter()
+    s = tt.split_fixed(X, tets, boundary)
+    rep.split_edges, rep.split_faces = s.edges, s.faces
+    rep.seconds["split"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if progress:
+        progress("truss", 0.0)
+    Xs, ts, bs = s.X, s.tets, s.boundary
+    Y = truss_map(Xs, ts, bs, targets)
+    rep.seconds["truss"] = time.perf_counter() - t0
+    rep.inverted_truss = count_inverted(Y, ts)
+    rep.min_volume_ratio_truss = float(_ratios(Xs, Y, ts).min())
+    parent = s.parent
+    if _needs_repair(Xs, Y, ts):
+        t0 = time.perf_counter()
+        if progress:
+            progress("repair", 0.0)
+        n_before = Xs.shape[0]
+        Xs, ts, bs, Y, rep.repair = repair_interior(Xs, ts, bs, Y, deadline=deadline,
+                                                    progress=progress)
+        rep.repaired = True
+        rep.refined_vertices = Xs.shape[0] - n_before
+        parent = _parents(X, tets, Xs, ts) if (
+            ts.shape[0] != s.tets.shape[0] or not np.array_equal(ts, s.tets)) else parent
+        rep.seconds["repair"] = time.perf_counter() - t0
+    rep.inverted = count_inverted(Y, ts)
+    rep.min_volume_ratio, rep.p5_volume_ratio = volume_ratio_stats(Xs, Y, ts)
+    n_split = int(np.count_nonzero(np.bincount(parent, minlength=len(tets)) > 1))
+    return Interior(vertices=Xs, tets=ts, boundary=bs, ball=Y, parent=parent, n_split=n_split,
+                    report=rep)
