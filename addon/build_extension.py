@@ -2,7 +2,7 @@
 
     python addon/build_extension.py [--platform linux-x64 ...] [--dist DIR] [--wheels DIR]
 
-For each platform it downloads the scipy, pytetwild==0.2.3, cholespy==2.2.0 and meshio (with its
+For each platform it downloads the scipy, tetgen==0.8.4, pytetwild==0.2.3, cholespy==2.2.0 and meshio (with its
 pure-Python dependencies) wheels for cp311 (Blender 4.2-5.0)
 and cp313 (Blender 5.1+), wherever they exist, with
 `pip download --only-binary=:all: --no-deps --platform <tag> --python-version <v> --implementation cp`
@@ -37,8 +37,9 @@ PYTHONS = ("3.11", "3.13")
 # to one thread in the maps, so they do not depend on the thread count.
 PURE = ["meshio==5.3.5", "rich==15.0.0", "markdown-it-py==4.4.0", "mdurl==0.1.2",
         "pygments==2.21.1", "threadpoolctl==3.8.0"]
-REQUIREMENTS = {"3.11": ["scipy==1.17.1", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE,
-                "3.13": ["scipy", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE}
+# tetgen (TetGen 1.6, the conforming tets of the interior map): cp311 and abi3 wheels for all three.
+REQUIREMENTS = {"3.11": ["scipy==1.17.1", "tetgen==0.8.4", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE,
+                "3.13": ["scipy", "tetgen==0.8.4", "pytetwild==0.2.3", "cholespy==2.2.0"] + PURE}
 EXCLUDE = ["__pycache__", "*.pyc", "build_extension.py"]
 
 

@@ -36,7 +36,7 @@ def _report_rows(rep):
     dr = rep.get("domain") or {}
     for part, r in (("", sr), ("ball ", dr)):
         for k, v in r.items():
-            if isinstance(v, (list, str)) and not isinstance(v, dict):
+            if isinstance(v, list) or (isinstance(v, str) and k not in ("route", "conforming_reason")):
                 continue
             if k == "seconds" and isinstance(v, dict):   # time per stage
                 rows += [(f"{part}time {st}", f"{t:.2f} s", None) for st, t in v.items()

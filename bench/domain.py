@@ -1,14 +1,17 @@
 """Benchmark of the inside mapping (solid -> ball).
 
-1. The main table for the current defaults: shape, tets, surface, fTetWild, repair, total
-   (plus the truss's inverted count, the final one and the minimum volume ratio) on the
-   paper-style maze (7 blind holes), the quadruped and octopus creatures of bench/creatures.py
-   and an ico-sphere with 60 % radial noise.
+1. The main table: real meshes made by other people (tests/data/meshes: hand, spot, fandisk,
+   bunny), the paper-style maze (7 blind holes), the quadruped and octopus creatures of
+   bench/creatures.py and an ico-sphere with 60 % radial noise, each by the default route
+   (conforming TetGen tets, fTetWild where the surface intersects itself) beside the fTetWild
+   route: time per stage, tets, the truss's inverted count, the final one, the minimum volume
+   ratio, the input vertices outside the ball map and the largest |to_ball(v) - sphere(v)| / R
+   over the input vertices (the sphere-map error).
 2. fTetWild's knobs (stop_energy, num_opt_iter, coarsen, edge_length) against tet count,
    fTetWild time, the truss's inverted tets and the repair time they cause.
 3. Reproducibility: fTetWild with all threads vs one thread (time, and whether two runs give
    the same tets).
-4. A twisted grid of ~105k tets (no fTetWild): the repair at 100k tets.
+4. A twisted grid of ~105k tets (no tet mesher): the repair at 100k tets.
 5. A path through the maze: raw vs smooth curvature and the Fig. 4(d) plot (matplotlib).
 6. Fresh fTetWild draws of maze7 at coarse densities (tet_edge_length 0.15 and 0.16, ~5k tets),
    where the repair is tightest: how many end valid (0 inverted), and what the last resorts did.
@@ -16,9 +19,9 @@
 Each case runs in its own subprocess (ru_maxrss is that case's peak). The tables are saved with
 bench/results.py (bench/out/domain.json, domain_knobs.json) for docs/results.md.
 
-    python bench/domain.py            # everything (about 5-8 min on 2 quiet cores)
+    python bench/domain.py            # everything
     python bench/domain.py --quick    # the main table and the path only
-    python bench/domain.py --shape octopus [--shape maze7 ...]   # only these rows of the table
+    python bench/domain.py --shape spot [--shape maze7 ...]   # only these rows of the table
 """
 import argparse
 import json
@@ -34,9 +37,14 @@ if __name__ == "__main__":
 
 from results import markdown_table, write  # noqa: E402
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
-SHAPES = ["maze7", "quadruped", "octopus", "noisy_sphere"]
-SUMMARY = ["maze7", "octopus"]      # the rows that go to the README's summary
-TARGETS = "targets: repair <= 10 s for <= 20k tets; total <= 20 s; min volume ratio >= 1e-3; 0 inverted"
+MESHES = os.path.join(ROOT, "tests", "data", "meshes", "good")
+REAL = ["hand", "spot", "fandisk", "bunny"]         # tests/data/meshes: made by other people
+SHAPES = REAL + ["maze7", "quadruped", "octopus", "noisy_sphere"]
+ROUTES = ("auto", "fTetWild")                        # 'auto': conforming unless it cannot be
+SUMMARY = ["spot", "fandisk", "maze7", "octopus"]      # the rows that go to the README's summary
+TARGETS = ("targets: map_domain with the surface given <= 1 s at 10k triangles, <= 5 s on a 52k "
+           "scan; min volume ratio >= 1e-3; 0 inverted; conforming: 0 vertices outside, "
+           "sphere-map error <= 1e-12")
 
 
 def _rss_mb():
@@ -51,6 +59,10 @@ def load_shape(name):
     if name == "revolution":
         from demo_scenes.domains import domain
         return domain("revolution")
+    if name in REAL:
+        from core.io import read_mesh
+        ext = ".ply" if name == "spot" else ".off"
+        return read_mesh(os.path.join(MESHES, name + ext))
     if name == "noisy_sphere":
         from demo_scenes.domains import icosphere
         V, T = icosphere(4)
@@ -82,22 +94,21 @@ def case_map(shape, options=None, repeat=1):
     total, dm = runs[0]
     r = dm.report
     s = r["seconds"]
+    h = r.get("hyperelastic", {})
+    Q = dm.to_ball(surface.vertices)                       # every input vertex, not a sample
+    inside = np.all(np.isfinite(Q), axis=1)
+    err = np.linalg.norm(Q[inside] - surface.sphere[inside], axis=1) / surface.radius
     out = {"shape": shape, "options": options, "triangles": int(len(T)), "tets": r["tets"],
-           "tets_fTetWild": r["tets_fTetWild"], "surface": t_surface,
-           "tetrahedralize": s["tetrahedralize"], "repair": s["hyperelastic"],
-           "truss": s["truss"], "total": t_surface + total,
+           "route": r["route"], "reason": r.get("conforming_reason", ""), "surface": t_surface,
+           "tetrahedralize": s["tetrahedralize"], "repair": s.get("repair", s.get("hyperelastic", 0.0)),
+           "truss": s["truss"], "map_domain": total, "total": t_surface + total,
            "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
            "min_vr": r["min_volume_ratio"], "min_vr_truss": r["min_volume_ratio_truss"],
-           "valid": r["valid"], "surface_map_deviation": r["surface_map_deviation"],
-           "surface_map_deviation_p95": r["surface_map_deviation_p95"],
-           "boundary_slide": r["boundary_slide"], "boundary_slide_p95": r["boundary_slide_p95"],
-           "flipped_transfer": r["boundary_flipped_before_repair"],
-           "slid": r.get("hyperelastic", {}).get("slid_vertices", 0),
-           "boundary_vertices": r["boundary_vertices"],
-           "unfold": r["seconds"].get("boundary_transfer", 0.0),
-           "refinements": r.get("hyperelastic", {}).get("refinements", 0),
-           "newton_steps": r.get("hyperelastic", {}).get("newton_steps", 0),
-           "polish_steps": r.get("hyperelastic", {}).get("polish_iterations", 0),
+           "valid": r["valid"], "outside": int((~inside).sum()), "vertices": int(len(Q)),
+           "sphere_error": float(err.max()) if err.size else float("nan"),
+           "attempts": r.get("conforming_attempts", 1),
+           "newton_steps": h.get("newton_steps", 0),
+           "polish_steps": h.get("polish_steps", h.get("polish_iterations", 0)),
            "rss_mb": _rss_mb()}
     if repeat > 1:
         a, b = runs[0][1], runs[1][1]
@@ -142,7 +153,7 @@ def case_draws(shape, edges, n):
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")        # an invalid draw warns; it is counted here
-                r = core.map_domain(V, T, surface=surface, tet_edge_length=e).report
+                r = core.map_domain(V, T, surface=surface, tet_edge_length=e, route="fTetWild").report
             h = r.get("hyperelastic", {})
             out.append({"edge": e, "tets": r["tets"], "valid": bool(r["valid"]),
                         "inverted": r["inverted_final"], "min_vr": r["min_volume_ratio"],
@@ -211,8 +222,8 @@ def _run(args):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-COLUMNS = ["tets", "surface s", "fTetWild s", "repair s", "total s", "inv truss", "inv final",
-           "min vol ratio"]
+COLUMNS = ["route", "tets", "surface s", "tets s", "repair s", "map_domain s", "inv truss",
+           "inv final", "min vol ratio", "vertices outside", "sphere-map error"]
 
 
 def _table(rows, knobs=False):
@@ -224,10 +235,11 @@ def _table(rows, knobs=False):
         if "error" in r:
             cells.append(lead + [f"ERROR: {r['error']}"] + [""] * (len(COLUMNS) - 1))
             continue
-        cells.append(lead + [str(r["tets"]), f"{r.get('surface', float('nan')):.1f}",
+        cells.append(lead + [r["route"], str(r["tets"]), f"{r.get('surface', float('nan')):.1f}",
                              f"{r.get('tetrahedralize', float('nan')):.1f}", f"{r['repair']:.1f}",
-                             f"{r['total']:.1f}", str(r["inverted_truss"]), str(r["inverted_final"]),
-                             f"{r['min_vr']:.3g}"])
+                             f"{r['map_domain']:.1f}", str(r["inverted_truss"]),
+                             str(r["inverted_final"]), f"{r['min_vr']:.3g}",
+                             f"{r['outside']} of {r['vertices']}", f"{r['sphere_error']:.2g}"])
     print("\n".join(markdown_table(head, cells)))
     return head, cells
 
@@ -236,9 +248,9 @@ def _summary(rows):
     """The README's summary rows (SUMMARY's shapes) against the targets."""
     out = []
     for r in rows:
-        if r["shape"] not in SUMMARY or "error" in r:
+        if r["shape"] not in SUMMARY or "error" in r or r["options"].get("route") != "auto":
             continue
-        ok = r["inverted_final"] == 0 and r["min_vr"] >= 1e-3 and r["total"] <= 20
+        ok = r["inverted_final"] == 0 and r["min_vr"] >= 1e-3
         out.append({"map": "ball", "input": r["shape"], "size": f"{r['tets']} tets",
                     "seconds": f"{r['total']:.1f}", "folds": f"{r['inverted_final']} inverted",
                     "coverage": "-", "distortion": f"min volume ratio {r['min_vr']:.3g}",
@@ -269,22 +281,15 @@ def main():
 
     print("Inside mapping benchmark, default options of map_domain "
           f"({os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '1')})\n")
-    rows = [_run({"kind": "map", "shape": s}) for s in (a.shape or SHAPES)]
-    head, cells = _table(rows)
+    rows = [_run({"kind": "map", "shape": s, "options": {"route": rt, "time_budget": 600.0}})
+            for s in (a.shape or SHAPES) for rt in ROUTES]
+    head, cells = _table(rows, knobs=True)
     for r in rows:
         if "error" not in r:
-            say(f"{r['shape']}: {r['triangles']} triangles, truss min volume ratio "
-                  f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
-                  f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
-                  f"steps, {r['repair'] / max(r['newton_steps'] + r['polish_steps'], 1):.3f} s "
-                  "per step; "
-                  f"boundary transfer + unfolding {r['unfold']:.1f} s "
-                  f"({r['flipped_transfer']} boundary triangles folded by the transfer); "
-                  f"{r['slid']} of {r['boundary_vertices']} boundary vertices slid; the ball's "
-                  f"boundary vs the transferred surface map: max {r['boundary_slide']:.3g} R, "
-                  f"p95 {r['boundary_slide_p95']:.3g} R; to_ball of the input vertices vs the "
-                  f"surface map: max {r['surface_map_deviation']:.3g} R, p95 "
-                  f"{r['surface_map_deviation_p95']:.3g} R")
+            say(f"{r['shape']} ({r['route']}): {r['triangles']} triangles, truss min volume ratio "
+                f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
+                f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
+                f"steps; tet sizes tried {r['attempts']}" + (f"; {r['reason']}" if r['reason'] else ""))
     say(TARGETS)
     knobs, more = _more(a) if not a.shape else (None, [])
     if not (a.shape or a.quick) or a.save:
@@ -312,8 +317,8 @@ def _more(a):
                      {"num_opt_iter": 5}, {"coarsen": True}, {"simplify": True},
                      {"tet_envelope": 1e-3}, {"tet_edge_length": 0.08},
                      {"tet_edge_length": 0.035}]
-        krows = [_run({"kind": "map", "shape": s, "options": k}) for s in ("maze7", "revolution")
-                 for k in knob_sets]
+        krows = [_run({"kind": "map", "shape": s, "options": dict(k, route="fTetWild")})
+                 for s in ("maze7", "revolution") for k in knob_sets]
         knobs = _table(krows, knobs=True)
         say("\nReproducibility: fTetWild alone, twice on the same input, all cores "
               "(num_threads=0) vs one thread (the default)")

@@ -1,17 +1,18 @@
 """Inside mapping: solid -> ball, and path planning through it (paper, Sec. 3 and its
 path-planning application, Fig. 4).
 
-Pipeline: surface map (Sec. 2) -> fTetWild tets (cached by input and options: fTetWild is not
-deterministic) -> transfer the surface map onto the tet boundary (nearest point on the input
-surface, barycentric sphere position, renormalized); where a crushed surface map folds the
-transferred triangles (thin limbs), unfold them by untangling the cones (centre, triangle) on
-the sphere (unfold_sphere) -> truss FE interior (the paper) -> if any tet is inverted or flatter
-than MIN_VOLUME_RATIO, one repair (repair_interior; core.volume): Garanzha untangling, local to
-the bad tets, with the boundary vertices near them sliding on the sphere where it stalls, then
-a flip-free barrier polish with sliding near the flattest tets, all within the time budget ->
-point queries, and straight-line paths in the ball mapped back into the domain, raw (piecewise
-linear) and smoothed (a spline checked to stay inside). The ball's boundary then departs from
-the transferred surface map where it slid: report['boundary_slide'] says how far.
+Pipeline: surface map (Sec. 2) -> conforming TetGen tets, whose boundary is the user's surface
+(core.tetrahedra) -> every boundary node fixed at its sphere-map position, the interior solved
+by the truss FE model (the paper) and, where it inverts or flattens tets, the flip-free repair
+(core.interior.fixed_interior): the ball map extends the surface map exactly -> point queries,
+and straight-line paths in the ball mapped back into the domain, raw (piecewise linear) and
+smoothed (a spline checked to stay inside).
+
+A self-intersecting surface has no conforming tets. It takes fTetWild (cached by input and
+options: fTetWild is not deterministic), the surface map transferred onto its boundary (nearest
+point on the input surface, barycentric sphere position, renormalized), folds of the transfer
+unfolded on the sphere (unfold_sphere), and the repair lets boundary vertices slide on the
+sphere where it must: report['boundary_slide'] says how far.
 """
 import time
 import warnings
@@ -21,7 +22,7 @@ import scipy.sparse as sp
 
 from . import tetrahedra as tt
 from .quality import chord_orientation
-from .queries import SurfaceLocator, TetLocator, winding_number
+from .queries import SurfaceLocator, TetLocator, self_intersections, winding_number
 from .truss import truss_map
 from . import volume
 from .volume import TimeBudgetExceeded, hyperelastic_map, untangle
@@ -445,144 +446,282 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     return X, tets, boundary, Y, rep
 
 
-def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
-               stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=False, tet_envelope=3e-3,
-               num_threads=1,
-               time_budget=120.0, tet_cache_dir=None, progress=None, **surface_options):
-    """Map the solid bounded by a closed genus-0 surface onto the ball.
+@dataclass
+class _Budget:
+    """map_domain's time budget: every stage checks it and names itself when it runs out."""
+    time_budget: float = None
+    start: float = field(default_factory=time.perf_counter)
 
-    tet_edge_length: fTetWild ideal edge length relative to the bbox diagonal (edge_length_fac).
-    0.05 (fTetWild's own default, ~bbox/20) gives a few thousand to ~20k tets: the interactive
-    default; use 0.02-0.03 for finer interiors. stop_energy, num_opt_iter, coarsen, simplify,
-    num_threads and tet_envelope (fTetWild's epsilon: how far, relative to the bbox diagonal,
-    its boundary may stray from the surface) are passed to fTetWild; bench/domain.py measures
-    them. The defaults differ from fTetWild's (simplify on, envelope 1e-3): thin limbs inside a
-    1e-3 envelope gave 432k tets for a quadruped, and simplifying a flat-faced maze took 3x
-    longer; the boundary is projected onto the user's surface anyway. fTetWild is not
-    deterministic, so its tets are cached by input and options (in memory, and in
-    tet_cache_dir if given): the same input gives the same tets and the same map.
-    time_budget (seconds, None = unlimited) bounds the whole call: fTetWild cannot be
-    interrupted, so it is checked after it, and the interior repair checks it every Newton
-    step; when it runs out, TimeBudgetExceeded (a RuntimeError) says where and how far it got.
-    Remaining keyword options go to map_surface.
-    """
-    if interior not in INTERIOR_MODES:
-        raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
-    if not tt.have_pytetwild():
-        raise tt.TetrahedralizationUnavailable(
-            "interior features (map_domain, plan_path) need pytetwild (fTetWild), which is not "
-            "installed on this platform; the surface map (map_surface) still works")
-    t_start = time.perf_counter()
-    deadline = None if time_budget is None else t_start + float(time_budget)
+    @property
+    def deadline(self):
+        return None if self.time_budget is None else self.start + float(self.time_budget)
 
-    def over_budget(where, detail=""):
+    def error(self, stage, detail=""):
         return TimeBudgetExceeded(
-            f"map_domain: the time budget of {float(time_budget):.0f} s ran out {where} "
-            f"after {time.perf_counter() - t_start:.1f} s{detail}; give a larger time_budget or "
-            "a coarser tet_edge_length")
-    from .surface import map_surface
-    rep = {"interior": interior, "seconds": {}}
-    sec = rep["seconds"]
+            f"map_domain: the time budget of {float(self.time_budget):.0f} s ran out in {stage} "
+            f"after {time.perf_counter() - self.start:.1f} s{detail}; give a larger time_budget "
+            "or a coarser tet_edge_length")
 
-    def prog(stage, f):
-        if progress is not None:
-            progress(stage, float(f))
+    def check(self, stage, detail=""):
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise self.error(stage, detail)
 
+
+@dataclass
+class _Ball:
+    """The solid's tets and their ball positions, and how they were made."""
+    X: np.ndarray
+    tets: np.ndarray
+    boundary: np.ndarray
+    Y: np.ndarray
+    report: dict
+
+
+@dataclass
+class TetWildOptions:
+    """fTetWild's options for the fallback route (self-intersecting surfaces). envelope: how
+    far, relative to the bbox diagonal, its boundary may stray from the surface; simplify off
+    and a 3e-3 envelope keep thin limbs from exploding the tet count."""
+    stop_energy: float = 10.0
+    num_opt_iter: int = 80
+    coarsen: bool = False
+    simplify: bool = False
+    envelope: float = 3e-3
+    num_threads: int = 1
+    cache_dir: str = None
+
+
+def _max_volume(surface, tet_edge_length):
+    """A regular tet's volume at an edge of tet_edge_length times the bbox diagonal."""
+    edge = float(tet_edge_length) * float(np.linalg.norm(np.ptp(surface.vertices, axis=0)))
+    return edge ** 3 / (6.0 * np.sqrt(2.0))
+
+
+FINER = (1.0, 0.5, 0.25)    # tet sizes tried, relative to tet_edge_length
+
+
+def _conforming_ball(surface, tet_edge_length, interior, budget, progress):
+    """_conforming_try with the given tet size, then finer ones while the interior is not
+    valid: the boundary is the input's, so finer tets only add free interior nodes, which is
+    what a fixed boundary leaves the solve short of (thin parts a tet or two across)."""
+    seconds = {}
+    for k, f in enumerate(FINER):
+        b = _conforming_try(surface, f * tet_edge_length, interior, budget, progress)
+        for st, t in b.report["seconds"].items():
+            seconds[st] = seconds.get(st, 0.0) + t
+        b.report["seconds"] = seconds
+        b.report["tet_edge_length_used"] = f * tet_edge_length
+        b.report["conforming_attempts"] = k + 1
+        if b.report["inverted_final"] == 0 or interior != "auto":
+            break
+    return b
+
+
+def _conforming_try(surface, tet_edge_length, interior, budget, progress):
+    """TetGen tets keeping the user's surface (tetrahedra.conforming_tets), its vertices fixed
+    at their sphere-map positions, the interior solved (interior.fixed_interior)."""
     t0 = time.perf_counter()
-    if surface is None:
-        prog("surface", 0.0)
-        surface = map_surface(vertices, triangles, progress=progress, **surface_options)
-    sec["surface"] = time.perf_counter() - t0
+    try:
+        X, tets = tt.conforming_tets(surface.vertices, surface.triangles, deadline=budget.deadline,
+                                     max_volume=_max_volume(surface, tet_edge_length),
+                                     progress=progress)
+    except TimeBudgetExceeded as e:
+        raise budget.error("tetrahedralization (TetGen)", f" ({e})") from None
+    rep = {"route": "conforming", "conforming": True, "seconds": {}}
+    rep["seconds"]["tetrahedralize"] = time.perf_counter() - t0
+    rep["tets_tetgen"] = int(len(tets))
+    boundary = np.zeros(len(X), bool)
+    boundary[:len(surface.vertices)] = True
+    try:
+        if interior == "auto":
+            I = fixed_interior(X, tets, boundary, surface.sphere, progress=progress,
+                               deadline=budget.deadline)
+            r = I.report
+            rep.update(split_edges=r.split_edges, split_faces=r.split_faces,
+                       inverted_truss=r.inverted_truss, min_volume_ratio_truss=r.min_volume_ratio_truss,
+                       hyperelastic_used=r.repaired, hyperelastic=r.repair,
+                       refined_vertices=r.refined_vertices, inverted_final=r.inverted)
+            rep["seconds"].update(r.seconds)
+            return _Ball(I.vertices, I.tets, I.boundary, I.ball, rep)
+        s = tt.split_fixed(X, tets, boundary)
+        rep.update(split_edges=s.edges, split_faces=s.faces)
+        X, tets, boundary, Y, rep = map_interior(s.X, s.tets, s.boundary, surface.sphere,
+                                                 interior=interior, progress=progress,
+                                                 report=rep, deadline=budget.deadline)
+        return _Ball(X, tets, boundary, Y, rep)
+    except TimeBudgetExceeded as e:
+        raise budget.error("the interior solve", f" ({e})") from None
 
-    t0 = time.perf_counter()
-    prog("tetrahedralize", 0.0)
-    X, tets, cached = tt.tetrahedralize(
-        surface.vertices, surface.triangles, edge_length=tet_edge_length, stop_energy=stop_energy,
-        num_opt_iter=num_opt_iter, coarsen=coarsen, simplify=simplify, num_threads=num_threads,
-        epsilon=tet_envelope, cache_dir=tet_cache_dir)
-    rep["tets_from_cache"] = bool(cached)
-    sec["tetrahedralize"] = time.perf_counter() - t0
-    if deadline is not None and time.perf_counter() > deadline:
-        raise over_budget("in tetrahedralization (fTetWild)", f" ({tets.shape[0]} tets)")
-    rep["tets_fTetWild"] = int(tets.shape[0])
 
+def _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress):
+    """fTetWild tets (which re-mesh the surface), the surface map transferred onto their
+    boundary, the interior solved with the boundary sliding where it must (map_interior)."""
     t0 = time.perf_counter()
-    prog("boundary transfer", 0.0)
+    try:
+        X, tets, cached = tt.tetrahedralize(
+            surface.vertices, surface.triangles, edge_length=tet_edge_length,
+            stop_energy=opts.stop_energy, num_opt_iter=opts.num_opt_iter, coarsen=opts.coarsen,
+            simplify=opts.simplify, num_threads=opts.num_threads, epsilon=opts.envelope,
+            cache_dir=opts.cache_dir, deadline=budget.deadline)
+    except TimeBudgetExceeded as e:
+        raise budget.error("tetrahedralization (fTetWild)", f" ({e})") from None
+    rep = {"route": "fTetWild", "conforming": False, "seconds": {}, "tets_from_cache": bool(cached),
+           "tets_fTetWild": int(tets.shape[0])}
+    rep["seconds"]["tetrahedralize"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    X, tets, boundary, targets = _transfer(surface, X, tets, rep, budget.deadline)
+    rep["seconds"]["boundary_transfer"] = time.perf_counter() - t0
+    budget.check("the boundary transfer", f" ({tets.shape[0]} tets)")
+    try:
+        X, tets, boundary, Y, rep = map_interior(
+            X, tets, boundary, targets, interior=interior, progress=progress, report=rep,
+            deadline=budget.deadline, sphere=(surface.center, surface.radius, tt.boundary_faces(tets)))
+    except TimeBudgetExceeded as e:
+        raise budget.error("the interior repair",
+                           f" ({e}; the truss left {rep['inverted_truss']} inverted)") from None
+    return _Ball(X, tets, boundary, Y, rep)
+
+
+def _transfer(surface, X, tets, rep, deadline):
+    """Sphere positions for fTetWild's boundary vertices: transferred from the surface map,
+    unfolded where the transfer folds, slivers smoothed; then split_fixed."""
     bF = tt.boundary_faces(tets)
     boundary = np.zeros(X.shape[0], bool); boundary[bF.ravel()] = True
     bidx = np.flatnonzero(boundary)
     S_b, dist = transfer_boundary(surface, X, bidx)
     S = np.zeros_like(X); S[bidx] = S_b
-    bidx0, S_transfer = bidx, S_b.copy()
     rep["boundary_projection_max_distance"] = float(dist.max())
     c, R = surface.center, surface.radius
     flips = _sphere_flips(S, bF, c)
     rep["boundary_flipped_before_repair"] = int(flips.sum())
     moved = 0
     if flips.any():
-        S, moved, rep["boundary_unfold"] = unfold_sphere(S, bF, X, c, R, boundary,
-                                                         deadline=deadline)
+        S, moved, rep["boundary_unfold"] = unfold_sphere(S, bF, X, c, R, boundary, deadline=deadline)
     rep["boundary_repaired_vertices"] = moved
-    rep["boundary_min_quality_before_smoothing"] = float(_tri_quality(S, bF).min())
     S, nsm, dsm = improve_sphere_slivers(S, bF, c, R, boundary)
     rep["boundary_smoothed_vertices"] = nsm
     rep["boundary_smoothing_max_displacement"] = dsm        # relative to the sphere radius
-    rep["boundary_min_quality"] = float(_tri_quality(S, bF).min())
     rep["boundary_flipped_after_unfold"] = int(_sphere_flips(S, bF, c).sum())
     split = tt.split_fixed(X, tets, boundary)
-    X, tets, boundary = split.X, split.tets, split.boundary
-    nsplit = split.edges + split.faces
-    rep["split_edges"] = int(nsplit)
-    bidx = np.flatnonzero(boundary)
-    targets = S[bidx] if nsplit == 0 else np.vstack([S, np.zeros((X.shape[0] - S.shape[0], 3))])[bidx]
-    sec["boundary_transfer"] = time.perf_counter() - t0
+    rep["split_edges"], rep["split_faces"] = split.edges, split.faces
+    rep["_transferred"] = (bidx, S_b)
+    return split.X, split.tets, split.boundary, S[bidx]
 
-    rep["tets_without_free_vertex"] = int(boundary[tets].all(axis=1).sum())
-    if deadline is not None and time.perf_counter() > deadline:
-        raise over_budget("before the interior solve", f" ({tets.shape[0]} tets)")
 
-    try:
-        X, tets, boundary, Y, rep = map_interior(X, tets, boundary, targets, interior=interior,
-                                                 progress=progress, report=rep, deadline=deadline,
-                                                 sphere=(c, R, tt.boundary_faces(tets)))
-    except TimeBudgetExceeded as e:
-        raise over_budget("in the interior repair",
-                          f" ({e}; the truss left {rep['inverted_truss']} inverted)") from None
-    if rep["inverted_final"] > 0:
-        msg = (f"map_domain: {rep['inverted_final']} of {tets.shape[0]} tets are still inverted "
-               "in the ball; the map is NOT bijective there (report['valid'] is False). Try "
-               "another tet_edge_length.")
-        rep.setdefault("warnings", []).append(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    # the ball's own boundary (the repair may slide it): on the sphere and fold-free
-    rep["boundary_flipped"] = int(_sphere_flips(Y, tt.boundary_faces(tets), c).sum())
+def _route(surface, tet_edge_length, interior, route, opts, budget, progress):
+    """The conforming route, unless the surface is self-intersecting (TetGen refuses it), the
+    route is forced, or its interior is not valid: then fTetWild, saying why."""
+    why = "route='fTetWild' was asked for"
+    if route == "auto":
+        try:
+            b = _conforming_ball(surface, tet_edge_length, interior, budget, progress)
+            if b.report["inverted_final"] == 0 or interior != "auto":
+                return b
+            why = (f"the interior with the boundary fixed left {b.report['inverted_final']} "
+                   "inverted tets")
+        except tt.MesherFailed as e:
+            pairs = self_intersections(surface.vertices, surface.triangles)
+            why = (f"the surface intersects itself ({len(pairs)} pairs of triangles cross)"
+                   if len(pairs) else f"TetGen refused the surface ({e})")
+    if not tt.have_pytetwild():
+        raise tt.TetrahedralizationUnavailable(
+            f"no conforming tets ({why}) and pytetwild (fTetWild), the fallback, is not "
+            "installed on this platform; the surface map (map_surface) still works")
+    b = _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress)
+    b.report["conforming_reason"] = why
+    return b
+
+
+def _finish_report(dm, rep, surface):
+    """Validity, sizes and how the ball map meets the surface map on the input's vertices."""
+    X, tets, Y = dm.tet_vertices, dm.tets, dm.ball
+    rep["inverted_final"] = count_inverted(Y, tets)
+    rep["min_volume_ratio"], rep["p5_volume_ratio"] = volume_ratio_stats(X, Y, tets)
+    rep["boundary_flipped"] = int(_sphere_flips(Y, dm.boundary_faces, surface.center).sum())
     rep["valid"] = bool(rep["inverted_final"] == 0 and rep["boundary_flipped"] == 0)
-    rep["tets"] = int(tets.shape[0])
-    rep["tet_vertices"] = int(X.shape[0])
-    rep["boundary_vertices"] = int(boundary.sum())
-
-    dm = DomainMap(surface=surface, tet_vertices=X, tets=tets, ball=Y, boundary=boundary,
-                   boundary_faces=bF, report=rep)
-    t0 = time.perf_counter()
-    prog("queries", 0.0)
-    dm._locators(); dm._surface_locator()
-    sec["queries"] = time.perf_counter() - t0
-    # how far the ball's boundary is from the transferred surface map (unfolding, sliver
-    # smoothing, sliding): |ball - transferred| / R over the tet boundary vertices
-    slide = np.linalg.norm(Y[bidx0] - S_transfer, axis=1) / R
-    rep["boundary_slide"] = float(slide.max())
-    rep["boundary_slide_p95"] = float(np.percentile(slide, 95))
-    # how far the ball map of the user's surface is from the surface map: max |to_ball(v) -
-    # sphere(v)| / R over the input vertices inside the tets (fTetWild's boundary strays from
-    # the surface inside its envelope, so a vertex can sit in a tet whose other corners are
-    # interior: a thin limb reaches deep into the ball and its surface points with it)
-    # (on at most 2000 evenly strided vertices: the 12k of the octopus took 2.2 s, mostly
-    # locating the ones just outside the tets)
+    rep["tets"], rep["tet_vertices"] = int(tets.shape[0]), int(X.shape[0])
+    rep["boundary_vertices"] = int(dm.boundary.sum())
+    if "_transferred" in rep:   # how far the fTetWild ball's boundary left the transferred map
+        bidx, S_b = rep.pop("_transferred")
+        slide = np.linalg.norm(Y[bidx] - S_b, axis=1) / surface.radius
+        rep["boundary_slide"] = float(slide.max())
+        rep["boundary_slide_p95"] = float(np.percentile(slide, 95))
+    # on at most 2000 evenly strided input vertices (locating is the cost)
     sv = np.arange(0, len(surface.vertices), max(1, len(surface.vertices) // 2000))
     Q = dm.to_ball(surface.vertices[sv])
     ok = np.all(np.isfinite(Q), axis=1)
     dev = np.linalg.norm(Q[ok] - surface.sphere[sv][ok], axis=1) / surface.radius
+    rep["surface_vertices_outside"] = float(np.mean(~ok))
     rep["surface_map_deviation"] = float(dev.max()) if ok.any() else float("nan")
     rep["surface_map_deviation_p95"] = float(np.percentile(dev, 95)) if ok.any() else float("nan")
-    prog("done", 1.0)
+
+
+def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
+               route="auto", time_budget=120.0, tet_cache_dir=None, progress=None,
+               stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=False, tet_envelope=3e-3,
+               num_threads=1, **surface_options):
+    """Map the solid bounded by a closed genus-0 surface onto the ball (paper, Sec. 3).
+
+    The solid is tetrahedralized with the user's (welded) triangles as its boundary faces and
+    its vertices as nodes (TetGen), every boundary node fixed at its sphere-map position and
+    the interior solved (interior.fixed_interior): the ball map extends the surface map
+    exactly and is the same on every run. A self-intersecting surface has no such tets; it
+    takes fTetWild instead, which re-meshes the surface (report['conforming'] False and
+    report['conforming_reason'] say so).
+
+    Parameters
+    ----------
+    vertices, triangles : the closed surface (ignored for the map when `surface` is given).
+    surface : SurfaceMap, optional; else map_surface(vertices, triangles, **surface_options).
+    tet_edge_length : the largest tet's edge relative to the bbox diagonal (TetGen's volume
+        bound; fTetWild's ideal edge length).
+    interior : 'auto' (truss, then the flip-free repair where needed), 'truss' (the paper's
+        model alone) or 'hyperelastic' (incremental loading from the identity).
+    route : 'auto' (conforming unless it cannot be) or 'fTetWild'.
+    time_budget : seconds for the whole call (None: unlimited), tet meshing included (it runs
+        in a worker process that is ended at the budget); TimeBudgetExceeded names the stage.
+    tet_cache_dir : folder for fTetWild's tets (not deterministic, so kept by input and options).
+    progress : callable(stage, fraction), optional.
+    stop_energy, num_opt_iter, coarsen, simplify, tet_envelope, num_threads : fTetWild's options.
+
+    Returns
+    -------
+    DomainMap (its report says the route, the times per stage, validity and volume ratios).
+    """
+    if interior not in INTERIOR_MODES:
+        raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
+    if route not in ("auto", "fTetWild"):
+        raise ValueError(f"route must be 'auto' or 'fTetWild', got {route!r}")
+    budget = _Budget(time_budget)
+    opts = TetWildOptions(stop_energy, num_opt_iter, coarsen, simplify, tet_envelope, num_threads,
+                          tet_cache_dir)
+    t0 = time.perf_counter()
+    if surface is None:
+        from .surface import map_surface
+        if progress:
+            progress("surface", 0.0)
+        surface = map_surface(vertices, triangles, progress=progress, **surface_options)
+    t_surface = time.perf_counter() - t0
+    budget.check("the surface map")
+    if progress:
+        progress("tetrahedralize", 0.0)
+    b = _route(surface, tet_edge_length, interior, route, opts, budget, progress)
+    rep = dict(b.report, interior=interior)
+    rep["seconds"] = dict(surface=t_surface, **rep["seconds"])
+    dm = DomainMap(surface=surface, tet_vertices=b.X, tets=b.tets, ball=b.Y, boundary=b.boundary,
+                   boundary_faces=tt.boundary_faces(b.tets), report=rep)
+    t0 = time.perf_counter()
+    if progress:
+        progress("queries", 0.0)
+    dm._locators(); dm._surface_locator()
+    rep["seconds"]["queries"] = time.perf_counter() - t0
+    _finish_report(dm, rep, surface)
+    if not rep["valid"]:
+        msg = (f"map_domain: {rep['inverted_final']} of {rep['tets']} tets are still inverted in "
+               "the ball; the map is NOT bijective there (report['valid'] is False). Try "
+               "another tet_edge_length.")
+        rep.setdefault("warnings", []).append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    if progress:
+        progress("done", 1.0)
     return dm

@@ -366,6 +366,32 @@ def _needs_repair(X, Y, tets):
     return count_inverted(Y, tets) > 0 or _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO
 
 
+_REGULAR = np.array([[1.0, 0.5, 0.5], [0.0, np.sqrt(3) / 2, np.sqrt(3) / 6],
+                     [0.0, 0.0, np.sqrt(2.0 / 3.0)]])          # columns: a regular tet's edges
+
+
+def regular_energy(tets, free, Y):
+    """Barrier energy whose rest tets are all regular, of equal volume, filling the volume Y's
+    boundary encloses. With the boundary fixed far from the input's shape (a solid on the
+    ball), a reference of the input's own tets makes the untangling stall with a few tets left
+    inverted; this one does not carry the input's shape into the map."""
+    vol = tt.signed_volumes(Y, tets).sum() / len(tets)
+    s = np.cbrt(vol / (np.linalg.det(_REGULAR) / 6.0))
+    return volume.BarrierEnergy(None, tets, free, Dm=np.broadcast_to(s * _REGULAR, (len(tets), 3, 3)))
+
+
+def _regular_repair(X, tets, boundary, Y, deadline, progress):
+    """Untangle (volume.untangle) with regular_energy over every free vertex, the boundary
+    fixed; then, while a tet is flatter than MIN_VOLUME_RATIO of the regular share, a
+    flip-free polish of the same energy. Returns Y and the untangle's info."""
+    E = regular_energy(tets, ~boundary, Y)
+    Y, info = untangle(E, Y, deadline=deadline, progress=progress, stall=10)
+    info["polish_steps"] = 0
+    if info["untangled"] and _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO:
+        Y, info["polish_steps"] = volume.polish(E, Y, None, iters=20, tol=1e-4, deadline=deadline)
+    return Y, info
+
+
 def _parents(X_in, tets_in, X, tets):
     """Parents of the tets after a repair that refined or flipped some: the input tet holding
     each one's centroid (every sub-tet lies in its parent)."""
@@ -419,8 +445,10 @@ def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
         if progress:
             progress("repair", 0.0)
         n_before = Xs.shape[0]
-        Xs, ts, bs, Y, rep.repair = repair_interior(Xs, ts, bs, Y, deadline=deadline,
-                                                    progress=progress)
+        Y, rep.repair = _regular_repair(Xs, ts, bs, Y, deadline, progress)
+        if _needs_repair(Xs, Y, ts):
+            Xs, ts, bs, Y, rep.repair["local"] = repair_interior(Xs, ts, bs, Y, deadline=deadline,
+                                                                 progress=progress)
         rep.repaired = True
         rep.refined_vertices = Xs.shape[0] - n_before
         parent = _parents(X, tets, Xs, ts) if (

@@ -1,10 +1,12 @@
 """Tetrahedral mesh of the solid (paper, Sec. 3 "inside mapping", first step).
 
-Wraps fTetWild (pytetwild) and provides the tet-mesh topology the inside mapping needs:
-positive orientation, boundary faces (the "sharing test": a face in exactly one tet), the edge
-list, signed volumes, and a clean-up that splits interior edges joining two boundary vertices so
-that every tet keeps at least one free vertex (a tet whose four corners all lie on the boundary
-is fixed by the boundary condition and could be inverted with nothing left to repair it).
+conforming_tets: TetGen tets whose boundary is the user's surface, triangle for triangle and
+vertex for vertex (the inside map then extends the surface map exactly). tetrahedralize:
+fTetWild tets, which re-mesh the surface, for surfaces TetGen refuses (self-intersecting).
+Both run in a worker process (run_mesher) so that a time budget can end them. Also the
+tet-mesh topology the inside mapping needs: positive orientation, boundary faces (a face in
+exactly one tet), edges, signed volumes, and split_fixed, which splits what a fixed boundary
+would leave without a free vertex.
 """
 import hashlib
 import importlib.metadata
@@ -135,9 +137,11 @@ _MEMO_SIZE = 8
 
 
 def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80, coarsen=False,
-                   simplify=True, num_threads=1, epsilon=1e-3, optimize=True, cache_dir=None):
-    """fTetWild tets of the solid bounded by (V, T), cleaned (see clean). Returns X, tets, and
-    whether they came from the cache.
+                   simplify=True, num_threads=1, epsilon=1e-3, optimize=True, cache_dir=None,
+                   deadline=None, progress=None):
+    """fTetWild tets of the solid bounded by (V, T), cleaned (see clean), made in a worker
+    process (run_mesher: `deadline` ends it). Returns X, tets, and whether they came from the
+    cache.
 
     fTetWild 0.2.3 is not deterministic, not even on one thread (measured: three runs on the
     same maze gave 2182, 2253 and 2360 tets). So the same input and options must not run it
@@ -163,13 +167,10 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
                 return X.copy(), tets.copy(), True
             except (OSError, KeyError, ValueError):
                 pass                                   # unreadable: compute it again
-    try:
-        import pytetwild
-    except ImportError as e:  # pragma: no cover - depends on the platform
+    if not have_pytetwild():  # pragma: no cover - depends on the platform
         raise TetrahedralizationUnavailable(
-            "interior features (map_domain, paths) need pytetwild (fTetWild), which is not "
-            "installed on this platform; the surface map still works") from e
-    X, tets = pytetwild.tetrahedralize(V, T, quiet=True, **opts)
+            "fTetWild (pytetwild) is not installed on this platform")
+    X, tets = run_mesher("fTetWild", V, T, opts, deadline=deadline, progress=progress)
     X = np.asarray(X, np.float64)
     tets = np.asarray(tets, np.int64)
     if tets.size == 0:

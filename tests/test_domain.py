@@ -1,6 +1,7 @@
 """Inside mapping (solid -> ball) and path planning: properties checked with independent code
 (signed volumes, sphere radii, winding numbers, brute-force distances)."""
 import os
+import re
 import sys
 
 import numpy as np
@@ -17,7 +18,7 @@ from demo_scenes import domains as D
 MESHES = "tests/data/meshes/good/"
 SHAPES = ["revolution", "maze", "maze7", "star", "hand.off", "blobby_shuffled_orientation.off", "dumbbell",
           "c_tube", "helix", "oblong.off"]
-# coarse tets keep fTetWild at a few seconds per shape
+# coarse tets keep the interior solve at a second or two per shape
 EDGE = {"maze": 0.12, "maze7": 0.1}
 
 
@@ -29,19 +30,15 @@ def _load(name):
 
 _CACHE = {}
 
-
-# fTetWild is not deterministic, so every shape's tets are stored (the map's own tet cache) and
-# the tests see the same interior every run; a fresh draw can be harder (measured at these coarse
-# sizes: about 1 in 6 of the 4-pocket maze ends with ~50 tets still inverted, about 1 in 8 of the
-# 7-hole maze at a minimum volume ratio just under 1e-3). bench/domain.py measures fresh draws.
+# fTetWild (the route for self-intersecting surfaces) is not deterministic, so the tests that
+# take it store its tets (the map's own tet cache) and see the same interior every run.
 TET_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "tets")
 
 
 def _dm(name):
     if name not in _CACHE:
         V, T = _load(name)
-        _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE.get(name, 0.15),
-                                       tet_cache_dir=TET_CACHE)
+        _CACHE[name] = core.map_domain(V, T, tet_edge_length=EDGE.get(name, 0.15))
     return _CACHE[name]
 
 
@@ -79,9 +76,16 @@ def test_ball_boundary_and_no_inverted_tets(name):
     assert rep["min_volume_ratio"] > 0 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
     if name in ("maze", "maze7"):      # the issue's target for the maze: no near-flat tets
         assert rep["min_volume_ratio"] >= 1e-3
-    assert rep["valid"] and rep["boundary_smoothing_max_displacement"] <= 0.02 + 1e-12
-    assert np.isfinite(rep["surface_map_deviation"])
-    for k in ("tetrahedralize", "boundary_transfer", "truss", "hyperelastic", "queries"):
+    assert rep["valid"] and rep["route"] == "conforming" and rep["conforming"]
+    assert rep["min_volume_ratio"] >= 1e-3
+    # the ball map extends the surface map: every input vertex is a tet vertex at its sphere
+    # position, and the tet boundary is the input's triangles
+    n = len(s.vertices)
+    assert np.array_equal(dm.tet_vertices[:n], s.vertices) and np.array_equal(dm.ball[:n], s.sphere)
+    key = lambda F: np.unique(np.sort(F, axis=1), axis=0)
+    assert np.array_equal(key(bF), key(s.triangles))
+    assert rep["surface_map_deviation"] <= 1e-12 and rep["surface_vertices_outside"] == 0
+    for k in ("tetrahedralize", "split", "truss", "queries"):
         assert rep["seconds"][k] >= 0
     # interior vertices are strictly inside the ball
     iv = np.setdiff1d(np.arange(dm.ball.shape[0]), bv)
@@ -249,9 +253,13 @@ def test_modes_progress_and_errors(monkeypatch):
         core.map_domain(V, T, interior="spring")
     with pytest.raises(MeshError):
         core.map_domain(V, T[:-1], tet_edge_length=0.2)          # open surface
+    with pytest.raises(ValueError, match="route"):
+        core.map_domain(V, T, surface=dm.surface, route="tetwild")
+    # the conforming route needs no fTetWild; the fallback says when it is missing
     monkeypatch.setitem(sys.modules, "pytetwild", None)          # import now fails
+    assert core.map_domain(V, T, surface=dm.surface, tet_edge_length=0.2).report["valid"]
     with pytest.raises(ImportError, match="pytetwild"):
-        core.map_domain(V, T, tet_edge_length=0.2)
+        core.map_domain(V, T, surface=dm.surface, tet_edge_length=0.2, route="fTetWild")
 
 
 def test_tet_without_free_vertex_is_split():
@@ -335,7 +343,40 @@ def test_time_budget_raises_clearly():
         repair_interior(X, tets, b, Y, deadline=time.perf_counter())
 
 
-def test_same_input_same_interior(tmp_path):
+_SAME_TETS = """
+import hashlib, sys
+import numpy as np
+from core import tetrahedra as tt
+from core.interior import fixed_interior
+z = np.load(sys.argv[1])
+X, tets = tt.conforming_tets(z["V"], z["T"], max_volume=float(z["a"]))
+b = np.zeros(len(X), bool); b[:len(z["V"])] = True
+I = fixed_interior(X, tets, b, z["S"])
+h = hashlib.sha1()
+for a in (I.vertices, I.tets, I.ball, I.parent):
+    h.update(np.ascontiguousarray(a).tobytes())
+print(len(I.tets), I.report.inverted, h.hexdigest())
+"""
+
+
+def test_same_tets_and_ball_in_two_processes(tmp_path):
+    # the conforming route is deterministic: two fresh processes give the same tets, the same
+    # ball positions and the same parents, bit for bit (no cache involved)
+    import subprocess
+    V, T = read_mesh(MESHES + "hand.off")
+    m = core.map_surface(V, T)
+    a = (0.1 * np.linalg.norm(np.ptp(m.vertices, axis=0))) ** 3 / (6 * np.sqrt(2))
+    np.savez(tmp_path / "in.npz", V=m.vertices, T=m.triangles, S=m.sphere, a=a)
+    (tmp_path / "run.py").write_text(_SAME_TETS)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root)
+    out = [subprocess.run([sys.executable, str(tmp_path / "run.py"), str(tmp_path / "in.npz")],
+                          capture_output=True, text=True, env=env, check=True).stdout.split()
+           for _ in range(2)]
+    assert out[0] == out[1] and int(out[0][0]) > 1000 and out[0][1] == "0"
+
+
+def test_ftetwild_tets_are_cached(tmp_path):
     # fTetWild is not deterministic (not even on one thread), so its tets are kept by input and
     # options: in memory, and in a cache folder across processes (the memory is cleared here
     # to stand for a new process). Everything after it is deterministic: two runs give the
@@ -343,18 +384,17 @@ def test_same_input_same_interior(tmp_path):
     from core import tetrahedra
     V, T = D.domain("maze7")
     tetrahedra._MEMO.clear()
-    a = core.map_domain(V, T, tet_edge_length=0.15, tet_cache_dir=str(tmp_path))
+    a = core.map_domain(V, T, tet_edge_length=0.15, tet_cache_dir=str(tmp_path), route="fTetWild")
+    assert a.report["route"] == "fTetWild" and not a.report["conforming"]
     assert not a.report["tets_from_cache"] and len(list(tmp_path.glob("tets-*.npz"))) == 1
     tetrahedra._MEMO.clear()
-    b = core.map_domain(V, T, tet_edge_length=0.15, tet_cache_dir=str(tmp_path))
-    c = core.map_domain(V, T, tet_edge_length=0.15)
+    b = core.map_domain(V, T, surface=a.surface, tet_edge_length=0.15, tet_cache_dir=str(tmp_path),
+                        route="fTetWild")
+    c = core.map_domain(V, T, surface=a.surface, tet_edge_length=0.15, route="fTetWild")
     assert b.report["tets_from_cache"] and c.report["tets_from_cache"]
     for d in (b, c):
         assert np.array_equal(a.tets, d.tets) and np.array_equal(a.tet_vertices, d.tet_vertices)
         assert np.array_equal(a.ball, d.ball)
-    # other options are another input
-    e = core.map_domain(V, T, surface=a.surface, tet_edge_length=0.16)
-    assert not e.report["tets_from_cache"]
 
 
 def test_tet_cache_key_names_input_options_and_ftetwild_version(monkeypatch):
@@ -392,13 +432,15 @@ def _creature(name):
 
 
 def test_creature_interior_valid():
-    # a Skin-modifier quadruped: the surface map squeezes its thin legs, horns and tail, so
-    # the transferred tet boundary folds on the sphere and, with the boundary fixed there,
-    # tets stayed inverted. The boundary is unfolded
-    # and slides on the sphere where needed: 0 inverted, no near-flat tet, a fold-free boundary
+    # a Skin-modifier quadruped: its surface intersects itself, so it takes fTetWild, and the
+    # report says why. fTetWild's boundary, transferred onto the sphere, folds where the
+    # surface map squeezes thin legs; it is unfolded and slides on the sphere where needed:
+    # 0 inverted, no near-flat tet, a fold-free boundary
     V, T = _creature("quadruped_small")
     dm = core.map_domain(V, T, tet_edge_length=0.08, tet_cache_dir=TET_CACHE)
     rep, s = dm.report, dm.surface
+    assert rep["route"] == "fTetWild" and not rep["conforming"]
+    assert re.search(r"intersects itself \(\d+ pairs of triangles cross\)", rep["conforming_reason"])
     assert rep["boundary_flipped_before_repair"] > 0 and rep["inverted_truss"] > 0
     assert rep["valid"] and rep["inverted_final"] == 0
     assert np.all(_vol(dm.ball, dm.tets) > 0) and np.all(_vol(dm.tet_vertices, dm.tets) > 0)
@@ -569,3 +611,56 @@ def test_edge_removal_flips_a_ring_that_no_vertex_move_fixes():
     key = lambda F: sorted(map(tuple, np.sort(F, axis=1)))
     assert key(boundary_faces(t2)) == key(boundary_faces(tets))
     assert np.isclose(signed_volumes(X, t2).sum(), signed_volumes(X, tets).sum())
+
+
+def test_ball_map_extends_the_surface_map_on_a_real_mesh():
+    # Spot the cow (Keenan Crane): every input vertex maps to its sphere position, and a point
+    # 0.2% of the diagonal inside the surface (below each sampled vertex, along its normal)
+    # maps into the ball and comes back
+    V, T = read_mesh(MESHES + "spot.ply")
+    dm = core.map_domain(V, T, tet_edge_length=0.1)
+    s = dm.surface
+    assert dm.report["route"] == "conforming" and dm.report["valid"]
+    assert np.abs(dm.to_ball(s.vertices) - s.sphere).max() <= 1e-12 * s.radius
+    a, b, c = (s.vertices[s.triangles[:, i]] for i in range(3))
+    fn = np.cross(b - a, c - a)
+    vn = np.zeros_like(s.vertices)
+    for i in range(3):
+        np.add.at(vn, s.triangles[:, i], fn)
+    vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    diag = np.linalg.norm(np.ptp(s.vertices, axis=0))
+    P = (s.vertices - 0.002 * diag * vn)[::7]
+    P = P[winding_number(P, s.vertices, s.triangles) > 0.5]
+    assert len(P) > 300
+    Q = dm.to_ball(P)
+    assert np.all(np.isfinite(Q))
+    assert np.all(np.linalg.norm(Q - s.center, axis=1) < s.radius)
+    assert np.abs(dm.from_ball(Q) - P).max() <= 1e-9 * diag
+    out = (s.vertices + 0.002 * diag * vn)[::7]
+    out = out[winding_number(out, s.vertices, s.triangles) < 0.5]
+    assert len(out) > 300 and np.all(np.isnan(dm.to_ball(out)))
+
+
+def _dented_sphere():
+    """A sphere whose top cap is pushed down through its bottom: closed, genus 0, and
+    self-intersecting."""
+    V, T = D.icosphere(3)
+    V = V.copy()
+    top = V[:, 2] > 0.2
+    V[top, 2] = 0.2 - 3.1 * (V[top, 2] - 0.2)
+    V[top, 0] += 0.013
+    return V, T
+
+
+def test_self_intersecting_surface_takes_ftetwild_and_says_why():
+    from core.queries import self_intersections
+    V, T = _dented_sphere()
+    n_pairs = len(self_intersections(V, T))
+    assert n_pairs > 50
+    dm = core.map_domain(V, T, tet_edge_length=0.1, tet_cache_dir=TET_CACHE)
+    rep = dm.report
+    assert rep["route"] == "fTetWild" and rep["conforming"] is False
+    assert f"the surface intersects itself ({n_pairs} pairs of triangles cross)" in rep["conforming_reason"]
+    assert rep["valid"] and count_inverted(dm.ball, dm.tets) == 0
+    # a surface without crossings has none
+    assert len(self_intersections(*D.icosphere(3))) == 0
