@@ -81,7 +81,7 @@ def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
         t0 = time.perf_counter()
         with open(err, "wb") as ferr:
             proc = subprocess.Popen([sys.executable, script, inp, out], stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=ferr, env=env,
+                                    stdout=subprocess.DEVNULL, stderr=ferr, env=env, cwd=d,
                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
             while proc.poll() is None:
                 if deadline is not None and time.perf_counter() > deadline:
