@@ -504,7 +504,7 @@ def _conforming_ball(surface, tet_edge_length, interior, budget, progress):
     """_conforming_try with the given tet size, then finer ones while the interior is not
     valid: the boundary is the input's, so finer tets only add free interior nodes, which is
     what a fixed boundary leaves the solve short of (thin parts a tet or two across)."""
-    seconds = {}
+    seconds, tets = {}, 0
     for k, f in enumerate(FINER):
         b = _conforming_try(surface, f * tet_edge_length, interior, budget, progress)
         for st, t in b.report["seconds"].items():
@@ -512,8 +512,10 @@ def _conforming_ball(surface, tet_edge_length, interior, budget, progress):
         b.report["seconds"] = seconds
         b.report["tet_edge_length_used"] = f * tet_edge_length
         b.report["conforming_attempts"] = k + 1
-        if b.report["inverted_final"] == 0 or interior != "auto":
+        # stop when valid, or when a finer size hardly adds tets (the boundary's own make them)
+        if b.report["inverted_final"] == 0 or interior != "auto" or b.report["tets_tetgen"] < 1.2 * tets:
             break
+        tets = b.report["tets_tetgen"]
     return b
 
 

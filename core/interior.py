@@ -5,10 +5,12 @@ flip-free where the truss is not (goes past the paper).
 fixed_interior is the whole stage on a given tet mesh: tets that no interior solve can make
 valid with their boundary fixed (an interior edge between two boundary nodes, a tet with four
 boundary nodes) are split by interior points first; then the truss; then, if a tet is inverted
-or flatter than MIN_VOLUME_RATIO, one repair (repair_interior): Garanzha untangling local to
-the bad tets, kernel moves, local refinement, edge removal, and a flip-free barrier polish.
-Boundary nodes never move. A valid interior always exists for a star-shaped target such as a
-polyhedron inscribed in the sphere whose triangles face away from the centre.
+or flatter than MIN_VOLUME_RATIO, Garanzha untangling over every free node against a reference
+of regular tets, and for what it leaves the local repair (repair_interior): untangling near the
+bad tets, kernel moves, local refinement, edge removal, a flip-free barrier polish. Boundary
+nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
+inscribed in the sphere whose triangles face away from the centre (coning it from the centre
+is one), though not always for the given tets: the caller may refine and call again.
 """
 import time
 from dataclasses import dataclass, field, asdict
@@ -81,8 +83,8 @@ def kernel_moves(Y, tets, movable, max_tets=KERNEL_MAX, rounds=6):
     kernel of its star, when that is non-empty: the point farthest from the planes of the
     faces opposite it, by a linear program, so every tet at it becomes positive (Freitag and
     Plassmann, "Local optimization-based untangling algorithms for 3D meshes", 2001). The
-    untangling leaves a few tets where its regularized minimum sits at J ~ -1.6 eps, at the
-    eps floor (measured: the noisy sphere's last inverted tet, cleared; an octopus's 2 -> 1).
+    untangling can leave a few tets where its regularized minimum sits at J ~ -1.6 eps, at
+    the eps floor.
     A move only changes the tets at that vertex and makes them all positive, so the inverted
     count never rises; vertices are taken one at a time (each LP sees the moves before it),
     odd rounds also centring the vertices around them. Returns Y and the vertices moved."""
@@ -136,10 +138,9 @@ def rescaled_untangle(X, tets, boundary, Y, *, deadline=None, rings=(1, 2, 3)):
     (`rings` tet-rings, boundary fixed) scaled to the volume that neighbourhood has now in Y
     instead of the whole ball's. Under a crushed stretch of the surface map the tets around
     are ~1e-3 of their share, so with the global scale J ~ 1e-3 there and the eps floor of the
-    untangle is of the same order: it stalls at J ~ -eps (measured: 3 of ~10 coarse maze7
-    draws ended with one tet at J ~ -1e-9 that kernel moves, a lower eps, sliding and
-    refinement did not clear; rescaled, the 1-ring solve clears it in 30 ms). A result is
-    kept only when fewer tets are inverted. Returns Y and the number of solves kept."""
+    untangle is of the same order: it stalls at J ~ -eps, where kernel moves, a lower eps
+    and refinement do not help and the rescaled local solve does. A result is kept only when
+    fewer tets are inverted. Returns Y and the number of solves kept."""
     kept = 0
     for r in rings:
         bad = tt.signed_volumes(Y, tets) <= 0
@@ -178,9 +179,8 @@ def remove_edges(X, tets, Y, max_tets=KERNEL_MAX, max_ring=7):
     (a, b) of an inverted tet is replaced by a fan triangulation of its link polygon, each
     triangle coned to a and to b, when every new tet is positive in the rest mesh X and in Y
     and the new tets fill the old ones' volume in X. The faces on the cluster's outside, and so
-    the boundary, are unchanged. For a tet flattened between fixed neighbours no vertex move
-    can help (measured: a coarse maze7 draw whose last inverted tet sits in a ring of 4 tets
-    all at J ~ 1e-8 around one edge; a 4-4 flip made all positive). Returns tets, flips."""
+    the boundary, are unchanged. For a tet flattened between fixed neighbours (a ring of tets
+    all near J = 0 around one edge) no vertex move can help; a flip can. Returns tets, flips."""
     flips = 0
     for _ in range(max_tets):
         bad = np.flatnonzero(tt.signed_volumes(Y, tets) <= 0)
@@ -259,7 +259,6 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
             slid |= _near(tets, tt.signed_volumes(Y, tets) <= 0, 2 * ring) & boundary
             slid[sphere[2][flipped()].ravel()] = True
         # a local solve: only the vertices within `rings` tet-rings of the inverted tets move
-        # (the noisy sphere: 1.3 s per Newton step over all its 59k tets)
         free = _near(tets, tt.signed_volumes(Y, tets) <= 0, rings)
         E, sph, Yw = energy(slid, free)
         try:
@@ -296,7 +295,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         X, tets, boundary, Y, nnew = refine_around(X, tets, boundary, Y, ring)
         if nnew == 0:
             break
-        # one ring each time: a growing ring multiplied a 3k-tet maze to 58k tets
+        # one ring each time: a growing ring multiplies the tet count
         info["refinements"] += 1; info["new_vertices"] += nnew
         slid = np.concatenate([slid, np.zeros(nnew, bool)])
     if not info["untangled"]:        # the last resort, once: a few tets at the eps floor
@@ -312,7 +311,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
                 slid |= _near(tets, r < min_ratio, 2) & boundary
             E, sph, Yw = energy(slid, _near(tets, r < POLISH_BELOW, LOCAL_RINGS))
             # the loose stop only once the worst tet is fine: the energy of a few flat tets
-            # falls slowly while their ratio still climbs (a creature: 9.5e-4 with it)
+            # falls slowly while their ratio still climbs
             tol = POLISH_TOL if r.min() >= min_ratio else 1e-6
             Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
             Y = Yw[:X.shape[0]]
@@ -446,7 +445,8 @@ def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
             progress("repair", 0.0)
         n_before = Xs.shape[0]
         Y, rep.repair = _regular_repair(Xs, ts, bs, Y, deadline, progress)
-        if _needs_repair(Xs, Y, ts):
+        # the local repair is for a few tets; where many are left it only spends the budget
+        if _needs_repair(Xs, Y, ts) and count_inverted(Y, ts) <= max(50, 0.005 * len(ts)):
             Xs, ts, bs, Y, rep.repair["local"] = repair_interior(Xs, ts, bs, Y, deadline=deadline,
                                                                  progress=progress)
         rep.repaired = True

@@ -2,6 +2,7 @@
 
 - closest point on a triangle mesh (with barycentric coordinates), used to transfer the surface
   map onto fTetWild's remeshed boundary and to measure path clearance;
+- triangle pairs of a surface that cross each other (why a surface has no conforming tets);
 - generalized winding number, to tell inside from outside w.r.t. the user's surface;
 - point location in a tet mesh (KD-tree over centroids + barycentric test), used by
   DomainMap.to_ball / from_ball.
@@ -158,7 +159,7 @@ class TetLocator:
         # stragglers (a point in a long skinny tet whose centroid is beyond the kmax nearest, as
         # in strongly distorted ball meshes, or a point just outside the mesh): every tet that
         # holds a point has its centroid within `rad` of it, so test all of those at once
-        # (a per-point loop here took 3.4 s for the 11k octopus vertices outside its tets)
+        # (vectorized: there can be thousands of them)
         miss = np.flatnonzero(finite & (best_s < -tol))
         if miss.size:
             lists = self.tree.query_ball_point(P[miss], r=self.rad * 1.0001 + 1e-300)

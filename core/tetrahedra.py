@@ -143,8 +143,8 @@ def tetrahedralize(V, T, *, edge_length=0.05, stop_energy=10.0, num_opt_iter=80,
     process (run_mesher: `deadline` ends it). Returns X, tets, and whether they came from the
     cache.
 
-    fTetWild 0.2.3 is not deterministic, not even on one thread (measured: three runs on the
-    same maze gave 2182, 2253 and 2360 tets). So the same input and options must not run it
+    fTetWild 0.2.3 is not deterministic, not even on one thread (another tet count from run to
+    run on the same input). So the same input and options must not run it
     twice: the result is kept by a hash of the input and options, in memory (the last few) and,
     with cache_dir, as .npz files there (the add-on passes its user folder), so the same input
     always gets the same tets and therefore the same map."""
@@ -224,8 +224,13 @@ def clean(X, tets):
 def face_table(tets):
     """All 4t faces (outward order), unique id per face, and how many tets share it."""
     F = tets[:, _FACES].reshape(-1, 3)
-    key = np.sort(F, axis=1)
-    _, fid, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    k = np.sort(F, axis=1).astype(np.int64)
+    n = int(tets.max()) + 1 if tets.size else 1
+    # one int64 key per face (exact while n^3 < 2^63, i.e. n < 2M vertices): a 1-D unique is
+    # several times faster than np.unique(axis=0)
+    key = (k[:, 0] * n + k[:, 1]) * n + k[:, 2] if n < 2_000_000 else k
+    _, fid, cnt = np.unique(key, axis=0 if key.ndim == 2 else None, return_inverse=True,
+                            return_counts=True)
     fid = fid.ravel()
     return F, fid, cnt
 
@@ -256,8 +261,10 @@ def largest_component(tets):
 def edges_of(tets):
     E = np.concatenate([tets[:, [0, 1]], tets[:, [0, 2]], tets[:, [0, 3]],
                         tets[:, [1, 2]], tets[:, [1, 3]], tets[:, [2, 3]]])
-    E = np.sort(E, axis=1)
-    return np.unique(E, axis=0)
+    E = np.sort(E, axis=1).astype(np.int64)
+    n = int(E.max()) + 1 if E.size else 1
+    key = np.unique(E[:, 0] * n + E[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 _PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])

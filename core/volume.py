@@ -121,8 +121,8 @@ class BarrierEnergy:
         g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
-        # in blocks: its (b,9,12) temporaries stay in cache (measured on 58k tets: 0.28 s per
-        # call in one piece, against ~0.02 s per 10k tets)
+        # in blocks: its (b,9,12) temporaries stay in cache (in one piece they do not, and a
+        # call costs several times more per tet)
         t = F.shape[0]
         H12 = np.empty((t, 12, 12))
         for i in range(0, t, HESSIAN_BLOCK):
@@ -139,7 +139,7 @@ class BarrierEnergy:
         eigensystems for isotropic distortion energies", 2019): for i != j the twist and flip modes
         (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k (k the third index);
         the scaling modes u_i v_i^T span a 3x3 block. So a 3x3 SVD and a 3x3 eigh replace a
-        batched 9x9 eigh (measured: 4.6 of 10.7 s in the octopus's repair). Mt: the tets'
+        batched 9x9 eigh, the repair's largest cost. Mt: the tets'
         dF/dx, (t,3,4)."""
         t = F.shape[0]
         U, s, Vt = rotation_svd(F)
@@ -173,7 +173,7 @@ class BarrierEnergy:
         # (numpy's stacked matmul is ~4x faster on C-contiguous operands: the copies pay)
         modes = np.concatenate([np.ascontiguousarray(Qk.transpose(0, 2, 1)) @ Wb[:, [0, 1, 2], [0, 1, 2]],
                                 r2 * (a - b), r2 * (a + b)], axis=1)       # (t,9,12)
-        if project:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, measured faster
+        if project:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, faster
             modes *= np.sqrt(lam)[:, :, None]
             return np.ascontiguousarray(modes.transpose(0, 2, 1)) @ modes
         return np.ascontiguousarray(modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
@@ -192,7 +192,7 @@ class BarrierEnergy:
 def rotation_svd(F):
     """Batched F = U diag(s) V^T with U, V rotations (a reflection goes into s[:, 2], which may
     be negative). V from the eigenvectors of F^T F, u_i = F v_i / s_i for the two largest, u_3 =
-    u_1 x u_2: measured 1.5x faster than LAPACK's batched SVD; tets with s_2 < 1e-6 s_1 (two
+    u_1 x u_2: faster than LAPACK's batched SVD; tets with s_2 < 1e-6 s_1 (two
     directions crushed, where F v_2 is rounding noise) go to LAPACK."""
     w, V = np.linalg.eigh(np.ascontiguousarray(F.transpose(0, 2, 1)) @ F)
     V = np.ascontiguousarray(V[:, :, ::-1])
@@ -227,7 +227,7 @@ def chi(J, eps):
 
 def inv3(M):
     """Batched 3x3 inverse in closed form: rows of M^-1 are (c1 x c2, c2 x c0, c0 x c1) / det.
-    Measured much faster than LAPACK's batched inv for many tiny matrices."""
+    Much faster than LAPACK's batched inv for many tiny matrices."""
     c0, c1, c2 = M[:, :, 0], M[:, :, 1], M[:, :, 2]
     r = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)
     det = np.einsum("ij,ij->i", c0, r[:, 0])
@@ -256,8 +256,8 @@ def block_jacobi(A):
 
 
 def solve_spd(A, b, method="cg", rtol=1e-8, x0=None, maxiter=5000):
-    """SPD solve. CG with a 3x3 block-Jacobi preconditioner: measured far faster than SuperLU
-    on 3-D tet meshes (fill-in: 35 s vs ~1 s for 50k DOFs) and needs no extra memory."""
+    """SPD solve. CG with a 3x3 block-Jacobi preconditioner: far faster than SuperLU
+    on 3-D tet meshes (SuperLU's fill-in) and needs no extra memory."""
     if method == "cg":
         M = block_jacobi(A)
         x, info = spla.cg(A, b, x0=x0, rtol=rtol, maxiter=maxiter, M=M)
@@ -285,8 +285,7 @@ def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
 
 EPS_FLOOR = 0.1
 # eps never below this (J is relative to the rest shape): at 1e-10 the untangling stalled with
-# tets at J ~ -1e-11 (a Hessian spanning ~30 orders of magnitude; quadruped_small: 2 left);
-# at 1e-7 one stayed; 1e-5..1e-3 untangled it (measured)
+# tets at J ~ -1e-11 (a Hessian spanning ~30 orders of magnitude); 1e-5..1e-3 untangle
 EPS_MIN = 1e-4
 
 
@@ -302,7 +301,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
 
     Their rule shrinks eps by sigma = relative energy decrease, floored at 0.1, i.e. eps *= ~0.95
     per round when, as on big meshes, the energy of the many good tets hides the decrease
-    (measured on the 7-hole maze: 60 rounds, 13 s, and still 1 tet inverted). Here eps shrinks
+    (on a maze: many rounds, and still a tet inverted). Here eps shrinks
     by `shrink` per round (0.3: 4-6 rounds; 0.1 stalled the line search at steps ~1e-3), and by
     only 0.7 after a round whose line search was cut short (the configuration lags behind eps).
     A round is a few projected Newton steps at fixed eps.
@@ -357,8 +356,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
                 info["stalled"] = True
                 break
         # never far below the worst inversion: with eps << |J_min| the regularized energy of
-        # the still-inverted tets explodes and Newton stalls (measured on a quadruped: eps at
-        # 1e-10 and 917 tets stuck inverted)
+        # the still-inverted tets explodes and Newton stalls with many tets stuck inverted
         eps = max(eps * (shrink if a >= 0.25 else 0.7), EPS_FLOOR * max(-float(J.min()), 0.0), EPS_MIN)
         E.eps = eps
     E.eps = None
@@ -368,7 +366,7 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
 
 class Sphere:
     """Boundary vertices that slide on the sphere |y - c| = R while the interior is solved (the
-    issue-10 fix for crushed surface maps: a thin limb mapped to a patch of 1e-9 of its area
+    remedy for crushed surface maps on the fTetWild route: a thin limb mapped to a patch of 1e-9 of its area
     share leaves its tets no room with the boundary fixed). Newton works in each sliding
     vertex's tangent plane (2 DOFs, orthonormal basis); a step is renormalised onto the sphere
     (a retraction), so the vertices stay on it to rounding. `faces` (the boundary triangles)
@@ -403,8 +401,8 @@ class Sphere:
     def max_step(self, D, cap=0.15):
         """Largest step <= 1 along D that moves no sliding vertex by more than cap * R in its
         tangent plane: a trust region, since a long tangent step could carry a vertex across
-        the sphere (measured: cones untangling to J ~ -1e4, the triangulation turned over).
-        0.15: the octopus unfolds in 11 rounds (0.05: 25 rounds, 3x the time)."""
+        the sphere (cones untangling far past J = 0 turned the triangulation over). 0.15:
+        small enough for that, large enough not to double the rounds."""
         m = float(np.linalg.norm(D[self.idx], axis=1).max()) if self.idx.size else 0.0
         return min(1.0, cap * self.R / m) if m > 0 else 1.0
 
@@ -615,9 +613,8 @@ def rest_energy(X, tets, boundary, Y, free=None):
 def _cone_rest(X, faces, R):
     """Rest edge matrices of the cones (centre, triangle) over boundary triangles: the
     triangle's shape in X, scaled so that all the triangles' area is the sphere's, at height R
-    above the apex. (Measured: scaling each to its current local area on the sphere instead
-    conditions the crushed patches better but let the unfolding run away elsewhere, the
-    octopus's boundary turning over.)"""
+    above the apex. (Scaling each to its current local area on the sphere instead conditions
+    the crushed patches better but lets the unfolding run away elsewhere.)"""
     p = X[faces]
     nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     s = np.sqrt(4.0 * np.pi * R * R / (0.5 * np.linalg.norm(nrm, axis=1).sum()))
