@@ -218,6 +218,56 @@ def remove_edges(X, tets, Y, max_tets=KERNEL_MAX, max_ring=7):
     return tets, flips
 
 
+def _flipped(Y, sphere):
+    """Boundary triangles flipped on the sphere (none without one)."""
+    return np.zeros(0, bool) if sphere is None else _sphere_flips(Y, sphere[2], sphere[0])
+
+
+def _repair_energy(X, tets, boundary, Y, sphere, slide, free):
+    """The repair's energy, the sphere (None: boundary fixed) and the configuration it works
+    on (Y, with the centre appended when boundary vertices slide)."""
+    if not slide.any():
+        return rest_energy(X, tets, boundary, Y, free), None, Y
+    c, R, faces = sphere
+    E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces, free)
+    return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
+
+
+def _polish_flat(X, tets, boundary, Y, sphere, slid, polish_iter, min_ratio, deadline):
+    """Flip-free polish around the tets flatter than POLISH_BELOW, more while the worst is
+    flatter than min_ratio (on a sphere, the boundary vertices near them slide; `slid` grows
+    in place). Returns Y and the Newton steps taken."""
+    steps = 0
+    r = _ratios(X, Y, tets)
+    for _ in range(3):
+        if sphere is not None:
+            slid |= _near(tets, r < min_ratio, 2) & boundary
+        E, sph, Yw = _repair_energy(X, tets, boundary, Y, sphere, slid,
+                                    _near(tets, r < POLISH_BELOW, LOCAL_RINGS))
+        # the loose stop only once the worst tet is fine: the energy of a few flat tets
+        # falls slowly while their ratio still climbs
+        tol = POLISH_TOL if r.min() >= min_ratio else 1e-6
+        Yw, k = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
+        Y = Yw[:X.shape[0]]
+        steps += k
+        r = _ratios(X, Y, tets)
+        if r.min() >= min_ratio or (deadline is not None and time.perf_counter() > deadline):
+            break
+    return Y, steps
+
+
+def _untangle_pass(E, Y, eps, sph, n_tets, info, n_slid, deadline, progress):
+    """One untangle of the repair; past the deadline, say which pass and how far it got."""
+    try:
+        return untangle(E, Y, eps=eps, deadline=deadline, progress=progress, sphere=sph,
+                        n_tets=n_tets)
+    except TimeBudgetExceeded as e:
+        raise TimeBudgetExceeded(
+            f"{e} in pass {info['passes'] + 1} of the repair ({info['rounds']} rounds, "
+            f"{info['newton_steps']} Newton steps before it; {n_slid} boundary vertices "
+            "sliding)") from None
+
+
 def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progress=None,
                     refinements=2, polish_iter=10, min_ratio=MIN_VOLUME_RATIO):
     """One repair of an interior map with inverted (or near-flat) tets.
@@ -242,15 +292,10 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
     eps, ring, rings = None, 1, LOCAL_RINGS
 
     def energy(slide, free):
-        """Energy, the sphere (None: boundary fixed) and the configuration it works on."""
-        if not slide.any():
-            return rest_energy(X, tets, boundary, Y, free), None, Y
-        c, R, faces = sphere
-        E = volume.sliding_energy(X, tets, boundary, Y, slide, R, faces, free)
-        return E, volume.Sphere(np.concatenate([slide, [False]]), c, R), np.vstack([Y, c])
+        return _repair_energy(X, tets, boundary, Y, sphere, slide, free)
 
     def flipped():
-        return np.zeros(0, bool) if sphere is None else _sphere_flips(Y, sphere[2], sphere[0])
+        return _flipped(Y, sphere)
 
     if flipped().any():                # folds the unfolding left: slide those from the start
         slid[sphere[2][flipped()].ravel()] = True
@@ -261,14 +306,7 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         # a local solve: only the vertices within `rings` tet-rings of the inverted tets move
         free = _near(tets, tt.signed_volumes(Y, tets) <= 0, rings)
         E, sph, Yw = energy(slid, free)
-        try:
-            Yw, u = untangle(E, Yw, eps=eps, deadline=deadline, progress=progress, sphere=sph,
-                             n_tets=len(tets))
-        except TimeBudgetExceeded as e:
-            raise TimeBudgetExceeded(
-                f"{e} in pass {info['passes'] + 1} of the repair ({info['rounds']} rounds, "
-                f"{info['newton_steps']} Newton steps before it; {int(slid.sum())} boundary "
-                "vertices sliding)") from None
+        Yw, u = _untangle_pass(E, Yw, eps, sph, len(tets), info, int(slid.sum()), deadline, progress)
         info["passes"] += 1
         Y = Yw[:X.shape[0]]
         info["rounds"] += u["rounds"]; info["newton_steps"] += u["newton_steps"]
@@ -304,21 +342,8 @@ def repair_interior(X, tets, boundary, Y, *, sphere=None, deadline=None, progres
         info["untangled"] = bool(count_inverted(Y, tets) == 0 and not flipped().any())
     info["seconds_untangle"] = time.perf_counter() - t0
     if info["untangled"]:
-        info["polish_iterations"] = 0
-        r = _ratios(X, Y, tets)
-        for _ in range(3):         # more polish while the worst tet is flatter than min_ratio
-            if sphere is not None:
-                slid |= _near(tets, r < min_ratio, 2) & boundary
-            E, sph, Yw = energy(slid, _near(tets, r < POLISH_BELOW, LOCAL_RINGS))
-            # the loose stop only once the worst tet is fine: the energy of a few flat tets
-            # falls slowly while their ratio still climbs
-            tol = POLISH_TOL if r.min() >= min_ratio else 1e-6
-            Yw, steps = volume.polish(E, Yw, sph, iters=polish_iter, tol=tol, deadline=deadline)
-            Y = Yw[:X.shape[0]]
-            info["polish_iterations"] += steps
-            r = _ratios(X, Y, tets)
-            if r.min() >= min_ratio or (deadline is not None and time.perf_counter() > deadline):
-                break
+        Y, info["polish_iterations"] = _polish_flat(X, tets, boundary, Y, sphere, slid,
+                                                    polish_iter, min_ratio, deadline)
     info["slid_vertices"] = int(slid.sum())
     info["seconds"] = time.perf_counter() - t0
     return X, tets, boundary, Y, info
