@@ -607,13 +607,14 @@ def test_reference_key_named_like_ours_is_refused():
 def test_interior_time_budget_is_an_error_and_leaves_the_object():
     # a budget that runs out is an ERROR (not a warning) and writes nothing
     import glob
-    obj = ico(subdivisions=5)             # 20k triangles and fine tets: seconds of work
+    obj = ico(subdivisions=3)
     before = H.mesh_state(obj)
     for f in glob.glob(os.path.join(DM.addon.cache.cache_dir(), "tets-*.npz")):
         os.remove(f)
     core.tetrahedra._MEMO.clear()
     with pytest.raises(RuntimeError, match="time budget of 1 s ran out"):
-        bpy.ops.dmap.map_domain(interior=True, time_budget=1.0, tet_edge_length=0.03)
+        # Tet Size 0.01: about a million tets, far more than a second of tet meshing
+        bpy.ops.dmap.map_domain(interior=True, time_budget=1.0, tet_edge_length=0.01)
     assert H.mesh_state(obj) == before
 
 
