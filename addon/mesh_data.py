@@ -180,7 +180,7 @@ def vertex_map(sm, arrays):
     return np.asarray(sm.vertex_map if sm.vertex_map is not None else np.arange(len(arrays.vertices)))
 
 
-def corner_uvs(arrays, sm):
+def corner_uvs(arrays, sm, corners=None, tiles=None):
     """Per-loop UVs (n_loops, 2) in [0, 1] from the core's per-corner atlas, and the per-corner
     values used (m, 3, 2).
 
@@ -188,34 +188,61 @@ def corner_uvs(arrays, sm):
     ngons) must get one value. Where the seam (the path) or a pole falls inside a polygon, its
     triangles disagree: each triangle is shifted by a whole period in u to agree with the
     polygon's first triangle, the polygon as a whole takes the period shift that keeps it most
-    inside [0, 1], and a loop shared by several triangles takes their mean (this is where pole
+    inside its tile, and a loop shared by several triangles takes their mean (this is where pole
     corners, which take the mean theta of their triangle, are reconciled). Seams can only be
     marked on real mesh edges, so a polygon crossed by the path (the path runs along a quad's
-    diagonal) cannot be split: what still sticks out of [0, 1] is clamped onto the seam line
+    diagonal) cannot be split: what still sticks out of its tile is clamped onto the seam line
     (counted in the report as 'uv_clamped_loops'). Triangle meshes are written exactly.
+
+    `corners` (m,3): the map's vertex of every loop-triangle corner (core PartsMap.
+    surface_corners; needed where sheets touching at a vertex were split), else the vertex map.
+    `tiles` (m,2): u origin and u period of each triangle's atlas tile (PartsMap.
+    triangle_tiles; a map of several parts packs each in a tile), else (0, 1).
     """
     T, L, P = arrays.triangles, arrays.loops, arrays.tri_polygon
     m = len(T)
     # an open mesh's map has its hole caps after the input's own triangles
     if len(sm.triangles) < m or len(sm.uv) != len(sm.triangles):
         raise MapError(f"core returned {len(sm.triangles)} triangles for {m} input triangles")
-    vm = vertex_map(sm, arrays)
-    Tw = vm[T]
+    Tw = vertex_map(sm, arrays)[T] if corners is None else np.asarray(corners)
     match = Tw[:, :, None] == np.asarray(sm.triangles)[:m, None, :]
-    if not match.any(axis=2).all():
+    if Tw.shape != T.shape or not match.any(axis=2).all():
         raise MapError("core triangles do not correspond to the input triangles")
     j = match.argmax(axis=2)
     uvc = np.asarray(sm.uv, dtype=np.float64)[np.arange(m)[:, None], j].copy()   # (m,3,2)
-    first = np.full(arrays.n_polygons, m, dtype=np.int64)
+    lo, per = ((np.zeros(m), np.ones(m)) if tiles is None else
+               (np.asarray(tiles, dtype=np.float64)[:, 0], np.asarray(tiles, dtype=np.float64)[:, 1]))
+    # in units of its tile: the period of every triangle's atlas is 1
+    uvc[:, :, 0] = (uvc[:, :, 0] - lo[:, None]) / per[:, None]
+    uvc[:, :, 0] += _period_shifts(uvc[:, :, 0], P, arrays.n_polygons)[:, None]
+    acc = np.zeros((arrays.n_loops, 2))
+    cnt = np.zeros(arrays.n_loops)
+    np.add.at(acc, L.ravel(), uvc.reshape(-1, 2))
+    np.add.at(cnt, L.ravel(), 1.0)
+    acc[cnt > 0] /= cnt[cnt > 0, None]
+    out = acc.copy()
+    out[:, 0] = np.clip(acc[:, 0], 0.0, 1.0)
+    corner_uvs.clamped = int((np.abs(out[:, 0] - acc[:, 0]) > 1e-9).sum())
+    loop_lo, loop_per = np.zeros(arrays.n_loops), np.ones(arrays.n_loops)
+    loop_lo[L.ravel()], loop_per[L.ravel()] = np.repeat(lo, 3), np.repeat(per, 3)
+    out[:, 0] = loop_lo + loop_per * out[:, 0]
+    uvc[:, :, 0] = lo[:, None] + per[:, None] * uvc[:, :, 0]
+    return np.clip(out, 0.0, 1.0), uvc
+
+
+def _period_shifts(u, P, n_polygons):
+    """(m,) whole periods to add to each triangle's u (m,3), in units of its tile: every triangle
+    agrees with its polygon's first, and the polygon keeps most inside [0, 1]."""
+    m = len(u)
+    first = np.full(n_polygons, m, dtype=np.int64)
     np.minimum.at(first, P, np.arange(m))
-    mu = uvc[:, :, 0].mean(axis=1)
-    off = np.round(mu - mu[first[P]])
-    uvc[:, :, 0] -= off[:, None]
-    lo = np.full(arrays.n_polygons, np.inf)
-    hi = np.full(arrays.n_polygons, -np.inf)
-    np.minimum.at(lo, P, uvc[:, :, 0].min(axis=1))
-    np.maximum.at(hi, P, uvc[:, :, 0].max(axis=1))
-    best, shift = None, np.zeros(arrays.n_polygons)
+    mu = u.mean(axis=1)
+    off = -np.round(mu - mu[first[P]])
+    lo = np.full(n_polygons, np.inf)
+    hi = np.full(n_polygons, -np.inf)
+    np.minimum.at(lo, P, u.min(axis=1) + off)
+    np.maximum.at(hi, P, u.max(axis=1) + off)
+    best, shift = None, np.zeros(n_polygons)
     for sft in (0.0, -1.0, 1.0):
         over = np.maximum(0.0, -(lo + sft)) + np.maximum(0.0, hi + sft - 1.0)
         if best is None:
@@ -223,15 +250,7 @@ def corner_uvs(arrays, sm):
         else:
             better = over < best - 1e-12
             shift[better], best = sft, np.where(better, over, best)
-    uvc[:, :, 0] += shift[P][:, None]
-    acc = np.zeros((arrays.n_loops, 2))
-    cnt = np.zeros(arrays.n_loops)
-    np.add.at(acc, L.ravel(), uvc.reshape(-1, 2))
-    np.add.at(cnt, L.ravel(), 1.0)
-    acc[cnt > 0] /= cnt[cnt > 0, None]
-    out = np.clip(acc, 0.0, 1.0)
-    corner_uvs.clamped = int((np.abs(out - acc) > 1e-9).any(axis=1).sum())
-    return out, uvc
+    return off + shift[P]
 
 
 def polygon_labels(arrays, sm):
@@ -276,7 +295,8 @@ def atlas_break_edges(me, arrays, sm, loop_uv, tol=1e-6, poles=None):
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     uv_lo = np.where(lo_first[:, None], uv, uv[nxt])
     uv_hi = np.where(lo_first[:, None], uv[nxt], uv)
-    n = int(vm.max()) + 1
+    # a pole may be a hole cap's apex, a vertex of the map only
+    n = int(max(vm.max(), sm.south, sm.north)) + 1
     keys, first, inv = np.unique(lo * n + hi, return_index=True, return_inverse=True)
     pole = np.zeros(n, dtype=bool)
     pole[[int(sm.south), int(sm.north)]] = True
@@ -331,7 +351,7 @@ def write_map_outputs(obj, arrays, result):
     sphere = np.asarray(sm.sphere, dtype=np.float64)[vm]
     if sphere.shape != arrays.vertices.shape or not np.isfinite(sphere).all():
         raise MapError("core returned an invalid sphere image")
-    loop_uv, _ = corner_uvs(arrays, sm)
+    loop_uv, _ = corner_uvs(arrays, sm, result.get("corners"), result.get("uv_tiles"))
     result["uv_clamped_loops"] = corner_uvs.clamped
     if not np.isfinite(loop_uv).all():
         raise MapError("core returned invalid atlas coordinates")

@@ -70,12 +70,13 @@ def _map(core, args, progress):
     interior = opts.pop("interior", False)
     tet = opts.pop("tet_edge_length", 0.05)
     t0 = time.perf_counter()
-    sm, seams, poles = args.get("surface"), None, None
+    sm, seams, poles, corners, tiles = args.get("surface"), None, None, None, None
     if sm is None:
         pm = core.map_parts(V, T, progress=Progress(progress),
                             **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
         sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()
         poles = poles[poles >= 0]
+        corners, tiles = pm.surface_corners(), pm.triangle_tiles()
     out = {"surface": sm, "domain": None}
     if interior:
         _check_one_solid(core, sm)
@@ -85,6 +86,9 @@ def _map(core, args, progress):
                              **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
         out = {"surface": dm.surface, "domain": dm}
     out["seams"], out["poles"] = seams, poles
+    # the corners name the vertices of pm's own surface map (the interior may bring another)
+    out["corners"] = corners if out["surface"] is sm else None
+    out["uv_tiles"] = tiles
     out["seconds"] = time.perf_counter() - t0
     return out
 

@@ -74,6 +74,24 @@ class PartsMap:
             return replace(p.surface, vertex_map=vm, uv=p.surface.uv.copy(), report=rep)
         return _joined_surface(self)
 
+    def surface_corners(self):
+        """(m,3) vertex of `as_surface()` at every corner of the input's triangles, in the
+        input's corner order. Unlike its vertex_map, this holds where a vertex was split (sheets
+        touching at a vertex): each sheet's corners name that sheet's own copy."""
+        w = self.working
+        if len(self.parts) == 1 and w.part[w.vertex_map].min() == 0:
+            return self.parts[0].surface.vertex_map[w.local[w.T]]
+        return w.T.copy()
+
+    def triangle_tiles(self):
+        """(m,2) u origin and u period of every input triangle's atlas: its part's tile (the
+        atlas's seam jumps by the period in u)."""
+        out = np.zeros((len(self.triangles), 2))
+        for p in self.parts:
+            u0, _, side, scale = p.tile
+            out[p.triangle_ids] = u0 + (side - scale) / 2, scale
+        return out
+
 
 @dataclass
 class _Working:

@@ -307,3 +307,104 @@ def test_installed_zip_maps_suzanne(tmp_path):
     kb.data.foreach_set("co", np.load(tmp_path / "sphere.npy").astype(np.float32).ravel())
     lab = assert_each_part_on_a_sphere_fold_free(obj, co)
     assert len(np.unique(lab)) == 3
+
+
+def _loop_uv(obj):
+    me = obj.data
+    uv = np.empty(2 * len(me.loops), dtype=np.float32)
+    me.uv_layers["DM Atlas"].data.foreach_get("uv", uv)
+    return uv.reshape(-1, 2).astype(np.float64)
+
+
+def _polygon_u_extents(obj):
+    """Per part of the core's map of obj: (tile side of its atlas, the widest u-extent of any of
+    its polygons in 'DM Atlas', every loop of it inside its tile)."""
+    arrays = api.MeshArrays(obj)
+    pm = core.map_parts(arrays.vertices, arrays.triangles)
+    uv, me = _loop_uv(obj), obj.data
+    start = np.array([p.loop_start for p in me.polygons])
+    total = np.array([p.loop_total for p in me.polygons])
+    out = []
+    for p in pm.parts:
+        u0, v0, side, scale = p.tile
+        widest, inside = 0.0, True
+        for q in np.unique(arrays.tri_polygon[p.triangle_ids]):
+            u = uv[start[q]:start[q] + total[q]]
+            widest = max(widest, float(np.ptp(u[:, 0])))
+            lo, hi = np.array([u0, v0]), np.array([u0 + side, v0 + side])
+            inside &= bool((u >= lo - 1e-6).all() and (u <= hi + 1e-6).all())
+        out.append((float(scale), widest, inside))
+    return out
+
+
+def _quad_ball(cuts, stretch, size=0.3, at=(3.0, 0.0, 0.0)):
+    """A subdivided cube blown onto a ball and stretched along its diagonal: its poles are two
+    cube corners, so the seam between them runs along the quads' diagonals."""
+    bpy.ops.mesh.primitive_cube_add(size=size, location=at)
+    o = bpy.context.active_object
+    bpy.ops.object.mode_set(mode='EDIT')
+    bpy.ops.mesh.subdivide(number_cuts=cuts)
+    bpy.ops.object.mode_set(mode='OBJECT')
+    co = np.array([v.co[:] for v in o.data.vertices])
+    d = np.ones(3) / np.sqrt(3)
+    co = co / np.linalg.norm(co, axis=1, keepdims=True) * size
+    co = co + stretch * (co @ d)[:, None] * d
+    o.data.vertices.foreach_set("co", co.astype(np.float32).ravel())
+    return o
+
+
+def _join(objs):
+    bpy.ops.object.select_all(action='DESELECT')
+    for o in objs:
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = objs[0]
+    bpy.ops.object.join()
+    return objs[0]
+
+
+def test_quads_crossed_by_the_seam_in_a_small_tile_stay_whole():
+    """In an atlas of several parts the seam jumps by the tile's side, not by 1: a quad crossed
+    by the seam is shifted by that period, not stretched across its tile."""
+    small = _quad_ball(1, 1.0)
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8, radius=2)
+    obj = _join([small, bpy.context.active_object])
+    rep = api.map_object(obj)
+    assert rep["surface"]["parts"] == 2 and rep["surface"]["flipped"] == 0
+    ext = _polygon_u_extents(obj)
+    assert min(s for s, _, _ in ext) < 0.3          # the small part has a small tile
+    for scale, widest, inside in ext:
+        assert inside
+        # a whole face of a 24- or 128-quad ball spans well under half its atlas's width
+        assert widest < 0.5 * scale, (widest, scale)
+
+
+def test_open_tube_with_a_pole_on_a_cap_maps():
+    """An open tube's poles are its caps' apexes (no vertex of the mesh): Map writes its
+    outputs, the seams along the path and the two rims."""
+    bpy.ops.mesh.primitive_cylinder_add(vertices=32, depth=2, end_fill_type='NOTHING')
+    obj = bpy.context.active_object
+    co = np.array([v.co for v in obj.data.vertices], dtype=np.float64)
+    rep = api.map_object(obj)["surface"]
+    assert rep["parts"] == 1 and rep["holes_closed"] == 2 and rep["flipped"] == 0
+    assert_each_part_on_a_sphere_fold_free(obj, co)
+    seams = np.zeros(len(obj.data.edges), dtype=bool)
+    obj.data.edges.foreach_get("use_seam", seams)
+    rims = rim_edges(obj)
+    assert rims.sum() == 64 and seams[rims].all() and seams.sum() > rims.sum()
+    uv = _loop_uv(obj)
+    assert uv.min() >= 0 and uv.max() <= 1
+
+
+def test_spheres_merged_at_a_vertex_map_each_on_its_own_sphere():
+    """Two balls welded at one vertex (an Array with Merge): the vertex is split, one copy per
+    ball, and Map writes the atlas of both parts, each inside its own tile."""
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=12, ring_count=6)
+    obj = bpy.context.active_object
+    m = obj.modifiers.new("array", 'ARRAY')
+    m.count, m.relative_offset_displace, m.use_merge_vertices = 2, (1.0, 0.0, 0.0), True
+    bpy.ops.object.modifier_apply(modifier="array")
+    assert len(obj.data.vertices) == 2 * 62 - 1
+    rep = api.map_object(obj)["surface"]
+    assert rep["parts"] == 2 and rep["split_vertices"] == 1 and rep["flipped"] == 0
+    for scale, widest, inside in _polygon_u_extents(obj):
+        assert inside and widest < 0.5 * scale
