@@ -50,6 +50,7 @@ bench: venv
 	$(VPY) bench/atlas.py
 	$(VPY) bench/tetmesh.py
 	$(VPY) bench/sculpt.py
+	$(VPY) bench/parts.py
 	$(VPY) bench/results.py
 
 extension: venv

@@ -25,7 +25,7 @@ RESULTS_MD = os.path.join(ROOT, "docs", "results.md")
 README = os.path.join(ROOT, "README.md")
 BEGIN, END = "<!-- results: written by make bench -->", "<!-- /results -->"
 # the tables' order in docs/results.md; tables of other names follow in name order
-ORDER = ["surface", "sculpt", "domain", "domain_knobs", "tetmesh", "overlay", "atlas"]
+ORDER = ["surface", "sculpt", "domain", "domain_knobs", "tetmesh", "overlay", "atlas", "parts"]
 SUMMARY_COLUMNS = ["map", "input", "size", "seconds", "folds", "coverage", "distortion", "targets"]
 SUMMARY_ROWS = 10
 
