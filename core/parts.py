@@ -247,7 +247,7 @@ def _cap_part(V, W, tris, i):
     T_loc = T_loc.reshape(-1, 3)
     k = len(verts)
     edges, _, counts, _ = edge_table(T_loc)
-    name = f"part {i} ({k} vertices, {len(tris)} triangles)"
+    name = _part_name(i, V[W.rep[verts]], len(tris))
     nb = counts == 1
     b = edges[nb]
     holes = 0
@@ -282,6 +282,14 @@ def _cap_part(V, W, tris, i):
         To = To[:, ::-1].copy()
         Vc, Tc = _caps(Vp, To)
     return _PartMesh(tris, verts, np.vstack([Vp, Vc]), np.vstack([To, Tc]), T_loc, holes, b)
+
+
+def _part_name(i, Vp, t):
+    """How a message names part i (its vertices Vp, t triangles): counts and where it is (the
+    centre of its bounding box), so the part can be found in a mesh of many."""
+    c = (Vp.min(axis=0) + Vp.max(axis=0)) / 2
+    at = ", ".join(f"{x + 0.0:.4g}" for x in np.round(c, 6))
+    return f"part {i} ({len(Vp)} vertices, {t} triangles, around ({at}))"
 
 
 def _signed_volume(V, T):
@@ -363,8 +371,8 @@ def map_parts(vertices, triangles, *, poles=None, progress=None, **options):
         try:
             sm = map_surface(pm.V, pm.T, poles=part_poles[i], progress=pr, **options)
         except MeshError as e:
-            raise MeshError(f"part {i} ({len(pm.verts)} vertices, {len(pm.triangle_ids)} "
-                            f"triangles): {e}") from None
+            raise MeshError(f"{_part_name(i, pm.V[:len(pm.verts)], len(pm.triangle_ids))}: "
+                            f"{e}") from None
         maps.append(_own_centre(sm, pm))
     return _assemble(V, T, W, pms, maps, tri_part, rpt)
 

@@ -230,7 +230,9 @@ def test_a_torus_among_spheres_refuses_the_whole_mesh_by_its_part():
     Vs, Ts = domains.icosphere(1)
     Vt, Tt = torus()
     V, T = np.vstack([Vs, Vt + 5]), np.vstack([Ts, Tt + len(Vs)])
-    with pytest.raises(core.MeshError, match=r"part 1 \(200 vertices, 400 triangles\) has genus 1"):
+    # the part is named by its counts and where it is
+    with pytest.raises(core.MeshError, match=r"part 1 \(200 vertices, 400 triangles, around "
+                                             r"\(5, 5, 5\)\) has genus 1"):
         core.map_parts(V, T)
 
 
@@ -254,7 +256,7 @@ def _moebius(n=20):
     (grid()[0], np.vstack([grid()[1], grid()[1][:2]]), ["duplicate faces", "2"]),
     (*_moebius(), ["part 0", "not orientable"]),
     (np.vstack([grid()[0], [[5, 0, 0], [6, 0, 0], [7, 0, 0]]]),
-     np.vstack([grid()[1], [[144, 145, 146]]]), ["part 1 (3 vertices, 1 triangles) has no area"]),
+     np.vstack([grid()[1], [[144, 145, 146]]]), ["part 1 (3 vertices, 1 triangles, around (6, 0, 0)) has no area"]),
 ])
 def test_bad_input_refused(V, T, words):
     with pytest.raises(core.MeshError) as ei:
