@@ -164,7 +164,11 @@ class DMAP_OT_map_domain(_WorkerModal, bpy.types.Operator):
                f"{(rep or {}).get('seconds', 0):.2f} s")
         if carried:
             msg += f"; carried {len(carried)} objects"
-        self.report({'INFO'}, "; ".join([msg] + self._notes(context, obj)))
+        split = int(sr.get("split_vertices", 0))
+        # a mesh vertex has one place in the shape key: the sheets' copies cannot all show
+        touch = ([f"{split} vertices where separate sheets touch were split for the map; in "
+                  f"'DM Sphere' each follows one of its sheets"] if split else [])
+        self.report({'INFO'}, "; ".join([msg] + touch + self._notes(context, obj)))
         return {'FINISHED'}
 
     def _notes(self, context, obj):

@@ -408,3 +408,14 @@ def test_spheres_merged_at_a_vertex_map_each_on_its_own_sphere():
     assert rep["parts"] == 2 and rep["split_vertices"] == 1 and rep["flipped"] == 0
     for scale, widest, inside in _polygon_u_extents(obj):
         assert inside and widest < 0.5 * scale
+
+
+def test_map_says_when_touching_sheets_were_split(capfd):
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=12, ring_count=6)
+    obj = bpy.context.active_object
+    m = obj.modifiers.new("array", 'ARRAY')
+    m.count, m.relative_offset_displace, m.use_merge_vertices = 3, (1.0, 0.0, 0.0), True
+    bpy.ops.object.modifier_apply(modifier="array")
+    assert bpy.ops.dmap.map_domain() == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert "3 parts, each on its own sphere" in out and "2 vertices where separate sheets touch were split" in out, out
