@@ -165,17 +165,11 @@ def sharing_faces(tets):
 
 
 def _interior(X, K, boundary, targets, progress, deadline):
-    """The interior on the user's tets with the boundary fixed at `targets`:
-    (vertices, tets, ball, parent, report)."""
-    from .domain import map_interior
-    bF = sharing_faces(K)
-    bedges = np.unique(np.sort(bF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    X2, K2, b2, _ = tt.split_boundary_spanning_edges(X, K, boundary, bedges)
-    X2, K2, b2, Y, rep = map_interior(X2, K2, b2, targets, progress=progress, deadline=deadline)
-    # every new tet lies inside one user tet (splits subdivide): its centroid finds it
-    from .queries import TetLocator
-    parent = TetLocator(X, K).locate(X2[K2].mean(axis=1))[0]
-    return X2, K2, Y, parent, rep
+    """The interior on the user's tets with the boundary fixed at `targets` (the conforming
+    interior's solve, interior.fixed_interior): (vertices, tets, ball, parent, report)."""
+    from .interior import fixed_interior
+    it = fixed_interior(X, K, boundary, targets, progress=progress, deadline=deadline)
+    return it.vertices, it.tets, it.ball, it.parent, it.report.as_dict()
 
 
 def map_tet_mesh(nodes, tets, *, time_budget=120.0, progress=None, **surface_options):

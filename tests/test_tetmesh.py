@@ -204,3 +204,25 @@ def test_file_with_other_solid_cells_is_refused(tmp_path):
     meshio.write(str(path), meshio.Mesh(X, [("tetra", T), ("hexahedron", hexa)]))
     with pytest.raises(MeshError, match=r"besides its tetrahedra the file has 1 hexahedron cells"):
         read_tet_mesh(path)
+
+
+def test_tetgen_mesh_of_a_real_shape(tmp_path):
+    """TetGen's mesh of a blob (CGAL data), its boundary kept (-Y), through a gmsh 2.2 file."""
+    tetgen = pytest.importorskip("tetgen")
+    from core.io import read_mesh
+    from core.mesh import check_closed_genus0
+    V, T, _ = check_closed_genus0(
+        *read_mesh("tests/data/meshes/good/blobby_shuffled_orientation.off"))
+    nodes, elem = tetgen.TetGen(V, T.astype(np.int32)).tetrahedralize(switches="pq1.4YQ")[:2]
+    write_tet_mesh(tmp_path / "blob.msh", nodes, elem, file_format="gmsh22")
+    src = read_tet_mesh(tmp_path / "blob.msh")
+    d = map_tet_mesh(src.nodes, src.tets)
+    r = d.report
+    assert r["boundary_faces"] == len(T) and r["boundary_nodes"] == len(V)
+    assert r["inverted_final"] == 0 and (signed_volumes(d.ball, d.tets) > 0).all()
+    assert r["min_volume_ratio"] >= 1e-3
+    assert np.array_equal(d.tet_vertices[:len(src.nodes)], src.nodes)
+    b = np.flatnonzero(d.boundary)
+    assert b.max() < len(src.nodes)
+    S = d.surface.sphere[d.surface.vertex_map]
+    assert np.abs(d.ball[b] - S).max() <= 1e-9 * d.surface.radius
