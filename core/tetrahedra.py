@@ -83,14 +83,16 @@ def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
             proc = subprocess.Popen([sys.executable, script, inp, out], stdin=subprocess.DEVNULL,
                                     stdout=subprocess.DEVNULL, stderr=ferr, env=env, cwd=d,
                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+            beat = t0
             while proc.poll() is None:
-                if deadline is not None and time.perf_counter() > deadline:
+                now = time.perf_counter()
+                if deadline is not None and now > deadline:
                     proc.kill()
                     proc.wait()
-                    raise TimeBudgetExceeded(
-                        f"{mesher} was stopped after {time.perf_counter() - t0:.1f} s")
-                if progress is not None:
+                    raise TimeBudgetExceeded(f"{mesher} was stopped after {now - t0:.1f} s")
+                if progress is not None and now - beat > 0.5:     # a heartbeat, not a flood
                     progress("tetrahedralize", 0.0)
+                    beat = now
                 time.sleep(poll)
         if not os.path.exists(out):
             with open(err, "rb") as f:
