@@ -21,15 +21,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import tetrahedra as tt
-from .quality import chord_orientation
 from .queries import SurfaceLocator, TetLocator, self_intersections, winding_number
 from .truss import truss_map
 from . import volume
 from .volume import TimeBudgetExceeded, hyperelastic_map, untangle
-from .interior import (MIN_VOLUME_RATIO, Interior, InteriorReport, count_inverted,  # noqa: F401
-                       fixed_interior, kernel_moves, refine_around, remove_edges,
-                       repair_interior, rescaled_untangle, volume_ratio_stats, _ratios,
-                       _sphere_flips)
+from .interior import (MIN_VOLUME_RATIO, count_inverted, fixed_interior, repair_interior,
+                       volume_ratio_stats, _ratios, _sphere_flips)
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
 STALL = 10         # unfolding: its trust region lets the fold count rise for a while first

@@ -505,6 +505,45 @@ def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
     return Y, steps
 
 
+def _predict(E, Y, predictor, bidx, targets):
+    """A first step along predictor - Y as far as every tet stays positive (half of it short of
+    the wall, so the barrier is not huge at the start). Returns Y and the valid step."""
+    D = predictor - Y
+    a = _max_valid_step(E, Y, D)
+    if a > 0:
+        a2 = a if a == 1.0 else 0.5 * a
+        Y = Y + a2 * D
+        if a2 == 1.0:
+            Y[bidx] = targets
+    return Y, float(a)
+
+
+def _loaded_direction(E, Y, boundary, db, solver):
+    """Newton direction on the free DOFs, with the boundary moved by db (None: fixed) and the
+    free DOFs answering it. Returns D (n,3) and the slope g.d on the free DOFs."""
+    n = Y.shape[0]
+    g, H12 = E.grad_hess(Y)
+    dfull = np.zeros(3 * n)
+    rhs = -g
+    if db is not None:
+        dfull[np.repeat(boundary, 3)] = db.ravel()
+        rhs = rhs - E.hess_vec(H12, dfull)
+    di = _solve(E.assemble_free(H12), rhs[E.fmask], solver)
+    dfull[E.fmask] = di
+    return dfull.reshape(n, 3), float(np.dot(g[E.fmask], di))
+
+
+def _armijo(E, Y, D, a, e0, gd):
+    """Backtracking from step a until the energy falls enough: (Y, energy) or None."""
+    while a > 1e-12:
+        Yn = Y + a * D
+        en = E.energy(Yn)
+        if en <= e0 + 1e-4 * a * gd:
+            return Yn, en
+        a *= 0.5
+    return None
+
+
 def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max_iter=200,
                      relax_iter=30, tol=1e-6, solver="cg", progress=None, time_limit=None):
     """Flip-free interior map. X rest positions, boundary bool mask, targets (n_b,3) positions of
@@ -512,7 +551,6 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
     (n,3) e.g. the truss result: the first step goes along (predictor - Y0) as far as valid.
     Returns (Y, info)."""
     t0 = time.perf_counter()
-    n = X.shape[0]
     bidx = np.flatnonzero(boundary)
     Yt = X.copy(); Yt[bidx] = targets
     E = rest_energy(X, tets, boundary, Yt)
@@ -522,15 +560,7 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
     info = {"iterations": 0, "predictor_step": None, "boundary_reached": False,
             "halvings": 0, "final_energy": None}
     if predictor is not None:
-        D = predictor - Y
-        a = _max_valid_step(E, Y, D)
-        # stay a bit inside the valid region so the barrier is not huge at the start
-        if a > 0:
-            a2 = a if a == 1.0 else 0.5 * a
-            Y = Y + a2 * D
-            if a2 == 1.0:
-                Y[bidx] = targets
-        info["predictor_step"] = float(a)
+        Y, info["predictor_step"] = _predict(E, Y, predictor, bidx, targets)
     e_prev = E.energy(Y)
     relax_count = 0
     relax_next = False
@@ -539,16 +569,7 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
             break
         db = targets - Y[bidx]
         moving = bool(np.any(db != 0.0)) and not relax_next
-        g, H12 = E.grad_hess(Y)
-        dfull = np.zeros(3 * n)
-        rhs = -g
-        if moving:
-            dfull[np.repeat(boundary, 3)] = db.ravel()
-            rhs = rhs - E.hess_vec(H12, dfull)
-        A = E.assemble_free(H12)
-        di = _solve(A, rhs[E.fmask], solver)
-        dfull[E.fmask] = di
-        D = dfull.reshape(n, 3)
+        D, gd = _loaded_direction(E, Y, boundary, db if moving else None, solver)
         a = _max_valid_step(E, Y, D)
         if a == 0.0:
             break
@@ -565,16 +586,10 @@ def hyperelastic_map(X, tets, boundary, targets, *, Y0=None, predictor=None, max
             Y = Ynew
             e_prev = E.energy(Y)
         else:
-            gd = float(np.dot(g[E.fmask], di))
-            while a > 1e-12:
-                Ynew = Y + a * D
-                en = E.energy(Ynew)
-                if en <= e_prev + 1e-4 * a * gd:
-                    break
-                a *= 0.5
-            else:
+            step = _armijo(E, Y, D, a, e_prev, gd)
+            if step is None:
                 break
-            Y = Ynew
+            Y, en = step
             dec = (e_prev - en) / max(abs(e_prev), 1e-300)
             e_prev = en
             if relax_next:

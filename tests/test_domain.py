@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import core
-from core.domain import map_interior, count_inverted
+from core.domain import map_interior
+from core.interior import count_inverted
 from core.io import read_mesh
 from core.mesh import MeshError
 from core.queries import closest_point_triangles, SurfaceLocator, TetLocator, winding_number
@@ -309,7 +310,7 @@ def test_fixed_interior_splits_and_never_moves_the_boundary():
 def test_repair_moves_misplaced_vertex_and_refines_locally():
     # the centre of a 2x2x2 box (its only free vertex) put outside a squashed box: the repair
     # must find its valid place (the squashed box is convex, so one exists)
-    from core.domain import repair_interior, refine_around
+    from core.interior import repair_interior, refine_around
     X, tets = grid_tets(2, 2, 2, lo=(-1, -1, -1), hi=(1, 1, 1))
     b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
     Yt = X.copy()
@@ -332,7 +333,7 @@ def test_repair_moves_misplaced_vertex_and_refines_locally():
 def test_time_budget_raises_clearly():
     # the twisted box needs a repair; a budget that is already spent must stop it with an
     # error that says where it stopped and how many tets were left, not return a silent result
-    from core.domain import repair_interior
+    from core.interior import repair_interior
     from core.truss import truss_map
     import time
     X, tets, b, Xt = _twisted_box()
@@ -465,7 +466,8 @@ def test_unfold_sphere_repairs_folds_locally():
     # their neighbours (folded triangles, as a crushed surface map leaves after the transfer):
     # the unfolding must end with no flipped triangle, every vertex exactly on the sphere, and
     # vertices far from the folds untouched
-    from core.domain import unfold_sphere, _sphere_flips
+    from core.domain import unfold_sphere
+    from core.interior import _sphere_flips
     V, T = D.icosphere(3)
     X, tets, _ = core.tetrahedra.tetrahedralize(V, T, edge_length=0.15, simplify=False,
                                                epsilon=3e-3, cache_dir=TET_CACHE)
@@ -557,7 +559,7 @@ def test_kernel_moves_centre_a_vertex_in_its_star():
     """A free vertex pushed out of its star (inverting tets around it) goes back inside its
     star's kernel, found by linear programming: 0 inverted after, only free vertices move, a
     vertex with an empty kernel stays."""
-    from core.domain import kernel_moves
+    from core.interior import kernel_moves
     X, tets = grid_tets(3, 3, 3)
     b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
     free = np.flatnonzero(~b)
@@ -581,7 +583,7 @@ def test_rescaled_untangle_clears_a_tet_at_the_eps_floor():
     """A real coarse maze7 draw whose repair ended with one tet at J ~ -1e-9 (its neighbourhood
     crushed to ~1e-3 of its volume share): kernel moves cannot clear it; the untangle with the
     neighbourhood's own rest scale does, moving no boundary vertex and inverting nothing else."""
-    from core.domain import kernel_moves, rescaled_untangle
+    from core.interior import kernel_moves, rescaled_untangle
     d = np.load(os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "eps_floor_tet.npz"))
     X, tets, Y = d["X"], d["tets"].astype(np.int64), d["Y"]
     b = np.zeros(len(X), bool); b[boundary_faces(tets).ravel()] = True
@@ -598,7 +600,7 @@ def test_edge_removal_flips_a_ring_that_no_vertex_move_fixes():
     equator's square (and every vertex fixed) the ring inverts; the 4-4 flip to the other
     diagonal of the square is positive in the rest mesh and in the map, keeps the boundary
     faces and fills the same volume."""
-    from core.domain import remove_edges
+    from core.interior import remove_edges
     X = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], float)
     tets = np.array([[0, 1, 2 + i, 2 + (i + 1) % 4] for i in range(4)])
     neg = signed_volumes(X, tets) < 0
