@@ -359,3 +359,21 @@ def test_map_surface_refusals_point_to_map_parts(make, words):
         core.map_surface(*make())
     for w in words:
         assert w in str(ei.value), str(ei.value)
+
+
+@pytest.mark.parametrize("make", [two_cones_touching_at_their_tips, lambda: bowl()])
+def test_surface_corners_and_tiles_name_each_corner_of_the_joined_map(make):
+    """as_surface's triangle f has the vertices surface_corners()[f] (also where a vertex was
+    split: its vertex_map names one copy only), and each triangle's uv lies in the u range of
+    its part's tile."""
+    V, T = make()
+    m = core.map_parts(V, T)
+    s = m.as_surface()
+    corners = m.surface_corners()
+    assert corners.shape == T.shape
+    assert np.array_equal(np.sort(corners, axis=1), np.sort(s.triangles[:len(T)], axis=1))
+    tiles = m.triangle_tiles()
+    u = m.uv[:, :, 0]
+    assert (u >= tiles[:, :1] - 1e-12).all() and (u <= tiles[:, :1] + tiles[:, 1:] + 1e-12).all()
+    if m.report["split_vertices"]:
+        assert not np.array_equal(np.sort(s.vertex_map[T], axis=1), np.sort(s.triangles[:len(T)], axis=1))
