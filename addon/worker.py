@@ -102,10 +102,12 @@ def _check_one_solid(core, sm):
             "Turn 'Interior' off to map the surface only.")
     if not hasattr(core, "map_domain"):
         raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
-    parts = int(sm.report.get("parts", 1))
+    parts, split = int(sm.report.get("parts", 1)), int(sm.report.get("split_vertices", 0))
     if parts > 1:
+        touch = (f" ({split} vertices where sheets touch were split: sheets that share only a "
+                 "vertex are separate parts)" if split else "")
         raise RuntimeError(
-            f"Interior mapping needs one solid; this mesh has {parts} separate parts. "
+            f"Interior mapping needs one solid; this mesh has {parts} separate parts{touch}. "
             "Map without 'Interior' (every part on its own sphere): Plan Path then maps "
             "the interior of the part that holds its start point.")
     loose = int(sm.report.get("loose_vertices", 0))

@@ -419,3 +419,16 @@ def test_map_says_when_touching_sheets_were_split(capfd):
     assert bpy.ops.dmap.map_domain() == {'FINISHED'}
     out = capfd.readouterr().out
     assert "3 parts, each on its own sphere" in out and "2 vertices where separate sheets touch were split" in out, out
+
+
+def test_interior_of_balls_merged_at_vertices_says_they_are_separate_parts():
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=12, ring_count=6)
+    obj = bpy.context.active_object
+    m = obj.modifiers.new("array", 'ARRAY')
+    m.count, m.relative_offset_displace, m.use_merge_vertices = 2, (1.0, 0.0, 0.0), True
+    bpy.ops.object.modifier_apply(modifier="array")
+    state = H.mesh_state(obj)
+    with pytest.raises(api.MapError, match=r"needs one solid; this mesh has 2 separate parts \(1 "
+                                           r"vertices where sheets touch were split"):
+        api.map_object(obj, {"interior": True})
+    assert H.mesh_state(obj) == state
