@@ -183,8 +183,8 @@ def read_tet_mesh(path, file_format=None):
     solid = [c for c in m.cells if c.type in _OTHER_SOLIDS]
     if solid:
         have = ", ".join(f"{len(c.data)} {c.type}" for c in solid)
-        raise MeshError(f"{os.path.basename(str(path))}: besides its tetrahedra the file has {have} "
-                        "cells; only meshes of 4-node tetrahedra are mapped")
+        raise MeshError(f"{os.path.basename(str(path))}: besides its tetrahedra the file has "
+                        f"{have} cells; only meshes of 4-node tetrahedra are mapped")
     tets = np.concatenate([m.cells[i].data for i in blocks]).astype(np.int64)
     cell_data = {k: np.concatenate([np.asarray(v[i]) for i in blocks])
                  for k, v in m.cell_data.items()}

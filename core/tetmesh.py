@@ -75,7 +75,8 @@ def _check_topology(X, K):
     S = np.sort(K, axis=1)
     rep = (S[:, 1:] == S[:, :-1]).any(axis=1)
     if rep.any():
-        raise MeshError(f"{int(rep.sum())} tets repeat a node (e.g. tets {_sample(np.flatnonzero(rep))})")
+        raise MeshError(f"{int(rep.sum())} tets repeat a node "
+                        f"(e.g. tets {_sample(np.flatnonzero(rep))})")
     first, _, _ = _row_groups(S)
     if not first.all():
         extra = np.flatnonzero(~first)
@@ -89,7 +90,8 @@ def _check_topology(X, K):
     first, _, _ = _row_groups(X)
     twin = np.flatnonzero(~first)
     if twin.size:
-        raise MeshError(f"{twin.size} nodes coincide with another node (e.g. nodes {_sample(twin)}); "
+        raise MeshError(f"{twin.size} nodes coincide with another node "
+                        f"(e.g. nodes {_sample(twin)}); "
                         "merge them first")
 
 
@@ -112,7 +114,8 @@ def _check_volumes(X, K):
         return K, len(K)
     if neg.any():
         raise MeshError(f"{int(neg.sum())} of {len(K)} tets are inverted (negative volume, "
-                        f"against the others' orientation, e.g. tets {_sample(np.flatnonzero(neg))})")
+                        "against the others' orientation, "
+                        f"e.g. tets {_sample(np.flatnonzero(neg))})")
     return K, 0
 
 

@@ -92,7 +92,8 @@ def test_file_round_trip_and_ball_written_back(tmp_path, box_map, name, fmt):
     write_tet_mesh(path, X, T, file_format=fmt, cell_data={"region": np.arange(len(T)) % 3},
                    point_data={"temperature": X[:, 2] * 10})
     src = read_tet_mesh(path)
-    assert src.file_format == (fmt or {"box.vtu": "vtu", "box.vtk": "vtk", "box.mesh": "medit"}[name])
+    own = {"box.vtu": "vtu", "box.vtk": "vtk", "box.mesh": "medit"}
+    assert src.file_format == (fmt or own[name])
     assert np.array_equal(src.tets, T)
     assert np.allclose(src.nodes, X, rtol=0, atol=1e-14)
     d2 = map_tet_mesh(src.nodes, src.tets)
