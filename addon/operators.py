@@ -258,16 +258,17 @@ class DMAP_OT_plan_path(bpy.types.Operator):
     def poll(cls, context):
         if not _poll_mesh(cls, context):
             return False
-        if not jobs.worker.has_pytetwild():
-            cls.poll_message_set("Path planning needs pytetwild, not available on this platform")
+        if not jobs.worker.has_tet_mesher():
+            cls.poll_message_set("Path planning needs a tet mesher (tetgen or pytetwild), "
+                                 "not available on this platform")
             return False
         return True
 
     def execute(self, context):
         obj = _active_mesh(context)
-        if not jobs.worker.has_pytetwild():
-            self.report({'ERROR'}, "Path planning needs the interior map, which needs pytetwild; "
-                                   "it is not available on this platform")
+        if not jobs.worker.has_tet_mesher():
+            self.report({'ERROR'}, "Path planning needs the interior map, which needs a tet "
+                                   "mesher (tetgen or pytetwild); neither is available here")
             return {'CANCELLED'}
         start, end, space = tuple(self.start), tuple(self.end), self.space
         if self.use_scene:

@@ -109,7 +109,7 @@ def _draw_map(layout, s, obj):
     if s.relax:
         col.prop(s, "relax_time")
     row = col.row(align=True)
-    row.enabled = worker.has_pytetwild()
+    row.enabled = worker.has_tet_mesher()
     row.prop(s, "interior")
     if s.interior:
         col.prop(s, "tet_edge_length")
@@ -117,8 +117,8 @@ def _draw_map(layout, s, obj):
         col.prop(s, "carry")
         if s.carry == "COLLECTION":
             col.prop(s, "carry_collection")
-    if not worker.has_pytetwild():
-        col.label(text="Interior needs pytetwild (not on this platform)", icon='ERROR')
+    if not worker.has_tet_mesher():
+        col.label(text="Interior needs tetgen or pytetwild (not on this platform)", icon='ERROR')
     mods = operators._modifier_note(obj) if obj is not None else ""
     col.label(text=f"Uses the mesh data: {mods}" if mods else "Uses the mesh data; modifiers are not applied",
               icon='MODIFIER')

@@ -34,6 +34,11 @@ def has_pytetwild():
     return importlib.util.find_spec("pytetwild") is not None
 
 
+def has_tet_mesher():
+    """True if the interior can be meshed: TetGen (conforming) or fTetWild (the fallback)."""
+    return importlib.util.find_spec("tetgen") is not None or has_pytetwild()
+
+
 class Progress:
     """Adapter for the core's `progress` callback; accepts (stage, fraction), (fraction,),
     (fraction, stage) or keywords, and forwards (stage, fraction) to `sink`."""
@@ -94,12 +99,11 @@ def _map(core, args, progress):
 
 
 def _check_one_solid(core, sm):
-    """RuntimeError unless the interior can be mapped: pytetwild, one part, no loose vertex."""
-    if not has_pytetwild():
+    """RuntimeError unless the interior can be mapped: a tet mesher, one part, no loose vertex."""
+    if not has_tet_mesher():
         raise RuntimeError(
-            "Interior mapping needs pytetwild, which is not available on this platform "
-            "(pytetwild wheels exist for linux-x64, windows-x64 and macos-arm64). "
-            "Turn 'Interior' off to map the surface only.")
+            "Interior mapping needs a tet mesher (tetgen or pytetwild); neither is installed, so "
+            "it is not available on this platform. Turn 'Interior' off to map the surface only.")
     if not hasattr(core, "map_domain"):
         raise RuntimeError("This build of the core has no interior mapping (core.map_domain).")
     parts, split = int(sm.report.get("parts", 1)), int(sm.report.get("split_vertices", 0))

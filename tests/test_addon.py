@@ -535,12 +535,12 @@ def test_panel_draw_runs():
     assert any(lab == "flipped" for lab, _, _ in rows)
 
 
-def test_without_pytetwild_interior_is_refused_clearly(monkeypatch):
-    monkeypatch.setattr(DM.addon.worker, "has_pytetwild", lambda: False)
+def test_without_a_tet_mesher_interior_is_refused_clearly(monkeypatch):
+    monkeypatch.setattr(DM.addon.worker, "has_tet_mesher", lambda: False)
     obj = ico(subdivisions=2)
     before = H.mesh_state(obj)
     msg = _refused(interior=True)
-    assert "pytetwild" in msg and "not available" in msg
+    assert "tet mesher" in msg and "not available" in msg
     assert H.mesh_state(obj) == before
     assert not bpy.ops.dmap.plan_path.poll()
     assert bpy.ops.dmap.map_domain(interior=False) == {'FINISHED'}   # the surface still maps

@@ -216,7 +216,7 @@ def test_loose_vertices_map_but_interior_and_morph_name_them():
         api.morph_to_target(obj, bpy.context.active_object)
 
 
-@pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
+@pytest.mark.skipif(not DM.addon.worker.has_tet_mesher(), reason="the interior needs a tet mesher")
 def test_open_part_interior_is_the_capped_solid(capfd):
     V, T = bowl()
     obj = from_arrays("bowl", V, T)
@@ -229,7 +229,7 @@ def test_open_part_interior_is_the_capped_solid(capfd):
     assert H.mesh_state(obj)["co"] == before["co"]
 
 
-@pytest.mark.skipif(not DM.addon.worker.has_pytetwild(), reason="the interior needs pytetwild")
+@pytest.mark.skipif(not DM.addon.worker.has_tet_mesher(), reason="the interior needs a tet mesher")
 def test_plan_path_with_several_parts_uses_the_part_that_holds_the_start():
     from demo_scenes import domains
     V, T = domains.icosphere(3)
