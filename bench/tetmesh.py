@@ -33,7 +33,7 @@ from core.tetrahedra import signed_volumes                                  # no
 
 MESHES = os.path.join(ROOT, "tests", "data", "meshes", "good")
 CREATURES = os.path.join(ROOT, "tests", "data", "creatures")
-TARGET_SECONDS = 5.0        # issue target: at most 5 s for 100k tets
+TARGET_SECONDS = 5.0        # the target: at most 5 s for 100k tets
 BIG = ("spot", 100_000)     # the 100k-tet row: Spot the cow
 # (quadruped_small intersects itself: TetGen and gmsh refuse it)
 HELD_OUT = [("hand", 20_000), ("fandisk", 40_000), ("oblong", 10_000), ("octopus_small", 30_000),

@@ -75,7 +75,7 @@ def test_ball_boundary_and_no_inverted_tets(name):
     assert isinstance(rep["inverted_truss"], int) and rep["inverted_truss"] >= 0
     assert rep["tets"] == dm.tets.shape[0] > 100
     assert rep["min_volume_ratio"] > 0 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
-    if name in ("maze", "maze7"):      # the target for the maze: no near-flat tets
+    if name in ("maze", "maze7"):      # the maze, the hardest domain: no near-flat tets
         assert rep["min_volume_ratio"] >= 1e-3
     assert rep["valid"] and rep["route"] == "conforming" and rep["conforming"]
     assert rep["min_volume_ratio"] >= 1e-3
