@@ -82,6 +82,22 @@ def _build_linux(tmp_path):
     return str(tmp_path / "dist" / next(z for z in os.listdir(tmp_path / "dist") if z.endswith(".zip")))
 
 
+def run_in_fresh_profile(tmp_path, script_text, *args):
+    """Run script_text with bpy in a fresh user profile (HOME in tmp_path); its RESULT line."""
+    home = tmp_path / "home"
+    home.mkdir()
+    script = tmp_path / "script.py"
+    script.write_text(script_text)
+    env = dict(os.environ, HOME=str(home))
+    env.pop("BLENDER_USER_RESOURCES", None)
+    env.pop("PYTHONPATH", None)
+    r = subprocess.run([sys.executable, str(script), *args], env=env,
+                       capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert r.returncode == 0 and line, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(line[0][7:])
+
+
 INSTALL_SCRIPT = textwrap.dedent(r'''
     import json, sys, time
     def main():
@@ -141,20 +157,11 @@ def test_install_built_zip_and_run(tmp_path):
     assert any(w.startswith("scipy-") and "cp311" in w for w in wheels)
     assert any(w.startswith("pytetwild-0.2.3-") for w in wheels)
     assert any(w.startswith("cholespy-2.2.0-") for w in wheels)
+    assert any(w.startswith("tetgen-0.8.4-") for w in wheels)
     assert any(w.startswith("meshio-5.3.5-") for w in wheels)
     assert all("linux" in w or w.endswith("-none-any.whl") for w in wheels)   # or pure Python
+    out = run_in_fresh_profile(tmp_path, INSTALL_SCRIPT, z, str(tmp_path / "atlas.svg"))
     home = tmp_path / "home"
-    home.mkdir()
-    script = tmp_path / "install_and_run.py"
-    script.write_text(INSTALL_SCRIPT)
-    env = dict(os.environ, HOME=str(home))
-    env.pop("BLENDER_USER_RESOURCES", None)
-    env.pop("PYTHONPATH", None)
-    r = subprocess.run([sys.executable, str(script), z, str(tmp_path / "atlas.svg")], env=env,
-                       capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
-    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert r.returncode == 0 and line, r.stdout[-3000:] + r.stderr[-3000:]
-    out = json.loads(line[0][7:])
     assert out["install"] == ["FINISHED"]
     assert "bl_ext.user_default.domain_mapper.addon.operators" in out["modules"]
     assert out["map"] == ["FINISHED"] and out["report"] == 0

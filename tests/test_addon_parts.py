@@ -1,8 +1,6 @@
 """The add-on on everyday meshes: Map on Suzanne (three parts, four holes) in one click, open
 meshes through Interior and Morph, and clear messages where several parts cannot go."""
-import json
 import os
-import subprocess
 import sys
 import textwrap
 
@@ -282,20 +280,9 @@ def test_installed_zip_maps_suzanne(tmp_path):
     """A fresh user profile with the built zip: Map on Suzanne finishes, each of its three parts
     on its own sphere fold-free, the atlas in [0, 1], the Basis unchanged."""
     sys.path.insert(0, os.path.dirname(__file__))
-    from test_addon_install import _build_linux
+    from test_addon_install import _build_linux, run_in_fresh_profile
     z = _build_linux(tmp_path)
-    home = tmp_path / "home"
-    home.mkdir()
-    script = tmp_path / "suzanne.py"
-    script.write_text(INSTALLED_SUZANNE)
-    env = dict(os.environ, HOME=str(home))
-    env.pop("BLENDER_USER_RESOURCES", None)
-    env.pop("PYTHONPATH", None)
-    r = subprocess.run([sys.executable, str(script), z, str(tmp_path / "sphere.npy")], env=env,
-                       capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
-    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert r.returncode == 0 and line, r.stdout[-3000:] + r.stderr[-3000:]
-    out = json.loads(line[0][7:])
+    out = run_in_fresh_profile(tmp_path, INSTALLED_SUZANNE, z, str(tmp_path / "sphere.npy"))
     assert out["install"] == ["FINISHED"] and out["map"] == ["FINISHED"]
     assert out["basis_unchanged"] and out["parts"] == 3 and out["flipped"] == 0
     assert 0 <= out["uv"][0] and out["uv"][1] <= 1
