@@ -7,7 +7,7 @@ from .mesh import MeshError
 from .surface import SurfaceMap, map_surface, SOUTH_CAP, NORTH_CAP, PEEL, SHELL, PART_NAMES
 
 from .domain import DomainMap, Path, map_domain
-from .volume import TimeBudgetExceeded
+from .mesh import TimeBudgetExceeded
 from .morph import morph_targets
 from .overlay import Overlay, overlay
 from .tetmesh import map_tet_mesh

@@ -19,6 +19,10 @@ class MeshError(ValueError):
     """Bad input mesh. The message names the problem and gives counts."""
 
 
+class TimeBudgetExceeded(RuntimeError):
+    """A stage ran out of the caller's time budget; the message names the stage."""
+
+
 def _sample(idx, k=5):
     idx = np.asarray(idx).ravel()
     s = ", ".join(str(int(i)) for i in idx[:k])

@@ -71,7 +71,7 @@ def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
     import sys
     import tempfile
     import time
-    from .volume import TimeBudgetExceeded
+    from .mesh import TimeBudgetExceeded
     script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mesher_job.py")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     with tempfile.TemporaryDirectory(prefix="dm_tets_") as d:

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .mesh import TimeBudgetExceeded
 from .quality import chord_orientation
 from .tetrahedra import signed_volumes
 
@@ -287,10 +288,6 @@ EPS_FLOOR = 0.1
 # eps never below this (J is relative to the rest shape): at 1e-10 the untangling stalled with
 # tets at J ~ -1e-11 (a Hessian spanning ~30 orders of magnitude); 1e-5..1e-3 untangle
 EPS_MIN = 1e-4
-
-
-class TimeBudgetExceeded(RuntimeError):
-    """The interior repair ran out of its time budget (map_domain's time_budget)."""
 
 
 def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, stall=5,
