@@ -444,24 +444,51 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
 
 
 @dataclass
+class _Stage:
+    """Seconds one step of map_domain took; group is what the budget message sums over (the
+    surface map, the conforming attempt, the fallback)."""
+    group: str
+    name: str
+    seconds: float
+
+
+@dataclass
 class _Budget:
-    """map_domain's time budget: every stage checks it and names itself when it runs out."""
+    """map_domain's time budget: every stage records its seconds (spend) and, when the budget
+    runs out, the message names the stage that ran out, the group where most time went, and
+    every stage's seconds."""
     time_budget: float = None
     start: float = field(default_factory=time.perf_counter)
+    stages: list = field(default_factory=list)
 
     @property
     def deadline(self):
         return None if self.time_budget is None else self.start + float(self.time_budget)
 
-    def error(self, stage, detail=""):
-        return TimeBudgetExceeded(
-            f"map_domain: the time budget of {float(self.time_budget):.0f} s ran out in {stage} "
-            f"after {time.perf_counter() - self.start:.1f} s{detail}; give a larger time_budget "
-            "or a coarser tet_edge_length")
+    def share(self, fraction):
+        """The time `fraction` of the budget from its start (None: unlimited)."""
+        return None if self.time_budget is None else self.start + fraction * float(self.time_budget)
 
-    def check(self, stage, detail=""):
+    def spend(self, group, name, seconds):
+        self.stages.append(_Stage(group, name, float(seconds)))
+
+    def error(self, stage, detail="", group=None):
+        """TimeBudgetExceeded for `stage` (of `group`), which ran since the last spend."""
+        elapsed = time.perf_counter() - self.start
+        self.spend(group or stage, stage, elapsed - sum(x.seconds for x in self.stages))
+        per = {}
+        for x in self.stages:
+            per[x.group] = per.get(x.group, 0.0) + x.seconds
+        most = max(per, key=per.get)
+        steps = ", ".join(f"{x.name} {x.seconds:.1f} s" for x in self.stages)
+        return TimeBudgetExceeded(
+            f"map_domain: the time budget of {float(self.time_budget):g} s ran out in {stage} "
+            f"after {elapsed:.1f} s{detail}; most of it went to the {most} ({per[most]:.1f} s); "
+            f"seconds per stage: {steps}; give a larger time_budget or a coarser tet_edge_length")
+
+    def check(self, stage, detail="", group=None):
         if self.deadline is not None and time.perf_counter() > self.deadline:
-            raise self.error(stage, detail)
+            raise self.error(stage, detail, group)
 
 
 @dataclass
@@ -495,61 +522,118 @@ def _max_volume(surface, tet_edge_length):
 
 
 FINER = (1.0, 0.5, 0.25)    # tet sizes tried, relative to tet_edge_length
+RETRY_DROP = 0.5            # a finer size must at least halve the inverted count to go on
+RETRY_SHARE = 0.5           # finer-size retries must end within this share of the budget
+CONFORMING = "conforming attempt"
 
 
 def _conforming_ball(surface, tet_edge_length, interior, budget, progress):
     """_conforming_try with the given tet size, then finer ones while the interior is not
     valid: the boundary is the input's, so finer tets only add free interior nodes, which is
-    what a fixed boundary leaves the solve short of (thin parts a tet or two across)."""
-    seconds, tets = {}, 0
+    what a fixed boundary leaves the solve short of (thin parts a tet or two across).
+    Retries stop when they do not help (the inverted count did not halve, or a finer size
+    hardly adds tets) and, so that the fTetWild fallback keeps its share of the budget, when
+    the next one could not end within RETRY_SHARE of it (report['time_limited'] then)."""
+    seconds, tets, prev, b = {}, 0, None, None
     for k, f in enumerate(FINER):
-        b = _conforming_try(surface, f * tet_edge_length, interior, budget, progress)
+        if k:
+            stop = _retry_stop(b, prev, tets, f / FINER[k - 1], budget)
+            if stop:
+                b.report["conforming_retry_stopped"] = stop
+                b.report["time_limited"] = "time" in stop
+                break
+        try:
+            nb = _conforming_try(surface, f * tet_edge_length, interior, budget, progress,
+                                 deadline=budget.share(RETRY_SHARE) if k else budget.deadline)
+        except TimeBudgetExceeded:
+            if not k or (budget.deadline is not None and time.perf_counter() > budget.deadline):
+                raise
+            b.report["conforming_retry_stopped"] = (
+                f"time: the attempt at tet size {f * tet_edge_length:g} did not end within "
+                f"{RETRY_SHARE:g} of the time budget")
+            b.report["time_limited"] = True
+            break
+        prev, b = b, nb
         for st, t in b.report["seconds"].items():
             seconds[st] = seconds.get(st, 0.0) + t
         b.report["seconds"] = seconds
         b.report["tet_edge_length_used"] = f * tet_edge_length
         b.report["conforming_attempts"] = k + 1
-        # stop when valid, or when a finer size hardly adds tets (the boundary's own make them)
-        if b.report["inverted_final"] == 0 or interior != "auto" or b.report["tets_tetgen"] < 1.2 * tets:
+        if b.report["inverted_final"] == 0 or interior != "auto":
             break
+        if k and b.report["tets_tetgen"] < 1.2 * tets:
+            break             # a finer size hardly adds tets (the boundary's own make them)
         tets = b.report["tets_tetgen"]
     return b
 
 
-def _conforming_try(surface, tet_edge_length, interior, budget, progress):
+def _retry_stop(b, prev, tets, ratio, budget):
+    """Why not to try the next finer tet size (edge `ratio` times the last), or ''. On counts:
+    the last retry did not cut the inverted count by RETRY_DROP. On the clock (it may only
+    stop): the last attempt's seconds times its expected growth (tets ~ ratio^-3) would not
+    end within RETRY_SHARE of the budget."""
+    n = b.report["inverted_final"]
+    if prev is not None and n > RETRY_DROP * prev.report["inverted_final"]:
+        return (f"the inverted count fell only from {prev.report['inverted_final']} to {n} "
+                f"at tet size {b.report['tet_edge_length_used']:g}")
+    cut = budget.share(RETRY_SHARE)
+    last = b.report["attempt_seconds"]
+    if cut is not None and time.perf_counter() + last * ratio ** -3 > cut:
+        return (f"time: a finer attempt (about {last * ratio ** -3:.1f} s) would not end within "
+                f"{RETRY_SHARE:g} of the time budget")
+    return ""
+
+
+def _conforming_try(surface, tet_edge_length, interior, budget, progress, deadline=None):
     """TetGen tets keeping the user's surface (tetrahedra.conforming_tets), its vertices fixed
-    at their sphere-map positions, the interior solved (interior.fixed_interior)."""
+    at their sphere-map positions, the interior solved (interior.fixed_interior), by
+    `deadline` (default: the budget's)."""
+    deadline = budget.deadline if deadline is None else deadline
+    size = f"tet size {tet_edge_length:g}"
     t0 = time.perf_counter()
     try:
-        X, tets = tt.conforming_tets(surface.vertices, surface.triangles, deadline=budget.deadline,
+        X, tets = tt.conforming_tets(surface.vertices, surface.triangles, deadline=deadline,
                                      max_volume=_max_volume(surface, tet_edge_length),
                                      progress=progress)
     except TimeBudgetExceeded as e:
-        raise budget.error("tetrahedralization (TetGen)", f" ({e})") from None
+        raise budget.error(f"tetrahedralization (TetGen, {size})", f" ({e})", CONFORMING) from None
     rep = {"route": "conforming", "conforming": True, "seconds": {}}
     rep["seconds"]["tetrahedralize"] = time.perf_counter() - t0
+    budget.spend(CONFORMING, f"TetGen ({size})", rep["seconds"]["tetrahedralize"])
     rep["tets_tetgen"] = int(len(tets))
     boundary = np.zeros(len(X), bool)
     boundary[:len(surface.vertices)] = True
+    t1 = time.perf_counter()
     try:
-        if interior == "auto":
-            I = fixed_interior(X, tets, boundary, surface.sphere, progress=progress,
-                               deadline=budget.deadline)
-            r = I.report
-            rep.update(split_edges=r.split_edges, split_faces=r.split_faces,
-                       inverted_truss=r.inverted_truss, min_volume_ratio_truss=r.min_volume_ratio_truss,
-                       hyperelastic_used=r.repaired, hyperelastic=r.repair,
-                       refined_vertices=r.refined_vertices, inverted_final=r.inverted)
-            rep["seconds"].update(r.seconds)
-            return _Ball(I.vertices, I.tets, I.boundary, I.ball, rep)
-        s = tt.split_fixed(X, tets, boundary)
-        rep.update(split_edges=s.edges, split_faces=s.faces)
-        X, tets, boundary, Y, rep = map_interior(s.X, s.tets, s.boundary, surface.sphere,
-                                                 interior=interior, progress=progress,
-                                                 report=rep, deadline=budget.deadline)
-        return _Ball(X, tets, boundary, Y, rep)
+        b = _solve_conforming(surface, X, tets, boundary, interior, rep, deadline, progress)
     except TimeBudgetExceeded as e:
-        raise budget.error("the interior solve", f" ({e})") from None
+        raise budget.error(f"the interior solve ({size})", f" ({e})", CONFORMING) from None
+    budget.spend(CONFORMING, f"interior solve ({size})", time.perf_counter() - t1)
+    rep["attempt_seconds"] = time.perf_counter() - t0
+    return b
+
+
+def _solve_conforming(surface, X, tets, boundary, interior, rep, deadline, progress):
+    """The conforming tets' interior with the boundary fixed at the sphere map: _Ball."""
+    if interior == "auto":
+        I = fixed_interior(X, tets, boundary, surface.sphere, progress=progress,
+                           deadline=deadline)
+        r = I.report
+        rep.update(split_edges=r.split_edges, split_faces=r.split_faces,
+                   inverted_truss=r.inverted_truss, min_volume_ratio_truss=r.min_volume_ratio_truss,
+                   hyperelastic_used=r.repaired, hyperelastic=r.repair,
+                   refined_vertices=r.refined_vertices, inverted_final=r.inverted)
+        rep["seconds"].update(r.seconds)
+        return _Ball(I.vertices, I.tets, I.boundary, I.ball, rep)
+    s = tt.split_fixed(X, tets, boundary)
+    rep.update(split_edges=s.edges, split_faces=s.faces)
+    X, tets, boundary, Y, rep = map_interior(s.X, s.tets, s.boundary, surface.sphere,
+                                             interior=interior, progress=progress,
+                                             report=rep, deadline=deadline)
+    return _Ball(X, tets, boundary, Y, rep)
+
+
+FALLBACK = "fTetWild fallback"
 
 
 def _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress):
@@ -563,21 +647,24 @@ def _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress):
             simplify=opts.simplify, num_threads=opts.num_threads, epsilon=opts.envelope,
             cache_dir=opts.cache_dir, deadline=budget.deadline)
     except TimeBudgetExceeded as e:
-        raise budget.error("tetrahedralization (fTetWild)", f" ({e})") from None
+        raise budget.error("tetrahedralization (fTetWild)", f" ({e})", FALLBACK) from None
     rep = {"route": "fTetWild", "conforming": False, "seconds": {}, "tets_from_cache": bool(cached),
            "tets_fTetWild": int(tets.shape[0])}
     rep["seconds"]["tetrahedralize"] = time.perf_counter() - t0
+    budget.spend(FALLBACK, "fTetWild", rep["seconds"]["tetrahedralize"])
     t0 = time.perf_counter()
     X, tets, boundary, targets = _transfer(surface, X, tets, rep, budget.deadline)
     rep["seconds"]["boundary_transfer"] = time.perf_counter() - t0
-    budget.check("the boundary transfer", f" ({tets.shape[0]} tets)")
+    budget.check("the boundary transfer", f" ({tets.shape[0]} tets)", FALLBACK)
+    budget.spend(FALLBACK, "boundary transfer", rep["seconds"]["boundary_transfer"])
     try:
         X, tets, boundary, Y, rep = map_interior(
             X, tets, boundary, targets, interior=interior, progress=progress, report=rep,
             deadline=budget.deadline, sphere=(surface.center, surface.radius, tt.boundary_faces(tets)))
     except TimeBudgetExceeded as e:
         raise budget.error("the interior repair",
-                           f" ({e}; the truss left {rep['inverted_truss']} inverted)") from None
+                           f" ({e}; the truss left {rep['inverted_truss']} inverted)",
+                           FALLBACK) from None
     return _Ball(X, tets, boundary, Y, rep)
 
 
@@ -610,24 +697,32 @@ def _transfer(surface, X, tets, rep, deadline):
 def _route(surface, tet_edge_length, interior, route, opts, budget, progress):
     """The conforming route, unless the surface is self-intersecting (TetGen refuses it), the
     route is forced, or its interior is not valid: then fTetWild, saying why."""
-    why = "route='fTetWild' was asked for"
-    if route == "auto":
+    why, carried = "route='fTetWild' was asked for", {}
+    t0 = time.perf_counter()
+    pairs = self_intersections(surface.vertices, surface.triangles) if route == "auto" else ()
+    budget.spend("surface map", "self-intersection check", time.perf_counter() - t0)
+    if len(pairs):        # TetGen would refuse it, at a cost that can eat the whole budget
+        why = f"the surface intersects itself ({len(pairs)} pairs of triangles cross)"
+    elif route == "auto":
         try:
             b = _conforming_ball(surface, tet_edge_length, interior, budget, progress)
             if b.report["inverted_final"] == 0 or interior != "auto":
                 return b
             why = (f"the interior with the boundary fixed left {b.report['inverted_final']} "
-                   "inverted tets")
+                   f"inverted tets at tet size {b.report['tet_edge_length_used']:g}")
+            if "conforming_retry_stopped" in b.report:
+                why += f" (finer sizes not tried: {b.report['conforming_retry_stopped']})"
+            carried = {k: b.report[k] for k in ("conforming_attempts", "time_limited")
+                       if k in b.report}
         except tt.MesherFailed as e:
-            pairs = self_intersections(surface.vertices, surface.triangles)
-            why = (f"the surface intersects itself ({len(pairs)} pairs of triangles cross)"
-                   if len(pairs) else f"TetGen refused the surface ({e})")
+            why = f"TetGen refused the surface ({e})"
     if not tt.have_pytetwild():
         raise tt.TetrahedralizationUnavailable(
             f"no conforming tets ({why}) and pytetwild (fTetWild), the fallback, is not "
             "installed on this platform; the surface map (map_surface) still works")
     b = _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress)
     b.report["conforming_reason"] = why
+    b.report.update(carried)
     return b
 
 
@@ -702,6 +797,7 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
         surface = map_surface(vertices, triangles, progress=progress, **surface_options)
     t_surface = time.perf_counter() - t0
     budget.check("the surface map")
+    budget.spend("surface map", "surface map", t_surface)
     if progress:
         progress("tetrahedralize", 0.0)
     b = _route(surface, tet_edge_length, interior, route, opts, budget, progress)

@@ -666,3 +666,68 @@ def test_self_intersecting_surface_takes_ftetwild_and_says_why():
     assert rep["valid"] and count_inverted(dm.ball, dm.tets) == 0
     # a surface without crossings has none
     assert len(self_intersections(*D.icosphere(3))) == 0
+
+
+def test_self_intersecting_surface_never_reaches_tetgen(monkeypatch):
+    # TetGen can take the whole budget on a self-intersecting surface before refusing it: the
+    # crossing check runs first and sends it straight to fTetWild
+    from core import tetrahedra as tt
+
+    def no_tetgen(*a, **k):
+        raise AssertionError("TetGen was run on a self-intersecting surface")
+    monkeypatch.setattr(tt, "conforming_tets", no_tetgen)
+    dm = core.map_domain(*_dented_sphere(), tet_edge_length=0.1, tet_cache_dir=TET_CACHE)
+    assert dm.report["route"] == "fTetWild" and dm.report["valid"]
+    assert "intersects itself" in dm.report["conforming_reason"]
+
+
+def _inverted_interior(monkeypatch, counts):
+    """fixed_interior as it is, but reporting the given inverted counts, call after call."""
+    import dataclasses
+    import core.domain as cd
+    real, calls = cd.fixed_interior, []
+
+    def fake(*a, **k):
+        I = real(*a, **k)
+        calls.append(counts[min(len(calls), len(counts) - 1)])
+        return dataclasses.replace(I, report=dataclasses.replace(I.report, inverted=calls[-1]))
+    monkeypatch.setattr(cd, "fixed_interior", fake)
+    return calls
+
+
+def test_finer_retries_stop_when_the_inverted_count_does_not_halve(monkeypatch):
+    import core.domain as cd
+    calls = _inverted_interior(monkeypatch, [245, 240, 0])
+    s = core.map_surface(*D.icosphere(2))
+    b = cd._conforming_ball(s, 0.2, "auto", cd._Budget(None), None)
+    assert calls == [245, 240] and b.report["conforming_attempts"] == 2
+    assert "fell only from 245 to 240" in b.report["conforming_retry_stopped"]
+    assert not b.report["time_limited"]
+
+
+def test_budget_message_names_the_stage_where_the_time_went(monkeypatch):
+    # the conforming attempt (slow TetGen, interior left inverted) takes most of the budget,
+    # then the fallback runs out: the message must blame the conforming attempt, with seconds
+    import time
+    from core import tetrahedra as tt
+    _inverted_interior(monkeypatch, [9])
+    real = tt.conforming_tets
+
+    def slow_tetgen(*a, **k):
+        time.sleep(1.0)
+        return real(*a, **k)
+
+    def stopped_tetwild(*a, deadline=None, **k):
+        time.sleep(max(0.0, deadline - time.perf_counter()) + 0.01)
+        raise core.TimeBudgetExceeded("fTetWild was stopped after 0.5 s")
+    monkeypatch.setattr(tt, "conforming_tets", slow_tetgen)
+    monkeypatch.setattr(tt, "tetrahedralize", stopped_tetwild)
+    V, T = D.icosphere(2)
+    s = core.map_surface(V, T)
+    with pytest.raises(core.TimeBudgetExceeded) as e:
+        core.map_domain(V, T, surface=s, tet_edge_length=0.2, time_budget=1.8)
+    msg = str(e.value)
+    assert "most of it went to the conforming attempt" in msg
+    assert re.search(r"TetGen \(tet size 0\.2\) 1\.\d s", msg)
+    assert re.search(r"interior solve \(tet size 0\.2\) \d+\.\d s", msg)
+    assert "tet size 0.1" not in msg          # no finer retry: it could not fit the budget
