@@ -163,7 +163,7 @@ class MapTask(_WorkerTask):
 
 
 def object_uid(obj):
-    """An id of obj that survives a rename (its name while session_uid is unknown)."""
+    """An id of obj that survives a rename: Blender's per-object uid, else its name."""
     return getattr(obj, "session_uid", None) or obj.name
 
 

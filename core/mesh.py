@@ -29,34 +29,47 @@ def _sample(idx, k=5):
     return s + (", ..." if idx.size > k else "")
 
 
+def as_points(points, name):
+    """float64 (n, 3) array of `points`, or MeshError naming them (`name`, plural)."""
+    try:
+        X = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise MeshError(f"{name} are not numeric: {e}") from None
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise MeshError(f"{name} must be an (n, 3) array of 3-D points, got shape {X.shape}")
+    return X
+
+
+def as_indices(C, n, cells, points, point):
+    """int64 copy of the cell table C whose entries index n points, or MeshError naming the
+    `cells` and `points` (plural, `point` singular): non-integral entries, or indices outside
+    0..n-1."""
+    if C.dtype.kind not in "iu":
+        if not (C.dtype.kind == "f" and np.all(np.isfinite(C)) and np.all(C == np.round(C))):
+            raise MeshError(f"{cells} must hold integer {point} indices, got dtype {C.dtype}")
+    C = C.astype(np.int64)
+    out = ((C < 0) | (C >= n)).any(axis=1)
+    if out.any():
+        rows = np.flatnonzero(out)
+        raise MeshError(f"{rows.size} {cells} index {points} outside 0..{n - 1} "
+                        f"(e.g. {cells} {_sample(rows)})")
+    return C
+
+
 def validate_arrays(vertices, triangles):
     """Return float64 (n,3) vertices and int64 (m,3) triangles, or raise MeshError."""
-    try:
-        V = np.asarray(vertices, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise MeshError(f"vertices are not numeric: {e}") from None
+    V = as_points(vertices, "vertices")
     T = np.asarray(triangles)
-    if V.ndim != 2 or V.shape[1] != 3:
-        raise MeshError(f"vertices must be an (n, 3) array of 3-D points, got shape {V.shape}")
     if V.shape[0] == 0:
         raise MeshError("empty mesh: 0 vertices")
     if T.ndim != 2 or T.shape[1] != 3:
         raise MeshError(f"triangles must be an (m, 3) array, got shape {T.shape}")
     if T.shape[0] == 0:
         raise MeshError("empty mesh: 0 triangles")
-    if T.dtype.kind not in "iu":
-        if T.dtype.kind == "f" and np.all(np.isfinite(T)) and np.all(T == np.round(T)):
-            T = T.astype(np.int64)
-        else:
-            raise MeshError(f"triangles must hold integer vertex indices, got dtype {T.dtype}")
-    T = T.astype(np.int64)
+    T = as_indices(T, V.shape[0], "triangles", "vertices", "vertex")
     bad = ~np.isfinite(V).all(axis=1)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} vertices have NaN or inf coordinates (e.g. {_sample(np.flatnonzero(bad))})")
-    out = (T < 0) | (T >= V.shape[0])
-    if out.any():
-        rows = np.flatnonzero(out.any(axis=1))
-        raise MeshError(f"{rows.size} triangles index vertices outside 0..{V.shape[0]-1} (e.g. triangles {_sample(rows)})")
     rep = (T[:, 0] == T[:, 1]) | (T[:, 1] == T[:, 2]) | (T[:, 0] == T[:, 2])
     if rep.any():
         rows = np.flatnonzero(rep)

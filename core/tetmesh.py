@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from .mesh import MeshError, _sample
+from .mesh import MeshError, _sample, as_indices, as_points
 from . import tetrahedra as tt
 
 ZERO_VOLUME = 1e-12   # |6 vol| / (longest edge)^3 at or below this counts as zero volume
@@ -44,29 +44,17 @@ def _row_groups(A):
 
 def _as_arrays(nodes, tets):
     """float64 (n,3) nodes and int64 (t,4) tets, or MeshError (shapes, NaN, indices)."""
-    try:
-        X = np.asarray(nodes, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise MeshError(f"nodes are not numeric: {e}") from None
+    X = as_points(nodes, "nodes")
     K = np.asarray(tets)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise MeshError(f"nodes must be an (n, 3) array of 3-D points, got shape {X.shape}")
     if K.ndim != 2 or K.shape[1] != 4:
         raise MeshError(f"tets must be a (t, 4) array of node indices, got shape {K.shape}")
     if X.shape[0] == 0 or K.shape[0] == 0:
         raise MeshError(f"empty tet mesh: {X.shape[0]} nodes, {K.shape[0]} tets")
-    if K.dtype.kind not in "iu":
-        if not (K.dtype.kind == "f" and np.all(np.isfinite(K)) and np.all(K == np.round(K))):
-            raise MeshError(f"tets must hold integer node indices, got dtype {K.dtype}")
-    K = K.astype(np.int64)
+    K = as_indices(K, X.shape[0], "tets", "nodes", "node")
     bad = ~np.isfinite(X).all(axis=1)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} nodes have NaN or inf coordinates "
                         f"(e.g. nodes {_sample(np.flatnonzero(bad))})")
-    out = ((K < 0) | (K >= X.shape[0])).any(axis=1)
-    if out.any():
-        raise MeshError(f"{int(out.sum())} tets index nodes outside 0..{X.shape[0] - 1} "
-                        f"(e.g. tets {_sample(np.flatnonzero(out))})")
     return X, K
 
 

@@ -447,13 +447,6 @@ def split_fixed(X, tets, boundary, max_rounds=12):
     return Split(X, tets, boundary, parent, edges=len(ends), faces=nfaces)
 
 
-def split_boundary_spanning_edges(X, tets, is_boundary_vertex, boundary_edges=None, max_rounds=12):
-    """split_fixed, returned as (X, tets, boundary, number of new vertices). boundary_edges is
-    not used: they are the edges of the boundary faces."""
-    s = split_fixed(X, tets, is_boundary_vertex, max_rounds)
-    return s.X, s.tets, s.boundary, s.edges + s.faces
-
-
 def grid_tets(nx, ny, nz, lo=(0.0, 0.0, 0.0), hi=(1.0, 1.0, 1.0)):
     """Tet mesh of a box: each grid cell split into 6 tets around its main diagonal (Kuhn), all
     positively oriented. For tests and the 1M-tet memory benchmark (no fTetWild needed)."""
