@@ -4,11 +4,11 @@
    bunny), the paper-style maze (7 blind holes), the quadruped and octopus creatures of
    bench/creatures.py and an ico-sphere with 60 % radial noise, each by the default route
    (conforming TetGen tets, fTetWild where the surface intersects itself) beside the fTetWild
-   route: time per stage, tets, the truss's inverted count, the final one, the minimum volume
+   route: time per stage, tets, the start's inverted count (springs; the truss on the fTetWild route), the final one, the minimum volume
    ratio, the input vertices outside the ball map and the largest |to_ball(v) - sphere(v)| / R
    over the input vertices (the sphere-map error).
 2. fTetWild's knobs (stop_energy, num_opt_iter, coarsen, edge_length) against tet count,
-   fTetWild time, the truss's inverted tets and the repair time they cause.
+   fTetWild time, the start's inverted tets and the repair time they cause.
 3. Reproducibility: fTetWild with all threads vs one thread (time, and whether two runs give
    the same tets).
 4. A twisted grid of ~105k tets (no tet mesher): the repair at 100k tets.
@@ -101,9 +101,9 @@ def case_map(shape, options=None, repeat=1):
     out = {"shape": shape, "options": options, "triangles": int(len(T)), "tets": r["tets"],
            "route": r["route"], "reason": r.get("conforming_reason", ""), "surface": t_surface,
            "tetrahedralize": s["tetrahedralize"], "repair": s.get("repair", s.get("hyperelastic", 0.0)),
-           "truss": s["truss"], "map_domain": total, "total": t_surface + total,
-           "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
-           "min_vr": r["min_volume_ratio"], "min_vr_truss": r["min_volume_ratio_truss"],
+           "start": s.get("start", s.get("truss", 0.0)), "map_domain": total, "total": t_surface + total,
+           "inverted_start": r["inverted_start"], "inverted_final": r["inverted_final"],
+           "min_vr": r["min_volume_ratio"], "min_vr_start": r["min_volume_ratio_start"],
            "valid": r["valid"], "outside": int((~inside).sum()), "vertices": int(len(Q)),
            "sphere_error": float(err.max()) if err.size else float("nan"),
            "attempts": r.get("conforming_attempts", 1),
@@ -182,7 +182,7 @@ def case_grid(n):
     X, tets, b, Y, r = map_interior(X, tets, b, targets, interior="auto")
     return {"shape": f"twisted grid n={n}", "tets": int(tets.shape[0]), "repair": r["seconds"]["hyperelastic"],
             "truss": r["seconds"]["truss"], "total": time.perf_counter() - t0,
-            "inverted_truss": r["inverted_truss"], "inverted_final": r["inverted_final"],
+            "inverted_start": r["inverted_start"], "inverted_final": r["inverted_final"],
             "min_vr": r["min_volume_ratio"], "rss_mb": _rss_mb()}
 
 
@@ -222,7 +222,7 @@ def _run(args):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-COLUMNS = ["route", "tets", "surface s", "tets s", "repair s", "map_domain s", "inv truss",
+COLUMNS = ["route", "tets", "surface s", "tets s", "repair s", "map_domain s", "inv start",
            "inv final", "min vol ratio", "vertices outside", "sphere-map error"]
 
 
@@ -237,7 +237,7 @@ def _table(rows, knobs=False):
             continue
         cells.append(lead + [r["route"], str(r["tets"]), f"{r.get('surface', float('nan')):.1f}",
                              f"{r.get('tetrahedralize', float('nan')):.1f}", f"{r['repair']:.1f}",
-                             f"{r['map_domain']:.1f}", str(r["inverted_truss"]),
+                             f"{r['map_domain']:.1f}", str(r["inverted_start"]),
                              str(r["inverted_final"]), f"{r['min_vr']:.3g}",
                              f"{r['outside']} of {r['vertices']}", f"{r['sphere_error']:.2g}"])
     print("\n".join(markdown_table(head, cells)))
@@ -286,8 +286,8 @@ def main():
     head, cells = _table(rows, knobs=True)
     for r in rows:
         if "error" not in r:
-            say(f"{r['shape']} ({r['route']}): {r['triangles']} triangles, truss min volume ratio "
-                f"{r['min_vr_truss']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
+            say(f"{r['shape']} ({r['route']}): {r['triangles']} triangles, start min volume ratio "
+                f"{r['min_vr_start']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
                 f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
                 f"steps; tet sizes tried {r['attempts']}" + (f"; {r['reason']}" if r['reason'] else ""))
     say(TARGETS)
@@ -351,7 +351,7 @@ def _more(a):
             say("  ERROR", g["error"])
         else:
             say(f"  {g['shape']}: {g['tets']} tets, truss {g['truss']:.1f} s, repair {g['repair']:.1f} s, "
-                  f"inverted {g['inverted_truss']} -> {g['inverted_final']}, min volume ratio "
+                  f"inverted {g['inverted_start']} -> {g['inverted_final']}, min volume ratio "
                   f"{g['min_vr']:.3g}, peak RSS {g['rss_mb']:.0f} MB")
     p = _run({"kind": "path"})
     if "error" in p:

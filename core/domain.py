@@ -410,6 +410,8 @@ def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, 
     sec["truss"] = time.perf_counter() - t0
     rep["inverted_truss"] = count_inverted(Y_truss, tets)
     rep["min_volume_ratio_truss"] = volume_ratio_stats(X, Y_truss, tets)[0]
+    rep.update(start="truss", inverted_start=rep["inverted_truss"],
+               min_volume_ratio_start=rep["min_volume_ratio_truss"])
     Y = Y_truss
     sec["hyperelastic"] = 0.0
     rep["hyperelastic_used"] = False
@@ -620,7 +622,8 @@ def _solve_conforming(surface, X, tets, boundary, interior, rep, deadline, progr
                            deadline=deadline)
         r = I.report
         rep.update(split_edges=r.split_edges, split_faces=r.split_faces,
-                   inverted_truss=r.inverted_truss, min_volume_ratio_truss=r.min_volume_ratio_truss,
+                   start=r.start, inverted_start=r.inverted_start,
+                   min_volume_ratio_start=r.min_volume_ratio_start,
                    hyperelastic_used=r.repaired, hyperelastic=r.repair,
                    refined_vertices=r.refined_vertices, inverted_final=r.inverted)
         rep["seconds"].update(r.seconds)

@@ -1,14 +1,14 @@
 """Interior map of a tet mesh with its boundary prescribed (paper, Sec. 3 "inside mapping": the
-boundary nodes are fixed at their sphere positions, a truss FE model places the rest), made
-flip-free where the truss is not (goes past the paper).
+boundary nodes are fixed at their sphere positions, a bar FE model places the rest), made
+flip-free (goes past the paper).
 
 fixed_interior is the whole stage on a given tet mesh: tets that no interior solve can make
 valid with their boundary fixed (an interior edge between two boundary nodes, a tet with four
-boundary nodes) are split by interior points first; then the truss; then, if a tet is inverted
-or flatter than MIN_VOLUME_RATIO, Garanzha untangling over every free node against a reference
-of regular tets, and for what it leaves the local repair (repair_interior): untangling near the
-bad tets, kernel moves, local refinement, edge removal, a flip-free barrier polish. Boundary
-nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
+boundary nodes) are split by interior points first; then the bars, as isotropic springs
+(spring_map; the paper's truss is core.truss); then, if a tet is inverted or flatter than
+MIN_VOLUME_RATIO, Garanzha untangling and a barrier polish near the bad tets (local_repair),
+over every free node if that leaves some, and for what is still left the last resort
+(repair_interior): kernel moves, local refinement, edge removal. Boundary nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
 inscribed in the sphere whose triangles face away from the centre (coning it from the centre
 is one), though not always for the given tets: the caller may refine and call again.
 """
@@ -20,7 +20,6 @@ import numpy as np
 from . import tetrahedra as tt
 from . import volume
 from .quality import chord_orientation
-from .truss import truss_map
 from .volume import TimeBudgetExceeded, rest_energy, untangle
 
 MIN_VOLUME_RATIO = 1e-3     # no tet flatter than this share of its rest volume
@@ -76,6 +75,9 @@ def _ratios(X, Y, tets):
 
 
 KERNEL_MAX = 50     # kernel moves for at most this many tets left inverted
+LOCAL_BELOW = 2e-3  # the local repair works around the tets flatter than this volume ratio
+PASS_RINGS = (1, 2, 4)  # its neighbourhoods, tried in turn while a tet is left bad
+SMOOTH_ROUNDS = 3   # averagings of the tet sizes for the local repair's rest tets
 
 
 def kernel_moves(Y, tets, movable, max_tets=KERNEL_MAX, rounds=6):
@@ -355,8 +357,9 @@ class InteriorReport:
     """What fixed_interior did. Volume ratios are normalised (1 = uniform scaling)."""
     split_edges: int = 0             # interior edges between two boundary nodes, split
     split_faces: int = 0             # faces split so that no tet has four boundary nodes
-    inverted_truss: int = 0          # tets inverted by the truss (the paper's model)
-    min_volume_ratio_truss: float = float("nan")
+    start: str = "springs"           # the start of the repair: spring_map
+    inverted_start: int = 0          # tets inverted by the start
+    min_volume_ratio_start: float = float("nan")
     repaired: bool = False           # the flip-free repair ran
     repair: dict = field(default_factory=dict)
     refined_vertices: int = 0        # vertices the repair added (local refinement)
@@ -404,6 +407,103 @@ def regular_energy(tets, free, Y):
     return volume.BarrierEnergy(None, tets, free, Dm=np.broadcast_to(s * _REGULAR, (len(tets), 3, 3)))
 
 
+def smoothed_volumes(Y, tets, rounds=SMOOTH_ROUNDS):
+    """Per-tet volumes of Y (inverted ones counted as 0) averaged `rounds` times over the tets
+    at each vertex and back: the sizes a valid map near Y may give its tets, smooth across the
+    bad ones."""
+    n = int(tets.max()) + 1
+    v = np.maximum(tt.signed_volumes(Y, tets), 0.0)
+    at = np.maximum(np.bincount(tets.ravel(), minlength=n), 1)
+    for _ in range(rounds):
+        v = (np.bincount(tets.ravel(), np.repeat(v, 4), minlength=n) / at)[tets].mean(axis=1)
+    return v
+
+
+def local_regular_energy(tets, free, Y, volumes):
+    """Barrier energy of the tets in `tets` whose rest shapes are regular tets of the given
+    volumes (smoothed_volumes): an untangling near Y that keeps the sizes Y has around the bad
+    tets converges in a few steps where one common size (regular_energy) makes the whole
+    neighbourhood change its sizes."""
+    s = np.cbrt(np.maximum(volumes, 1e-300) / (np.linalg.det(_REGULAR) / 6.0))
+    return volume.BarrierEnergy(None, tets, free, Dm=s[:, None, None] * _REGULAR[None])
+
+
+def spring_map(X, tets, boundary, targets):
+    """Interior positions with every tet edge a zero-rest-length spring of stiffness 1/l (l its
+    rest length) and the boundary at `targets`: a discrete harmonic map, one sparse Cholesky
+    factorisation and three solves. The paper's truss bars resist stretch only along their rest
+    direction, a linearisation about the rest shape that turns the large rotations of a sphere
+    map into spurious stretch (most tets of a long-limbed shape invert); isotropic springs
+    into a convex target invert few.
+
+    Parameters
+    ----------
+    X : (n,3) rest positions; tets : (t,4); boundary : (n,) bool, the fixed nodes.
+    targets : (b,3) their positions, in the order of np.flatnonzero(boundary).
+
+    Returns
+    -------
+    Y : (n,3), the boundary nodes exactly at `targets`.
+    """
+    import scipy.sparse as sp
+    from .linalg import spd_solver
+    E = tt.edges_of(tets)
+    w = 1.0 / np.linalg.norm(X[E[:, 0]] - X[E[:, 1]], axis=1)
+    n = X.shape[0]
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                      shape=(n, n)).tocsr()
+    L = (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsr()
+    free = ~boundary
+    Y = np.empty((n, 3))
+    Y[boundary] = targets
+    if free.any():
+        Y[free] = spd_solver(L[free][:, free])(-(L[free][:, boundary] @ targets))
+    return Y
+
+
+def _local_pass(X, tets, boundary, Y, rings, deadline, progress):
+    """Untangle, then polish while a tet is flatter than MIN_VOLUME_RATIO, only the free nodes
+    within `rings` tet-rings of the tets flatter than LOCAL_BELOW, against regular rest tets
+    of the sizes Y has there (local_regular_energy). Returns Y and the pass's counts."""
+    free = _near(tets, _ratios(X, Y, tets) < LOCAL_BELOW, rings) & ~boundary
+    sel = free[tets].any(axis=1)
+    E = local_regular_energy(tets[sel], free, Y, smoothed_volumes(Y, tets)[sel])
+    Y, u = untangle(E, Y, deadline=deadline, progress=progress, stall=10)
+    polish_steps = 0
+    if u["untangled"] and _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO:
+        Y, polish_steps = volume.polish(
+            E, Y, None, iters=20, tol=1e-4, deadline=deadline,
+            until=lambda Z: _ratios(X, Z, tets).min() >= 2.0 * MIN_VOLUME_RATIO)
+    return Y, {"rings": rings, "free": int(free.sum()), "tets": int(sel.sum()),
+               "newton_steps": u["newton_steps"], "polish_steps": polish_steps}
+
+
+def local_repair(X, tets, boundary, Y, *, deadline=None, progress=None):
+    """Make the few inverted or flat tets a good start leaves valid by local solves
+    (_local_pass) over growing neighbourhoods, PASS_RINGS; a pass is kept only if it leaves
+    fewer tets inverted, or as many and a larger minimum volume ratio. Boundary nodes never
+    move.
+
+    Returns
+    -------
+    Y : (n,3); info : dict with the passes tried and the Newton steps.
+    """
+    info = {"method": "local untangling (Garanzha et al. 2021) and barrier polish near the "
+                      "flat tets, regular rest tets of the local size", "passes": [], "newton_steps": 0,
+            "polish_steps": 0}
+    for rings in PASS_RINGS:
+        if not _needs_repair(X, Y, tets):
+            break
+        Yn, p = _local_pass(X, tets, boundary, Y, rings, deadline, progress)
+        info["passes"].append(p)
+        info["newton_steps"] += p["newton_steps"]
+        info["polish_steps"] += p["polish_steps"]
+        before = (count_inverted(Y, tets), -_ratios(X, Y, tets).min())
+        if (count_inverted(Yn, tets), -_ratios(X, Yn, tets).min()) < before:
+            Y = Yn
+    return Y, info
+
+
 def _regular_repair(X, tets, boundary, Y, deadline, progress):
     """Untangle (volume.untangle) with regular_energy over every free vertex, the boundary
     fixed; then, while a tet is flatter than MIN_VOLUME_RATIO of the regular share, a
@@ -414,6 +514,20 @@ def _regular_repair(X, tets, boundary, Y, deadline, progress):
     if info["untangled"] and _ratios(X, Y, tets).min() < MIN_VOLUME_RATIO:
         Y, info["polish_steps"] = volume.polish(E, Y, None, iters=20, tol=1e-4, deadline=deadline)
     return Y, info
+
+
+def _repair(X, tets, boundary, Y, deadline, progress):
+    """local_repair; where it leaves tets bad, the untangling over every free node
+    (_regular_repair) and, for the few it may leave, repair_interior. Returns X, tets,
+    boundary, Y (refined where repair_interior refined) and the repair's info."""
+    Y, info = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
+    if _needs_repair(X, Y, tets):
+        Y, info["global"] = _regular_repair(X, tets, boundary, Y, deadline, progress)
+        # the last resort is for a few tets; where many are left it only spends the budget
+        if _needs_repair(X, Y, tets) and count_inverted(Y, tets) <= max(50, 0.005 * len(tets)):
+            X, tets, boundary, Y, info["last_resort"] = repair_interior(
+                X, tets, boundary, Y, deadline=deadline, progress=progress)
+    return X, tets, boundary, Y, info
 
 
 def _parents(X_in, tets_in, X, tets):
@@ -427,8 +541,8 @@ def _parents(X_in, tets_in, X, tets):
 def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
     """Map the interior of a tet mesh with its boundary nodes fixed at `targets` (the paper's
     Dirichlet condition): split what cannot be valid with a fixed boundary (tetrahedra.
-    split_fixed), the truss (core.truss), then, if needed, the flip-free repair with the
-    boundary fixed (repair_interior). Boundary nodes are never moved.
+    split_fixed), the springs (spring_map), then, if needed, the flip-free repair with the
+    boundary fixed (local_repair, then wider). Boundary nodes are never moved.
 
     Parameters
     ----------
@@ -457,23 +571,19 @@ def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
     rep.seconds["split"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if progress:
-        progress("truss", 0.0)
+        progress("start", 0.0)
     Xs, ts, bs = s.X, s.tets, s.boundary
-    Y = truss_map(Xs, ts, bs, targets)
-    rep.seconds["truss"] = time.perf_counter() - t0
-    rep.inverted_truss = count_inverted(Y, ts)
-    rep.min_volume_ratio_truss = float(_ratios(Xs, Y, ts).min())
+    Y = spring_map(Xs, ts, bs, targets)
+    rep.seconds["start"] = time.perf_counter() - t0
+    rep.inverted_start = count_inverted(Y, ts)
+    rep.min_volume_ratio_start = float(_ratios(Xs, Y, ts).min())
     parent = s.parent
     if _needs_repair(Xs, Y, ts):
         t0 = time.perf_counter()
         if progress:
             progress("repair", 0.0)
         n_before = Xs.shape[0]
-        Y, rep.repair = _regular_repair(Xs, ts, bs, Y, deadline, progress)
-        # the local repair is for a few tets; where many are left it only spends the budget
-        if _needs_repair(Xs, Y, ts) and count_inverted(Y, ts) <= max(50, 0.005 * len(ts)):
-            Xs, ts, bs, Y, rep.repair["local"] = repair_interior(Xs, ts, bs, Y, deadline=deadline,
-                                                                 progress=progress)
+        Xs, ts, bs, Y, rep.repair = _repair(Xs, ts, bs, Y, deadline, progress)
         rep.repaired = True
         rep.refined_vertices = Xs.shape[0] - n_before
         parent = _parents(X, tets, Xs, ts) if (

@@ -480,10 +480,12 @@ def _newton_step(E, Y, e0, sphere, min_step):
     return None
 
 
-def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
+def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None, until=None):
     """Flip-free barrier Newton from a valid Y (every tet positive), boundary fixed or sliding:
     the step is cut to keep every tet positive (and, sliding, every boundary triangle's
-    orientation on the sphere), then Armijo backtracking. Returns (Y, steps)."""
+    orientation on the sphere), then Armijo backtracking. Stops after `iters` steps, when the
+    energy falls by less than `tol` of itself, or when until(Y) (optional) is true. Returns
+    (Y, steps)."""
     E.eps = None
     e0 = E.energy(Y)
     steps = 0
@@ -497,7 +499,7 @@ def polish(E, Y, sphere=None, *, iters=20, tol=1e-6, deadline=None):
         steps += 1
         dec = (e0 - en) / max(abs(e0), 1e-300)
         e0 = en
-        if dec < tol:
+        if dec < tol or (until is not None and until(Y)):
             break
     return Y, steps
 

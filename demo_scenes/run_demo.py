@@ -73,11 +73,11 @@ def quality_row(name, rep):
         "area p95": f"{_fmt(p.get('area_distortion_p95'), '.2f')}/"
                     f"{_fmt(s.get('area_distortion_p95'), '.2f')}",
         "tets": d.get("tets", "-"),
-        "inverted truss/final": f"{d.get('inverted_truss', '-')}/{d.get('inverted_final', '-')}",
+        "inverted start/final": f"{d.get('inverted_start', '-')}/{d.get('inverted_final', '-')}",
         "t surface": _fmt(ss.get("total"), ".2f"),
         "t tets": _fmt(ds.get("tetrahedralize"), ".2f"),
-        "t truss": _fmt(ds.get("truss"), ".2f"),
-        "t hyper": _fmt(ds.get("hyperelastic"), ".2f"),
+        "t start": _fmt(ds.get("start", ds.get("truss")), ".2f"),
+        "t repair": _fmt(ds.get("repair", ds.get("hyperelastic")), ".2f"),
         "t total": _fmt(rep.get("seconds"), ".2f"),
     }
 

@@ -72,7 +72,8 @@ def test_ball_boundary_and_no_inverted_tets(name):
     assert np.all(_vol(dm.tet_vertices, dm.tets) > 0)
     assert np.all(_vol(dm.ball, dm.tets) > 0)
     assert rep["inverted_final"] == 0
-    assert isinstance(rep["inverted_truss"], int) and rep["inverted_truss"] >= 0
+    assert isinstance(rep["inverted_start"], int) and rep["inverted_start"] >= 0
+    assert rep["start"] == "springs"
     assert rep["tets"] == dm.tets.shape[0] > 100
     assert rep["min_volume_ratio"] > 0 and rep["p5_volume_ratio"] >= rep["min_volume_ratio"]
     if name in ("maze", "maze7"):      # the maze, the hardest domain: no near-flat tets
@@ -86,7 +87,7 @@ def test_ball_boundary_and_no_inverted_tets(name):
     key = lambda F: np.unique(np.sort(F, axis=1), axis=0)
     assert np.array_equal(key(bF), key(s.triangles))
     assert rep["surface_map_deviation"] <= 1e-12 and rep["surface_vertices_outside"] == 0
-    for k in ("tetrahedralize", "split", "truss", "queries"):
+    for k in ("tetrahedralize", "split", "start", "queries"):
         assert rep["seconds"][k] >= 0
     # interior vertices are strictly inside the ball
     iv = np.setdiff1d(np.arange(dm.ball.shape[0]), bv)
