@@ -498,8 +498,7 @@ def local_repair(X, tets, boundary, Y, *, deadline=None, progress=None):
         info["passes"].append(p)
         info["newton_steps"] += p["newton_steps"]
         info["polish_steps"] += p["polish_steps"]
-        before = (count_inverted(Y, tets), -_ratios(X, Y, tets).min())
-        if (count_inverted(Yn, tets), -_ratios(X, Yn, tets).min()) < before:
+        if _badness(X, Yn, tets) < _badness(X, Y, tets):
             Y = Yn
     return Y, info
 
@@ -522,12 +521,20 @@ def _repair(X, tets, boundary, Y, deadline, progress):
     boundary, Y (refined where repair_interior refined) and the repair's info."""
     Y, info = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
     if _needs_repair(X, Y, tets):
-        Y, info["global"] = _regular_repair(X, tets, boundary, Y, deadline, progress)
-        # the last resort is for a few tets; where many are left it only spends the budget
-        if _needs_repair(X, Y, tets) and count_inverted(Y, tets) <= max(50, 0.005 * len(tets)):
-            X, tets, boundary, Y, info["last_resort"] = repair_interior(
-                X, tets, boundary, Y, deadline=deadline, progress=progress)
+        Yg, info["global"] = _regular_repair(X, tets, boundary, Y, deadline, progress)
+        Y = Yg if _badness(X, Yg, tets) < _badness(X, Y, tets) else Y
+    # the last resort is for a few tets; where many are left it only spends the budget
+    if _needs_repair(X, Y, tets) and count_inverted(Y, tets) <= max(50, 0.005 * len(tets)):
+        last = repair_interior(X, tets, boundary, Y, deadline=deadline, progress=progress)
+        info["last_resort"] = last[4]
+        if _badness(last[0], last[3], last[1]) < _badness(X, Y, tets):
+            X, tets, boundary, Y = last[:4]
     return X, tets, boundary, Y, info
+
+
+def _badness(X, Y, tets):
+    """What a repair must lower: the inverted count, then minus the minimum volume ratio."""
+    return count_inverted(Y, tets), -float(_ratios(X, Y, tets).min())
 
 
 def _parents(X_in, tets_in, X, tets):
