@@ -11,8 +11,8 @@ as J -> 0+, so a descent method that never crosses J = 0 can never invert a tet)
 is the input tet mesh scaled to the ball's volume, so J ~ 1 is reachable.
 
 Minimization: projected Newton (per-tet Hessians, PSD-projected in closed form from the
-analytic eigensystem of the isotropic energy, BarrierEnergy._hessian), sparse solve on the free DOFs, flip-free backtracking line
-search (halve until every det > 0) plus Armijo when the boundary is fixed. The boundary is loaded
+analytic eigensystem of the isotropic energy, BarrierEnergy._hessian, with a closed-form 3x3
+eigensolver, eigh3), sparse solve on the free DOFs, flip-free backtracking line search (halve until every det > 0) plus Armijo when the boundary is fixed. The boundary is loaded
 incrementally: each Newton step also moves the boundary towards its sphere position; the line
 search step is the increment, so an increment that would invert something is halved, and every
 accepted configuration has every tet positive. Starting point is the identity (valid), optionally
@@ -128,54 +128,50 @@ class BarrierEnergy:
         H12 = np.empty((t, 12, 12))
         for i in range(0, t, HESSIAN_BLOCK):
             b = slice(i, i + HESSIAN_BLOCK)
-            H12[b] = self._hessian(F[b], fI[b], fJ[b], fIJ[b], fJJ[b], self.Mt[b], project)
-        H12 *= self.vol[:, None, None]
+            H12[b] = self._hessian(F[b], fI[b], fJ[b], fIJ[b], fJJ[b], self.Mt[b], self.vol[b],
+                                   project)
         return g, H12
 
     @staticmethod
-    def _hessian(F, fI, fJ, fIJ, fJJ, Mt, project):
-        """Per-tet 12x12 Hessian of psi(F) = f(|F|^2, J) (f linear in |F|^2), PSD-projected in
-        closed form: with the rotation-variant SVD F = U diag(s) V^T (rotation_svd) the 9x9
-        Hessian in F is block diagonal in the basis u_i v_j^T (Smith, Goes, Kim, "Analytic
-        eigensystems for isotropic distortion energies", 2019): for i != j the twist and flip modes
-        (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k (k the third index);
-        the scaling modes u_i v_i^T span a 3x3 block. So a 3x3 SVD and a 3x3 eigh replace a
-        batched 9x9 eigh, the repair's largest cost. Mt: the tets'
+    def _hessian(F, fI, fJ, fIJ, fJJ, Mt, vol, project):
+        """Per-tet 12x12 Hessian of vol psi(F), psi = f(|F|^2, J) (f linear in |F|^2),
+        PSD-projected in closed form: with the rotation-variant SVD F = U diag(s) V^T
+        (rotation_svd) the 9x9 Hessian in F is block diagonal in the basis u_i v_j^T (Smith,
+        Goes, Kim, "Analytic eigensystems for isotropic distortion energies", 2019): for i != j
+        the twist and flip modes (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k
+        (k the third index); the scaling modes u_i v_i^T span a 3x3 block (eigh3). Mt: the tets'
         dF/dx, (t,3,4)."""
         t = F.shape[0]
         U, s, Vt = rotation_svd(F)
-        gs = np.stack([s[:, 1] * s[:, 2], s[:, 0] * s[:, 2], s[:, 0] * s[:, 1]], axis=1)  # cof(diag s)
-        K = (fJJ[:, None, None] * gs[:, :, None] * gs[:, None, :]
-             + (2.0 * fIJ)[:, None, None] * (s[:, :, None] * gs[:, None, :] + gs[:, :, None] * s[:, None, :]))
-        K[:, [0, 0, 1, 1, 2, 2], [1, 2, 0, 2, 0, 1]] += fJ[:, None] * s[:, [2, 1, 2, 0, 1, 0]]
-        K[:, [0, 1, 2], [0, 1, 2]] += 2.0 * fI[:, None]
+        K = _scaling_block(s, fI, fJ, fIJ, fJJ)
         # an element at the edge of floating range (untangling with tiny eps) must not poison
         # the whole system: drop its Hessian, the line search still sees its energy
         bad = ~(np.isfinite(K).all(axis=(1, 2)) & np.isfinite(fI) & np.isfinite(fJ))
         if bad.any():
             K[bad] = 0.0
-        wk, Qk = np.linalg.eigh(K)
-        # (i, j, k): the pairs and the third index
-        pi, pj, pk = np.array([1, 0, 0]), np.array([2, 2, 1]), np.array([0, 1, 2])
-        two = 2.0 * fI[:, None]
-        lt = two + fJ[:, None] * s[:, pk]       # twists
-        lf = two - fJ[:, None] * s[:, pk]       # flips
-        lam = np.concatenate([wk, lt, lf], axis=1)                         # (t,9)
+        wk, Qk = eigh3(K)
+        fs = fJ[:, None] * s[:, _PK]
+        lam = np.concatenate([wk, 2.0 * fI[:, None] + fs, 2.0 * fI[:, None] - fs], axis=1)  # (t,9)
         lam[bad] = 0.0
         if project:
             lam = np.maximum(lam, 0.0)   # projected Newton: drop negative curvature per element
+        lam *= vol[:, None]
+        lam[:, 3:] *= 0.5                # the twists' and flips' 1/sqrt2, squared
         # dF = u v^T moves vertex x_w by u (M v)[w]: the 12-vector of mode u_i v_j^T is
-        # (M v_j) (x) u_i; Wb[t, i, j] = that, flattened (w, a) like the dofs
-        Mvt = Vt @ Mt                               # (t,j,w): (M v_j)[w]
-        Ut = U.transpose(0, 2, 1)                                          # (t,i,a): u_i[a]
-        Wb = (Ut[:, :, None, None, :] * Mvt[:, None, :, :, None]).reshape(t, 3, 3, 12)
-        a, b = Wb[:, pi, pj], Wb[:, pj, pi]
-        r2 = np.sqrt(0.5)
-        # (numpy's stacked matmul is ~4x faster on C-contiguous operands: the copies pay)
-        modes = np.concatenate([np.ascontiguousarray(Qk.transpose(0, 2, 1)) @ Wb[:, [0, 1, 2], [0, 1, 2]],
-                                r2 * (a - b), r2 * (a + b)], axis=1)       # (t,9,12)
-        if project:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, faster
-            modes *= np.sqrt(lam)[:, :, None]
+        # (M v_j) (x) u_i, flattened (w, a) like the dofs
+        Mv = Vt @ Mt                                                      # (t,j,w): (M v_j)[w]
+        Ut = U.transpose(0, 2, 1)                                         # (t,i,a): u_i[a]
+        outer = lambda u, m: (u[:, :, None, :] * m[:, :, :, None]).reshape(t, 3, 12)
+        root = project and bool(np.all(lam >= 0))
+        sl = np.sqrt(lam) if root else np.ones_like(lam)
+        modes = np.empty((t, 9, 12))
+        # scaling modes sum_i q_ik u_i v_i^T; twists / flips u_i v_j^T -+ u_j v_i^T, (i, j) pairs
+        np.matmul(sl[:, :3, None] * Qk.transpose(0, 2, 1), outer(Ut, Mv), out=modes[:, :3])
+        ui, uj, mi, mj = Ut[:, _PI], Ut[:, _PJ], Mv[:, _PI], Mv[:, _PJ]
+        for k, sign in ((3, -1.0), (6, 1.0)):
+            c = sl[:, k:k + 3, None]
+            np.add(outer(c * ui, mj), outer((sign * c) * uj, mi), out=modes[:, k:k + 3])
+        if root:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, faster
             return np.ascontiguousarray(modes.transpose(0, 2, 1)) @ modes
         return np.ascontiguousarray(modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
 
@@ -190,32 +186,189 @@ class BarrierEnergy:
         return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
 
 
+_PI, _PJ, _PK = np.array([1, 0, 0]), np.array([2, 2, 1]), np.array([0, 1, 2])   # (i, j), k
+
+
+def _dot3(x, y):
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+
+def _cross3(x, y):
+    return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+
+
+def _scaling_block(s, fI, fJ, fIJ, fJJ):
+    """The 3x3 Hessian block of f(|F|^2, J) on the scaling modes u_i v_i^T, at F = diag(s):
+    fJJ g g^T + 2 fIJ (s g^T + g s^T) + fJ (d^2 J / ds ds) + 2 fI I, g = cof(diag s)."""
+    t = s.shape[0]
+    ss = (s[:, 0], s[:, 1], s[:, 2])
+    gs = (ss[1] * ss[2], ss[0] * ss[2], ss[0] * ss[1])
+    K = np.empty((t, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            v = fJJ * gs[i] * gs[j] + 2.0 * fIJ * (ss[i] * gs[j] + gs[i] * ss[j])
+            K[:, i, j] = K[:, j, i] = v + (2.0 * fI if i == j else fJ * ss[3 - i - j])
+    return K
+
+
 def rotation_svd(F):
     """Batched F = U diag(s) V^T with U, V rotations (a reflection goes into s[:, 2], which may
-    be negative). V from the eigenvectors of F^T F, u_i = F v_i / s_i for the two largest, u_3 =
-    u_1 x u_2: faster than LAPACK's batched SVD; tets with s_2 < 1e-6 s_1 (two
-    directions crushed, where F v_2 is rounding noise) go to LAPACK."""
-    w, V = np.linalg.eigh(np.ascontiguousarray(F.transpose(0, 2, 1)) @ F)
-    V = np.ascontiguousarray(V[:, :, ::-1])
-    V[det3(V) < 0, :, 2] *= -1.0
-    FV = F @ V
-    a, b = FV[:, :, 0], FV[:, :, 1]
-    s1 = np.linalg.norm(a, axis=1)
-    u1 = a / s1[:, None]
-    b = b - np.einsum("ij,ij->i", u1, b)[:, None] * u1
-    s2 = np.linalg.norm(b, axis=1)
-    u2 = b / s2[:, None]
-    u3 = np.cross(u1, u2)
-    U = np.stack([u1, u2, u3], axis=2)
-    s = np.stack([s1, s2, np.einsum("ij,ij->i", u3, FV[:, :, 2])], axis=1)
-    weak = ~(s2 > 1e-6 * s1)
+    be negative). V from the eigenvectors of F^T F (eigh3_parts; v_3 = v_1 x v_2), u_i = F v_i /
+    s_i for the two largest, u_3 = u_1 x u_2: several times faster than LAPACK's batched SVD;
+    tets with s_2 < 1e-6 s_1 (two directions crushed, where F v_2 is rounding noise) or an
+    unreliable eigensystem go to LAPACK."""
+    t = F.shape[0]
+    f = np.ascontiguousarray(F.reshape(t, 9).T)                 # f[3 a + j] = F[:, a, j]
+    col = [(f[j], f[3 + j], f[6 + j]) for j in range(3)]
+    d = _dot3
+    _, (_, v2, v1), bad = eigh3_parts(d(col[0], col[0]), d(col[1], col[1]), d(col[2], col[2]),
+                                      d(col[0], col[1]), d(col[0], col[2]), d(col[1], col[2]))
+    v3 = _cross3(v1, v2)
+    Fv = lambda v: tuple(f[3 * a] * v[0] + f[3 * a + 1] * v[1] + f[3 * a + 2] * v[2]
+                         for a in range(3))
+    a, b = Fv(v1), Fv(v2)
+    with np.errstate(invalid="ignore", divide="ignore"):     # F = 0: LAPACK below
+        s1 = np.sqrt(d(a, a))
+        u1 = tuple(x / s1 for x in a)
+        ub = d(u1, b)
+        b = tuple(x - ub * y for x, y in zip(b, u1))
+        s2 = np.sqrt(d(b, b))
+        u2 = tuple(x / s2 for x in b)
+        u3 = _cross3(u1, u2)
+        s3 = d(u3, Fv(v3))
+    U = np.stack([np.stack([u1[i], u2[i], u3[i]], axis=1) for i in range(3)], axis=1)
+    s = np.stack([s1, s2, s3], axis=1)
+    Vt = np.stack([np.stack(v, axis=1) for v in (v1, v2, v3)], axis=1)
+    weak = ~(s2 > 1e-6 * s1) | bad
     if weak.any():
         Uw, sw, Vtw = np.linalg.svd(F[weak])
         fu, fv = det3(Uw) < 0, det3(Vtw) < 0
         Uw[fu, :, 2] *= -1.0; sw[fu, 2] *= -1.0
         Vtw[fv, 2, :] *= -1.0; sw[fv, 2] *= -1.0
-        U[weak], s[weak], V[weak] = Uw, sw, Vtw.transpose(0, 2, 1)
-    return U, s, V.transpose(0, 2, 1)
+        U[weak], s[weak], Vt[weak] = Uw, sw, Vtw
+    return U, s, Vt
+
+
+EIGH3_RESIDUAL = 1e-12
+
+
+def eigh3(A):
+    """Batched eigensystem of symmetric 3x3 matrices in closed form (eigh3_parts), as
+    np.linalg.eigh but several times faster on many small matrices.
+
+    Parameters
+    ----------
+    A : (t,3,3) symmetric (the mean of A and A^T is used).
+
+    Returns
+    -------
+    w : (t,3) eigenvalues, ascending.
+    Q : (t,3,3) orthonormal eigenvectors in its columns. Matrices whose eigenvector residual
+        exceeds EIGH3_RESIDUAL |A| go to LAPACK.
+    """
+    A = np.asarray(A, np.float64)
+    t = A.shape[0]
+    a = A.reshape(t, 9)
+    w, q, bad = eigh3_parts(a[:, 0], a[:, 4], a[:, 8], 0.5 * (a[:, 1] + a[:, 3]),
+                            0.5 * (a[:, 2] + a[:, 6]), 0.5 * (a[:, 5] + a[:, 7]))
+    w = np.stack(w, axis=1)
+    Q = np.stack([np.stack([c[i] for c in q], axis=1) for i in range(3)], axis=1)
+    redo = bad & np.isfinite(a).all(axis=1)         # non-finite input: NaN, as LAPACK cannot
+    if redo.any():
+        w[redo], Q[redo] = np.linalg.eigh(A[redo])
+    return w, Q
+
+
+def eigh3_parts(a00, a11, a22, a01, a02, a12):
+    """eigh3 on the six entries of symmetric 3x3 matrices, each a (t,) array. Scaled and
+    shifted, C = (A - q I) / s: the eigenvalue set apart from the other two (the largest when
+    det C >= 0, else the smallest; Eberly, "A robust eigensolver for 3x3 symmetric matrices",
+    2014) by the trigonometric formula, its eigenvector the longest cross product of two rows
+    of C - lambda I; the other two by one Jacobi rotation of C on the orthogonal complement,
+    exact for repeated eigenvalues. Returns the eigenvalues (ascending) and eigenvectors, each
+    a 3-tuple of (t,) arrays, and where the residual of the first eigenvector exceeds
+    EIGH3_RESIDUAL (those results are not to be used)."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        sc = np.abs(a00)
+        for x in (a11, a22, a01, a02, a12):
+            sc = np.maximum(sc, np.abs(x))
+        sc = np.where(sc > 0, sc, 1.0)
+        inv = 1.0 / sc
+        c00, c11, c22 = a00 * inv, a11 * inv, a22 * inv
+        c01, c02, c12 = a01 * inv, a02 * inv, a12 * inv
+        q = (c00 + c11 + c22) / 3.0
+        c00 = c00 - q; c11 = c11 - q; c22 = c22 - q
+        p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22
+                     + 2.0 * (c01 * c01 + c02 * c02 + c12 * c12)) / 6.0)
+        ip = 1.0 / np.where(p > 0, p, 1.0)
+        d00, d11, d22, d01, d02, d12 = c00 * ip, c11 * ip, c22 * ip, c01 * ip, c02 * ip, c12 * ip
+        r = 0.5 * (d00 * (d11 * d22 - d12 * d12) - d01 * (d01 * d22 - d12 * d02)
+                   + d02 * (d01 * d12 - d11 * d02))                         # cos(3 phi)
+        phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
+        top = r >= 0
+        lam = 2.0 * p * np.cos(np.where(top, phi, phi + 2.0 * np.pi / 3.0))
+        v = _null_vector(c00 - lam, c11 - lam, c22 - lam, c01, c02, c12)
+        # the other two follow v to rounding, so its residual says whether the result holds
+        Cv = _sym_times(c00, c11, c22, c01, c02, c12, v)
+        res = np.maximum(np.maximum(np.abs(Cv[0] - lam * v[0]), np.abs(Cv[1] - lam * v[1])),
+                         np.abs(Cv[2] - lam * v[2]))
+        u, w = _complement(v)
+        la, lb, qa, qb = _jacobi2(c00, c11, c22, c01, c02, c12, u, w)
+        swap = la > lb
+        lo, hi = np.where(swap, lb, la), np.where(swap, la, lb)
+        qlo = tuple(np.where(swap, qb[i], qa[i]) for i in range(3))
+        qhi = tuple(np.where(swap, qa[i], qb[i]) for i in range(3))
+        pick = lambda x, y: tuple(np.where(top, x[i], y[i]) for i in range(3))
+        wl = (np.where(top, lo, lam), np.where(top, hi, lo), np.where(top, lam, hi))
+        return (tuple((x + q) * sc for x in wl), (pick(qlo, v), pick(qhi, qlo), pick(v, qhi)),
+                ~(res <= EIGH3_RESIDUAL))
+
+
+def _null_vector(e00, e11, e22, e01, e02, e12):
+    """Unit null vector of a rank-2 symmetric 3x3 (the longest cross product of two rows);
+    (1, 0, 0) for the zero matrix."""
+    x = [(e01 * e12 - e02 * e11, e02 * e01 - e00 * e12, e00 * e11 - e01 * e01),
+         (e01 * e22 - e02 * e12, e02 * e02 - e00 * e22, e00 * e12 - e01 * e02),
+         (e11 * e22 - e12 * e12, e12 * e02 - e01 * e22, e01 * e12 - e11 * e02)]
+    n = [c[0] * c[0] + c[1] * c[1] + c[2] * c[2] for c in x]
+    v, nv = list(x[0]), n[0]
+    for c, nc in zip(x[1:], n[1:]):
+        more = nc > nv
+        v = [np.where(more, c[i], v[i]) for i in range(3)]
+        nv = np.where(more, nc, nv)
+    ok = nv > 0
+    iv = 1.0 / np.sqrt(np.where(ok, nv, 1.0))
+    return tuple(np.where(ok, v[i] * iv, float(i == 0)) for i in range(3))
+
+
+def _sym_times(c00, c11, c22, c01, c02, c12, x):
+    return (c00 * x[0] + c01 * x[1] + c02 * x[2], c01 * x[0] + c11 * x[1] + c12 * x[2],
+            c02 * x[0] + c12 * x[1] + c22 * x[2])
+
+
+def _complement(v):
+    """An orthonormal pair (u, w) with (v, u, w) orthonormal, for unit v."""
+    v0, v1, v2 = v
+    bx = np.abs(v0) > np.abs(v1)
+    un = 1.0 / np.sqrt(np.where(bx, v0 * v0 + v2 * v2, v1 * v1 + v2 * v2))
+    u = (np.where(bx, -v2, 0.0) * un, np.where(bx, 0.0, v2) * un, np.where(bx, v0, -v1) * un)
+    return u, _cross3(v, u)
+
+
+def _jacobi2(c00, c11, c22, c01, c02, c12, u, w):
+    """Eigenpairs of C restricted to span(u, w): one Jacobi rotation of the 2x2."""
+    Cu = _sym_times(c00, c11, c22, c01, c02, c12, u)
+    Cw = _sym_times(c00, c11, c22, c01, c02, c12, w)
+    m00, m11, m01 = _dot3(u, Cu), _dot3(w, Cw), 0.5 * (_dot3(u, Cw) + _dot3(w, Cu))
+    rot = m01 != 0
+    tau = (m11 - m00) / (2.0 * np.where(rot, m01, 1.0))
+    tn = np.where(tau >= 0, 1.0, -1.0) / (np.abs(tau) + np.sqrt(1.0 + tau * tau))
+    tn = np.where(rot, tn, 0.0)
+    cs = 1.0 / np.sqrt(1.0 + tn * tn)
+    sn = tn * cs
+    qa = tuple(cs * u[i] - sn * w[i] for i in range(3))
+    qb = tuple(sn * u[i] + cs * w[i] for i in range(3))
+    return m00 - tn * m01, m11 + tn * m01, qa, qb
 
 
 def chi(J, eps):
