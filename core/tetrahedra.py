@@ -8,12 +8,22 @@ tet-mesh topology the inside mapping needs: positive orientation, boundary faces
 exactly one tet), edges, signed volumes, and split_fixed, which splits what a fixed boundary
 would leave without a free vertex.
 """
+import atexit
 import hashlib
 import importlib.metadata
 import os
+import queue
+import subprocess
+import sys
+import tempfile
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from .mesh import TimeBudgetExceeded
+from .mesher_job import ANSWER
 
 _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for positive tets
 
@@ -56,10 +66,111 @@ def _die_with_parent():             # Linux: the worker ends when its caller doe
         pass
 
 
-def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
-    """Run a tet mesher ('tetgen' or 'fTetWild') in a worker process (mesher_job.py), so that
-    `deadline` (a time.perf_counter() value) can end it and a crash in its C code cannot end
-    the caller.
+class _Worker:
+    """A mesher_job.py --serve process, kept between calls (starting Python and importing
+    numpy and the meshers costs several times a TetGen run on a 10k-triangle surface). A reader
+    thread queues its answers, so a wait ends the moment one comes; None: the process ended."""
+
+    def __init__(self):
+        script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mesher_job.py")
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self.err = tempfile.TemporaryFile()
+        flags = getattr(subprocess, "CREATE_NO_WINDOW", 0)          # Windows: no console
+        self.proc = subprocess.Popen(
+            [sys.executable, script, "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=self.err, env=env, text=True, creationflags=flags, cwd=tempfile.gettempdir(),
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        self.answers = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            if line.startswith(ANSWER):
+                self.answers.put(line[len(ANSWER):].rstrip("\r\n"))
+        self.answers.put(None)
+
+    def submit(self, folder):
+        self.err_from = self.err.seek(0, os.SEEK_END)
+        try:
+            self.proc.stdin.write(folder + "\n")
+            self.proc.stdin.flush()
+            return True
+        except OSError:                       # it died since the last job
+            return False
+
+    def stderr_tail(self):
+        """The end of what it wrote to stderr since the last job began."""
+        self.err.seek(self.err_from)
+        return self.err.read()[-400:].decode("utf-8", "replace").strip()
+
+    def stop(self):
+        """End the process; returns its exit code."""
+        self.proc.kill()
+        code = self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
+        self.err.close()
+        return code
+
+
+_IDLE = []                 # workers waiting for a job (one caller per worker at a time)
+_IDLE_LOCK = threading.Lock()
+
+
+@atexit.register
+def _stop_idle():
+    with _IDLE_LOCK:
+        while _IDLE:
+            _IDLE.pop().stop()
+
+
+def start_mesher():
+    """Start a mesher worker now, if none is idle, so that the next run_mesher does not wait
+    for Python and the meshers to load (call it before work that precedes the tet meshing)."""
+    with _IDLE_LOCK:
+        if not _IDLE:
+            _IDLE.append(_Worker())
+
+
+def _take_worker():
+    with _IDLE_LOCK:
+        while _IDLE:
+            w = _IDLE.pop()
+            if w.proc.poll() is None:
+                return w
+            w.stop()
+    return _Worker()
+
+
+def _give_back(w):
+    with _IDLE_LOCK:
+        if len(_IDLE) < 2:
+            _IDLE.append(w)
+            return
+    w.stop()
+
+
+def _wait(w, mesher, t0, deadline, progress):
+    """The worker's answer (None: it ended) by the deadline, a progress heartbeat meanwhile."""
+    while True:
+        now = time.perf_counter()
+        if deadline is not None and now > deadline:
+            raise TimeBudgetExceeded(f"{mesher} was stopped after {now - t0:.1f} s")
+        wait = 0.5 if deadline is None else min(0.5, max(deadline - now, 0.0) + 1e-3)
+        try:
+            return w.answers.get(timeout=wait)
+        except queue.Empty:
+            if progress is not None:                          # a heartbeat, not a flood
+                progress("tetrahedralize", 0.0)
+
+
+def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None):
+    """Run a tet mesher ('tetgen' or 'fTetWild') in a worker process (mesher_job.py, kept
+    between calls), so that `deadline` (a time.perf_counter() value) can end it and a crash in
+    its C code cannot end the caller.
 
     Returns
     -------
@@ -67,38 +178,33 @@ def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None, poll=0.01):
     Raises TimeBudgetExceeded past the deadline (the worker is ended), MesherFailed when the
     mesher refuses the input or its process dies.
     """
-    import subprocess
-    import sys
-    import tempfile
-    import time
-    from .mesh import TimeBudgetExceeded
-    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mesher_job.py")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     with tempfile.TemporaryDirectory(prefix="dm_tets_") as d:
-        inp, out, err = (os.path.join(d, f) for f in ("in.npz", "out.npz", "err.txt"))
-        np.savez(inp, V=np.ascontiguousarray(V, np.float64), T=np.ascontiguousarray(T, np.int64),
-                 mesher=np.array(mesher), **{"opt_" + k: np.array(v) for k, v in opts.items()})
+        out = os.path.join(d, "out.npz")
+        np.savez(os.path.join(d, "in.npz"), V=np.ascontiguousarray(V, np.float64),
+                 T=np.ascontiguousarray(T, np.int64), mesher=np.array(mesher),
+                 **{"opt_" + k: np.array(v) for k, v in opts.items()})
         t0 = time.perf_counter()
-        with open(err, "wb") as ferr:
-            proc = subprocess.Popen([sys.executable, script, inp, out], stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=ferr, env=env, cwd=d,
-                                    preexec_fn=_die_with_parent if sys.platform == "linux" else None)
-            beat = t0
-            while proc.poll() is None:
-                now = time.perf_counter()
-                if deadline is not None and now > deadline:
-                    proc.kill()
-                    proc.wait()
-                    raise TimeBudgetExceeded(f"{mesher} was stopped after {now - t0:.1f} s")
-                if progress is not None and now - beat > 0.5:     # a heartbeat, not a flood
-                    progress("tetrahedralize", 0.0)
-                    beat = now
-                time.sleep(poll)
-        if not os.path.exists(out):
-            with open(err, "rb") as f:
-                tail = f.read()[-400:].decode("utf-8", "replace").strip()
-            raise MesherFailed(f"{mesher} ended without a result (exit code {proc.returncode})"
+        w = _take_worker()
+        if not w.submit(d):
+            w.stop()
+            w = _Worker()
+            w.submit(d)
+        try:
+            answer = _wait(w, mesher, t0, deadline, progress)
+        except BaseException:              # the budget, or a progress callback that cancels
+            w.stop()
+            raise
+        if answer is None or not os.path.exists(out):
+            if answer is None:                # its output closed: it is ending, let it end
+                try:
+                    w.proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+            tail = w.stderr_tail()
+            code = w.stop()
+            raise MesherFailed(f"{mesher} ended without a result (exit code {code})"
                                + (f": {tail}" if tail else ""))
+        _give_back(w)
         with np.load(out) as z:
             if "error" in z.files:
                 raise MesherFailed(f"{mesher}: {z['error']}")

@@ -10,13 +10,14 @@ barrier energy instead:
 as J -> 0+, so a descent method that never crosses J = 0 can never invert a tet). The rest shape
 is the input tet mesh scaled to the ball's volume, so J ~ 1 is reachable.
 
-Minimization: projected Newton (per-tet Hessians, PSD-projected in closed form from the
-analytic eigensystem of the isotropic energy, BarrierEnergy._hessian, with a closed-form 3x3
-eigensolver, eigh3), sparse solve on the free DOFs, flip-free backtracking line search (halve until every det > 0) plus Armijo when the boundary is fixed. The boundary is loaded
-incrementally: each Newton step also moves the boundary towards its sphere position; the line
-search step is the increment, so an increment that would invert something is halved, and every
-accepted configuration has every tet positive. Starting point is the identity (valid), optionally
-stepping first along the truss solution as far as it stays valid ('auto').
+Minimization: projected Newton (per-tet Hessians, PSD-projected in closed form from the analytic
+eigensystem of the isotropic energy, BarrierEnergy._hessian, with a closed-form 3x3 eigensolver,
+eigh3), sparse solve on the free DOFs, flip-free backtracking line search (halve until every det
+> 0) plus Armijo when the boundary is fixed. The boundary is loaded incrementally: each Newton
+step also moves the boundary towards its sphere position; the line search step is the increment,
+so an increment that would invert something is halved, and every accepted configuration has
+every tet positive. Starting point is the identity (valid), optionally stepping first along the
+truss solution as far as it stays valid ('auto').
 """
 import time
 import numpy as np
