@@ -181,7 +181,7 @@ def case_grid(n):
     t0 = time.perf_counter()
     X, tets, b, Y, r = map_interior(X, tets, b, targets, interior="auto")
     return {"shape": f"twisted grid n={n}", "tets": int(tets.shape[0]), "repair": r["seconds"]["hyperelastic"],
-            "truss": r["seconds"]["truss"], "total": time.perf_counter() - t0,
+            "start": r["seconds"]["start"], "total": time.perf_counter() - t0,
             "inverted_start": r["inverted_start"], "inverted_final": r["inverted_final"],
             "min_vr": r["min_volume_ratio"], "rss_mb": _rss_mb()}
 
@@ -350,7 +350,7 @@ def _more(a):
         if "error" in g:
             say("  ERROR", g["error"])
         else:
-            say(f"  {g['shape']}: {g['tets']} tets, truss {g['truss']:.1f} s, repair {g['repair']:.1f} s, "
+            say(f"  {g['shape']}: {g['tets']} tets, start {g['start']:.1f} s, repair {g['repair']:.1f} s, "
                   f"inverted {g['inverted_start']} -> {g['inverted_final']}, min volume ratio "
                   f"{g['min_vr']:.3g}, peak RSS {g['rss_mb']:.0f} MB")
     p = _run({"kind": "path"})

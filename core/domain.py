@@ -25,7 +25,7 @@ from .queries import SurfaceLocator, TetLocator, self_intersections, winding_num
 from .truss import truss_map
 from . import volume
 from .volume import TimeBudgetExceeded, hyperelastic_map, untangle
-from .interior import (MIN_VOLUME_RATIO, count_inverted, fixed_interior, repair_interior,
+from .interior import (MIN_VOLUME_RATIO, count_inverted, fixed_interior, repair_interior, spring_map,
                        volume_ratio_stats, _ratios, _sphere_flips)
 
 INTERIOR_MODES = ("auto", "truss", "hyperelastic")
@@ -396,28 +396,29 @@ def transfer_boundary(surface, X, bverts):
 
 def map_interior(X, tets, boundary, targets, *, interior="auto", progress=None, report=None,
                  deadline=None, hyperelastic_options=None, sphere=None):
-    """Interior map of a tet mesh given boundary targets (positions of np.flatnonzero(boundary)).
-    Exposed for tests without fTetWild. The repair may refine the mesh locally, so it returns
-    (X, tets, boundary, Y, report)."""
+    """Interior map of a tet mesh given boundary targets (positions of np.flatnonzero(boundary)):
+    interior='truss' the paper's truss alone; 'auto' the springs (interior.spring_map), then the
+    repair where needed, the boundary sliding on `sphere` where it must; 'hyperelastic'
+    incremental loading from the identity. Exposed for tests without fTetWild. The repair may
+    refine the mesh locally, so it returns (X, tets, boundary, Y, report)."""
     if interior not in INTERIOR_MODES:
         raise ValueError(f"interior must be one of {INTERIOR_MODES}, got {interior!r}")
     rep = {} if report is None else report
     sec = rep.setdefault("seconds", {})
     targets = np.asarray(targets, np.float64)
     t0 = time.perf_counter()
-    if progress: progress("truss", 0.0)
-    Y_truss = truss_map(X, tets, boundary, targets)
-    sec["truss"] = time.perf_counter() - t0
-    rep["inverted_truss"] = count_inverted(Y_truss, tets)
-    rep["min_volume_ratio_truss"] = volume_ratio_stats(X, Y_truss, tets)[0]
-    rep.update(start="truss", inverted_start=rep["inverted_truss"],
-               min_volume_ratio_start=rep["min_volume_ratio_truss"])
-    Y = Y_truss
+    start = "truss" if interior == "truss" else "springs"
+    if progress: progress(start, 0.0)
+    Y = (truss_map if start == "truss" else spring_map)(X, tets, boundary, targets)
+    sec["start"] = time.perf_counter() - t0
+    rep.update(start=start, inverted_start=count_inverted(Y, tets),
+               min_volume_ratio_start=volume_ratio_stats(X, Y, tets)[0])
+    Y_start = Y
     sec["hyperelastic"] = 0.0
     rep["hyperelastic_used"] = False
-    flips = 0 if sphere is None else int(_sphere_flips(Y_truss, sphere[2], sphere[0]).sum())
+    flips = 0 if sphere is None else int(_sphere_flips(Y_start, sphere[2], sphere[0]).sum())
     if interior == "hyperelastic" or (interior == "auto" and (
-            rep["inverted_truss"] > 0 or rep["min_volume_ratio_truss"] < MIN_VOLUME_RATIO
+            rep["inverted_start"] > 0 or rep["min_volume_ratio_start"] < MIN_VOLUME_RATIO
             or flips > 0)):
         t0 = time.perf_counter()
         if progress: progress("repair", 0.0)
@@ -666,7 +667,7 @@ def _tetwild_ball(surface, tet_edge_length, interior, opts, budget, progress):
             deadline=budget.deadline, sphere=(surface.center, surface.radius, tt.boundary_faces(tets)))
     except TimeBudgetExceeded as e:
         raise budget.error("the interior repair",
-                           f" ({e}; the truss left {rep['inverted_truss']} inverted)",
+                           f" ({e}; the {rep['start']} left {rep['inverted_start']} inverted)",
                            FALLBACK) from None
     return _Ball(X, tets, boundary, Y, rep)
 

@@ -175,21 +175,20 @@ def _twisted_box(n=6, degrees=150.0):
     return X, tets, b, Xt
 
 
-def test_truss_inverts_twist_and_auto_repairs():
+def test_truss_inverts_twist_and_auto_does_not():
     # A box whose boundary is twisted by 150 degrees about its axis. A valid interior exists
     # (the twist itself), but the linear truss interpolates positions, not rotations, and
-    # collapses the core: it inverts tets. 'auto' must end with none.
+    # collapses the core: it inverts tets. 'auto' starts from the springs, which do not.
     X, tets, b, Xt = _twisted_box()
     assert count_inverted(Xt, tets) == 0            # a valid map with this boundary exists
     _, _, _, Yt, rep_t = map_interior(X, tets, b, Xt[b], interior="truss")
-    assert rep_t["inverted_truss"] > 0 and rep_t["inverted_final"] == rep_t["inverted_truss"]
-    assert (signed_volumes(Yt, tets) <= 0).sum() == rep_t["inverted_truss"]
+    assert rep_t["start"] == "truss"
+    assert rep_t["inverted_start"] > 0 and rep_t["inverted_final"] == rep_t["inverted_start"]
+    assert (signed_volumes(Yt, tets) <= 0).sum() == rep_t["inverted_start"]
     X2, t2, b2, Y, rep = map_interior(X, tets, b, Xt[b], interior="auto")
-    assert rep["inverted_truss"] == rep_t["inverted_truss"]
+    assert rep["start"] == "springs" and rep["inverted_final"] == 0
     assert t2.shape == tets.shape and np.array_equal(b2, b)   # solved without refinement
-    tets = t2
-    assert rep["hyperelastic_used"] and rep["inverted_final"] == 0
-    assert np.all(signed_volumes(Y, tets) > 0)
+    assert np.all(signed_volumes(Y, t2) > 0) and rep["min_volume_ratio"] >= 1e-3
     assert np.array_equal(Y[b], Xt[b])                 # boundary condition met exactly
 
 
@@ -207,7 +206,7 @@ def test_truss_exact_for_affine_boundary():
     A = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
     _, _, _, Y, rep = map_interior(X, tets, b, X[b] @ A.T + 0.3, interior="auto")
     assert np.abs(Y - (X @ A.T + 0.3)).max() < 1e-6
-    assert rep["inverted_truss"] == 0 and not rep["hyperelastic_used"]
+    assert rep["inverted_start"] == 0 and not rep["hyperelastic_used"]
 
 
 def test_closest_point_matches_sampling():
@@ -443,7 +442,7 @@ def test_creature_interior_valid():
     rep, s = dm.report, dm.surface
     assert rep["route"] == "fTetWild" and not rep["conforming"]
     assert re.search(r"intersects itself \(\d+ pairs of triangles cross\)", rep["conforming_reason"])
-    assert rep["boundary_flipped_before_repair"] > 0 and rep["inverted_truss"] > 0
+    assert rep["boundary_flipped_before_repair"] > 0 and rep["inverted_start"] > 0
     assert rep["valid"] and rep["inverted_final"] == 0
     assert np.all(_vol(dm.ball, dm.tets) > 0) and np.all(_vol(dm.tet_vertices, dm.tets) > 0)
     assert rep["min_volume_ratio"] >= 1e-3
