@@ -21,6 +21,10 @@ except ImportError:  # pragma: no cover - exercised where cholespy is missing
 
 BACKEND = "cholespy" if CholeskySolverD is not None else "superlu"
 
+# triangles per chunk where per-triangle matrices are built and summed chunk by chunk: a few MB
+# of temporaries instead of whole-mesh (m, 6, 6) arrays
+CHUNK = 1 << 15
+
 try:  # optional: without it BLAS runs on its own threads (dot below still sums in one order)
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover - exercised where threadpoolctl is missing
@@ -172,27 +176,16 @@ def _pattern_from_edges(T, n, edges, tri_edge):
 class ElementAssembly:
     """Sum of per-triangle (m, 3b, 3b) matrices, rows/columns ordered (corner, component), into a
     CSR matrix of (b, b) vertex blocks; vertices with keep False are eliminated. The pattern
-    is built once at the vertex level (9 blocks per triangle, not 9 b^2 entries)."""
+    is built once at the vertex level (9 blocks per triangle, not 9 b^2 entries). Triangle
+    blocks are summed in their own order (9 t + 3 a + c) in chunks, so callers can assemble
+    chunk by chunk without whole-mesh temporaries, to the same numbers."""
 
     def __init__(self, T, n, b, keep=None, table=None):
-        """`table`: (edges, tri_edge) of T (mesh.edge_table's), if known and keep is None: the
-        vertex pairs are then the diagonal and the edges both ways, and each triangle's nine
-        blocks are found from its edge ids, without sorting its 9 m corner pairs (the same
-        pattern)."""
-        if keep is None and table is not None:
-            uk, inv = _pattern_from_edges(T, n, *table)
-            ok = np.ones(inv.size, dtype=bool)
-        else:
-            pos = np.arange(n)
-            if keep is not None:
-                pos = np.full(n, -1)
-                pos[np.flatnonzero(keep)] = np.arange(int(np.count_nonzero(keep)))
-                n = int(np.count_nonzero(keep))
-            r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
-            c = np.tile(pos[T], (1, 3)).ravel()
-            ok = (r >= 0) & (c >= 0)
-            key = r[ok].astype(np.int64) * n + c[ok]
-            uk, inv = np.unique(key, return_inverse=True)
+        """`table`: (edges, tri_edge) of T (mesh.edge_table's), if known: the vertex pairs are
+        then the diagonal and the edges both ways (less those of eliminated vertices), and each
+        triangle's nine blocks are found from its edge ids, without sorting its 9 m corner pairs
+        (the same pattern)."""
+        uk, inv, n = _pattern(T, n, keep, table)
         bcol = uk % n
         brow_ptr = np.searchsorted(uk // n, np.arange(n + 1))
         # scalar CSR (its matvec is faster than scipy's BSR): block k = (i, j) holds
@@ -207,26 +200,78 @@ class ElementAssembly:
         self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
         self.n, self.b, self.nblocks = n, b, uk.size
         self.block_rows, self.block_cols = uk // n, bcol   # vertex pair of each block
-        # block sums as one sparse product (faster than a bincount per entry of the block)
-        self.S = sp.csr_matrix((np.ones(inv.size), (inv.ravel(), np.flatnonzero(ok))),
-                               shape=(uk.size, ok.size))
+        # the vertex pair of each triangle block (9 t + 3 a + c), -1 where eliminated
+        self.inv = inv.astype(np.int32)
+        self.dropped = bool((inv < 0).any())
 
     def __call__(self, H, out=None):
         b = self.b
         return self.from_blocks(H.reshape(-1, 3, b, 3, b).transpose(0, 1, 3, 2, 4).reshape(-1, b * b), out=out)
 
-    def from_blocks(self, blocks, extra=None, out=None):
-        """The same from per-triangle blocks laid out (triangle, row corner, column corner) x
-        (r, c) as a (9m, b*b) array, plus `extra` (nblocks, b*b) added per vertex pair. `out`, a
-        matrix this method returned before, is refilled in place (the CSR constructor's format
-        checks cost a third of the assembly at 99k triangles)."""
+    def add_blocks(self, acc, blocks, first=0):
+        """acc (nblocks, c) or (nblocks,) += the triangle blocks `first`, first + 1, ... given as
+        rows of `blocks` (k, c) or (k,), added one after another in that order."""
+        idx = self.inv[first:first + blocks.shape[0]]
+        if self.dropped:
+            keep = idx >= 0
+            idx, blocks = idx[keep], blocks[keep]
+        if acc.ndim == 1:
+            np.add.at(acc, idx, blocks)
+        else:
+            c = acc.shape[1]
+            np.add.at(acc.reshape(-1), (idx[:, None] * c + np.arange(c)).ravel(), blocks.ravel())
+        return acc
+
+    def sum_blocks(self, blocks):
+        """(nblocks, ...) the sums of all triangle blocks (9m, c) or (9m,) per vertex pair."""
+        acc = np.zeros((self.nblocks,) + blocks.shape[1:])
+        for s in range(0, blocks.shape[0], 9 * CHUNK):
+            self.add_blocks(acc, blocks[s:s + 9 * CHUNK], s)
+        return acc
+
+    def matrix(self, summed, out=None):
+        """The CSR matrix of the per-pair sums `summed` (nblocks, b*b); `out`, a matrix this
+        method returned before, is refilled in place (the CSR constructor's format checks cost
+        a third of the assembly at 99k triangles)."""
         b = self.b
-        summed = self.S @ blocks
-        if extra is not None:
-            summed += extra
         if out is not None:
             out.data[self.perm] = summed.ravel()
             return out
         data = np.empty(self.nblocks * b * b)
         data[self.perm] = summed.ravel()
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n * b, self.n * b))
+
+    def from_blocks(self, blocks, extra=None, out=None):
+        """The same from per-triangle blocks laid out (triangle, row corner, column corner) x
+        (r, c) as a (9m, b*b) array, plus `extra` (nblocks, b*b) added per vertex pair; `out`
+        as in `matrix`."""
+        summed = self.sum_blocks(blocks)
+        if extra is not None:
+            summed += extra
+        return self.matrix(summed, out=out)
+
+
+def _pattern(T, n, keep, table):
+    """(sorted block keys row * n' + col, the block of each triangle corner pair 9 t + 3 a + c
+    or -1 where a vertex is eliminated, n' the kept vertices) of ElementAssembly."""
+    pos = np.arange(n)
+    if keep is not None:
+        pos = np.full(n, -1)
+        pos[np.flatnonzero(keep)] = np.arange(int(np.count_nonzero(keep)))
+    nk = n if keep is None else int(np.count_nonzero(keep))
+    if table is not None:
+        uk, inv = _pattern_from_edges(T, n, *table)
+        if keep is None:
+            return uk, inv, n
+        r, c = pos[uk // n], pos[uk % n]
+        kept = (r >= 0) & (c >= 0)
+        # pos is increasing on the kept vertices, so the kept keys stay sorted
+        rank = np.where(kept, np.cumsum(kept) - 1, -1)
+        return r[kept].astype(np.int64) * nk + c[kept], rank[inv], nk
+    r = np.repeat(pos[T], 3, axis=1).ravel()     # block (a, c) of triangle t at 9 t + 3 a + c
+    c = np.tile(pos[T], (1, 3)).ravel()
+    ok = (r >= 0) & (c >= 0)
+    uk, inv_ok = np.unique(r[ok].astype(np.int64) * nk + c[ok], return_inverse=True)
+    inv = np.full(r.size, -1, dtype=np.int64)
+    inv[ok] = inv_ok
+    return uk, inv, nk

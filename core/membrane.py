@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 
-from .linalg import ElementAssembly, corners as _corners, cross as _cross, dot, pcg, row_norm, spd_solver, \
+from .linalg import CHUNK, ElementAssembly, corners as _corners, cross as _cross, dot, pcg, row_norm, spd_solver, \
     triangle_areas, unique_edges
 
 
@@ -197,8 +197,27 @@ def _max_step_2d(X, D, T):
     return float(t.min()) if t.size else np.inf
 
 
+def _plane_system(assemble, B, A, gF, H, out=None):
+    """(element gradients (m, 6), assembled projected Hessian) of the plane energy from dW/dF
+    and the projected Hessian's modes H = (vecs, vals), built chunk by chunk (linalg.CHUNK) so
+    no (m, 6, 6) array lives at once. `out`: the matrix of the last step, refilled."""
+    m = B.shape[0]
+    gx = np.empty((m, 6))
+    acc = np.zeros((assemble.nblocks, 4))
+    vecs, vals = H
+    for a in range(0, m, CHUNK):
+        s = slice(a, a + CHUNK)
+        G = _grad_op(B[s])
+        # matmul, not einsum: the 3-operand einsum is far slower
+        gx[s] = (gF[s, None, :] @ G)[:, 0, :] * A[s, None]
+        q = vecs[s] @ G                                 # (c, modes, 6): G^T w per mode
+        Hx = (q * (vals[s] * A[s, None])[:, :, None]).transpose(0, 2, 1) @ q
+        assemble.add_blocks(acc, Hx.reshape(-1, 3, 2, 3, 2).transpose(0, 1, 3, 2, 4).reshape(-1, 4), 9 * a)
+    return gx, assemble.matrix(acc, out=out)
+
+
 def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, precond=None,
-                progress=None, metric=None, done=0.0):
+                progress=None, metric=None, done=0.0, table=None):
     """Projected Newton for the membrane in the plane. X (k,2) must be a valid (all J > 0) start,
     e.g. a Tutte embedding; `free` marks unknown vertices. Each Newton system is solved by CG,
     preconditioned with `precond` (a factorised scalar Laplacian of the free vertices, applied to
@@ -211,16 +230,17 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
     `metric(X)` (m,4) measures the strain in the metric the chart is drawn for (map_surface: the
     sphere's, pulled back through eq. (1)) instead of the plane's: F -> diag(a, b) F per triangle.
     It is evaluated at the current point and held during a step (lagged), so each line search
-    compares energies of one function. Returns (X, iterations, energies)."""
+    compares energies of one function. `table`: (edges, tri_edge) of T (mesh.edge_table's), if
+    known (the Hessian's pattern then needs no sort of the 9 m corner pairs). Returns (X,
+    iterations, energies)."""
     C10, C01 = material
     k = X.shape[0]
     fdof = np.flatnonzero(np.repeat(free, 2))
     if fdof.size == 0:
         return X, 0, []
-    G = _grad_op(B)
     dof = np.stack([2 * T, 2 * T + 1], axis=2).reshape(-1, 6)   # (x0,y0,x1,y1,x2,y2)
     Tt = np.ascontiguousarray(T.T)
-    assemble = ElementAssembly(T, k, 2, keep=free)
+    assemble = ElementAssembly(T, k, 2, keep=free, table=table)
     M = (lambda v: precond(v.reshape(-1, 2)).ravel()) if precond is not None else (lambda v: v)
     energies = []
     Mt = metric(X) if metric is not None else None
@@ -228,13 +248,8 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
     it = 0
     K = None
     for it in range(1, iters + 1):
-        # matmul, not einsum: the 3-operand einsum is far slower
-        gx = (gF[:, None, :] @ G)[:, 0, :] * A[:, None]
-        vecs, vals = H
-        q = vecs @ G                                    # (m, modes, 6): G^T w per mode
-        Hx = (q * (vals * A[:, None])[:, :, None]).transpose(0, 2, 1) @ q
+        gx, K = _plane_system(assemble, B, A, gF, H, out=K)
         grad = np.bincount(dof.ravel(), gx.ravel(), minlength=2 * k)[fdof]
-        K = assemble(Hx, out=K)
         step = pcg(K, -grad, M, rtol=5e-2, maxiter=30)
         D = np.zeros(2 * k); D[fdof] = step; D = D.reshape(k, 2)
         dec = dot(grad, step)
@@ -270,9 +285,10 @@ def solve_plane(X, T, free, B, A, material=(1.0, 0.1), iters=15, tol=2e-2, preco
 EDGE_FLOOR = 1e-6   # Tutte weights: edge lengths below this share of the median count as this
 
 
-def edge_weights(T, X3):
-    """(unique edges of T, their Tutte weights: 1/length in X3, mean 1; all 1 without X3)."""
-    e = unique_edges(T)
+def edge_weights(T, X3, edges=None):
+    """(unique edges of T, their Tutte weights: 1/length in X3, mean 1; all 1 without X3).
+    `edges`: unique_edges(T), if known."""
+    e = unique_edges(T) if edges is None else edges
     if X3 is None:
         return e, np.ones(len(e))
     length = row_norm(X3[e[:, 0]] - X3[e[:, 1]])
@@ -655,7 +671,7 @@ class _SphereHessian:
                     np.multiply(qC[:, :, None, i], qC[:, None, :, j], out=tmp)
                     Hb[:, :, :, i, j] += tmp
         # the Dirichlet weights summed per vertex pair first, then one 2x2 frame product per pair
-        kd = self.assemble.S @ ((2 * A * Ws)[:, None, None] * self.K3).ravel()
+        kd = self.assemble.sum_blocks(((2 * A * Ws)[:, None, None] * self.K3).ravel())
         Qr = (Q0.take(self.up_r, axis=0), Q1.take(self.up_r, axis=0))
         Qc = (Q0.take(self.up_c, axis=0), Q1.take(self.up_c, axis=0))
         UU, nu = self.UU, self.nu
@@ -676,7 +692,7 @@ class _SphereHessian:
         if qC is not None:
             sc += 0.5 * _gram(qC)
         n = self.n
-        Ls = sp.csr_matrix((self.assemble.S @ sc.ravel(), self.ls_ind, self.ls_ptr), shape=(n, n))
+        Ls = sp.csr_matrix((self.assemble.sum_blocks(sc.ravel()), self.ls_ind, self.ls_ptr), shape=(n, n))
         dl = Ls.diagonal()
         return spd_solver(Ls + sp.diags(1e-3 * dl + 1e-9 * dl.mean()))
 

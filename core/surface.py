@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from .mesh import MeshError, check_closed_genus0
+from .mesh import MeshError, check_closed_genus0, edge_table
 from . import dissection as dis
 from .dissection import DissectionError
 from . import atlas, embedding, membrane, quality
@@ -136,6 +136,7 @@ class _Band:
     H: float                  # rectangle height (path length between the caps)
     phS: float                # latitudes of the rectangle's bottom and top
     phN: float
+    table: tuple = None       # (edges, tri_edge) of Tl (mesh.edge_table's)
 
 
 def _cap_latitudes(V, T, path, dS, dN, KS, KN, tri_area):
@@ -250,14 +251,14 @@ def _cut_band(V, T, caps, side, tri_area):
     H = float(np.linalg.norm(np.diff(V[pm], axis=0), axis=1).sum())
     W = float(tri_area[band].sum()) / H
     Xfix = np.stack([th_b / (2 * np.pi) * W, (ph_b - phS) / (phN - phS) * H], axis=1)
-    return _Band(Tl, orig, fixed, Xfix, W, H, phS, phN)
+    return _Band(Tl, orig, fixed, Xfix, W, H, phS, phN, edge_table(Tl)[:2])
 
 
 def _tutte_start(V, band, material):
     """The band's Tutte start, checked for crushed triangles, then reweighted: (X, its
     factorised Laplacian, rest shapes B, rest areas, degenerate rest shapes)."""
     Tl, orig, fixed = band.Tl, band.orig, band.fixed
-    ew = membrane.edge_weights(Tl, V[orig])      # for both Tutte maps
+    ew = membrane.edge_weights(Tl, V[orig], band.table[0])      # for both Tutte maps
     X, lap_solve = membrane.tutte(orig.size, Tl, np.flatnonzero(fixed), band.Xfix[fixed], V[orig], ew)
     B, Ar, n_deg = membrane.rest_shapes(V[orig], Tl)
     e1, e2 = X[Tl[:, 1]] - X[Tl[:, 0]], X[Tl[:, 2]] - X[Tl[:, 0]]
@@ -306,7 +307,8 @@ def _chart(V, T, south, north, cap_layers, material, prog, graph):
     free = ~band.fixed
     X, iters, _ = membrane.solve_plane(X, band.Tl, free, B, Ar, material, precond=lap_solve,
                                        progress=lambda f: prog("shell: membrane", f),
-                                       metric=metric, done=NEAR_ISOMETRIC * float(Ar.sum()))
+                                       metric=metric, done=NEAR_ISOMETRIC * float(Ar.sum()),
+                                       table=band.table)
     phi, theta = caps.phi.copy(), caps.theta.copy()
     theta[band.orig[free]] = 2 * np.pi * X[free, 0] / band.W
     phi[band.orig[free]] = band.phS + X[free, 1] / band.H * (band.phN - band.phS)

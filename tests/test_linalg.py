@@ -53,9 +53,34 @@ def test_element_assembly_from_the_edge_table_is_the_same_pattern():
     a, b = linalg.ElementAssembly(T, n, 2), linalg.ElementAssembly(T, n, 2, table=(edges, tri_edge))
     for k in ("perm", "indices", "indptr", "block_rows", "block_cols"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
-    assert (a.S != b.S).nnz == 0
+    assert np.array_equal(a.inv, b.inv)
     H = np.random.default_rng(4).normal(size=(len(T), 6, 6))
     assert abs(a(H) - b(H)).max() == 0
+    # with eliminated vertices (solve_plane's fixed rectangle sides) as well
+    keep = np.ones(n, dtype=bool); keep[::5] = False
+    a = linalg.ElementAssembly(T, n, 2, keep=keep)
+    b = linalg.ElementAssembly(T, n, 2, keep=keep, table=(edges, tri_edge))
+    for k in ("perm", "indices", "indptr", "block_rows", "block_cols", "inv"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    assert abs(a(H) - b(H)).max() == 0 and a(H).shape == (2 * keep.sum(), 2 * keep.sum())
+
+
+def test_element_assembly_chunks_sum_in_order():
+    # summed chunk by chunk (more triangles than linalg.CHUNK), the blocks give the numbers of
+    # one sequential sum per vertex pair: the maps do not depend on the chunk size
+    V, T = icosphere_with_faces(500)
+    n, m = len(V), len(T)
+    asm = linalg.ElementAssembly(T, n, 2)
+    blocks = np.random.default_rng(5).normal(size=(9 * m, 4))
+    ref = np.zeros((asm.nblocks, 4))
+    for i, k in enumerate(asm.inv):
+        ref[k] += blocks[i]
+    old = linalg.CHUNK
+    try:
+        linalg.CHUNK = 7
+        assert np.array_equal(asm.sum_blocks(blocks), ref)
+    finally:
+        linalg.CHUNK = old
 
 
 def test_element_assembly_refills_in_place():
