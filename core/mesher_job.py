@@ -58,9 +58,14 @@ def serve():
             __import__(mod)
         except ImportError:
             pass
+    home = os.getcwd()
     for line in sys.stdin:
         folder = line.rstrip("\r\n")
-        main(os.path.join(folder, "in.npz"), os.path.join(folder, "out.npz"))
+        os.chdir(folder)                      # files TetGen leaves (skipped faces) go with it
+        try:
+            main(os.path.join(folder, "in.npz"), os.path.join(folder, "out.npz"))
+        finally:
+            os.chdir(home)                    # Windows cannot delete a folder in use as cwd
         answers.write(ANSWER + folder + "\n")
         answers.flush()
 

@@ -46,7 +46,12 @@ def fake_tetgen(tmp_path, monkeypatch, workers):
     return workers
 
 
-def test_refused_surface_gives_mesher_failed_and_the_worker_goes_on(workers):
+def test_refused_surface_gives_mesher_failed_and_the_worker_goes_on(workers, tmp_path,
+                                                                   monkeypatch):
+    """TetGen's refusals come back as MesherFailed with its message; the files it leaves
+    behind (skipped faces) go with the job's folder; the same worker meshes the next one."""
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))      # the worker's and jobs' folder
     V, T = D.icosphere(1)
     with pytest.raises(tt.MesherFailed, match="tetgen: RuntimeError: .*manifold"):
         tt.run_mesher("tetgen", V, T[1:], {"switches": "pq1.5/10YQ"})          # open
@@ -56,6 +61,7 @@ def test_refused_surface_gives_mesher_failed_and_the_worker_goes_on(workers):
     X, tets = tt.run_mesher("tetgen", V, T, {"switches": "pq1.5/10YQ"})
     assert len(tets) > 0 and np.array_equal(X[:len(V)], V)
     assert len(workers) == 1                    # a refusal does not cost a new process
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_deadline_ends_a_running_mesher(fake_tetgen):
