@@ -64,19 +64,9 @@ class BarrierEnergy:
         fidx[fmask] = np.arange(int(fmask.sum()))
         self.fidx = fidx
         self.nf = int(fmask.sum())
-        # fixed CSR pattern of the free-free block: assembling is one bincount per iteration
-        R = np.repeat(dof, 12, axis=1).ravel(); C = np.tile(dof, (1, 12)).ravel()
-        keep = fmask[R] & fmask[C]
-        self.keep = np.flatnonzero(keep).astype(np.int32 if keep.size < 2 ** 31 else np.int64)
-        r, c = fidx[R[keep]], fidx[C[keep]]
-        del R, C, keep
-        key = r.astype(np.int64) * self.nf + c
-        del r, c
-        ukey, self.inv = np.unique(key, return_inverse=True)
-        self.inv = self.inv.ravel().astype(np.int32)
-        del key
-        self.pattern = (ukey // self.nf, ukey % self.nf)
-        self.nnz = ukey.size
+        # fixed CSR pattern of the free-free block: assembling is one sparse product per step
+        self.gather, self.indptr, self.indices = _free_block(tets, free)
+        self.nnz = self.indices.size
 
     def F(self, Y):
         return _ds(Y, self.tets) @ self.Bm
@@ -177,14 +167,46 @@ class BarrierEnergy:
         return np.ascontiguousarray(modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
 
     def assemble_free(self, H12):
-        data = np.bincount(self.inv, weights=H12.reshape(-1)[self.keep], minlength=self.nnz)
-        A = sp.csr_matrix((data, self.pattern), shape=(self.nf, self.nf))
-        return A
+        """The free-free block of the sum of the per-tet Hessians H12 (t,12,12), CSR."""
+        data = self.gather @ H12.reshape(-1)
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.nf, self.nf))
 
     def hess_vec(self, H12, d):
         dl = d[self.dof]                                             # (t,12)
         y = np.einsum("tij,tj->ti", H12, dl)
         return np.bincount(self.dof.ravel(), weights=y.ravel(), minlength=3 * self.n)
+
+
+def _free_block(tets, free):
+    """CSR structure (indptr, indices) of the free-free block of a tet mesh's Hessian over the
+    DOFs 3 v + a (column indices sorted), and `gather`, a 0/1 sparse matrix (nnz, 144 t) that
+    sums the per-tet entries (tet, 3 w + a, 3 w' + b) into it. Built from the vertex pairs of
+    the tets (16 per tet, not the 144 entries): each pair is a 3x3 block of the CSR."""
+    t = tets.shape[0]
+    nfv = int(free.sum())
+    fvi = np.full(free.shape[0], -1, np.int64)
+    fvi[free] = np.arange(nfv)
+    ft = fvi[tets]                                                          # (t,4)
+    r, c = np.repeat(ft, 4, axis=1).ravel(), np.tile(ft, (1, 4)).ravel()    # pair 4 w + w'
+    q = np.flatnonzero((r >= 0) & (c >= 0))
+    ukey, pinv = np.unique(r[q] * nfv + c[q], return_inverse=True)         # rows, then cols
+    pr, pc = ukey // max(nfv, 1), ukey % max(nfv, 1)
+    deg = np.bincount(pr, minlength=nfv)
+    start = np.concatenate([[0], np.cumsum(deg)])
+    # DOF row 3 r + a holds r's pairs in order, 3 columns each: slot of (pair, a, b)
+    ab = np.arange(3)
+    slot = ((9 * start[pr] + 3 * (np.arange(ukey.size) - start[pr]))[:, None, None]
+            + (3 * deg[pr])[:, None, None] * ab[:, None] + ab).reshape(-1, 9)
+    idx = np.int32 if 9 * ukey.size < 2 ** 31 else np.int64
+    indices = np.empty(9 * ukey.size, idx)
+    indices[slot.ravel()] = np.repeat(3 * pc, 9) + np.tile(ab, 3 * ukey.size)
+    indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * deg, 3))]).astype(idx)
+    # the flat index of entry (a, b) of pair q = 16 tet + 4 w + w' in the (t,12,12) Hessians
+    flat = 144 * (q // 16) + 36 * ((q // 4) % 4) + 3 * (q % 4)
+    cols = (flat[:, None] + (12 * ab[:, None] + ab).ravel()).ravel()
+    rows = slot[pinv.ravel()].ravel()
+    gather = sp.csr_matrix((np.ones(cols.size, np.int8), (rows, cols)), shape=(indices.size, 144 * t))
+    return gather, indptr, indices
 
 
 _PI, _PJ, _PK = np.array([1, 0, 0]), np.array([2, 2, 1]), np.array([0, 1, 2])   # (i, j), k

@@ -128,3 +128,25 @@ def test_projected_hessians_are_psd_and_exact_where_convex(eps):
     assert (np.abs(Hp - H)[convex].max(axis=(1, 2)) / scale[convex]).max() < 1e-10
     shift = np.tile(np.eye(3), (4, 1))                              # (12,3) rigid translations
     assert (np.abs(H @ shift).max(axis=(1, 2)) / scale).max() < 1e-10
+
+
+def test_assembly_sums_the_free_entries_of_every_tet():
+    """assemble_free equals the dense sum of the per-tet 12x12 Hessians over the free DOFs
+    (boundary vertices fixed, some tets with no free vertex), in canonical CSR form."""
+    from core.tetrahedra import grid_tets
+    X, tets = grid_tets(3, 3, 2)
+    rng = np.random.default_rng(2)
+    free = rng.random(len(X)) < 0.6
+    free[tets[0]] = False                                       # a tet with nothing free
+    E = volume.BarrierEnergy(X, tets, free)
+    H12 = rng.standard_normal((len(tets), 12, 12))
+    A = E.assemble_free(H12)
+    dense = np.zeros((3 * len(X), 3 * len(X)))
+    for t in range(len(tets)):
+        d = E.dof[t]
+        dense[np.ix_(d, d)] += H12[t]
+    f = np.repeat(free, 3)
+    assert A.has_canonical_format and A.shape == (3 * free.sum(),) * 2
+    assert np.abs(A.toarray() - dense[np.ix_(f, f)]).max() < 1e-12
+    hv = E.hess_vec(H12, np.arange(3.0 * len(X)))
+    assert np.abs(hv - dense @ np.arange(3.0 * len(X))).max() < 1e-9
