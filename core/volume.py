@@ -50,7 +50,9 @@ class BarrierEnergy:
         Bm = inv3(Dm)
         # dF/dx: F[:, j] = sum_v x_v M[v, j]
         self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
-        self.Bm = Bm
+        # F's parts as rows of (t,) arrays: F = sum_w (x_w - x_0) Bm[w - 1] (w = 1..3)
+        self._Bs = np.ascontiguousarray(Bm.reshape(-1, 9).T)
+        self._tc = np.ascontiguousarray(tets.T)
         self.Mt = np.ascontiguousarray(self.M.transpose(0, 2, 1))
         self.kappa = kappa
         n = free.shape[0]
@@ -58,6 +60,7 @@ class BarrierEnergy:
         # int32 index arrays: the 144-per-tet pattern arrays dominate memory at 1M tets
         dof = (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12).astype(np.int32)  # (t,12)
         self.dof = dof
+        self._dofT = np.ascontiguousarray(dof.T).ravel()
         fmask = np.repeat(free, 3)
         self.fmask = fmask
         fidx = np.full(3 * n, -1, np.int32)
@@ -68,17 +71,32 @@ class BarrierEnergy:
         self.gather, self.indptr, self.indices = _free_block(tets, free)
         self.nnz = self.indices.size
 
+    def F_parts(self, Y):
+        """The deformation gradients' entries f[3 a + j] = F[:, a, j], nine (t,) arrays
+        (numpy's loops run over the tets: several times faster than (t,3,3) products)."""
+        Yc = [np.ascontiguousarray(Y[:, a]) for a in range(3)]
+        p0 = [np.take(y, self._tc[0]) for y in Yc]
+        d = [[np.take(Yc[a], self._tc[w]) - p0[a] for a in range(3)] for w in (1, 2, 3)]
+        B = self._Bs
+        return [d[0][a] * B[j] + d[1][a] * B[3 + j] + d[2][a] * B[6 + j]
+                for a in range(3) for j in range(3)]
+
     def F(self, Y):
-        return _ds(Y, self.tets) @ self.Bm
+        """Deformation gradients (t,3,3) of the tets at positions Y."""
+        return np.stack(self.F_parts(Y), axis=1).reshape(-1, 3, 3)
+
+    def dets(self, Y):
+        """det F per tet at positions Y (the tets' volume ratios to rest)."""
+        return _det_parts(self.F_parts(Y))
 
     def energy(self, Y):
-        F = self.F(Y)
-        J = det3(F)
+        f = self.F_parts(Y)
+        J = _det_parts(f)
         if self.eps is not None:
             J = chi(J, self.eps)
         if not np.all(J > 0):
             return np.inf
-        I2 = np.einsum("tij,tij->t", F, F)
+        I2 = sum(x * x for x in f)
         psi = I2 * J ** (-2.0 / 3.0) + self.kappa * (J + 1.0 / J)
         return float(np.dot(self.vol, psi))
 
@@ -87,35 +105,40 @@ class BarrierEnergy:
             return self._grad_hess(Y, hessian, project)
 
     def _grad_hess(self, Y, hessian, project):
-        F = self.F(Y)
-        J = Jraw = det3(F)
+        f = self.F_parts(Y)
+        J = Jraw = _det_parts(f)
         if self.eps is not None:
             J = chi(J, self.eps)
-        I2 = np.einsum("tij,tij->t", F, F)
+        I2 = sum(x * x for x in f)
         k = self.kappa
-        fI = J ** (-2.0 / 3.0)
-        fJ = -2.0 / 3.0 * I2 * J ** (-5.0 / 3.0) + k * (1.0 - J ** -2.0)
-        fIJ = -2.0 / 3.0 * J ** (-5.0 / 3.0)
-        fJJ = 10.0 / 9.0 * I2 * J ** (-8.0 / 3.0) + 2.0 * k * J ** -3.0
+        iJ = 1.0 / J
+        fI = np.cbrt(iJ) ** 2                                              # J^(-2/3)
+        fJ = -2.0 / 3.0 * I2 * fI * iJ + k * (1.0 - iJ * iJ)
+        fIJ = -2.0 / 3.0 * fI * iJ
+        fJJ = 10.0 / 9.0 * I2 * fI * iJ * iJ + 2.0 * k * iJ * iJ * iJ
         if self.eps is not None:
             # f(I2, chi(J)), chi = (J + sqrt(eps^2 + J^2)) / 2 > 0 even for inverted tets
-            J0 = Jraw
-            sq = np.sqrt(self.eps ** 2 + J0 ** 2)
+            sq = np.sqrt(self.eps ** 2 + Jraw ** 2)
             c1 = J / sq; c2 = 0.5 * self.eps ** 2 / sq ** 3           # chi', chi''
             fJJ = fJJ * c1 * c1 + fJ * c2
             fJ = fJ * c1
             fIJ = fIJ * c1
-        f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
-        G = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # cof(F)
-        P = 2.0 * fI[:, None, None] * F + fJ[:, None, None] * G
-        g12 = self.vol[:, None, None] * (self.M @ P.transpose(0, 2, 1))          # (t,4,3)
+        col = [(f[j], f[3 + j], f[6 + j]) for j in range(3)]
+        G = [_cross3(col[1], col[2]), _cross3(col[2], col[0]), _cross3(col[0], col[1])]
+        P = [2.0 * fI * f[3 * a + j] + fJ * G[j][a] for a in range(3) for j in range(3)]
+        B, vol = self._Bs, self.vol
+        gw = [[vol * (B[3 * w] * P[3 * a] + B[3 * w + 1] * P[3 * a + 1]
+                      + B[3 * w + 2] * P[3 * a + 2]) for a in range(3)] for w in range(3)]
+        g12 = np.stack([-(gw[0][a] + gw[1][a] + gw[2][a]) for a in range(3)]
+                       + [x for r in gw for x in r])                          # (12,t)
         g12[~np.isfinite(g12)] = 0.0
-        g = np.bincount(self.dof.ravel(), weights=g12.ravel(), minlength=3 * self.n)
+        g = np.bincount(self._dofT, weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
         # in blocks: its (b,9,12) temporaries stay in cache (in one piece they do not, and a
         # call costs several times more per tet)
-        t = F.shape[0]
+        t = J.shape[0]
+        F = np.stack(f, axis=1).reshape(t, 3, 3)
         H12 = np.empty((t, 12, 12))
         for i in range(0, t, HESSIAN_BLOCK):
             b = slice(i, i + HESSIAN_BLOCK)
@@ -193,19 +216,23 @@ def _free_block(tets, free):
     pr, pc = ukey // max(nfv, 1), ukey % max(nfv, 1)
     deg = np.bincount(pr, minlength=nfv)
     start = np.concatenate([[0], np.cumsum(deg)])
-    # DOF row 3 r + a holds r's pairs in order, 3 columns each: slot of (pair, a, b)
-    ab = np.arange(3)
-    slot = ((9 * start[pr] + 3 * (np.arange(ukey.size) - start[pr]))[:, None, None]
-            + (3 * deg[pr])[:, None, None] * ab[:, None] + ab).reshape(-1, 9)
+    # DOF row 3 r + a holds r's pairs in order, 3 columns each: slot of (a, b, pair); the
+    # arrays are (9, pairs), so numpy's loops run over the long axis
+    ai, bi = np.divmod(np.arange(9), 3)
+    slot = (9 * start[pr] + 3 * (np.arange(ukey.size) - start[pr])
+            + ai[:, None] * (3 * deg[pr]) + bi[:, None])
     idx = np.int32 if 9 * ukey.size < 2 ** 31 else np.int64
+    slot = slot.astype(idx)
     indices = np.empty(9 * ukey.size, idx)
-    indices[slot.ravel()] = np.repeat(3 * pc, 9) + np.tile(ab, 3 * ukey.size)
+    indices[slot] = 3 * pc.astype(idx) + bi[:, None].astype(idx)
     indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * deg, 3))]).astype(idx)
     # the flat index of entry (a, b) of pair q = 16 tet + 4 w + w' in the (t,12,12) Hessians
-    flat = 144 * (q // 16) + 36 * ((q // 4) % 4) + 3 * (q % 4)
-    cols = (flat[:, None] + (12 * ab[:, None] + ab).ravel()).ravel()
-    rows = slot[pinv.ravel()].ravel()
-    gather = sp.csr_matrix((np.ones(cols.size, np.int8), (rows, cols)), shape=(indices.size, 144 * t))
+    ent = np.int32 if 144 * t < 2 ** 31 else np.int64
+    flat = (144 * (q // 16) + 36 * ((q // 4) % 4) + 3 * (q % 4)).astype(ent)
+    cols = (flat + (12 * ai + bi).astype(ent)[:, None]).ravel()
+    rows = np.take(slot, pinv.ravel(), axis=1).ravel()
+    gather = sp.csr_matrix((np.ones(cols.size, np.int8), (rows, cols)),
+                           shape=(indices.size, 144 * t))
     return gather, indptr, indices
 
 
@@ -411,6 +438,11 @@ def inv3(M):
     return r / det[:, None, None]
 
 
+def _det_parts(f):
+    return (f[0] * (f[4] * f[8] - f[5] * f[7]) - f[1] * (f[3] * f[8] - f[5] * f[6])
+            + f[2] * (f[3] * f[7] - f[4] * f[6]))
+
+
 def det3(M):
     return np.einsum("ij,ij->i", M[:, :, 0], np.cross(M[:, :, 1], M[:, :, 2]))
 
@@ -453,7 +485,7 @@ def _solve(A, b, method="cg"):
 def _max_valid_step(E, Y, D, alpha=1.0, min_alpha=1e-12, margin=0.0):
     """Largest alpha = 2^-k <= 1 with every det(Y + alpha D) > margin*rest (vectorized check)."""
     while alpha >= min_alpha:
-        J = det3(E.F(Y + alpha * D))
+        J = E.dets(Y + alpha * D)
         if np.all(J > margin):
             return alpha
         alpha *= 0.5
