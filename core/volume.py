@@ -48,12 +48,9 @@ class BarrierEnergy:
         if weight is not None:
             self.vol = self.vol * weight
         Bm = inv3(Dm)
-        # dF/dx: F[:, j] = sum_v x_v M[v, j]
-        self.M = np.concatenate([-Bm.sum(axis=1, keepdims=True), Bm], axis=1)  # (t,4,3)
         # F's parts as rows of (t,) arrays: F = sum_w (x_w - x_0) Bm[w - 1] (w = 1..3)
         self._Bs = np.ascontiguousarray(Bm.reshape(-1, 9).T)
         self._tc = np.ascontiguousarray(tets.T)
-        self.Mt = np.ascontiguousarray(self.M.transpose(0, 2, 1))
         self.kappa = kappa
         n = free.shape[0]
         self.n = n
@@ -135,59 +132,53 @@ class BarrierEnergy:
         g = np.bincount(self._dofT, weights=g12.ravel(), minlength=3 * self.n)
         if not hessian:
             return g, None
-        # in blocks: its (b,9,12) temporaries stay in cache (in one piece they do not, and a
-        # call costs several times more per tet)
+        # in blocks: the modes and the (b,) temporaries stay in cache (in one piece they do
+        # not, and a call costs more per tet)
         t = J.shape[0]
-        F = np.stack(f, axis=1).reshape(t, 3, 3)
         H12 = np.empty((t, 12, 12))
         for i in range(0, t, HESSIAN_BLOCK):
             b = slice(i, i + HESSIAN_BLOCK)
-            H12[b] = self._hessian(F[b], fI[b], fJ[b], fIJ[b], fJJ[b], self.Mt[b], self.vol[b],
-                                   project)
+            H12[b] = self._hessian([x[b] for x in f], fI[b], fJ[b], fIJ[b], fJJ[b],
+                                   [x[b] for x in B], vol[b], project)
         return g, H12
 
     @staticmethod
-    def _hessian(F, fI, fJ, fIJ, fJJ, Mt, vol, project):
-        """Per-tet 12x12 Hessian of vol psi(F), psi = f(|F|^2, J) (f linear in |F|^2),
-        PSD-projected in closed form: with the rotation-variant SVD F = U diag(s) V^T
-        (rotation_svd) the 9x9 Hessian in F is block diagonal in the basis u_i v_j^T (Smith,
+    def _hessian(f, fI, fJ, fIJ, fJJ, B, vol, project):
+        """Per-tet 12x12 Hessians (t,12,12) of vol psi(F), psi = f(|F|^2, J) (f linear in
+        |F|^2), PSD-projected in closed form: with the rotation-variant SVD F = U diag(s) V^T
+        (svd_parts) the 9x9 Hessian in F is block diagonal in the basis u_i v_j^T (Smith,
         Goes, Kim, "Analytic eigensystems for isotropic distortion energies", 2019): for i != j
         the twist and flip modes (u_i v_j^T -+ u_j v_i^T)/sqrt2 have eigenvalues 2 f_I +- f_J s_k
-        (k the third index); the scaling modes u_i v_i^T span a 3x3 block (eigh3). Mt: the tets'
-        dF/dx, (t,3,4)."""
-        t = F.shape[0]
-        U, s, Vt = rotation_svd(F)
+        (k the third index); the scaling modes u_i v_i^T span a 3x3 block (eigh3_parts). f: F's
+        nine entries, B: the rest inverse Bm's, as (t,) arrays (_F_parts)."""
+        t = fI.shape[0]
+        u, s, v = svd_parts(f)
         K = _scaling_block(s, fI, fJ, fIJ, fJJ)
         # an element at the edge of floating range (untangling with tiny eps) must not poison
         # the whole system: drop its Hessian, the line search still sees its energy
-        bad = ~(np.isfinite(K).all(axis=(1, 2)) & np.isfinite(fI) & np.isfinite(fJ))
+        bad = ~(np.isfinite(fI) & np.isfinite(fJ))
+        for x in K:
+            bad |= ~np.isfinite(x)
         if bad.any():
-            K[bad] = 0.0
-        wk, Qk = eigh3(K)
-        fs = fJ[:, None] * s[:, _PK]
-        lam = np.concatenate([wk, 2.0 * fI[:, None] + fs, 2.0 * fI[:, None] - fs], axis=1)  # (t,9)
-        lam[bad] = 0.0
-        if project:
-            lam = np.maximum(lam, 0.0)   # projected Newton: drop negative curvature per element
-        lam *= vol[:, None]
-        lam[:, 3:] *= 0.5                # the twists' and flips' 1/sqrt2, squared
-        # dF = u v^T moves vertex x_w by u (M v)[w]: the 12-vector of mode u_i v_j^T is
-        # (M v_j) (x) u_i, flattened (w, a) like the dofs
-        Mv = Vt @ Mt                                                      # (t,j,w): (M v_j)[w]
-        Ut = U.transpose(0, 2, 1)                                         # (t,i,a): u_i[a]
-        outer = lambda u, m: (u[:, :, None, :] * m[:, :, :, None]).reshape(t, 3, 12)
-        root = project and bool(np.all(lam >= 0))
-        sl = np.sqrt(lam) if root else np.ones_like(lam)
-        modes = np.empty((t, 9, 12))
-        # scaling modes sum_i q_ik u_i v_i^T; twists / flips u_i v_j^T -+ u_j v_i^T, (i, j) pairs
-        np.matmul(sl[:, :3, None] * Qk.transpose(0, 2, 1), outer(Ut, Mv), out=modes[:, :3])
-        ui, uj, mi, mj = Ut[:, _PI], Ut[:, _PJ], Mv[:, _PI], Mv[:, _PJ]
-        for k, sign in ((3, -1.0), (6, 1.0)):
-            c = sl[:, k:k + 3, None]
-            np.add(outer(c * ui, mj), outer((sign * c) * uj, mi), out=modes[:, k:k + 3])
+            K = [np.where(bad, 0.0, x) for x in K]
+        wk, qk, unsure = eigh3_parts(*K)
+        if unsure.any():
+            Km = np.stack([K[i] for i in (0, 3, 4, 3, 1, 5, 4, 5, 2)], axis=1).reshape(t, 3, 3)
+            wk, qk = _lapack_where(wk, qk, unsure, Km)
+        ts = [fJ * s[k] for k in range(3)]
+        lam = list(wk) + [2.0 * fI + x for x in ts] + [2.0 * fI - x for x in ts]
+        if bad.any():
+            lam = [np.where(bad, 0.0, x) for x in lam]
+        # projected Newton: drop negative curvature per element; the twists' and flips'
+        # 1/sqrt2, squared
+        lam = [(np.maximum(x, 0.0) if project else x) * (vol if k < 3 else 0.5 * vol)
+               for k, x in enumerate(lam)]
+        root = project and all(bool(np.all(x >= 0)) for x in lam)
+        modes = _modes(u, v, qk, B, [np.sqrt(x) for x in lam] if root else None)   # (t,12,9)
         if root:         # H = (sqrt(lam) modes)^T (sqrt(lam) modes): one product, faster
-            return np.ascontiguousarray(modes.transpose(0, 2, 1)) @ modes
-        return np.ascontiguousarray(modes.transpose(0, 2, 1) * lam[:, None, :]) @ modes
+            return modes @ modes.transpose(0, 2, 1)
+        modes_l = modes * np.stack(lam, axis=1)[:, None, :]
+        return modes_l @ modes.transpose(0, 2, 1)
 
     def assemble_free(self, H12):
         """The free-free block of the sum of the per-tet Hessians H12 (t,12,12), CSR."""
@@ -249,26 +240,59 @@ def _cross3(x, y):
 
 def _scaling_block(s, fI, fJ, fIJ, fJJ):
     """The 3x3 Hessian block of f(|F|^2, J) on the scaling modes u_i v_i^T, at F = diag(s):
-    fJJ g g^T + 2 fIJ (s g^T + g s^T) + fJ (d^2 J / ds ds) + 2 fI I, g = cof(diag s)."""
-    t = s.shape[0]
-    ss = (s[:, 0], s[:, 1], s[:, 2])
-    gs = (ss[1] * ss[2], ss[0] * ss[2], ss[0] * ss[1])
-    K = np.empty((t, 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            v = fJJ * gs[i] * gs[j] + 2.0 * fIJ * (ss[i] * gs[j] + gs[i] * ss[j])
-            K[:, i, j] = K[:, j, i] = v + (2.0 * fI if i == j else fJ * ss[3 - i - j])
+    fJJ g g^T + 2 fIJ (s g^T + g s^T) + fJ (d^2 J / ds ds) + 2 fI I, g = cof(diag s). Its
+    entries (00, 11, 22, 01, 02, 12) as (t,) arrays."""
+    g = (s[1] * s[2], s[0] * s[2], s[0] * s[1])
+    K = []
+    for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)):
+        x = fJJ * g[i] * g[j] + 2.0 * fIJ * (s[i] * g[j] + g[i] * s[j])
+        K.append(x + (2.0 * fI if i == j else fJ * s[3 - i - j]))
     return K
+
+
+def _modes(u, v, q, B, c):
+    """The nine modes' 12-vectors, scaled by c (nine (t,) arrays; None: 1), as (t,12,9) (entry 3 w + a of vertex w's
+    coordinate a): dF = u v^T moves vertex w by u (M v)[w], M = dF/dx (rows -sum(Bm), Bm).
+    Scaling modes sum_i q_ik u_i v_i^T, then twists, flips u_i v_j^T -+ u_j v_i^T."""
+    Mv = [[B[3 * w] * v[j][0] + B[3 * w + 1] * v[j][1] + B[3 * w + 2] * v[j][2]
+           for w in range(3)] for j in range(3)]                     # (M v_j)[w + 1]
+    Mv = [[-(m[0] + m[1] + m[2])] + m for m in Mv]
+    cols = []
+    for k in range(3):
+        qc = [q[k][i] if c is None else c[k] * q[k][i] for i in range(3)]
+        z = [[qc[i] * u[i][a] for a in range(3)] for i in range(3)]
+        cols.append([z[0][a] * Mv[0][w] + z[1][a] * Mv[1][w] + z[2][a] * Mv[2][w]
+                     for w in range(4) for a in range(3)])
+    tw, fl = [], []
+    for p, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):
+        A = [u[i][a] * Mv[j][w] for w in range(4) for a in range(3)]
+        Bv = [u[j][a] * Mv[i][w] for w in range(4) for a in range(3)]
+        if c is None:
+            tw.append([x - y for x, y in zip(A, Bv)])
+            fl.append([x + y for x, y in zip(A, Bv)])
+        else:
+            tw.append([c[3 + p] * (x - y) for x, y in zip(A, Bv)])
+            fl.append([c[6 + p] * (x + y) for x, y in zip(A, Bv)])
+    cols += tw + fl
+    return np.stack([m[e] for e in range(12) for m in cols], axis=1).reshape(-1, 12, 9)
 
 
 def rotation_svd(F):
     """Batched F = U diag(s) V^T with U, V rotations (a reflection goes into s[:, 2], which may
-    be negative). V from the eigenvectors of F^T F (eigh3_parts; v_3 = v_1 x v_2), u_i = F v_i /
-    s_i for the two largest, u_3 = u_1 x u_2: several times faster than LAPACK's batched SVD;
-    tets with s_2 < 1e-6 s_1 (two directions crushed, where F v_2 is rounding noise) or an
-    unreliable eigensystem go to LAPACK."""
+    be negative): svd_parts on F's entries."""
     t = F.shape[0]
-    f = np.ascontiguousarray(F.reshape(t, 9).T)                 # f[3 a + j] = F[:, a, j]
+    u, s, v = svd_parts(list(np.ascontiguousarray(F.reshape(t, 9).T)))
+    U = np.stack([u[i][a] for a in range(3) for i in range(3)], axis=1).reshape(t, 3, 3)
+    Vt = np.stack([v[i][a] for i in range(3) for a in range(3)], axis=1).reshape(t, 3, 3)
+    return U, np.stack(s, axis=1), Vt
+
+
+def svd_parts(f):
+    """rotation_svd on F's nine entries f[3 a + j] = F[:, a, j], (t,) arrays. V from the
+    eigenvectors of F^T F (eigh3_parts; v_3 = v_1 x v_2), u_i = F v_i / s_i for the two
+    largest, u_3 = u_1 x u_2: several times faster than LAPACK's batched SVD; tets with s_2 <
+    1e-6 s_1 (two directions crushed, where F v_2 is rounding noise) or an unreliable
+    eigensystem go to LAPACK. Returns u, s, v: u[i][a] the a-th entry of u_i, s[i], v[i][a]."""
     col = [(f[j], f[3 + j], f[6 + j]) for j in range(3)]
     d = _dot3
     _, (_, v2, v1), bad = eigh3_parts(d(col[0], col[0]), d(col[1], col[1]), d(col[2], col[2]),
@@ -286,17 +310,19 @@ def rotation_svd(F):
         u2 = tuple(x / s2 for x in b)
         u3 = _cross3(u1, u2)
         s3 = d(u3, Fv(v3))
-    U = np.stack([np.stack([u1[i], u2[i], u3[i]], axis=1) for i in range(3)], axis=1)
-    s = np.stack([s1, s2, s3], axis=1)
-    Vt = np.stack([np.stack(v, axis=1) for v in (v1, v2, v3)], axis=1)
+    u, s, v = [list(u1), list(u2), list(u3)], [s1, s2, s3], [list(v1), list(v2), list(v3)]
     weak = ~(s2 > 1e-6 * s1) | bad
     if weak.any():
-        Uw, sw, Vtw = np.linalg.svd(F[weak])
+        Uw, sw, Vtw = np.linalg.svd(np.stack([x[weak] for x in f], axis=1).reshape(-1, 3, 3))
         fu, fv = det3(Uw) < 0, det3(Vtw) < 0
         Uw[fu, :, 2] *= -1.0; sw[fu, 2] *= -1.0
         Vtw[fv, 2, :] *= -1.0; sw[fv, 2] *= -1.0
-        U[weak], s[weak], Vt[weak] = Uw, sw, Vtw
-    return U, s, Vt
+        for i in range(3):
+            s[i] = _put(s[i], weak, sw[:, i])
+            for c in range(3):
+                u[i][c] = _put(u[i][c], weak, Uw[:, c, i])
+                v[i][c] = _put(v[i][c], weak, Vtw[:, i, c])
+    return u, s, v
 
 
 EIGH3_RESIDUAL = 1e-12
@@ -321,12 +347,28 @@ def eigh3(A):
     a = A.reshape(t, 9)
     w, q, bad = eigh3_parts(a[:, 0], a[:, 4], a[:, 8], 0.5 * (a[:, 1] + a[:, 3]),
                             0.5 * (a[:, 2] + a[:, 6]), 0.5 * (a[:, 5] + a[:, 7]))
+    w, q = _lapack_where(w, q, bad, A)
     w = np.stack(w, axis=1)
     Q = np.stack([np.stack([c[i] for c in q], axis=1) for i in range(3)], axis=1)
-    redo = bad & np.isfinite(a).all(axis=1)         # non-finite input: NaN, as LAPACK cannot
-    if redo.any():
-        w[redo], Q[redo] = np.linalg.eigh(A[redo])
     return w, Q
+
+
+def _lapack_where(w, q, bad, A):
+    """eigh3_parts' (w, q) with LAPACK's eigensystem of A (t,3,3) where `bad` (and A is
+    finite: a non-finite input gives NaN, as LAPACK cannot)."""
+    redo = bad & np.isfinite(A).all(axis=(1, 2))
+    if not redo.any():
+        return w, q
+    wl, Ql = np.linalg.eigh(A[redo])
+    w = tuple(_put(w[k], redo, wl[:, k]) for k in range(3))
+    q = tuple(tuple(_put(q[k][c], redo, Ql[:, c, k]) for c in range(3)) for k in range(3))
+    return w, q
+
+
+def _put(x, mask, y):
+    x = x.copy()
+    x[mask] = y
+    return x
 
 
 def eigh3_parts(a00, a11, a22, a01, a02, a12):

@@ -150,3 +150,28 @@ def test_assembly_sums_the_free_entries_of_every_tet():
     assert np.abs(A.toarray() - dense[np.ix_(f, f)]).max() < 1e-12
     hv = E.hess_vec(H12, np.arange(3.0 * len(X)))
     assert np.abs(hv - dense @ np.arange(3.0 * len(X))).max() < 1e-9
+
+
+def test_hessians_are_the_same_through_lapack(monkeypatch):
+    """With every closed-form eigensystem sent to LAPACK (residual bound below zero), in the
+    SVD and in the scaling block, the gradients and projected Hessians agree to rounding: the
+    fallback paths give the same numbers as the closed form."""
+    rng = np.random.default_rng(9)
+    X = rng.standard_normal((40, 3))
+    tets = rng.permutation(40)[:36].reshape(9, 4)
+    neg = np.einsum("ij,ij->i", X[tets[:, 1]] - X[tets[:, 0]],
+                    np.cross(X[tets[:, 2]] - X[tets[:, 0]], X[tets[:, 3]] - X[tets[:, 0]])) < 0
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
+    E = volume.BarrierEnergy(X, tets, np.ones(40, bool))
+    E.eps = 1e-2
+    Y = X + 0.5 * rng.standard_normal(X.shape)
+    g, H = E.grad_hess(Y)
+    calls = []
+    eigh, svd = np.linalg.eigh, np.linalg.svd
+    monkeypatch.setattr(np.linalg, "eigh", lambda A: calls.append("eigh") or eigh(A))
+    monkeypatch.setattr(np.linalg, "svd", lambda A: calls.append("svd") or svd(A))
+    monkeypatch.setattr(volume, "EIGH3_RESIDUAL", -1.0)
+    g2, H2 = E.grad_hess(Y)
+    assert "eigh" in calls and "svd" in calls
+    assert np.abs(g2 - g).max() <= 1e-12 * np.abs(g).max()
+    assert np.abs(H2 - H).max() < 1e-10 * np.abs(H).max()
