@@ -41,9 +41,13 @@ def have_pytetwild():
 
 
 def signed_volumes(X, tets):
-    a = X[tets[:, 0]]
-    return np.einsum("ij,ij->i", X[tets[:, 1]] - a,
-                     np.cross(X[tets[:, 2]] - a, X[tets[:, 3]] - a)) / 6.0
+    """Signed volume per tet, positive when (1 - 0, 2 - 0, 3 - 0) is right-handed."""
+    x = [np.ascontiguousarray(X[:, i], np.float64) for i in range(3)]   # per coordinate: the
+    tc = np.asarray(tets).T                                               # gathers run fast
+    p = [[np.take(xi, tc[w]) for xi in x] for w in range(4)]
+    a, b, c = ([p[w][i] - p[0][i] for i in range(3)] for w in (1, 2, 3))
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+            + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0
 
 
 def orient_positive(X, tets):
@@ -329,10 +333,18 @@ def clean(X, tets):
     return X[used], remap[tets]
 
 
+def _sorted_rows3(F):
+    """Each row of F (m,3) sorted, by min / max / the rest (np.sort on rows of 3 is slow)."""
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    return np.stack([lo, a + b + c - lo - hi, hi], axis=1)
+
+
 def face_table(tets):
     """All 4t faces (outward order), unique id per face, and how many tets share it."""
     F = tets[:, _FACES].reshape(-1, 3)
-    k = np.sort(F, axis=1).astype(np.int64)
+    k = _sorted_rows3(F.astype(np.int64))
     n = int(tets.max()) + 1 if tets.size else 1
     # one int64 key per face (exact while n^3 < 2^63, i.e. n < 2M vertices): a 1-D unique is
     # several times faster than np.unique(axis=0)
@@ -367,11 +379,15 @@ def largest_component(tets):
 
 
 def edges_of(tets):
-    E = np.concatenate([tets[:, [0, 1]], tets[:, [0, 2]], tets[:, [0, 3]],
-                        tets[:, [1, 2]], tets[:, [1, 3]], tets[:, [2, 3]]])
-    E = np.sort(E, axis=1).astype(np.int64)
-    n = int(E.max()) + 1 if E.size else 1
-    key = np.unique(E[:, 0] * n + E[:, 1])
+    """The tets' edges (e,2), each once, low end first, sorted."""
+    tets = np.asarray(tets, np.int64)
+    if tets.size == 0:
+        return np.zeros((0, 2), np.int64)
+    n = int(tets.max()) + 1
+    a, b = tets[:, _PAIRS[:, 0]].ravel(), tets[:, _PAIRS[:, 1]].ravel()
+    key = np.minimum(a, b) * n + np.maximum(a, b)
+    key.sort()
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     return np.stack([key // n, key % n], axis=1)
 
 
@@ -394,43 +410,66 @@ def split_edges(tets, n, edges, max_rounds=64, seed=0):
     rng = np.random.default_rng(seed)
     B = n + edges.shape[0] + 1                      # key base, fixed over the rounds
     todo = edges[:, 0] * B + edges[:, 1]            # sorted (unique rows are lexicographic)
+    # only tets with two ends of a listed edge can hold one; the rounds look at those alone
+    ends_mask = np.zeros(n, bool)
+    ends_mask[edges.ravel()] = True
+    active = ends_mask[tets].sum(axis=1) >= 2
     ends = []
     m_next = n
     for _ in range(max_rounds):
         if todo.size == 0:
             break
-        a = tets[:, _PAIRS[:, 0]]; b = tets[:, _PAIRS[:, 1]]
-        key = np.minimum(a, b) * B + np.maximum(a, b)                    # (t,6)
+        act = np.flatnonzero(active)
+        ta = tets[act]
+        key = np.minimum(ta[:, _PAIRS[:, 0]], ta[:, _PAIRS[:, 1]]) * B + np.maximum(
+            ta[:, _PAIRS[:, 0]], ta[:, _PAIRS[:, 1]])                      # (a,6)
         marked = np.isin(key, todo)
         if not marked.any():
             break
-        ukeys = np.unique(key[marked])
-        prio = rng.permutation(ukeys.size).astype(np.float64)
-        kp = np.where(marked, prio[np.searchsorted(ukeys, np.where(marked, key, ukeys[0]))], -1.0)
-        choice = np.argmax(kp, axis=1)                  # each tet's top-priority marked edge
-        has = marked.any(axis=1)
-        chosen_key = key[np.arange(len(tets)), choice]
-        ok_edge = np.ones(ukeys.size, bool)             # split only if every tet around chose it
-        rows, cols = np.nonzero(marked)
-        np.logical_and.at(ok_edge, np.searchsorted(ukeys, key[rows, cols]), choice[rows] == cols)
-        split_keys = ukeys[ok_edge]
-        if split_keys.size == 0:
+        step = _split_round(ta, key, marked, rng, m_next)
+        if step is None:
             break
-        new_index = m_next + np.arange(split_keys.size)
+        split_keys, loc, t1, t2 = step
         m_next += split_keys.size
         ends.append(np.stack([split_keys // B, split_keys % B], axis=1))
-        sel = has & np.isin(chosen_key, split_keys)
-        tsel = tets[sel]
-        c = choice[sel]
-        m = new_index[np.searchsorted(split_keys, chosen_key[sel])]
-        r = np.arange(tsel.shape[0])
-        t1 = tsel.copy(); t1[r, _PAIRS[c, 1]] = m
-        t2 = tsel.copy(); t2[r, _PAIRS[c, 0]] = m
+        sel = np.zeros(len(tets), bool)
+        sel[act[loc]] = True
+        unsplit = np.ones(len(act), bool)
+        unsplit[loc] = False
+        keep_active = active[~sel]
+        keep_active[keep_active] = marked[unsplit].any(axis=1)     # a listed edge still there
         tets = np.vstack([tets[~sel], t1, t2])
         parent = np.concatenate([parent[~sel], parent[sel], parent[sel]])
+        active = np.concatenate([keep_active, np.ones(2 * len(t1), bool)])
         todo = np.setdiff1d(todo, split_keys)
     ends = np.concatenate(ends) if ends else np.zeros((0, 2), np.int64)
     return tets, ends, parent
+
+
+def _split_round(ta, key, marked, rng, m_next):
+    """One round of split_edges on the tets ta (their edge keys, and which are listed): each
+    tet picks its top-priority listed edge, an edge is split if every tet around it picked it.
+    Returns the split edges' keys, the positions in ta of the tets split, and their halves
+    (with the new vertices m_next, m_next + 1, ...), or None when nothing can be split."""
+    ukeys = np.unique(key[marked])
+    prio = rng.permutation(ukeys.size).astype(np.float64)
+    kp = np.where(marked, prio[np.searchsorted(ukeys, np.where(marked, key, ukeys[0]))], -1.0)
+    choice = np.argmax(kp, axis=1)                  # each tet's top-priority marked edge
+    has = marked.any(axis=1)
+    chosen_key = key[np.arange(len(ta)), choice]
+    ok_edge = np.ones(ukeys.size, bool)             # split only if every tet around chose it
+    rows, cols = np.nonzero(marked)
+    np.logical_and.at(ok_edge, np.searchsorted(ukeys, key[rows, cols]), choice[rows] == cols)
+    split_keys = ukeys[ok_edge]
+    if split_keys.size == 0:
+        return None
+    loc = np.flatnonzero(has & np.isin(chosen_key, split_keys))
+    tsel, c = ta[loc], choice[loc]
+    m = m_next + np.searchsorted(split_keys, chosen_key[loc])
+    r = np.arange(tsel.shape[0])
+    t1 = tsel.copy(); t1[r, _PAIRS[c, 1]] = m
+    t2 = tsel.copy(); t2[r, _PAIRS[c, 0]] = m
+    return split_keys, loc, t1, t2
 
 
 def split_faces(tets, n, faces):
@@ -482,14 +521,25 @@ class Split:
 
 
 def _spanning_edges(tets, boundary):
-    """Interior edges (not on a boundary face) whose two ends are both boundary vertices."""
-    bF = boundary_faces(tets)
+    """Interior edges (not on a boundary face) whose two ends are both boundary vertices. Only
+    the tets' edges with two boundary ends and faces with two or more are looked at (every
+    copy of such a face is, so a face's count is right): a few of the 6 t edges and 4 t faces."""
     B = int(tets.max()) + 1
-    bkey = np.unique(np.sort(np.concatenate([bF[:, [0, 1]], bF[:, [1, 2]], bF[:, [2, 0]]]), axis=1)
-                     @ np.array([B, 1]))
-    E = edges_of(tets)
-    E = E[boundary[E[:, 0]] & boundary[E[:, 1]]]
-    return E[~np.isin(E @ np.array([B, 1]), bkey)]
+    F = tets[:, _FACES].reshape(-1, 3)
+    F = np.sort(F[boundary[F].sum(axis=1) >= 2], axis=1)
+    if B < 2_000_000:                # one int64 key per face while B^3 < 2^63
+        fkey, cnt = np.unique((F[:, 0] * B + F[:, 1]) * B + F[:, 2], return_counts=True)
+        bF = np.stack([fkey // (B * B), (fkey // B) % B, fkey % B], axis=1)[cnt == 1]
+    else:
+        bF, cnt = np.unique(F, axis=0, return_counts=True)
+        bF = bF[cnt == 1]
+    bkey = np.unique(np.concatenate([bF[:, 0] * B + bF[:, 1], bF[:, 0] * B + bF[:, 2],
+                                     bF[:, 1] * B + bF[:, 2]]))
+    a, b = tets[:, _PAIRS[:, 0]].ravel(), tets[:, _PAIRS[:, 1]].ravel()
+    both = boundary[a] & boundary[b]
+    key = np.unique(np.minimum(a[both], b[both]) * B + np.maximum(a[both], b[both]))
+    key = key[~np.isin(key, bkey)]
+    return np.stack([key // B, key % B], axis=1)
 
 
 def _face_partners(tets, boundary):
@@ -538,12 +588,17 @@ def split_fixed(X, tets, boundary, max_rounds=12):
         stuck = np.flatnonzero(boundary[tets].all(axis=1))
         if stuck.size == 0:
             break
-        F, interior, nb_free = _face_partners(tets, boundary)
-        if not interior[stuck].any(1).any():
+        # a tet sharing a face with a stuck one has three of its corners: look at those only
+        near_v = np.zeros(X.shape[0], bool)
+        near_v[tets[stuck]] = True
+        near = np.flatnonzero(near_v[tets].sum(axis=1) >= 3)
+        F, interior, nb_free = _face_partners(tets[near], boundary)
+        at = np.searchsorted(near, stuck)
+        if not interior[at].any(1).any():
             break                                          # isolated tets: nothing to split
-        pick = np.argmax(interior[stuck].astype(int) + nb_free[stuck], axis=1)
-        keep = interior[stuck, pick]
-        tets, corners, _, p = split_faces(tets, X.shape[0], F[stuck[keep], pick[keep]])
+        pick = np.argmax(interior[at].astype(int) + nb_free[at], axis=1)
+        keep = interior[at, pick]
+        tets, corners, _, p = split_faces(tets, X.shape[0], F[at[keep], pick[keep]])
         if len(corners) == 0:
             break
         parent = parent[p]
