@@ -18,26 +18,27 @@ REGULARIZATION = 1e-6
 
 
 def truss_stiffness(X, edges, AE=1.0, eps=REGULARIZATION):
+    """Global stiffness (3n,3n) CSR of the bars `edges` (e,2), each edge once: per vertex row
+    the summed diagonal block and one -C_e block per incident bar, as a block-sparse matrix
+    (no duplicates to sum: a per-vertex sum and one sort of 2e + n block keys)."""
     n = X.shape[0]
+    edges = np.asarray(edges, np.int64)
     d = X[edges[:, 1]] - X[edges[:, 0]]
     l = np.linalg.norm(d, axis=1)
     c = d / l[:, None]
     k = AE / l
     Ce = k[:, None, None] * (c[:, :, None] * c[:, None, :] + eps * np.eye(3))  # (e,3,3)
-    # 2x2 block pattern [[C,-C],[-C,C]] over DOFs 3*i+a
     i, j = edges[:, 0], edges[:, 1]
-    a = np.arange(3)
-    def blk(r, s):
-        R = (3 * r[:, None, None] + a[None, :, None]).repeat(3, axis=2)
-        S = (3 * s[:, None, None] + a[None, None, :]).repeat(3, axis=1)
-        return R.ravel(), S.ravel()
-    rows, cols, vals = [], [], []
-    for (r, s, sign) in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
-        R, S = blk(r, s)
-        rows.append(R); cols.append(S); vals.append((sign * Ce).ravel())
-    K = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(3 * n, 3 * n)).tocsr()
-    return K
+    ends = np.concatenate([i, j])
+    diag = np.stack([np.bincount(ends, weights=np.concatenate([Ce[:, a, b]] * 2), minlength=n)
+                     for a in range(3) for b in range(3)], axis=1).reshape(n, 3, 3)
+    rows = np.concatenate([np.arange(n), i, j])
+    cols = np.concatenate([np.arange(n), j, i])
+    order = np.argsort(rows * n + cols, kind="stable")
+    blocks = np.concatenate([diag, -Ce, -Ce])[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    K = sp.bsr_matrix((blocks, cols[order], indptr), shape=(3 * n, 3 * n))
+    return K.tocsr()
 
 
 def solve_interior(K, x_b_disp, boundary, n, method="cg"):
