@@ -420,11 +420,14 @@ def smoothed_volumes(Y, tets, rounds=SMOOTH_ROUNDS):
 
 
 def local_regular_energy(tets, free, Y, volumes):
-    """Barrier energy of the tets in `tets` whose rest shapes are regular tets of the given
-    volumes (smoothed_volumes): an untangling near Y that keeps the sizes Y has around the bad
-    tets converges in a few steps where one common size (regular_energy) makes the whole
-    neighbourhood change its sizes."""
-    s = np.cbrt(np.maximum(volumes, 1e-300) / (np.linalg.det(_REGULAR) / 6.0))
+    """Barrier energy of the tets in `tets` whose rest shapes are regular tets, each of the
+    geometric mean of its given volume (smoothed_volumes) and the tets' mean volume in Y. One
+    common size (regular_energy) makes the whole neighbourhood change its sizes and needs many
+    steps; the local sizes alone leave a few tets far smaller than their place, whose large
+    inversion keeps the untangling's eps high while others fold."""
+    mean = tt.signed_volumes(Y, tets).sum() / len(tets)
+    volumes = np.sqrt(np.maximum(volumes, 1e-300) * max(mean, 1e-300))
+    s = np.cbrt(volumes / (np.linalg.det(_REGULAR) / 6.0))
     return volume.BarrierEnergy(None, tets, free, Dm=s[:, None, None] * _REGULAR[None])
 
 
