@@ -7,8 +7,10 @@ valid with their boundary fixed (an interior edge between two boundary nodes, a 
 boundary nodes) are split by interior points first; then the bars, as isotropic springs
 (spring_map; the paper's truss is core.truss); then, if a tet is inverted or flatter than
 MIN_VOLUME_RATIO, Garanzha untangling and a barrier polish near the bad tets (local_repair),
-over every free node if that leaves some, and for what is still left the last resort
-(repair_interior): kernel moves, local refinement, edge removal. Boundary nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
+over every free node if that leaves some, then a fresh start with the cramped input tets
+near the bad ones refined (refine_cramped: four boundary corners that the sphere map leaves
+flat or inverted), and for what is still left the last resort (repair_interior): kernel
+moves, local refinement, edge removal. Boundary nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
 inscribed in the sphere whose triangles face away from the centre (coning it from the centre
 is one), though not always for the given tets: the caller may refine and call again.
 """
@@ -518,20 +520,67 @@ def _regular_repair(X, tets, boundary, Y, deadline, progress):
     return Y, info
 
 
-def _repair(X, tets, boundary, Y, deadline, progress):
+def _repair(X, tets, boundary, Y, deadline, progress, cramped=None):
     """local_repair; where it leaves tets bad, the untangling over every free node
-    (_regular_repair) and, for the few it may leave, repair_interior. Returns X, tets,
-    boundary, Y (refined where repair_interior refined) and the repair's info."""
-    Y, info = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
-    if _needs_repair(X, Y, tets):
-        Yg, info["global"] = _regular_repair(X, tets, boundary, Y, deadline, progress)
-        Y = Yg if _badness(X, Yg, tets) < _badness(X, Y, tets) else Y
+    (_regular_repair), then a fresh start with the cramped tets near the bad ones refined
+    (refine_cramped) and, for the few it may leave, repair_interior. Returns X, tets,
+    boundary, Y (refined where a stage refined) and the repair's info."""
+    Y, info = _local_then_global(X, tets, boundary, Y, deadline, progress)
+    if _needs_repair(X, Y, tets) and cramped is not None and cramped.any():
+        Xr, tr, br, Yr, info["cramped"] = refine_cramped(X, tets, boundary, Y, cramped,
+                                                         deadline=deadline, progress=progress)
+        if _badness(Xr, Yr, tr) < _badness(X, Y, tets):
+            X, tets, boundary, Y = Xr, tr, br, Yr
     # the last resort is for a few tets; where many are left it only spends the budget
     if _needs_repair(X, Y, tets) and count_inverted(Y, tets) <= max(50, 0.005 * len(tets)):
         last = repair_interior(X, tets, boundary, Y, deadline=deadline, progress=progress)
         info["last_resort"] = last[4]
         if _badness(last[0], last[3], last[1]) < _badness(X, Y, tets):
             X, tets, boundary, Y = last[:4]
+    return X, tets, boundary, Y, info
+
+
+def _local_then_global(X, tets, boundary, Y, deadline, progress):
+    """local_repair, then, where it leaves tets bad, _regular_repair (kept if it is better)."""
+    Y, info = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
+    if _needs_repair(X, Y, tets):
+        Yg, info["global"] = _regular_repair(X, tets, boundary, Y, deadline, progress)
+        Y = Yg if _badness(X, Yg, tets) < _badness(X, Y, tets) else Y
+    return Y, info
+
+
+CRAMPED_BELOW = 0.05    # an input tet with four boundary corners flatter than this is cramped
+CRAMPED_RINGS = 1       # refine_cramped refines the cramped tets this many rings around the bad
+
+
+def cramped_tets(X, tets, boundary, Y):
+    """Input tets whose four corners are boundary nodes and whose corners' tet in Y is
+    inverted or flatter than CRAMPED_BELOW of the volume share: split_fixed gave them free
+    nodes only at their edge midpoints, and their sub-tets must bend around the fixed corners
+    (a sliver under a flat stretch of surface, its corners on the sphere in another order)."""
+    r = _ratios(X, Y, tets)
+    return boundary[tets].all(axis=1) & (r < CRAMPED_BELOW)
+
+
+def refine_cramped(X, tets, boundary, Y, cramped, *, rings=CRAMPED_RINGS, deadline=None,
+                   progress=None):
+    """Refine the sub-tets of cramped input tets (mask `cramped`, cramped_tets) within `rings`
+    of the tets still bad: split their edges with a free end at the midpoint, which gives the
+    fixed corners more free nodes to bend around; then a fresh start (spring_map: a start
+    left by an untangling that stalled keeps its trap after the split) and
+    _local_then_global. Returns X, tets, boundary, Y and the counts."""
+    bad = _ratios(X, Y, tets) < LOCAL_BELOW
+    sel = cramped & _near(tets, bad, rings)[tets].any(axis=1)
+    E = tt.edges_of(tets[sel])
+    E = E[~(boundary[E[:, 0]] & boundary[E[:, 1]])]
+    tets, ends, _ = tt.split_edges(tets, X.shape[0], E)
+    X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
+    targets = Y[boundary]
+    boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
+    Y = spring_map(X, tets, boundary, targets)
+    info = {"refined_tets": int(sel.sum()), "new_vertices": int(len(ends)),
+            "inverted_start": count_inverted(Y, tets)}
+    Y, info["repair"] = _local_then_global(X, tets, boundary, Y, deadline, progress)
     return X, tets, boundary, Y, info
 
 
@@ -593,7 +642,8 @@ def fixed_interior(X, tets, boundary, targets, *, progress=None, deadline=None):
         if progress:
             progress("repair", 0.0)
         n_before = Xs.shape[0]
-        Xs, ts, bs, Y, rep.repair = _repair(Xs, ts, bs, Y, deadline, progress)
+        cramped = cramped_tets(X, tets, boundary, Y[:X.shape[0]])[s.parent]
+        Xs, ts, bs, Y, rep.repair = _repair(Xs, ts, bs, Y, deadline, progress, cramped)
         rep.repaired = True
         rep.refined_vertices = Xs.shape[0] - n_before
         parent = _parents(X, tets, Xs, ts) if (
