@@ -124,6 +124,10 @@ _IDLE = []                 # workers waiting for a job (one caller per worker at
 _IDLE_LOCK = threading.Lock()
 
 
+if hasattr(os, "register_at_fork"):   # a forked child must not talk to its parent's workers
+    os.register_at_fork(after_in_child=_IDLE.clear)
+
+
 @atexit.register
 def _stop_idle():
     with _IDLE_LOCK:
