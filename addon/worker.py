@@ -77,6 +77,9 @@ def _map(core, args, progress):
     t0 = time.perf_counter()
     sm, seams, poles, corners, tiles = args.get("surface"), None, None, None, None
     if sm is None:
+        if interior and hasattr(core, "prefetch_tets"):
+            # the tets of a closed one-part mesh need no map: TetGen meshes meanwhile
+            core.prefetch_tets(V, T, tet)
         pm = core.map_parts(V, T, progress=Progress(progress),
                             **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
         sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()

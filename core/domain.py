@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from . import prefetch
 from . import tetrahedra as tt
 from .queries import SurfaceLocator, TetLocator, self_intersections, winding_number
 from .truss import truss_map
@@ -520,8 +521,7 @@ class TetWildOptions:
 
 def _max_volume(surface, tet_edge_length):
     """A regular tet's volume at an edge of tet_edge_length times the bbox diagonal."""
-    edge = float(tet_edge_length) * float(np.linalg.norm(np.ptp(surface.vertices, axis=0)))
-    return edge ** 3 / (6.0 * np.sqrt(2.0))
+    return prefetch.max_volume(surface.vertices, tet_edge_length)
 
 
 FINER = (1.0, 0.5, 0.25)    # tet sizes tried, relative to tet_edge_length
@@ -594,10 +594,12 @@ def _conforming_try(surface, tet_edge_length, interior, budget, progress, deadli
     deadline = budget.deadline if deadline is None else deadline
     size = f"tet size {tet_edge_length:g}"
     t0 = time.perf_counter()
+    vol = _max_volume(surface, tet_edge_length)
     try:
-        X, tets = tt.conforming_tets(surface.vertices, surface.triangles, deadline=deadline,
-                                     max_volume=_max_volume(surface, tet_edge_length),
-                                     progress=progress)
+        got = prefetch.take_tets(surface.vertices, surface.triangles, vol, deadline)
+        X, tets = got if got is not None else tt.conforming_tets(
+            surface.vertices, surface.triangles, deadline=deadline, max_volume=vol,
+            progress=progress)
     except TimeBudgetExceeded as e:
         raise budget.error(f"tetrahedralization (TetGen, {size})", f" ({e})", CONFORMING) from None
     rep = {"route": "conforming", "conforming": True, "seconds": {}}
@@ -754,6 +756,21 @@ def _finish_report(dm, rep, surface):
     rep["surface_map_deviation_p95"] = float(np.percentile(dev, 95)) if ok.any() else float("nan")
 
 
+def _surface_and_tets(vertices, triangles, tet_edge_length, route, progress, surface_options):
+    """map_surface, with the conforming tets begun first in the background (core.prefetch):
+    they need the surface, not its map, so TetGen meshes while the surface is mapped."""
+    from .surface import map_surface
+    if route == "auto":
+        prefetch.prefetch_tets(vertices, triangles, tet_edge_length)
+    if progress:
+        progress("surface", 0.0)
+    try:
+        return map_surface(vertices, triangles, progress=progress, **surface_options)
+    except BaseException:
+        prefetch.cancel_all()
+        raise
+
+
 def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, interior="auto",
                route="auto", time_budget=120.0, tet_cache_dir=None, progress=None,
                stop_energy=10.0, num_opt_iter=80, coarsen=False, simplify=False, tet_envelope=3e-3,
@@ -795,10 +812,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
                           tet_cache_dir)
     t0 = time.perf_counter()
     if surface is None:
-        from .surface import map_surface
-        if progress:
-            progress("surface", 0.0)
-        surface = map_surface(vertices, triangles, progress=progress, **surface_options)
+        surface = _surface_and_tets(vertices, triangles, tet_edge_length, route, progress,
+                                    surface_options)
     t_surface = time.perf_counter() - t0
     budget.check("the surface map")
     budget.spend("surface map", "surface map", t_surface)

@@ -1,0 +1,58 @@
+"""Conforming tets begun before the surface map (core.prefetch): the same map, stoppable."""
+import os
+import time
+
+import numpy as np
+import pytest
+
+import core
+from core import prefetch
+from core.io import read_mesh
+from core.mesh import TimeBudgetExceeded
+
+MESHES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "meshes", "good")
+pytest.importorskip("tetgen")
+
+
+def _hand():
+    return read_mesh(os.path.join(MESHES, "hand.off"))
+
+
+def test_prefetched_tets_give_the_same_map():
+    # map_domain without a surface begins TetGen before mapping the surface; the tets it takes
+    # are those of the surface map's own welded surface, so the map is the one of the two-step
+    # call, bit for bit
+    V, T = _hand()
+    one = core.map_domain(V, T, tet_edge_length=0.15)
+    assert not prefetch._PENDING                          # taken, not left running
+    two = core.map_domain(V, T, surface=core.map_surface(V, T), tet_edge_length=0.15)
+    assert one.report["route"] == "conforming" and one.report["valid"]
+    assert np.array_equal(one.tets, two.tets) and np.array_equal(one.ball, two.ball)
+    assert np.array_equal(one.tet_vertices, two.tet_vertices)
+
+
+def test_prefetch_is_taken_only_for_its_surface_and_size():
+    V, T = _hand()
+    m = core.map_surface(V, T)
+    assert core.prefetch_tets(V, T, 0.15)
+    vol = prefetch.max_volume(m.vertices, 0.15)
+    assert prefetch.take_tets(m.vertices, m.triangles, 2 * vol) is None      # another size
+    X, tets = prefetch.take_tets(m.vertices, m.triangles, vol)
+    assert np.array_equal(X[:len(m.vertices)], m.vertices) and tets.shape[1] == 4
+    assert prefetch.take_tets(m.vertices, m.triangles, vol) is None          # taken once
+
+
+def test_prefetch_past_the_deadline_is_stopped():
+    V, T = _hand()
+    m = core.map_surface(V, T)
+    assert core.prefetch_tets(V, T, 0.02)                 # fine tets: TetGen takes a while
+    vol = prefetch.max_volume(m.vertices, 0.02)
+    with pytest.raises(TimeBudgetExceeded, match="TetGen"):
+        prefetch.take_tets(m.vertices, m.triangles, vol, deadline=time.perf_counter())
+
+
+def test_prefetch_of_bad_input_begins_nothing():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    assert not core.prefetch_tets(V, np.array([[0, 1, 2], [0, 1, 3]]))    # open: not closed
+    assert not prefetch._PENDING
+    prefetch.cancel_all()
