@@ -76,22 +76,32 @@ def _map(core, args, progress):
     tet = opts.pop("tet_edge_length", 0.05)
     t0 = time.perf_counter()
     sm, seams, poles, corners, tiles = args.get("surface"), None, None, None, None
+    key = None
     if sm is None:
         if interior and hasattr(core, "prefetch_tets"):
             # the tets of a closed one-part mesh need no map: TetGen meshes meanwhile
-            core.prefetch_tets(V, T, tet)
-        pm = core.map_parts(V, T, progress=Progress(progress),
-                            **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
+            key = core.prefetch_tets(V, T, tet)
+        try:
+            pm = core.map_parts(V, T, progress=Progress(progress),
+                                **{k: v for k, v in opts.items() if k in SURFACE_OPTIONS})
+        except BaseException:
+            if key is not None:
+                core.prefetch.discard(key)
+            raise
         sm, seams, poles = pm.as_surface(), pm.seam_edges, pm.poles.ravel()
         poles = poles[poles >= 0]
         corners, tiles = pm.surface_corners(), pm.triangle_tiles()
     out = {"surface": sm, "domain": None}
     if interior:
-        _check_one_solid(core, sm)
-        mode = interior if isinstance(interior, str) else "auto"
-        dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,
-                             interior=mode, progress=Progress(progress),
-                             **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
+        try:
+            _check_one_solid(core, sm)
+            mode = interior if isinstance(interior, str) else "auto"
+            dm = core.map_domain(sm.vertices, sm.triangles, surface=sm, tet_edge_length=tet,
+                                 interior=mode, progress=Progress(progress),
+                                 **{k: v for k, v in opts.items() if k not in SURFACE_OPTIONS})
+        finally:
+            if key is not None:      # not taken: several parts, or caps closed a hole
+                core.prefetch.discard(key)
         out = {"surface": dm.surface, "domain": dm}
     out["seams"], out["poles"] = seams, poles
     # the corners name the vertices of pm's own surface map (the interior may bring another)

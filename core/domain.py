@@ -758,16 +758,16 @@ def _finish_report(dm, rep, surface):
 
 def _surface_and_tets(vertices, triangles, tet_edge_length, route, progress, surface_options):
     """map_surface, with the conforming tets begun first in the background (core.prefetch):
-    they need the surface, not its map, so TetGen meshes while the surface is mapped."""
+    they need the surface, not its map, so TetGen meshes while the surface is mapped. Returns
+    the SurfaceMap and the prefetch's key (None: none begun)."""
     from .surface import map_surface
-    if route == "auto":
-        prefetch.prefetch_tets(vertices, triangles, tet_edge_length)
+    key = prefetch.prefetch_tets(vertices, triangles, tet_edge_length) if route == "auto" else None
     if progress:
         progress("surface", 0.0)
     try:
-        return map_surface(vertices, triangles, progress=progress, **surface_options)
+        return map_surface(vertices, triangles, progress=progress, **surface_options), key
     except BaseException:
-        prefetch.cancel_all()
+        prefetch.discard(key)
         raise
 
 
@@ -811,15 +811,19 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     opts = TetWildOptions(stop_energy, num_opt_iter, coarsen, simplify, tet_envelope, num_threads,
                           tet_cache_dir)
     t0 = time.perf_counter()
+    key = None
     if surface is None:
-        surface = _surface_and_tets(vertices, triangles, tet_edge_length, route, progress,
-                                    surface_options)
+        surface, key = _surface_and_tets(vertices, triangles, tet_edge_length, route, progress,
+                                         surface_options)
     t_surface = time.perf_counter() - t0
     budget.check("the surface map")
     budget.spend("surface map", "surface map", t_surface)
     if progress:
         progress("tetrahedralize", 0.0)
-    b = _route(surface, tet_edge_length, interior, route, opts, budget, progress)
+    try:
+        b = _route(surface, tet_edge_length, interior, route, opts, budget, progress)
+    finally:
+        prefetch.discard(key)         # not taken: the surface intersects itself, or an error
     rep = dict(b.report, interior=interior)
     rep["seconds"] = dict(surface=t_surface, **rep["seconds"])
     dm = DomainMap(surface=surface, tet_vertices=b.X, tets=b.tets, ball=b.Y, boundary=b.boundary,

@@ -60,16 +60,16 @@ def prefetch_tets(vertices, triangles, tet_edge_length=0.05):
 
     Returns
     -------
-    bool : whether a prefetch was begun.
+    str or None : the prefetch's key (for discard), None when nothing was begun.
     """
     import importlib.util
     from .mesh import MeshError, check_closed_genus0
     if importlib.util.find_spec("tetgen") is None:
-        return False
+        return None
     try:
         V, T, _ = check_closed_genus0(vertices, triangles)
     except (MeshError, ValueError):
-        return False
+        return None
     vol = max_volume(V, tet_edge_length)
     key = _key(V, T, vol)
     cancel = threading.Event()
@@ -88,12 +88,12 @@ def prefetch_tets(vertices, triangles, tet_edge_length=0.05):
 
     with _LOCK:
         if key in _PENDING:
-            return True
+            return key
         while len(_PENDING) >= MAX_PENDING:
             _PENDING.pop(next(iter(_PENDING))).cancel.set()
         _PENDING[key] = _Pending(fut, cancel)
     threading.Thread(target=run, name="dm-prefetch-tets", daemon=True).start()
-    return True
+    return key
 
 
 def take_tets(V, T, vol, deadline=None):
@@ -110,6 +110,14 @@ def take_tets(V, T, vol, deadline=None):
     except TimeoutError:
         p.cancel.set()
         raise TimeBudgetExceeded("TetGen (begun before the surface map) was stopped") from None
+
+
+def discard(key):
+    """Cancel the prefetch `key` if it was not taken (the map went another way)."""
+    with _LOCK:
+        p = _PENDING.pop(key, None)
+    if p is not None:
+        p.cancel.set()
 
 
 def cancel_all():

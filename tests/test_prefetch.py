@@ -23,6 +23,7 @@ def test_prefetched_tets_give_the_same_map():
     # are those of the surface map's own welded surface, so the map is the one of the two-step
     # call, bit for bit
     V, T = _hand()
+    prefetch.cancel_all()
     one = core.map_domain(V, T, tet_edge_length=0.15)
     assert not prefetch._PENDING                          # taken, not left running
     two = core.map_domain(V, T, surface=core.map_surface(V, T), tet_edge_length=0.15)
@@ -53,6 +54,28 @@ def test_prefetch_past_the_deadline_is_stopped():
 
 def test_prefetch_of_bad_input_begins_nothing():
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
-    assert not core.prefetch_tets(V, np.array([[0, 1, 2], [0, 1, 3]]))    # open: not closed
+    assert core.prefetch_tets(V, np.array([[0, 1, 2], [0, 1, 3]])) is None   # open
     assert not prefetch._PENDING
-    prefetch.cancel_all()
+
+
+def test_map_domain_leaves_no_prefetch_running(monkeypatch):
+    # when the tets begun are not taken (here: the route fails), map_domain cancels them, so
+    # no TetGen keeps running for a map that has ended
+    import core.domain as cd
+    begun = []
+    real = prefetch.prefetch_tets
+
+    def spy(*a, **k):
+        key = real(*a, **k)
+        begun.append(prefetch._PENDING[key])
+        return key
+
+    def fail(*a, **k):
+        raise RuntimeError("no route")
+
+    monkeypatch.setattr(prefetch, "prefetch_tets", spy)
+    monkeypatch.setattr(cd, "_route", fail)
+    V, T = _hand()
+    with pytest.raises(RuntimeError, match="no route"):
+        core.map_domain(V, T, tet_edge_length=0.02)
+    assert len(begun) == 1 and begun[0].cancel.is_set() and not prefetch._PENDING
