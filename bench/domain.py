@@ -1,12 +1,13 @@
 """Benchmark of the inside mapping (solid -> ball).
 
 1. The main table: real meshes made by other people (tests/data/meshes: hand, spot, fandisk,
-   bunny), the paper-style maze (7 blind holes), the quadruped and octopus creatures of
-   bench/creatures.py and an ico-sphere with 60 % radial noise, each by the default route
-   (conforming TetGen tets, fTetWild where the surface intersects itself) beside the fTetWild
-   route: time per stage, tets, the start's inverted count (springs; the truss on the fTetWild route), the final one, the minimum volume
-   ratio, the input vertices outside the ball map and the largest |to_ball(v) - sphere(v)| / R
-   over the input vertices (the sphere-map error).
+   bunny; bench/out/real: the bunny decimated to 30k triangles, fandisk split to 52k), the
+   paper-style maze (7 blind holes), the quadruped and octopus creatures of bench/creatures.py
+   and an ico-sphere with 60 % radial noise, each by the default route (conforming TetGen tets,
+   fTetWild where the surface intersects itself) beside the fTetWild route: time per stage,
+   tets, the start's inverted count (the springs), the final one, the minimum volume ratio, the
+   input vertices outside the ball map and the largest |to_ball(v) - sphere(v)| / R over the
+   input vertices (the sphere-map error).
 2. fTetWild's knobs (stop_energy, num_opt_iter, coarsen, edge_length) against tet count,
    fTetWild time, the start's inverted tets and the repair time they cause.
 3. Reproducibility: fTetWild with all threads vs one thread (time, and whether two runs give
@@ -39,7 +40,8 @@ from results import markdown_table, write  # noqa: E402
 CREATURE_DIR = os.path.join(ROOT, "bench", "out", "creatures")
 MESHES = os.path.join(ROOT, "tests", "data", "meshes", "good")
 REAL = ["hand", "spot", "fandisk", "bunny"]         # tests/data/meshes: made by other people
-SHAPES = REAL + ["maze7", "quadruped", "octopus", "noisy_sphere"]
+SCANS = ["bunny_30k", "fandisk_52k"]    # bench/out/real: a decimated scan, a 52k-triangle model
+SHAPES = REAL + SCANS + ["maze7", "quadruped", "octopus", "noisy_sphere"]
 ROUTES = ("auto", "fTetWild")                        # 'auto': conforming unless it cannot be
 SUMMARY = ["spot", "fandisk", "maze7", "octopus"]      # the rows that go to the README's summary
 TARGETS = ("targets: map_domain with the surface given <= 1 s at 10k triangles, <= 5 s on a 52k "
@@ -67,7 +69,8 @@ def load_shape(name):
         from demo_scenes.domains import icosphere
         V, T = icosphere(4)
         return V * (1 + 0.6 * np.random.default_rng(0).random(len(V)))[:, None], T
-    path = os.path.join(CREATURE_DIR, name + ".npz")
+    path = os.path.join(os.path.dirname(CREATURE_DIR), "real" if name in SCANS else "creatures",
+                        name + ".npz")
     if not os.path.exists(path):
         subprocess.run([sys.executable, os.path.join(ROOT, "bench", "creatures.py")], cwd=ROOT,
                        capture_output=True, timeout=600)
