@@ -540,6 +540,10 @@ EPS_FLOOR = 0.1
 EPS_MIN = 1e-4
 
 
+IDLE_ROUNDS = 3     # untangle stops after this many idle rounds at an eps it cannot lower
+IDLE_GAIN = 0.1     # a round at such an eps is idle unless J_min rises by this share of itself
+
+
 def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, stall=5,
              inner=3, shrink=0.3, sphere=None, n_tets=None):
     """Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov, "Foldover-free maps in 50 lines
@@ -549,45 +553,32 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     Their rule shrinks eps by sigma = relative energy decrease, floored at 0.1, i.e. eps *= ~0.95
     per round when, as on big meshes, the energy of the many good tets hides the decrease
     (on a maze: many rounds, and still a tet inverted). Here eps shrinks
-    by `shrink` per round (0.3: 4-6 rounds; 0.1 stalled the line search at steps ~1e-3), and by
-    only 0.7 after a round whose line search was cut short (the configuration lags behind eps).
-    A round is a few projected Newton steps at fixed eps.
+    by `shrink` per round (0.3: 4-6 rounds; 0.1 stalled the line search at steps ~1e-3), never
+    below EPS_FLOOR |J_min| nor EPS_MIN. A round is a few projected Newton steps at fixed eps.
+    Where eps is held by those floors, a round that neither lowers the inverted count nor
+    raises J_min by IDLE_GAIN of itself is idle; IDLE_ROUNDS of them end the untangling as
+    stalled (the regularized minimum sits there: a tet with too little room converges to
+    J ~ -0.7 eps and more steps only creep).
 
     sphere (a Sphere): its vertices slide on the sphere instead of staying fixed (E must treat
     them as free), and no boundary triangle positive on the sphere may turn. n_tets: the mesh's
     tet count for messages when E holds only part of it.
 
     Returns (Y, info) with info["untangled"], info["stalled"] (the inverted count did not fall
-    for `stall` rounds), info["eps"] to resume with.
+    for `stall` rounds, or idle rounds), info["eps"] to resume with.
     Raises TimeBudgetExceeded past `deadline` (time.perf_counter() value)."""
     J = det3(E.F(Y))
     inv0 = int((J <= 0).sum())
     if eps is None:
         eps = float(np.sqrt(1e-12 + 0.04 * min(J.min(), 0.0) ** 2)) or 1e-10
     E.eps = eps
-    best, since_best, newton = inv0, 0, 0
+    best, since_best, idle, newton, held = inv0, 0, 0, 0, False
+    j_last = float(J.min())
     info = {"untangled": False, "stalled": False, "rounds": 0}
     for rnd in range(max_rounds):
-        a = 1.0
-        e0 = E.energy(Y)            # eps changed: once per round, then the accepted step's
-        for _ in range(inner):
-            if deadline is not None and time.perf_counter() > deadline:
-                E.eps = None
-                raise TimeBudgetExceeded(
-                    f"{int((det3(E.F(Y)) <= 0).sum())} of {n_tets or len(E.tets)} tets still inverted "
-                    f"after {rnd} untangling rounds ({newton} Newton steps)")
-            newton += 1
-            step = _newton_step(E, Y, e0, sphere, 1e-10)
-            if step is None:
-                break
-            Y, en = step
-            # leave as soon as nothing is inverted; stop inner work that no longer pays
-            done = det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0)
-            e0 = en
-            if done:
-                break
+        Y, newton = _untangle_round(E, Y, inner, sphere, deadline, newton, rnd, n_tets)
         J = det3(E.F(Y))
-        ninv = int((J <= 0).sum())
+        ninv, j_min = int((J <= 0).sum()), float(J.min())
         info["rounds"] = rnd + 1
         if progress is not None:
             progress("repair", min(0.9, max((rnd + 1) / max_rounds,
@@ -595,20 +586,45 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
         if ninv == 0:
             info["untangled"] = True
             break
+        # J_min < 0 here: rising by IDLE_GAIN of itself is j_min >= (1 - IDLE_GAIN) j_last
+        idle = idle + 1 if held and ninv >= best and j_min < (1.0 - IDLE_GAIN) * j_last else 0
         if ninv < best:
             best, since_best = ninv, 0
         else:
             since_best += 1
-            if since_best >= stall:
-                info["stalled"] = True
-                break
+        if since_best >= stall or idle >= IDLE_ROUNDS:
+            info["stalled"] = True
+            break
         # never far below the worst inversion: with eps << |J_min| the regularized energy of
         # the still-inverted tets explodes and Newton stalls with many tets stuck inverted
-        eps = max(eps * (shrink if a >= 0.25 else 0.7), EPS_FLOOR * max(-float(J.min()), 0.0), EPS_MIN)
+        new = max(eps * shrink, EPS_FLOOR * max(-j_min, 0.0), EPS_MIN)
+        held, eps, j_last = new > 0.99 * eps, new, j_min
         E.eps = eps
     E.eps = None
     info.update(newton_steps=newton, eps=float(eps), inverted=int((det3(E.F(Y)) <= 0).sum()))
     return Y, info
+
+
+def _untangle_round(E, Y, inner, sphere, deadline, newton, rnd, n_tets):
+    """A round of untangle: up to `inner` Newton steps at E's eps, leaving once nothing is
+    inverted or a step gains less than 1e-3 of the energy. Returns Y and the steps so far."""
+    e0 = E.energy(Y)            # eps changed: once per round, then the accepted step's
+    for _ in range(inner):
+        if deadline is not None and time.perf_counter() > deadline:
+            E.eps = None
+            raise TimeBudgetExceeded(
+                f"{int((det3(E.F(Y)) <= 0).sum())} of {n_tets or len(E.tets)} tets still inverted "
+                f"after {rnd} untangling rounds ({newton} Newton steps)")
+        newton += 1
+        step = _newton_step(E, Y, e0, sphere, 1e-10)
+        if step is None:
+            break
+        Y, en = step
+        done = det3(E.F(Y)).min() > 0 or e0 - en < 1e-3 * abs(e0)
+        e0 = en
+        if done:
+            break
+    return Y, newton
 
 
 class Sphere:

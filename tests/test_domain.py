@@ -731,3 +731,22 @@ def test_budget_message_names_the_stage_where_the_time_went(monkeypatch):
     assert re.search(r"TetGen \(tet size 0\.2\) 1\.\d s", msg)
     assert re.search(r"interior solve \(tet size 0\.2\) \d+\.\d s", msg)
     assert "tet size 0.1" not in msg          # no finer retry: it could not fit the budget
+
+
+def test_untangle_stops_when_eps_is_held_and_nothing_moves():
+    # one free vertex inside an octahedron whose two apexes swapped sides: no position makes
+    # its eight tets positive, the regularized minimum sits still once eps reaches its floor,
+    # and the untangling ends on idle rounds rather than running out its stall count
+    from core import volume
+    from core.tetrahedra import signed_volumes
+    P = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1],
+                  [0, 0, -1]], float)
+    tets = np.array([(0, 1, 3, 5), (0, 3, 2, 5), (0, 2, 4, 5), (0, 4, 1, 5), (0, 3, 1, 6),
+                     (0, 2, 3, 6), (0, 4, 2, 6), (0, 1, 4, 6)])
+    Y = P.copy()
+    Y[5], Y[6] = (0, 0, -0.5), (0, 0, 0.5)
+    E = volume.BarrierEnergy(P, tets, np.arange(7) == 0)
+    Y2, info = volume.untangle(E, Y, stall=10)
+    assert info["stalled"] and not info["untangled"] and info["inverted"] == 8
+    assert info["rounds"] <= 2 + volume.IDLE_ROUNDS < 10
+    assert np.array_equal(Y2[1:], Y[1:]) and (signed_volumes(Y2, tets) <= 0).all()
