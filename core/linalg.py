@@ -195,11 +195,13 @@ class ElementAssembly:
         r_, c_ = np.meshgrid(np.arange(b), np.arange(b), indexing="ij")
         start = (b * b * brow_ptr[brow])[:, None] + (b * nb[brow])[:, None] * r_.ravel()[None, :]
         self.perm = (start + b * (np.arange(uk.size) - brow_ptr[brow])[:, None] + c_.ravel()[None, :]).ravel()
+        self.perm = self.perm.astype(np.int32)   # int32 indices: half the memory of the pattern
         self.indices = np.empty(uk.size * b * b, dtype=np.int32)
         self.indices[self.perm] = (b * bcol[:, None] + c_.ravel()[None, :]).ravel()
         self.indptr = np.concatenate([[0], np.cumsum(np.repeat(b * nb, b))]).astype(np.int32)
         self.n, self.b, self.nblocks = n, b, uk.size
-        self.block_rows, self.block_cols = uk // n, bcol   # vertex pair of each block
+        # vertex pair of each block
+        self.block_rows, self.block_cols = (uk // n).astype(np.int32), bcol.astype(np.int32)
         # the vertex pair of each triangle block (9 t + 3 a + c), -1 where eliminated
         self.inv = inv.astype(np.int32)
         self.dropped = bool((inv < 0).any())

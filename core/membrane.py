@@ -649,8 +649,9 @@ class _SphereHessian:
         self.src[up] = np.arange(self.nu)
         self.src[up_t] = self.nu + np.arange(self.nu)
         self.up_r, self.up_c = br[up], bc[up]
-        self.Hb = np.empty((m, 3, 3, 2, 2))
-        self.tmp = np.empty((m, 3, 3))
+        c = min(m, CHUNK)
+        self.Hb = np.empty((c, 3, 3, 2, 2))
+        self.tmp = np.empty((c, 3, 3))
         self.K = None
         # the scalar stiffness matrix for `reweight`: one entry per vertex pair
         self.ls_ptr = np.searchsorted(br, np.arange(n + 1)).astype(np.int32)
@@ -663,13 +664,10 @@ class _SphereHessian:
 
     def matrix(self, Q0, Q1, qJ, qC, Ws, A):
         """Refill and return the matrix for the frames (Q0, Q1) and the rank-1 factors qJ, qC."""
-        Hb, tmp = self.Hb, self.tmp
-        for i in range(2):      # Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j], into one buffer
-            for j in range(2):
-                np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
-                if qC is not None:
-                    np.multiply(qC[:, :, None, i], qC[:, None, :, j], out=tmp)
-                    Hb[:, :, :, i, j] += tmp
+        summed = np.zeros((self.assemble.nblocks, 4))
+        for a in range(0, qJ.shape[0], CHUNK):
+            s = slice(a, a + CHUNK)
+            self.assemble.add_blocks(summed, self._rank_one(qJ[s], None if qC is None else qC[s]), 9 * a)
         # the Dirichlet weights summed per vertex pair first, then one 2x2 frame product per pair
         kd = self.assemble.sum_blocks(((2 * A * Ws)[:, None, None] * self.K3).ravel())
         Qr = (Q0.take(self.up_r, axis=0), Q1.take(self.up_r, axis=0))
@@ -682,8 +680,22 @@ class _SphereHessian:
                 UU[nu:, 2 * j + i] = qq
         QQ = UU.take(self.src, axis=0)
         QQ *= kd[:, None]
-        self.K = self.assemble.from_blocks(Hb.reshape(-1, 4), QQ, out=self.K)
+        summed += QQ
+        self.K = self.assemble.matrix(summed, out=self.K)
         return self.K
+
+    def _rank_one(self, qJ, qC):
+        """(9c, 4) the rank-1 parts' blocks Hb[t, a, b, i, j] = qJ[t, a, i] qJ[t, b, j] (+ the
+        same of qC) of a chunk of c triangles, in one buffer."""
+        c = qJ.shape[0]
+        Hb, tmp = self.Hb[:c], self.tmp[:c]
+        for i in range(2):
+            for j in range(2):
+                np.multiply(qJ[:, :, None, i], qJ[:, None, :, j], out=Hb[:, :, :, i, j])
+                if qC is not None:
+                    np.multiply(qC[:, :, None, i], qC[:, None, :, j], out=tmp)
+                    Hb[:, :, :, i, j] += tmp
+        return Hb.reshape(-1, 4)
 
     def stiffness_preconditioner(self, qJ, qC, Ws, A):
         """Factorised scalar stiffness: the Dirichlet part exactly, the rank-1 parts averaged
@@ -755,7 +767,23 @@ def _stop_reason(it, recent, P, e, A, opts, used):
     return None
 
 
-def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, table=None):
+@dataclass(frozen=True)
+class RelaxSetup:
+    """What newton_sphere builds before its first step (a factorisation of the whole mesh and
+    the Hessian's pattern), to share between relaxations of one mesh."""
+    precond: Callable         # sphere_preconditioner of the start
+    hessian: _SphereHessian
+
+
+def relax_setup(P, T, B, table=None):
+    """newton_sphere's RelaxSetup at the fold-free map P (n, 3) of T on the unit sphere (as
+    newton_sphere normalises it) with rest shapes B; `table` as in newton_sphere."""
+    n = P.shape[0]
+    return RelaxSetup(sphere_preconditioner(n, T, P, None if table is None else table[0]),
+                      _SphereHessian(n, T, B, table))
+
+
+def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, table=None, setup=None):
     """Flip-free Newton-type relaxation on the unit sphere in tangent coordinates.
 
     The per-triangle Hessian keeps its two positive parts, the Dirichlet stiffness 2 Ws (K (x) I3)
@@ -775,6 +803,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
         enough, time budget (only the caller's), step limit, no descent.
     progress : callable(fraction) or None.
     table : (edges, tri_edge, ...) of T (mesh.edge_triangles), if known.
+    setup : relax_setup(P', T, B, table) of an earlier map P' of the same mesh (a relaxation that
+        goes on from where another stopped), or None to build it at P.
 
     Returns
     -------
@@ -793,8 +823,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
                 time_limited=False, reweighted_from=None, energies=[], trace=[] if opts.trace else None)
     if not np.isfinite(e):
         return P, info, J
-    precond = sphere_preconditioner(n, T, P, None if table is None else table[0])
-    hess = _SphereHessian(n, T, B, table)
+    setup = relax_setup(P, T, B, table) if setup is None else setup
+    precond, hess = setup.precond, setup.hessian
     h = np.sqrt(A.mean())
     reweight_at, e_prev, slow, recent = None, np.inf, 0, []
     it, stopped = 0, "step limit"

@@ -629,9 +629,11 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, budget, prog, table=
     if soft and good(P) and budget.soft_steps < first:
         info = dict(steps=0, stopped="soft budget", time_limited=False)
     else:
+        # the area run goes on from the first run's map: it keeps that run's factorisation
+        setup = membrane.relax_setup(P / np.linalg.norm(P, axis=1, keepdims=True), T, B, table)
         run = lambda X, k, **kw: membrane.newton_sphere(
             X, T, B, Ar, material, membrane.RelaxOptions(area=k * material[0], **base, **kw),
-            progress=lambda f: prog("relaxing on the sphere", f), table=table)
+            progress=lambda f: prog("relaxing on the sphere", f), table=table, setup=setup)
         P, info, _ = run(P, 0.0 if paper_only else kappa, time_budget=budget.time_cap,
                          soft_steps=budget.soft_steps, max_steps=budget.max_steps,
                          hand_back=paper_only and soft)
