@@ -71,6 +71,7 @@ def run_row(splits, profile=False):
     return dict(splits=splits, triangles=int(len(T)), cpu=cpu, wall=wall,
                 peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
                 route=r["path"], steps=r["relax"]["steps"], stopped=r["relax"]["stopped"],
+                soft_budget=r["relax"].get("soft_budget"), area_term_from=r["relax"].get("area_term_from"),
                 flipped=r["flipped"], area_p95=r["area_distortion_p95"],
                 angle=r["angle_distortion_mean_deg"], seconds=r["seconds"],
                 progress_last=seen[-1] if seen else None, progress_calls=len(seen), rss_by_stage=rss)

@@ -642,17 +642,28 @@ def _relax(P, T, B, Ar, material, route, kappa, relax_area, budget, prog, table=
                            or info["stopped"] == "converged" and not fair(P)):
             # the paper's membrane alone spreads area unevenly on elongated shapes: past the
             # budget, or at such a plateau, the map relaxes on with the area term
-            cap = None if budget.time_cap is None else max(budget.time_cap - info["seconds"], 1e-3)
-            P, more, _ = run(P, kappa, time_budget=cap, soft_steps=0.0,
-                             max_steps=max(budget.max_steps - info["steps"], 1))
-            info = dict(more, steps=info["steps"] + more["steps"], area_term_from=info["steps"],
-                        energy_start=info["energy_start"], energies=info["energies"] + more["energies"])
+            P, info = _area_run(run, P, P_start, info, budget, kappa, start_fair)
     if start_fair and P is not P_start and not fair(P):
         # thin tubes: the membrane trades area for angle; a start within the target is kept
         P, info["start_kept"] = P_start, True
     info.update(seconds=time.perf_counter() - tic, soft_budget=budget.soft_steps if soft else None,
                 max_steps=budget.max_steps)
     return P, info
+
+
+def _area_run(run, P, P_start, info, budget, kappa, start_fair):
+    """The area-term run that goes on from the paper-membrane run's map P (its report `info`):
+    (P, the joined report). From a start within the area target it gets only the soft budget
+    left, and none when less than a step is left: the start is the map then (_relax keeps it)."""
+    max_steps = max(budget.max_steps - info["steps"], 1)
+    if start_fair and np.isfinite(budget.soft_steps):
+        max_steps = int(min(max_steps, budget.soft_steps - info["steps"]))
+        if max_steps < 1:
+            return P_start, dict(info, start_kept=True)
+    cap = None if budget.time_cap is None else max(budget.time_cap - info["seconds"], 1e-3)
+    P, more, _ = run(P, kappa, time_budget=cap, soft_steps=0.0, max_steps=max_steps)
+    return P, dict(more, steps=info["steps"] + more["steps"], area_term_from=info["steps"],
+                   energy_start=info["energy_start"], energies=info["energies"] + more["energies"])
 
 
 def _check_options(area_ratio, material, relax_time, cap_layers, relax_area=None):

@@ -510,6 +510,34 @@ def test_relaxation_that_ends_past_the_area_target_keeps_a_fair_start(monkeypatc
     assert P is P0 and info["start_kept"]
 
 
+def test_paper_relaxation_from_a_fair_start_keeps_to_its_soft_budget(monkeypatch):
+    """The paper-membrane relaxation of a start within the area target that converges outside it
+    hands over to the area term only for the soft budget left: with its budget spent, the start is
+    the map (no area-term run), and with a step left, the area run gets at most that."""
+    from core import membrane, quality, surface
+    V, T = domains.icosphere(3)
+    P0 = V / np.linalg.norm(V, axis=1, keepdims=True)
+    B, Ar, _ = membrane.rest_shapes(V, T, 1.0)
+    worse = P0.copy()
+    worse[:len(V) // 3] *= np.array([1.0, 1.0, 0.05])
+    worse /= np.linalg.norm(worse, axis=1, keepdims=True)
+    assert quality.area_p95(P0, T, Ar) <= surface.FAIR_AREA_P95 < quality.area_p95(worse, T, Ar)
+    calls = []
+
+    def fake(P, T_, B_, A_, material, opts, **k):
+        calls.append(opts)
+        return worse, dict(steps=3, stopped="converged", seconds=0.0, energies=[], energy_start=1.0), None
+    monkeypatch.setattr(membrane, "newton_sphere", fake)
+    spent = surface.RelaxBudget(soft_steps=3.5, max_steps=30)
+    P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "paper", 64.0, None, spent, lambda s, f: None)
+    assert P is P0 and info["start_kept"] and len(calls) == 1 and calls[0].area == 0
+    calls.clear()
+    P, info = surface._relax(P0, T, B, Ar, (1.0, 0.1), "paper", 64.0, None,
+                             surface.RelaxBudget(soft_steps=5.5, max_steps=30), lambda s, f: None)
+    assert len(calls) == 2 and calls[1].area > 0 and calls[1].max_steps == 2
+    assert P is P0 and info["start_kept"]       # the area run's map is still outside the target
+
+
 def _planar_tube(C, r, k):
     """A closed tube of k-gon rings around the planar (z = 0) centre line C, with a one-vertex tip
     at radius r beyond each end (the last two vertices; each end ring fans to its tip)."""
