@@ -3,7 +3,7 @@
 
 TetGen and fTetWild are C calls that cannot be interrupted, and TetGen aborts the process on
 some self-intersecting inputs; run here, a time budget can end them and a crash cannot take the
-caller down (tetrahedra.run_mesher). Serving, the process imports numpy and the meshers once and
+caller down (tetrahedra.run_mesher). Serving, the process loads numpy and each mesher once and
 then runs one job per line read from stdin (a folder holding in.npz), answering "DONE FOLDER" on
 its own copy of stdout (the meshers' C output goes to stderr, so it cannot garble the answers);
 it ends when stdin closes (its caller is gone). IN holds V, T, the mesher's name and its
@@ -53,11 +53,10 @@ def serve():
     answers = os.fdopen(os.dup(1), "w")
     os.dup2(2, 1)                             # C-level prints of the meshers go to stderr
     sys.stdout = sys.stderr
-    for mod in ("tetgen", "pytetwild"):       # once, before the first job
-        try:
-            __import__(mod)
-        except ImportError:
-            pass
+    try:                                      # once, before the first job (the conforming
+        import tetgen  # noqa: F401           # route's mesher; fTetWild loads when needed)
+    except ImportError:
+        pass
     home = os.getcwd()
     for line in sys.stdin:
         folder = line.rstrip("\r\n")
