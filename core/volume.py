@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .linalg import one_blas_thread
 from .mesh import TimeBudgetExceeded
 from .quality import chord_orientation
 from .tetrahedra import signed_volumes
@@ -506,15 +507,28 @@ def block_jacobi(A):
     return sp.csr_matrix((Binv.ravel(), (r.ravel(), c.ravel())), shape=(n, n))
 
 
+PIN_BLAS_ABOVE = 4096
+
+
 def solve_spd(A, b, method="cg", rtol=1e-8, x0=None, maxiter=5000):
     """SPD solve. CG with a 3x3 block-Jacobi preconditioner: far faster than SuperLU
-    on 3-D tet meshes (SuperLU's fill-in) and needs no extra memory."""
+    on 3-D tet meshes (SuperLU's fill-in) and needs no extra memory. Above PIN_BLAS_ABOVE
+    unknowns BLAS runs on one thread: its dot products (OpenBLAS threads them from ~10k
+    entries) would sum in an order that depends on the thread count (pinning costs ~1 ms)."""
+    run = _solve_spd_pinned if A.shape[0] > PIN_BLAS_ABOVE else _solve_spd
+    return run(A, b, method, rtol, x0, maxiter)
+
+
+def _solve_spd(A, b, method, rtol, x0, maxiter):
     if method == "cg":
         M = block_jacobi(A)
         x, info = spla.cg(A, b, x0=x0, rtol=rtol, maxiter=maxiter, M=M)
         if info == 0:
             return x
     return spla.spsolve(A.tocsc(), b, permc_spec="MMD_AT_PLUS_A")
+
+
+_solve_spd_pinned = one_blas_thread(_solve_spd)
 
 
 def _solve(A, b, method="cg"):

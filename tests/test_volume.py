@@ -175,3 +175,23 @@ def test_hessians_are_the_same_through_lapack(monkeypatch):
     assert "eigh" in calls and "svd" in calls
     assert np.abs(g2 - g).max() <= 1e-12 * np.abs(g).max()
     assert np.abs(H2 - H).max() < 1e-10 * np.abs(H).max()
+
+
+def test_newton_solve_does_not_depend_on_blas_threads():
+    """The CG solve of a Newton system with ~15k unknowns gives the same bits with BLAS on one
+    thread and on two (OpenBLAS threads its dot products above ~10k entries)."""
+    from threadpoolctl import threadpool_limits
+    from core.tetrahedra import grid_tets
+    X, tets = grid_tets(16, 16, 16)
+    rng = np.random.default_rng(4)
+    free = np.ones(len(X), bool)
+    free[[0, len(X) - 1]] = False
+    E = volume.BarrierEnergy(X, tets, free)
+    g, H = E.grad_hess(X + 0.01 * rng.standard_normal(X.shape))
+    A = E.assemble_free(H)
+    assert A.shape[0] > 10_000
+    out = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            out.append(volume._solve(A, -g[E.fmask]))
+    assert np.array_equal(out[0], out[1])
