@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .linalg import one_blas_thread
+from .linalg import dot, one_blas_thread     # dot: one summation order, whatever BLAS does
 from .mesh import TimeBudgetExceeded
 from .quality import chord_orientation
 from .tetrahedra import signed_volumes
@@ -96,7 +96,7 @@ class BarrierEnergy:
             return np.inf
         I2 = sum(x * x for x in f)
         psi = I2 * J ** (-2.0 / 3.0) + self.kappa * (J + 1.0 / J)
-        return float(np.dot(self.vol, psi))
+        return dot(self.vol, psi)
 
     def grad_hess(self, Y, hessian=True, project=True):
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -702,7 +702,7 @@ def newton_direction(E, Y, sphere=None):
     if sphere is None:
         di = _solve(A, -gf)
         d = np.zeros(3 * n); d[E.fmask] = di
-        return d.reshape(n, 3), float(np.dot(gf, di))
+        return d.reshape(n, 3), dot(gf, di)
     from .linalg import spd_solver
     mov = E.fmask.reshape(n, 3)[:, 0]
     sl = sphere.slide & mov
@@ -741,7 +741,7 @@ def newton_direction(E, Y, sphere=None):
     if not np.all(np.isfinite(dr)):
         dr = -gr / np.maximum(diag + dg, 1e-300)      # a diagonally scaled gradient step
     d = np.zeros(3 * n); d[E.fmask] = P @ dr
-    return d.reshape(n, 3), float(np.dot(gr, dr))
+    return d.reshape(n, 3), dot(gr, dr)
 
 
 def _newton_step(E, Y, e0, sphere, min_step):
@@ -809,7 +809,7 @@ def _loaded_direction(E, Y, boundary, db, solver):
         rhs = rhs - E.hess_vec(H12, dfull)
     di = _solve(E.assemble_free(H12), rhs[E.fmask], solver)
     dfull[E.fmask] = di
-    return dfull.reshape(n, 3), float(np.dot(g[E.fmask], di))
+    return dfull.reshape(n, 3), dot(g[E.fmask], di)
 
 
 def _armijo(E, Y, D, a, e0, gd):
