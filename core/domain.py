@@ -596,7 +596,7 @@ def _conforming_try(surface, tet_edge_length, interior, budget, progress, deadli
     t0 = time.perf_counter()
     vol = _max_volume(surface, tet_edge_length)
     try:
-        got = prefetch.take_tets(surface.vertices, surface.triangles, vol, deadline)
+        got = prefetch.take_tets(surface.vertices, surface.triangles, vol, deadline, progress)
         X, tets = got if got is not None else tt.conforming_tets(
             surface.vertices, surface.triangles, deadline=deadline, max_volume=vol,
             progress=progress)

@@ -18,6 +18,7 @@ from . import tetrahedra as tt
 from .mesh import TimeBudgetExceeded
 
 MAX_PENDING = 2          # older prefetches are cancelled: a caller maps one solid at a time
+HEARTBEAT = 0.5          # seconds between progress calls while the tets are awaited
 
 
 class Cancelled(Exception):
@@ -96,20 +97,28 @@ def prefetch_tets(vertices, triangles, tet_edge_length=0.05):
     return key
 
 
-def take_tets(V, T, vol, deadline=None):
+def take_tets(V, T, vol, deadline=None, progress=None):
     """The prefetched tets of (V, T) at volume bound `vol`, waiting for them until `deadline`
     (a time.perf_counter() value; past it the prefetch is cancelled and TimeBudgetExceeded
-    raised), or None when none was begun. The mesher's own errors (MesherFailed) are raised."""
+    raised) with progress("tetrahedralize", 0) as a heartbeat, or None when none was begun.
+    The mesher's own errors (MesherFailed) are raised."""
     with _LOCK:
         p = _PENDING.pop(_key(V, T, vol), None)
     if p is None:
         return None
-    wait = None if deadline is None else max(deadline - time.perf_counter(), 0.0)
     try:
-        return p.future.result(timeout=wait)
-    except TimeoutError:
+        while True:
+            left = None if deadline is None else deadline - time.perf_counter()
+            if left is not None and left <= 0:
+                raise TimeBudgetExceeded("TetGen (begun before the surface map) was stopped")
+            try:
+                return p.future.result(timeout=HEARTBEAT if left is None else min(HEARTBEAT, left))
+            except TimeoutError:
+                if progress is not None:
+                    progress("tetrahedralize", 0.0)
+    except BaseException:            # the deadline, or a progress callback that cancels
         p.cancel.set()
-        raise TimeBudgetExceeded("TetGen (begun before the surface map) was stopped") from None
+        raise
 
 
 def discard(key):

@@ -43,13 +43,25 @@ def test_prefetch_is_taken_only_for_its_surface_and_size():
     assert prefetch.take_tets(m.vertices, m.triangles, vol) is None          # taken once
 
 
-def test_prefetch_past_the_deadline_is_stopped():
+def test_prefetch_past_the_deadline_is_stopped(monkeypatch):
     V, T = _hand()
     m = core.map_surface(V, T)
     assert core.prefetch_tets(V, T, 0.02)                 # fine tets: TetGen takes a while
     vol = prefetch.max_volume(m.vertices, 0.02)
     with pytest.raises(TimeBudgetExceeded, match="TetGen"):
         prefetch.take_tets(m.vertices, m.triangles, vol, deadline=time.perf_counter())
+    # a progress callback that raises (the user cancels) stops it as well; it is called at
+    # once when the heartbeat is 0 (the tets cannot be ready microseconds after they began)
+    monkeypatch.setattr(prefetch, "HEARTBEAT", 0.0)
+    key = core.prefetch_tets(V, T, 0.02)
+    pending = prefetch._PENDING[key]
+
+    def cancel(stage, fraction):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        prefetch.take_tets(m.vertices, m.triangles, vol, progress=cancel)
+    assert pending.cancel.is_set() and key not in prefetch._PENDING
 
 
 def test_prefetch_of_bad_input_begins_nothing():
