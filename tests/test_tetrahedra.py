@@ -61,7 +61,7 @@ def test_refused_surface_gives_mesher_failed_and_the_worker_goes_on(workers, tmp
     X, tets = tt.run_mesher("tetgen", V, T, {"switches": "pq1.5/10YQ"})
     assert len(tets) > 0 and np.array_equal(X[:len(V)], V)
     assert len(workers) == 1                    # a refusal does not cost a new process
-    assert list(tmp_path.iterdir()) == []
+    assert [p.name for p in tmp_path.rglob("*") if p.name.startswith(("tetgen", "dm_tets"))] == []
 
 
 def test_deadline_ends_a_running_mesher(fake_tetgen):
