@@ -42,8 +42,8 @@ def best(f, repeat):
 def tets_of(name):
     V, T = read_mesh(os.path.join(MESHES, name))
     S = core.map_surface(V, T)
-    from core.domain import _max_volume
-    opts = dict(max_volume=_max_volume(S, 0.05))
+    from core.prefetch import max_volume
+    opts = dict(max_volume=max_volume(S.vertices, 0.05))     # map_domain's default tet size
     X, tets = tt.conforming_tets(S.vertices, S.triangles, **opts)
     b = np.zeros(len(X), bool)
     b[:len(S.vertices)] = True
