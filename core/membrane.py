@@ -767,11 +767,13 @@ def _stop_reason(it, recent, P, e, A, opts, used):
     return None
 
 
-@dataclass(frozen=True)
+@dataclass
 class RelaxSetup:
     """What newton_sphere builds before its first step (a factorisation of the whole mesh and
-    the Hessian's pattern), to share between relaxations of one mesh."""
-    precond: Callable         # sphere_preconditioner of the start
+    the Hessian's pattern), to share between relaxations of one mesh. newton_sphere drops
+    `precond` (None) when it moves to the stiffness preconditioner, so that only one
+    factorisation of the whole mesh is held at a time; the next relaxation then builds it."""
+    precond: Callable         # sphere_preconditioner of the start, or None
     hessian: _SphereHessian
 
 
@@ -824,6 +826,8 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
     if not np.isfinite(e):
         return P, info, J
     setup = relax_setup(P, T, B, table) if setup is None else setup
+    if setup.precond is None:
+        setup.precond = sphere_preconditioner(n, T, P, None if table is None else table[0])
     precond, hess = setup.precond, setup.hessian
     h = np.sqrt(A.mean())
     reweight_at, e_prev, slow, recent = None, np.inf, 0, []
@@ -838,6 +842,7 @@ def newton_sphere(P, T, B, A, material=(1.0, 0.1), options=None, progress=None, 
             reweight_at = it
         e_prev = e
         if reweight_at is not None and (it - reweight_at) % opts.reweight == 0:
+            precond = setup.precond = None      # the old factorisation goes before the new one
             precond = hess.stiffness_preconditioner(qJ, qC, d.Ws, A)
         row = {} if opts.trace else None
         D, dec, curv = _newton_direction(K, g, Q0, Q1, hess.lifted(precond, Q, smooth), opts, row)
