@@ -137,6 +137,18 @@ def plane_energy(X, T, B, A, material):
 
 
 def _projected_hessian(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
+    """_projected_hessian_rows chunk by chunk (linalg.CHUNK triangles): its dozen (m, 4)
+    temporaries then stay in cache. Returns (vecs (m,4,4), vals (m,4))."""
+    m = f.shape[0]
+    vecs, vals = np.empty((m, 4, 4)), np.empty((m, 4))
+    for a in range(0, m, CHUNK):
+        r = slice(a, a + CHUNK)
+        vecs[r], vals[r] = _projected_hessian_rows(f[r], s[r], J[r], Ws[r], WJ[r], WsJ[r], WJJ[r],
+                                                   None if metric is None else metric[r])
+    return vecs, vals
+
+
+def _projected_hessian_rows(f, s, J, Ws, WJ, WsJ, WJJ, metric=None):
     """Eigen-vectors and PSD-clamped eigen-values of d2W/dF2, in closed form (cf. Smith et al.
     2019): H = 2 Ws I + 2 WsJ (f g' + g f') + WJJ g g' + WJ H_J with g = cof F = f+ - f-, so it acts
     on span{f+, f-} as a 2x2 block and as a scalar on the rest. Returns (vecs (m,4,4), vals (m,4));
