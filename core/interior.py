@@ -567,8 +567,8 @@ def refine_cramped(X, tets, boundary, Y, cramped, *, rings=CRAMPED_RINGS, deadli
     """Refine the sub-tets of cramped input tets (mask `cramped`, cramped_tets) within `rings`
     of the tets still bad: split their edges with a free end at the midpoint, which gives the
     fixed corners more free nodes to bend around; then a fresh start (spring_map: a start
-    left by an untangling that stalled keeps its trap after the split) and
-    _local_then_global. Returns X, tets, boundary, Y and the counts."""
+    left by an untangling that stalled keeps its trap after the split) and local_repair.
+    Returns X, tets, boundary, Y and the counts."""
     bad = _ratios(X, Y, tets) < LOCAL_BELOW
     sel = cramped & _near(tets, bad, rings)[tets].any(axis=1)
     E = tt.edges_of(tets[sel])
@@ -580,7 +580,7 @@ def refine_cramped(X, tets, boundary, Y, cramped, *, rings=CRAMPED_RINGS, deadli
     Y = spring_map(X, tets, boundary, targets)
     info = {"refined_tets": int(sel.sum()), "new_vertices": int(len(ends)),
             "inverted_start": count_inverted(Y, tets)}
-    Y, info["repair"] = _local_then_global(X, tets, boundary, Y, deadline, progress)
+    Y, info["repair"] = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
     return X, tets, boundary, Y, info
 
 

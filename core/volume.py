@@ -579,7 +579,8 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
     tet count for messages when E holds only part of it.
 
     Returns (Y, info) with info["untangled"], info["stalled"] (the inverted count did not fall
-    for `stall` rounds, or idle rounds), info["eps"] to resume with.
+    below its best for `stall` rounds at a held eps, or idle rounds), info["eps"] to resume
+    with.
     Raises TimeBudgetExceeded past `deadline` (time.perf_counter() value)."""
     J = det3(E.F(Y))
     inv0 = int((J <= 0).sum())
@@ -602,9 +603,10 @@ def untangle(E, Y, *, eps=None, deadline=None, progress=None, max_rounds=40, sta
             break
         # J_min < 0 here: rising by IDLE_GAIN of itself is j_min >= (1 - IDLE_GAIN) j_last
         idle = idle + 1 if held and ninv >= best and j_min < (1.0 - IDLE_GAIN) * j_last else 0
+        # while eps still falls the untangling is on its way (the count may first rise)
         if ninv < best:
             best, since_best = ninv, 0
-        else:
+        elif held:
             since_best += 1
         if since_best >= stall or idle >= IDLE_ROUNDS:
             info["stalled"] = True
