@@ -815,6 +815,8 @@ def map_domain(vertices, triangles, *, surface=None, tet_edge_length=0.05, inter
     if surface is None:
         surface, key = _surface_and_tets(vertices, triangles, tet_edge_length, route, progress,
                                          surface_options)
+    elif route == "auto":           # TetGen meshes while the surface is checked for crossings
+        key = prefetch.prefetch_tets(surface.vertices, surface.triangles, tet_edge_length)
     t_surface = time.perf_counter() - t0
     budget.check("the surface map")
     budget.spend("surface map", "surface map", t_surface)

@@ -18,18 +18,23 @@ def _hand():
     return read_mesh(os.path.join(MESHES, "hand.off"))
 
 
-def test_prefetched_tets_give_the_same_map():
-    # map_domain without a surface begins TetGen before mapping the surface; the tets it takes
-    # are those of the surface map's own welded surface, so the map is the one of the two-step
-    # call, bit for bit
+def test_prefetched_tets_give_the_same_map(monkeypatch):
+    # map_domain begins TetGen before mapping the surface (or, given the surface, before its
+    # crossing check); the tets it takes are those of the welded surface, so the map is the one
+    # made without a prefetch, bit for bit
     V, T = _hand()
     prefetch.cancel_all()
     one = core.map_domain(V, T, tet_edge_length=0.15)
     assert not prefetch._PENDING                          # taken, not left running
-    two = core.map_domain(V, T, surface=core.map_surface(V, T), tet_edge_length=0.15)
+    m = core.map_surface(V, T)
+    two = core.map_domain(V, T, surface=m, tet_edge_length=0.15)
+    assert not prefetch._PENDING
+    monkeypatch.setattr(prefetch, "prefetch_tets", lambda *a, **k: None)
+    three = core.map_domain(V, T, surface=m, tet_edge_length=0.15)
     assert one.report["route"] == "conforming" and one.report["valid"]
-    assert np.array_equal(one.tets, two.tets) and np.array_equal(one.ball, two.ball)
-    assert np.array_equal(one.tet_vertices, two.tet_vertices)
+    for d in (two, three):
+        assert np.array_equal(one.tets, d.tets) and np.array_equal(one.ball, d.ball)
+        assert np.array_equal(one.tet_vertices, d.tet_vertices)
 
 
 def test_prefetch_is_taken_only_for_its_surface_and_size():
