@@ -7,10 +7,11 @@ valid with their boundary fixed (an interior edge between two boundary nodes, a 
 boundary nodes) are split by interior points first; then the bars, as isotropic springs
 (spring_map; the paper's truss is core.truss); then, if a tet is inverted or flatter than
 MIN_VOLUME_RATIO, Garanzha untangling and a barrier polish near the bad tets (local_repair),
-over every free node if that leaves some, then a fresh start with the cramped input tets
-near the bad ones refined (refine_cramped: four boundary corners that the sphere map leaves
-flat or inverted), and for what is still left the last resort (repair_interior): kernel
-moves, local refinement, edge removal. Boundary nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
+over every free node if that leaves some, then fresh starts with the edges from the free
+nodes near the bad tets to the boundary split (refine_links), or with the cramped input tets
+near them refined (refine_cramped: four boundary corners that the sphere map leaves flat or
+inverted), and for what is still left the last resort (repair_interior): kernel moves,
+local refinement, edge removal. Boundary nodes never move. A valid interior exists for a star-shaped target such as a polyhedron
 inscribed in the sphere whose triangles face away from the centre (coning it from the centre
 is one), though not always for the given tets: the caller may refine and call again.
 """
@@ -522,10 +523,16 @@ def _regular_repair(X, tets, boundary, Y, deadline, progress):
 
 def _repair(X, tets, boundary, Y, deadline, progress, cramped=None):
     """local_repair; where it leaves tets bad, the untangling over every free node
-    (_regular_repair), then a fresh start with the cramped tets near the bad ones refined
-    (refine_cramped) and, for the few it may leave, repair_interior. Returns X, tets,
-    boundary, Y (refined where a stage refined) and the repair's info."""
+    (_regular_repair), then fresh starts with the boundary links near the bad tets split
+    (refine_links), else the cramped tets near them refined (refine_cramped) and, for the few
+    left, repair_interior. Returns X, tets, boundary, Y (refined where a stage refined) and
+    the repair's info."""
     Y, info = _local_then_global(X, tets, boundary, Y, deadline, progress)
+    if _needs_repair(X, Y, tets):
+        Xr, tr, br, Yr, info["links"] = refine_links(X, tets, boundary, Y, deadline=deadline,
+                                                     progress=progress)
+        if _badness(Xr, Yr, tr) < _badness(X, Y, tets):
+            X, tets, boundary, Y, cramped = Xr, tr, br, Yr, None
     if _needs_repair(X, Y, tets) and cramped is not None and cramped.any():
         Xr, tr, br, Yr, info["cramped"] = refine_cramped(X, tets, boundary, Y, cramped,
                                                          deadline=deadline, progress=progress)
@@ -551,6 +558,7 @@ def _local_then_global(X, tets, boundary, Y, deadline, progress):
 
 CRAMPED_BELOW = 0.05    # an input tet with four boundary corners flatter than this is cramped
 CRAMPED_RINGS = 1       # refine_cramped refines the cramped tets this many rings around the bad
+LINK_RINGS = 1          # refine_links splits the boundary links of the free nodes this near
 
 
 def cramped_tets(X, tets, boundary, Y):
@@ -566,20 +574,37 @@ def refine_cramped(X, tets, boundary, Y, cramped, *, rings=CRAMPED_RINGS, deadli
                    progress=None):
     """Refine the sub-tets of cramped input tets (mask `cramped`, cramped_tets) within `rings`
     of the tets still bad: split their edges with a free end at the midpoint, which gives the
-    fixed corners more free nodes to bend around; then a fresh start (spring_map: a start
-    left by an untangling that stalled keeps its trap after the split) and local_repair.
-    Returns X, tets, boundary, Y and the counts."""
+    fixed corners more free nodes to bend around; then _restart. Returns X, tets, boundary, Y
+    and the counts."""
     bad = _ratios(X, Y, tets) < LOCAL_BELOW
     sel = cramped & _near(tets, bad, rings)[tets].any(axis=1)
     E = tt.edges_of(tets[sel])
     E = E[~(boundary[E[:, 0]] & boundary[E[:, 1]])]
-    tets, ends, _ = tt.split_edges(tets, X.shape[0], E)
+    return _restart(X, tets, boundary, Y, E, deadline, progress)
+
+
+def refine_links(X, tets, boundary, Y, *, rings=LINK_RINGS, deadline=None, progress=None):
+    """Split every edge between a boundary node and a free node within `rings` tet-rings of
+    the tets still bad, then _restart. A free node under many boundary faces (a Steiner point
+    coning a flat stretch of surface) must see them all from one point, which the sphere map
+    may leave no room for; the midpoints give each face an apex of its own. Returns X, tets,
+    boundary, Y and the counts."""
+    free = _near(tets, _ratios(X, Y, tets) < LOCAL_BELOW, rings) & ~boundary
+    E = tt.edges_of(tets[free[tets].any(axis=1)])
+    E = E[(free[E[:, 0]] & boundary[E[:, 1]]) | (free[E[:, 1]] & boundary[E[:, 0]])]
+    return _restart(X, tets, boundary, Y, E, deadline, progress)
+
+
+def _restart(X, tets, boundary, Y, edges, deadline, progress):
+    """Split `edges` at their midpoints, then a fresh start (spring_map: a map left by an
+    untangling that stalled keeps its trap after the split) and local_repair. Returns X,
+    tets, boundary, Y and the counts."""
+    tets, ends, _ = tt.split_edges(tets, X.shape[0], edges)
     X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
     targets = Y[boundary]
     boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
     Y = spring_map(X, tets, boundary, targets)
-    info = {"refined_tets": int(sel.sum()), "new_vertices": int(len(ends)),
-            "inverted_start": count_inverted(Y, tets)}
+    info = {"new_vertices": int(len(ends)), "inverted_start": count_inverted(Y, tets)}
     Y, info["repair"] = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
     return X, tets, boundary, Y, info
 

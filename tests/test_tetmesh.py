@@ -229,11 +229,11 @@ def test_tetgen_mesh_of_a_real_shape(tmp_path):
     assert np.abs(d.ball[b] - S).max() <= 1e-9 * d.surface.radius
 
 
-def test_cramped_tets_refined_until_valid():
+def test_stuck_tets_refined_until_valid():
     """TetGen's hand (bench/tetmesh.py's held-out row): slivers with four boundary corners
     under the flat wrist, which the sphere map leaves inverted. With the boundary fixed, the
-    untangling stalled with one sub-tet inverted; refining the cramped tets near it and
-    starting again makes the map valid."""
+    untangling stalled with one sub-tet inverted; splitting the edges from the free nodes
+    near it to the boundary and starting again makes the map valid."""
     tetgen = pytest.importorskip("tetgen")
     from core.io import read_mesh
     from core.mesh import check_closed_genus0, signed_volume
@@ -243,7 +243,7 @@ def test_cramped_tets_refined_until_valid():
         switches=f"pq1.4/15a{a:.6g}YQ")[:2]
     d = map_tet_mesh(nodes, elem)
     r = d.report
-    assert r["interior"]["repair"]["cramped"]["new_vertices"] > 0
+    assert r["interior"]["refined_vertices"] > 0 and "links" in r["interior"]["repair"]
     assert r["inverted_final"] == 0 and (signed_volumes(d.ball, d.tets) > 0).all()
     assert r["min_volume_ratio"] >= 1e-3
     assert np.array_equal(d.tet_vertices[:len(nodes)], nodes)
