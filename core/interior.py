@@ -7,7 +7,7 @@ valid with their boundary fixed (an interior edge between two boundary nodes, a 
 boundary nodes) are split by interior points first; then the bars, as isotropic springs
 (spring_map; the paper's truss is core.truss); then, if a tet is inverted or flatter than
 MIN_VOLUME_RATIO, Garanzha untangling and a barrier polish near the bad tets (local_repair),
-over every free node if that leaves some, then fresh starts with the edges from the free
+over every free node if that leaves some, then local fresh starts with the edges from the free
 nodes near the bad tets to the boundary split (refine_links), or with the cramped input tets
 near them refined (refine_cramped: four boundary corners that the sphere map leaves flat or
 inverted), and for what is still left the last resort (repair_interior): kernel moves,
@@ -523,7 +523,7 @@ def _regular_repair(X, tets, boundary, Y, deadline, progress):
 
 def _repair(X, tets, boundary, Y, deadline, progress, cramped=None):
     """local_repair; where it leaves tets bad, the untangling over every free node
-    (_regular_repair), then fresh starts with the boundary links near the bad tets split
+    (_regular_repair), then local fresh starts with the boundary links near the bad tets split
     (refine_links), else the cramped tets near them refined (refine_cramped) and, for the few
     left, repair_interior. Returns X, tets, boundary, Y (refined where a stage refined) and
     the repair's info."""
@@ -559,6 +559,7 @@ def _local_then_global(X, tets, boundary, Y, deadline, progress):
 CRAMPED_BELOW = 0.05    # an input tet with four boundary corners flatter than this is cramped
 CRAMPED_RINGS = 1       # refine_cramped refines the cramped tets this many rings around the bad
 LINK_RINGS = 1          # refine_links splits the boundary links of the free nodes this near
+RESTART_RINGS = (2, 8)  # after such a split the springs place the free nodes this near again
 
 
 def cramped_tets(X, tets, boundary, Y):
@@ -592,19 +593,29 @@ def refine_links(X, tets, boundary, Y, *, rings=LINK_RINGS, deadline=None, progr
     free = _near(tets, _ratios(X, Y, tets) < LOCAL_BELOW, rings) & ~boundary
     E = tt.edges_of(tets[free[tets].any(axis=1)])
     E = E[(free[E[:, 0]] & boundary[E[:, 1]]) | (free[E[:, 1]] & boundary[E[:, 0]])]
-    return _restart(X, tets, boundary, Y, E, deadline, progress)
+    best = None
+    for r in RESTART_RINGS:     # a wider restart where the narrow one leaves tets bad
+        out = _restart(X, tets, boundary, Y, E, deadline, progress, r)
+        if best is None or _badness(out[0], out[3], out[1]) < _badness(best[0], best[3], best[1]):
+            best = out
+        if not _needs_repair(best[0], best[3], best[1]):
+            break
+    return best
 
 
-def _restart(X, tets, boundary, Y, edges, deadline, progress):
-    """Split `edges` at their midpoints, then a fresh start (spring_map: a map left by an
+def _restart(X, tets, boundary, Y, edges, deadline, progress, rings=RESTART_RINGS[0]):
+    """Split `edges` at their midpoints, give the free nodes within `rings` of the tets bad
+    after it fresh spring positions (spring_map with everything else held: a map left by an
     untangling that stalled keeps its trap after the split) and local_repair. Returns X,
     tets, boundary, Y and the counts."""
     tets, ends, _ = tt.split_edges(tets, X.shape[0], edges)
     X = np.vstack([X, 0.5 * (X[ends[:, 0]] + X[ends[:, 1]])])
-    targets = Y[boundary]
+    Y = np.vstack([Y, 0.5 * (Y[ends[:, 0]] + Y[ends[:, 1]])])
     boundary = np.concatenate([boundary, np.zeros(len(ends), bool)])
-    Y = spring_map(X, tets, boundary, targets)
-    info = {"new_vertices": int(len(ends)), "inverted_start": count_inverted(Y, tets)}
+    held = ~(_near(tets, _ratios(X, Y, tets) < LOCAL_BELOW, rings) & ~boundary)
+    Y = spring_map(X, tets, held, Y[held])
+    info = {"new_vertices": int(len(ends)), "respring": int((~held).sum()),
+            "inverted_start": count_inverted(Y, tets)}
     Y, info["repair"] = local_repair(X, tets, boundary, Y, deadline=deadline, progress=progress)
     return X, tets, boundary, Y, info
 
