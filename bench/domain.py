@@ -43,7 +43,8 @@ REAL = ["hand", "spot", "fandisk", "bunny"]         # tests/data/meshes: made by
 SCANS = ["bunny_30k", "fandisk_52k"]    # bench/out/real: a decimated scan, a 52k-triangle model
 SHAPES = REAL + SCANS + ["maze7", "quadruped", "octopus", "noisy_sphere"]
 ROUTES = ("auto", "fTetWild")                        # 'auto': conforming unless it cannot be
-SUMMARY = ["spot", "fandisk", "maze7", "octopus"]      # the rows that go to the README's summary
+LARGE = ["bunny"] + SCANS      # the default route only: fTetWild takes minutes on these
+SUMMARY = ["spot", "fandisk_52k", "bunny_30k", "octopus"]      # the rows that go to the README's summary
 TARGETS = ("targets: map_domain with the surface given <= 1 s at 10k triangles, <= 5 s on a 52k "
            "scan; min volume ratio >= 1e-3; 0 inverted; conforming: 0 vertices outside, "
            "sphere-map error <= 1e-12")
@@ -285,7 +286,7 @@ def main():
     print("Inside mapping benchmark, default options of map_domain "
           f"({os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '1')})\n")
     rows = [_run({"kind": "map", "shape": s, "options": {"route": rt, "time_budget": 600.0}})
-            for s in (a.shape or SHAPES) for rt in ROUTES]
+            for s in (a.shape or SHAPES) for rt in (("auto",) if s in LARGE else ROUTES)]
     head, cells = _table(rows, knobs=True)
     for r in rows:
         if "error" not in r:
@@ -293,7 +294,7 @@ def main():
                 f"{r['min_vr_start']:.3g}, valid {r['valid']}, peak RSS {r['rss_mb']:.0f} MB; "
                 f"repair: {r['newton_steps']} untangling + {r['polish_steps']} polish Newton "
                 f"steps; tet sizes tried {r['attempts']}" + (f"; {r['reason']}" if r['reason'] else ""))
-    say(TARGETS)
+    say(TARGETS + f"; the fTetWild route is not run on {', '.join(LARGE)} (minutes each)")
     knobs, more = _more(a) if not a.shape else (None, [])
     if not (a.shape or a.quick) or a.save:
         write("domain", cells, head, title="Inside map (`bench/domain.py`)", text=text,
