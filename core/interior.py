@@ -528,7 +528,8 @@ def _repair(X, tets, boundary, Y, deadline, progress, cramped=None):
     left, repair_interior. Returns X, tets, boundary, Y (refined where a stage refined) and
     the repair's info."""
     Y, info = _local_then_global(X, tets, boundary, Y, deadline, progress)
-    if _needs_repair(X, Y, tets):
+    # the links of a few stuck tets; around many, the split and restart only add inversions
+    if _needs_repair(X, Y, tets) and (_ratios(X, Y, tets) < LOCAL_BELOW).sum() <= KERNEL_MAX:
         Xr, tr, br, Yr, info["links"] = refine_links(X, tets, boundary, Y, deadline=deadline,
                                                      progress=progress)
         if _badness(Xr, Yr, tr) < _badness(X, Y, tets):
