@@ -527,6 +527,11 @@ def _max_volume(surface, tet_edge_length):
 FINER = (1.0, 0.5, 0.25)    # tet sizes tried, relative to tet_edge_length
 RETRY_DROP = 0.5            # a finer size must at least halve the inverted count to go on
 RETRY_SHARE = 0.5           # finer-size retries must end within this share of the budget
+FIRST_SHARE = 0.75          # the first conforming attempt, when fTetWild can take the rest
+
+
+class _FirstTooLong(Exception):
+    """The first conforming attempt ran past FIRST_SHARE of the budget: take the fallback."""
 CONFORMING = "conforming attempt"
 
 
@@ -545,12 +550,17 @@ def _conforming_ball(surface, tet_edge_length, interior, budget, progress):
                 b.report["conforming_retry_stopped"] = stop
                 b.report["time_limited"] = "time" in stop
                 break
+        first = budget.share(FIRST_SHARE) if tt.have_pytetwild() else budget.deadline
         try:
             nb = _conforming_try(surface, f * tet_edge_length, interior, budget, progress,
-                                 deadline=budget.share(RETRY_SHARE) if k else budget.deadline)
-        except TimeBudgetExceeded:
-            if not k or (budget.deadline is not None and time.perf_counter() > budget.deadline):
+                                 deadline=budget.share(RETRY_SHARE) if k else first)
+        except TimeBudgetExceeded as e:
+            if budget.deadline is not None and time.perf_counter() > budget.deadline:
                 raise
+            if not k:                # the fallback keeps the rest of the budget
+                raise _FirstTooLong(
+                    f"the conforming attempt did not end within {FIRST_SHARE:g} of the time "
+                    f"budget ({FIRST_SHARE * budget.time_budget:.1f} s)") from e
             b.report["conforming_retry_stopped"] = (
                 f"time: the attempt at tet size {f * tet_edge_length:g} did not end within "
                 f"{RETRY_SHARE:g} of the time budget")
@@ -722,6 +732,8 @@ def _route(surface, tet_edge_length, interior, route, opts, budget, progress):
                        if k in b.report}
         except tt.MesherFailed as e:
             why = f"TetGen refused the surface ({e})"
+        except _FirstTooLong as e:
+            why, carried = str(e), {"time_limited": True}
     if not tt.have_pytetwild():
         raise tt.TetrahedralizationUnavailable(
             f"no conforming tets ({why}) and pytetwild (fTetWild), the fallback, is not "

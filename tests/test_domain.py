@@ -733,6 +733,27 @@ def test_budget_message_names_the_stage_where_the_time_went(monkeypatch):
     assert "tet size 0.1" not in msg          # no finer retry: it could not fit the budget
 
 
+def test_slow_conforming_interior_leaves_the_fallback_its_time(monkeypatch, tmp_path):
+    # a conforming interior that would run past FIRST_SHARE of the budget is stopped there and
+    # fTetWild takes the rest: a valid map that says it was cut by the clock, not an error
+    import time
+    import core.domain as cd
+    from core.tetrahedra import have_pytetwild
+    if not have_pytetwild():
+        pytest.skip("the fallback needs pytetwild")
+
+    def slow(*a, deadline=None, **k):
+        time.sleep(max(0.0, deadline - time.perf_counter()) + 0.01)
+        raise core.TimeBudgetExceeded("the repair was stopped")
+    monkeypatch.setattr(cd, "fixed_interior", slow)
+    monkeypatch.setattr(cd, "FIRST_SHARE", 0.05)
+    V, T = D.icosphere(2)
+    dm = core.map_domain(V, T, tet_edge_length=0.2, time_budget=60.0, tet_cache_dir=str(tmp_path))
+    rep = dm.report
+    assert rep["route"] == "fTetWild" and rep["valid"] and rep["time_limited"]
+    assert "did not end within 0.05 of the time budget (3.0 s)" in rep["conforming_reason"]
+
+
 def test_untangle_stops_when_eps_is_held_and_nothing_moves():
     # one free vertex inside an octahedron whose two apexes swapped sides: no position makes
     # its eight tets positive, the regularized minimum sits still once eps reaches its floor,
