@@ -4,9 +4,9 @@
 TetGen and fTetWild are C calls that cannot be interrupted, and TetGen aborts the process on
 some self-intersecting inputs; run here, a time budget can end them and a crash cannot take the
 caller down (tetrahedra.run_mesher). Serving, the process loads numpy and each mesher once and
-then runs one job per line read from stdin (a folder holding in.npz), answering "DONE FOLDER" on
-its own copy of stdout (the meshers' C output goes to stderr, so it cannot garble the answers);
-it ends when stdin closes (its caller is gone). IN holds V, T, the mesher's name and its
+then runs one job per line read from stdin (a folder holding in.npz); the caller sees a job done
+when its OUT exists (the meshers' C output goes to stderr); it ends when stdin closes (its caller
+is gone). IN holds V, T, the mesher's name and its
 options; OUT gets X, tets, or the error message, written to OUT.part and renamed, so OUT is
 whole once it exists. Imports numpy and the meshers only (no package imports: this file runs as
 a script).
@@ -15,9 +15,6 @@ import os
 import sys
 
 import numpy as np
-
-ANSWER = "DONE "
-
 
 def _tetgen(V, T, switches):
     import tetgen
@@ -50,7 +47,6 @@ def main(inp, out):
 
 
 def serve():
-    answers = os.fdopen(os.dup(1), "w")
     os.dup2(2, 1)                             # C-level prints of the meshers go to stderr
     sys.stdout = sys.stderr
     try:                                      # once, before the first job (the conforming
@@ -65,8 +61,6 @@ def serve():
             main(os.path.join(folder, "in.npz"), os.path.join(folder, "out.npz"))
         finally:
             os.chdir(home)                    # Windows cannot delete a folder in use as cwd
-        answers.write(ANSWER + folder + "\n")
-        answers.flush()
 
 
 if __name__ == "__main__":

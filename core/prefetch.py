@@ -1,16 +1,12 @@
 """Conforming tets begun before the surface map (goes past the paper: a matter of time only).
 
 The solid's tets (tetrahedra.conforming_tets) depend on the welded surface and the tet size, not
-on the sphere map, and TetGen runs in its own process: begun first, it meshes the solid on one
-core while the surface map runs on the other. map_domain takes the tets begun for exactly its
-surface and volume bound (the same bytes) and meshes anew otherwise, so a prefetch never changes
-a map, only when its tets are ready.
+on the sphere map, and TetGen runs in its own worker process: begun first (no thread waits for
+it), it meshes the solid on one core while the surface map runs on the other. map_domain takes
+the tets begun for exactly its surface and volume bound (the same bytes) and meshes anew
+otherwise, so a prefetch never changes a map, only when its tets are ready.
 """
 import hashlib
-import threading
-import time
-from concurrent.futures import Future
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,21 +14,8 @@ from . import tetrahedra as tt
 from .mesh import TimeBudgetExceeded
 
 MAX_PENDING = 2          # older prefetches are cancelled: a caller maps one solid at a time
-HEARTBEAT = 0.5          # seconds between progress calls while the tets are awaited
 
-
-class Cancelled(Exception):
-    """Raised inside a prefetch's heartbeat so that run_mesher ends its worker."""
-
-
-@dataclass
-class _Pending:
-    future: Future
-    cancel: threading.Event
-
-
-_PENDING = {}            # key -> _Pending
-_LOCK = threading.Lock()
+_PENDING = {}            # key -> tetrahedra.MesherJob
 
 
 def max_volume(vertices, tet_edge_length):
@@ -50,9 +33,9 @@ def _key(V, T, vol):
 
 
 def prefetch_tets(vertices, triangles, tet_edge_length=0.05):
-    """Begin TetGen's conforming tets of the closed surface in a background thread (the mesher
-    itself in its worker process); a later map_domain of this surface at this tet size takes
-    them (take_tets). Bad input is left for map_surface to refuse: nothing is begun.
+    """Begin TetGen's conforming tets of the closed surface in its worker process and return
+    at once; a later map_domain of this surface at this tet size takes them (take_tets). Bad
+    input is left for map_surface to refuse: nothing is begun.
 
     Parameters
     ----------
@@ -73,64 +56,35 @@ def prefetch_tets(vertices, triangles, tet_edge_length=0.05):
         return None
     vol = max_volume(V, tet_edge_length)
     key = _key(V, T, vol)
-    cancel = threading.Event()
-
-    def beat(stage, fraction):
-        if cancel.is_set():
-            raise Cancelled("the prefetch was cancelled")
-
-    fut = Future()
-
-    def run():
-        try:
-            fut.set_result(tt.conforming_tets(V, T, max_volume=vol, progress=beat))
-        except BaseException as e:          # kept for the taker to raise
-            fut.set_exception(e)
-
-    with _LOCK:
-        if key in _PENDING:
-            return key
+    if key not in _PENDING:
         while len(_PENDING) >= MAX_PENDING:
-            _PENDING.pop(next(iter(_PENDING))).cancel.set()
-        _PENDING[key] = _Pending(fut, cancel)
-    threading.Thread(target=run, name="dm-prefetch-tets", daemon=True).start()
+            tt.cancel_mesher(_PENDING.pop(next(iter(_PENDING))))
+        _PENDING[key] = tt.begin_conforming(V, T, max_volume=vol)
     return key
 
 
 def take_tets(V, T, vol, deadline=None, progress=None):
-    """The prefetched tets of (V, T) at volume bound `vol`, waiting for them until `deadline`
-    (a time.perf_counter() value; past it the prefetch is cancelled and TimeBudgetExceeded
-    raised) with progress("tetrahedralize", 0) as a heartbeat, or None when none was begun.
-    The mesher's own errors (MesherFailed) are raised."""
-    with _LOCK:
-        p = _PENDING.pop(_key(V, T, vol), None)
-    if p is None:
+    """The prefetched tets of (V, T) at volume bound `vol` (tetrahedra.conforming_tets'),
+    waiting for them until `deadline` (a time.perf_counter() value; past it, or when
+    `progress` raises, TetGen is ended) with progress("tetrahedralize", 0) as a heartbeat, or
+    None when none was begun. The mesher's own errors (MesherFailed) are raised."""
+    job = _PENDING.pop(_key(V, T, vol), None)
+    if job is None:
         return None
     try:
-        while True:
-            left = None if deadline is None else deadline - time.perf_counter()
-            if left is not None and left <= 0:
-                raise TimeBudgetExceeded("TetGen (begun before the surface map) was stopped")
-            try:
-                return p.future.result(timeout=HEARTBEAT if left is None else min(HEARTBEAT, left))
-            except TimeoutError:
-                if progress is not None:
-                    progress("tetrahedralize", 0.0)
-    except BaseException:            # the deadline, or a progress callback that cancels
-        p.cancel.set()
-        raise
+        return tt.finish_conforming(job, V, T, deadline=deadline, progress=progress)
+    except TimeBudgetExceeded as e:
+        raise TimeBudgetExceeded(f"TetGen (begun before the surface map) was stopped: {e}") from None
 
 
 def discard(key):
     """Cancel the prefetch `key` if it was not taken (the map went another way)."""
-    with _LOCK:
-        p = _PENDING.pop(key, None)
-    if p is not None:
-        p.cancel.set()
+    job = _PENDING.pop(key, None)
+    if job is not None:
+        tt.cancel_mesher(job)
 
 
 def cancel_all():
     """Cancel every prefetch not taken (e.g. when the surface map failed)."""
-    with _LOCK:
-        while _PENDING:
-            _PENDING.popitem()[1].cancel.set()
+    while _PENDING:
+        tt.cancel_mesher(_PENDING.popitem()[1])

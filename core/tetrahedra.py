@@ -12,18 +12,15 @@ import atexit
 import hashlib
 import importlib.metadata
 import os
-import queue
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from .mesh import TimeBudgetExceeded
-from .mesher_job import ANSWER
 
 _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for positive tets
 
@@ -72,8 +69,8 @@ def _die_with_parent():             # Linux: the worker ends when its caller doe
 
 class _Worker:
     """A mesher_job.py --serve process, kept between calls (starting Python and importing
-    numpy and the meshers costs several times a TetGen run on a 10k-triangle surface). A reader
-    thread queues its answers, so a wait ends the moment one comes; None: the process ended."""
+    numpy and the meshers costs several times a TetGen run on a 10k-triangle surface). A job is
+    done when its out.npz exists (written whole, by rename); no thread reads the process."""
 
     def __init__(self):
         script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mesher_job.py")
@@ -81,17 +78,10 @@ class _Worker:
         self.err = tempfile.TemporaryFile()
         flags = getattr(subprocess, "CREATE_NO_WINDOW", 0)          # Windows: no console
         self.proc = subprocess.Popen(
-            [sys.executable, script, "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=self.err, env=env, text=True, creationflags=flags, cwd=tempfile.gettempdir(),
+            [sys.executable, script, "--serve"], stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL, stderr=self.err, env=env, text=True,
+            creationflags=flags, cwd=tempfile.gettempdir(),
             preexec_fn=_die_with_parent if sys.platform == "linux" else None)
-        self.answers = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            if line.startswith(ANSWER):
-                self.answers.put(line[len(ANSWER):].rstrip("\r\n"))
-        self.answers.put(None)
 
     def submit(self, folder):
         self.err_from = self.err.seek(0, os.SEEK_END)
@@ -111,17 +101,17 @@ class _Worker:
         """End the process; returns its exit code."""
         self.proc.kill()
         code = self.proc.wait()
-        for f in (self.proc.stdin, self.proc.stdout):
-            try:
-                f.close()
-            except OSError:
-                pass
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
         self.err.close()
         return code
 
 
 _IDLE = []                 # workers waiting for a job (one caller per worker at a time)
-_IDLE_LOCK = threading.Lock()
+POLL = 0.005               # seconds between looks at a running job
+HEARTBEAT = 0.5            # seconds between progress calls while a job runs
 
 
 if hasattr(os, "register_at_fork"):   # a forked child must not talk to its parent's workers
@@ -130,93 +120,147 @@ if hasattr(os, "register_at_fork"):   # a forked child must not talk to its pare
 
 @atexit.register
 def _stop_idle():
-    with _IDLE_LOCK:
-        while _IDLE:
-            _IDLE.pop().stop()
+    while _IDLE:
+        _IDLE.pop().stop()
 
 
 def start_mesher():
     """Start a mesher worker now, if none is idle, so that the next run_mesher does not wait
     for Python and the meshers to load (call it before work that precedes the tet meshing)."""
-    with _IDLE_LOCK:
-        if not _IDLE:
-            _IDLE.append(_Worker())
+    if not _IDLE:
+        _IDLE.append(_Worker())
 
 
 def _take_worker():
-    with _IDLE_LOCK:
-        while _IDLE:
-            w = _IDLE.pop()
-            if w.proc.poll() is None:
-                return w
-            w.stop()
+    while _IDLE:
+        w = _IDLE.pop()
+        if w.proc.poll() is None:
+            return w
+        w.stop()
     return _Worker()
 
 
 def _give_back(w):
-    with _IDLE_LOCK:
-        if len(_IDLE) < 2:
-            _IDLE.append(w)
-            return
+    if len(_IDLE) < 2:
+        _IDLE.append(w)
+        return
     w.stop()
 
 
-def _wait(w, mesher, t0, deadline, progress):
-    """The worker's answer (None: it ended) by the deadline, a progress heartbeat meanwhile."""
-    while True:
+@dataclass
+class MesherJob:
+    """A mesher run begun in a worker process (begin_mesher); finish_mesher waits for it,
+    cancel_mesher ends it."""
+    mesher: str
+    worker: _Worker
+    folder: tempfile.TemporaryDirectory
+    t0: float
+    cancelled: bool = False
+
+    @property
+    def out(self):
+        return os.path.join(self.folder.name, "out.npz")
+
+
+def begin_mesher(mesher, V, T, opts):
+    """Start a tet mesher ('tetgen' or 'fTetWild') on (V, T) in a worker process (mesher_job.py,
+    kept between calls) and return at once: a MesherJob."""
+    d = tempfile.TemporaryDirectory(prefix="dm_tets_", ignore_cleanup_errors=True)
+    np.savez(os.path.join(d.name, "in.npz"), V=np.ascontiguousarray(V, np.float64),
+             T=np.ascontiguousarray(T, np.int64), mesher=np.array(mesher),
+             **{"opt_" + k: np.array(v) for k, v in opts.items()})
+    w = _take_worker()
+    if not w.submit(d.name):
+        w.stop()
+        w = _Worker()
+        w.submit(d.name)
+    return MesherJob(mesher, w, d, time.perf_counter())
+
+
+def cancel_mesher(job):
+    """End a job's worker (and so its mesher) and remove its folder."""
+    job.cancelled = True
+    job.worker.stop()
+    job.folder.cleanup()
+
+
+def _wait(job, deadline, progress):
+    """Whether the job's output exists (False: its worker ended first), polled until the
+    deadline with a progress heartbeat meanwhile."""
+    beat = time.perf_counter()
+    while not os.path.exists(job.out):
+        if job.worker.proc.poll() is not None:
+            return os.path.exists(job.out)
         now = time.perf_counter()
         if deadline is not None and now > deadline:
-            raise TimeBudgetExceeded(f"{mesher} was stopped after {now - t0:.1f} s")
-        wait = 0.5 if deadline is None else min(0.5, max(deadline - now, 0.0) + 1e-3)
-        try:
-            return w.answers.get(timeout=wait)
-        except queue.Empty:
-            if progress is not None:                          # a heartbeat, not a flood
-                progress("tetrahedralize", 0.0)
+            raise TimeBudgetExceeded(f"{job.mesher} was stopped after {now - job.t0:.1f} s")
+        if progress is not None and now - beat >= HEARTBEAT:     # a heartbeat, not a flood
+            progress("tetrahedralize", 0.0)
+            beat = now
+        time.sleep(POLL)
+    return True
 
 
-def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None):
-    """Run a tet mesher ('tetgen' or 'fTetWild') in a worker process (mesher_job.py, kept
-    between calls), so that `deadline` (a time.perf_counter() value) can end it and a crash in
-    its C code cannot end the caller.
+def finish_mesher(job, deadline=None, progress=None):
+    """Wait for a job (begin_mesher) until `deadline` (a time.perf_counter() value).
 
     Returns
     -------
     X (k,3), tets (t,4) as the mesher gives them.
-    Raises TimeBudgetExceeded past the deadline (the worker is ended), MesherFailed when the
-    mesher refuses the input or its process dies.
+    Raises TimeBudgetExceeded past the deadline (the worker is ended, as when `progress`
+    raises), MesherFailed when the mesher refuses the input or its process dies.
     """
-    with tempfile.TemporaryDirectory(prefix="dm_tets_") as d:
-        out = os.path.join(d, "out.npz")
-        np.savez(os.path.join(d, "in.npz"), V=np.ascontiguousarray(V, np.float64),
-                 T=np.ascontiguousarray(T, np.int64), mesher=np.array(mesher),
-                 **{"opt_" + k: np.array(v) for k, v in opts.items()})
-        t0 = time.perf_counter()
-        w = _take_worker()
-        if not w.submit(d):
-            w.stop()
-            w = _Worker()
-            w.submit(d)
-        try:
-            answer = _wait(w, mesher, t0, deadline, progress)
-        except BaseException:              # the budget, or a progress callback that cancels
-            w.stop()
-            raise
-        if answer is None or not os.path.exists(out):
-            if answer is None:                # its output closed: it is ending, let it end
-                try:
-                    w.proc.wait(timeout=5.0)
-                except subprocess.TimeoutExpired:
-                    pass
-            tail = w.stderr_tail()
-            code = w.stop()
-            raise MesherFailed(f"{mesher} ended without a result (exit code {code})"
+    try:
+        done = _wait(job, deadline, progress)
+    except BaseException:              # the budget, or a progress callback that cancels
+        cancel_mesher(job)
+        raise
+    try:
+        if not done:
+            tail = job.worker.stderr_tail()
+            code = job.worker.stop()
+            raise MesherFailed(f"{job.mesher} ended without a result (exit code {code})"
                                + (f": {tail}" if tail else ""))
-        _give_back(w)
-        with np.load(out) as z:
+        _give_back(job.worker)
+        with np.load(job.out) as z:
             if "error" in z.files:
-                raise MesherFailed(f"{mesher}: {z['error']}")
+                raise MesherFailed(f"{job.mesher}: {z['error']}")
             return z["X"], z["tets"]
+    finally:
+        job.folder.cleanup()
+
+
+def run_mesher(mesher, V, T, opts, *, deadline=None, progress=None):
+    """Run a tet mesher in a worker process (begin_mesher, finish_mesher), so that `deadline`
+    (a time.perf_counter() value) can end it and a crash in its C code cannot end the caller.
+
+    Returns
+    -------
+    X (k,3), tets (t,4) as the mesher gives them; raises as finish_mesher.
+    """
+    return finish_mesher(begin_mesher(mesher, V, T, opts), deadline, progress)
+
+
+def begin_conforming(V, T, *, max_volume, radius_edge=1.5, min_dihedral=10.0):
+    """Start TetGen on the closed surface (V, T) for conforming_tets; finish_conforming waits."""
+    sw = f"pq{radius_edge:g}/{min_dihedral:g}Ya{max_volume:.17g}Q"
+    return begin_mesher("tetgen", V, T, {"switches": sw})
+
+
+def finish_conforming(job, V, T, *, deadline=None, progress=None):
+    """conforming_tets' tets from a job of begin_conforming on (V, T), checked."""
+    X, tets = finish_mesher(job, deadline, progress)
+    X = np.asarray(X, np.float64)
+    tets = orient_positive(X, np.asarray(tets, np.int64))
+    n = len(V)
+    if X.shape[0] < n or not np.array_equal(X[:n], V):
+        raise MesherFailed("TetGen moved or dropped input vertices")
+    key = lambda F: np.unique(np.sort(F, axis=1), axis=0)
+    bF = boundary_faces(tets)
+    if bF.shape[0] != len(T) or not np.array_equal(key(bF), key(np.asarray(T))):
+        raise MesherFailed(f"TetGen's boundary ({bF.shape[0]} faces) is not the input's "
+                           f"{len(T)} triangles")
+    return X, tets
 
 
 def conforming_tets(V, T, *, max_volume, radius_edge=1.5, min_dihedral=10.0, deadline=None,
@@ -233,19 +277,9 @@ def conforming_tets(V, T, *, max_volume, radius_edge=1.5, min_dihedral=10.0, dea
     Raises MesherFailed when TetGen refuses the surface (self-intersecting) or its result does
     not keep it.
     """
-    sw = f"pq{radius_edge:g}/{min_dihedral:g}Ya{max_volume:.17g}Q"
-    X, tets = run_mesher("tetgen", V, T, {"switches": sw}, deadline=deadline, progress=progress)
-    X = np.asarray(X, np.float64)
-    tets = orient_positive(X, np.asarray(tets, np.int64))
-    n = len(V)
-    if X.shape[0] < n or not np.array_equal(X[:n], V):
-        raise MesherFailed("TetGen moved or dropped input vertices")
-    key = lambda F: np.unique(np.sort(F, axis=1), axis=0)
-    bF = boundary_faces(tets)
-    if bF.shape[0] != len(T) or not np.array_equal(key(bF), key(np.asarray(T))):
-        raise MesherFailed(f"TetGen's boundary ({bF.shape[0]} faces) is not the input's "
-                           f"{len(T)} triangles")
-    return X, tets
+    job = begin_conforming(V, T, max_volume=max_volume, radius_edge=radius_edge,
+                           min_dihedral=min_dihedral)
+    return finish_conforming(job, V, T, deadline=deadline, progress=progress)
 
 
 _MEMO = {}          # tet meshes of this process, by input + options (see tetrahedralize)

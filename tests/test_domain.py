@@ -675,7 +675,7 @@ def test_self_intersecting_surface_never_reaches_tetgen(monkeypatch):
 
     def no_tetgen(*a, **k):
         raise AssertionError("TetGen was run on a self-intersecting surface")
-    monkeypatch.setattr(tt, "conforming_tets", no_tetgen)
+    monkeypatch.setattr(tt, "finish_conforming", no_tetgen)   # never waited for
     dm = core.map_domain(*_dented_sphere(), tet_edge_length=0.1, tet_cache_dir=TET_CACHE)
     assert dm.report["route"] == "fTetWild" and dm.report["valid"]
     assert "intersects itself" in dm.report["conforming_reason"]
@@ -711,7 +711,7 @@ def test_budget_message_names_the_stage_where_the_time_went(monkeypatch):
     import time
     from core import tetrahedra as tt
     _inverted_interior(monkeypatch, [9])
-    real = tt.conforming_tets
+    real = tt.finish_conforming           # every TetGen run, prefetched or not, ends here
 
     def slow_tetgen(*a, **k):
         time.sleep(1.0)
@@ -720,7 +720,7 @@ def test_budget_message_names_the_stage_where_the_time_went(monkeypatch):
     def stopped_tetwild(*a, deadline=None, **k):
         time.sleep(max(0.0, deadline - time.perf_counter()) + 0.01)
         raise core.TimeBudgetExceeded("fTetWild was stopped after 0.5 s")
-    monkeypatch.setattr(tt, "conforming_tets", slow_tetgen)
+    monkeypatch.setattr(tt, "finish_conforming", slow_tetgen)
     monkeypatch.setattr(tt, "tetrahedralize", stopped_tetwild)
     V, T = D.icosphere(2)
     s = core.map_surface(V, T)

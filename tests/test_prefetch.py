@@ -57,7 +57,8 @@ def test_prefetch_past_the_deadline_is_stopped(monkeypatch):
         prefetch.take_tets(m.vertices, m.triangles, vol, deadline=time.perf_counter())
     # a progress callback that raises (the user cancels) stops it as well; it is called at
     # once when the heartbeat is 0 (the tets cannot be ready microseconds after they began)
-    monkeypatch.setattr(prefetch, "HEARTBEAT", 0.0)
+    from core import tetrahedra as tt
+    monkeypatch.setattr(tt, "HEARTBEAT", 0.0)
     key = core.prefetch_tets(V, T, 0.02)
     pending = prefetch._PENDING[key]
 
@@ -66,7 +67,7 @@ def test_prefetch_past_the_deadline_is_stopped(monkeypatch):
 
     with pytest.raises(KeyboardInterrupt):
         prefetch.take_tets(m.vertices, m.triangles, vol, progress=cancel)
-    assert pending.cancel.is_set() and key not in prefetch._PENDING
+    assert pending.cancelled and key not in prefetch._PENDING
 
 
 def test_prefetch_of_bad_input_begins_nothing():
@@ -95,4 +96,4 @@ def test_map_domain_leaves_no_prefetch_running(monkeypatch):
     V, T = _hand()
     with pytest.raises(RuntimeError, match="no route"):
         core.map_domain(V, T, tet_edge_length=0.02)
-    assert len(begun) == 1 and begun[0].cancel.is_set() and not prefetch._PENDING
+    assert len(begun) == 1 and begun[0].cancelled and not prefetch._PENDING
